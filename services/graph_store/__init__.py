@@ -1,0 +1,1 @@
+"""InTAP service: graph_store."""

@@ -1,0 +1,1 @@
+"""InTAP service: sensor_sim."""

@@ -1,0 +1,53 @@
+"""Zenoh key expressions of the contract (ARCHITECTURE.md section 3), relative to the cell namespace."""
+
+from __future__ import annotations
+
+DEFAULT_NAMESPACE = "intap/cell0"
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+
+ROBOT_FT = "robot/ft"
+ROBOT_GRIPPER = "robot/gripper"
+ROBOT_POSE = "robot/pose"
+ROBOT_TOOL = "robot/tool"
+ROBOT_CMD = "robot/cmd"
+TEACH_PEDAL = "teach/pedal"
+TEACH_STATE = "teach/state"
+GRAPH_PRELIMINARY = "graph/preliminary"
+GRAPH_FINAL = "graph/final"
+GRAPH_CURRENT = "graph/current"
+GRAPH_EDIT = "graph/edit"  # graph/edit/<op>
+GRAPH_QUESTIONS = "graph/questions"
+GRAPH_ANSWER = "graph/answer"  # graph/answer/<id>
+SKILLS = "skills"  # skills/<index>
+EXECUTOR_RUN = "executor/run"
+EXECUTOR_STOP = "executor/stop"
+EXECUTOR_STATUS = "executor/status"
+SIM_TRUTH = "sim/truth"
+SIM_TEACHER = "sim/teacher"
+SERVICE = "service"  # service/<name> liveliness, service/<name>/health queryable
+
+#: the streams a recording holds, in the order they are written
+RECORDED_KEYS: tuple[str, ...] = (
+    ROBOT_FT, ROBOT_GRIPPER, ROBOT_POSE, ROBOT_TOOL, TEACH_PEDAL, TEACH_STATE, SIM_TRUTH, ROBOT_CMD,
+    EXECUTOR_STATUS,
+)
+
+
+def edit(op: str) -> str:
+    return f"{GRAPH_EDIT}/{op}"
+
+
+def skill(index: int) -> str:
+    return f"{SKILLS}/{index}"
+
+
+def answer(question_id: str) -> str:
+    return f"{GRAPH_ANSWER}/{question_id}"
+
+
+def service_token(name: str) -> str:
+    return f"{SERVICE}/{name}"
+
+
+def service_health(name: str) -> str:
+    return f"{SERVICE}/{name}/health"

@@ -1,0 +1,238 @@
+"""Message schemas of the contract and the validating msgpack codec every service uses.
+
+`encode(key, msg)` checks a message against its key's schema and packs it; `decode(key, data)` bounds the
+size, unpacks safely (ARCHITECTURE.md section 9) and checks the result. Both raise `SchemaError`, whose
+text says what is wrong, so a service can log it, count it and drop the message.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+
+from shared import keys
+from shared.skills import SKILLS, STATUSES
+
+SCHEMA_VERSION = 1
+#: payload size caps: sensor samples are tiny, whole graphs and skill data are not
+SMALL = 64 * 1024
+LARGE = 64 * 1024 * 1024
+
+
+class SchemaError(ValueError):
+    """A payload that does not fit its key's schema; the message says which field and why."""
+
+
+Check = Callable[[Any, str], Any]
+
+
+def _finite(v: Any, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise SchemaError(f"{where}: expected a number, got {type(v).__name__}")
+    f = float(v)
+    if not math.isfinite(f):
+        raise SchemaError(f"{where}: must be finite, got {v!r}")
+    return f
+
+
+def number(lo: float = -math.inf, hi: float = math.inf) -> Check:
+    def check(v: Any, where: str) -> float:
+        f = _finite(v, where)
+        if not lo <= f <= hi:
+            raise SchemaError(f"{where}: {f:g} is outside [{lo:g}, {hi:g}]")
+        return f
+    return check
+
+
+def integer(lo: int = -(2**62), hi: int = 2**62) -> Check:
+    def check(v: Any, where: str) -> int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise SchemaError(f"{where}: expected an integer, got {type(v).__name__}")
+        if not lo <= v <= hi:
+            raise SchemaError(f"{where}: {v} is outside [{lo}, {hi}]")
+        return v
+    return check
+
+
+def vector(n: int) -> Check:
+    def check(v: Any, where: str) -> list[float]:
+        if not isinstance(v, list | tuple) or len(v) != n:
+            raise SchemaError(f"{where}: expected a list of {n} numbers")
+        return [_finite(x, f"{where}[{i}]") for i, x in enumerate(v)]
+    return check
+
+
+def one_of(*values: Any) -> Check:
+    def check(v: Any, where: str) -> Any:
+        if v not in values or isinstance(v, bool) != isinstance(values[0], bool):
+            raise SchemaError(f"{where}: {v!r} is not one of {', '.join(map(repr, values))}")
+        return v
+    return check
+
+
+def text(max_len: int = 256) -> Check:
+    def check(v: Any, where: str) -> str:
+        if not isinstance(v, str) or len(v) > max_len:
+            raise SchemaError(f"{where}: expected a string of at most {max_len} characters")
+        return v
+    return check
+
+
+def boolean(v: Any, where: str) -> bool:
+    if not isinstance(v, bool):
+        raise SchemaError(f"{where}: expected true or false, got {type(v).__name__}")
+    return v
+
+
+def any_value(v: Any, where: str) -> Any:
+    return v
+
+
+def list_of(item: Check, max_len: int = 1_000_000) -> Check:
+    def check(v: Any, where: str) -> list[Any]:
+        if not isinstance(v, list | tuple) or len(v) > max_len:
+            raise SchemaError(f"{where}: expected a list of at most {max_len} items")
+        return [item(x, f"{where}[{i}]") for i, x in enumerate(v)]
+    return check
+
+
+@dataclass(frozen=True)
+class Schema:
+    """Required and optional fields of one map; unknown fields are refused unless `extra` is set."""
+
+    required: Mapping[str, Check]
+    optional: Mapping[str, Check] = field(default_factory=dict)
+    extra: bool = False
+    max_bytes: int = SMALL
+
+    def __call__(self, v: Any, where: str = "payload") -> dict[str, Any]:
+        if not isinstance(v, Mapping):
+            raise SchemaError(f"{where}: expected a map, got {type(v).__name__}")
+        out: dict[str, Any] = {}
+        for name, check in self.required.items():
+            if name not in v:
+                raise SchemaError(f"{where}: missing field '{name}'")
+            out[name] = check(v[name], f"{where}.{name}")
+        for name, check in self.optional.items():
+            if name in v and v[name] is not None:
+                out[name] = check(v[name], f"{where}.{name}")
+        unknown = set(v) - set(self.required) - set(self.optional) - {"v"}
+        if unknown and not self.extra:
+            raise SchemaError(f"{where}: unknown field(s) {', '.join(sorted(map(str, unknown)))}")
+        for name in unknown if self.extra else ():
+            out[name] = v[name]
+        return out
+
+
+TIME = number(0.0, 1e10)
+SKILL = Schema(
+    {
+        "index": integer(0, 100_000),
+        "id": text(),
+        "label": one_of(*SKILLS),
+        "t_start": TIME,
+        "t_end": TIME,
+        "status": one_of(*STATUSES),
+        "demo_id": text(),
+    },
+    optional={"score": number(), "scores": any_value, "truth": any_value},
+)
+SKILL_LIST = list_of(SKILL, 100_000)
+
+#: key -> schema of its payload (keys relative to the cell namespace)
+SCHEMAS: dict[str, Schema] = {
+    keys.ROBOT_FT: Schema({"t": TIME, "f": vector(3), "tau": vector(3)}),
+    keys.ROBOT_GRIPPER: Schema({"t": TIME, "width": number(0.0, 1.0), "status": one_of(-1, 0, 1)}),
+    keys.ROBOT_POSE: Schema({"t": TIME, "p": vector(3), "q": vector(4)}),
+    keys.ROBOT_TOOL: Schema(
+        {"name": text(), "mass": number(0.0, 100.0), "com": vector(3)},
+        optional={"mass_std": number(0.0), "com_std": vector(3), "source": text(), "t": TIME},
+    ),
+    keys.ROBOT_CMD: Schema(
+        {"t": TIME, "p": vector(3), "q": vector(4)},
+        optional={
+            "wrench": vector(6),
+            "gripper": one_of("open", "close"),
+            "stiffness": vector(6),
+            "id": text(),
+        },
+    ),
+    keys.TEACH_PEDAL: Schema({"t": TIME, "pedal": one_of("teach", "gripper")}),
+    keys.TEACH_STATE: Schema({"t": TIME, "recording": boolean, "demo_id": text()}),
+    keys.GRAPH_PRELIMINARY: Schema({"demo_id": text(), "rev": integer(0), "skills": SKILL_LIST}, max_bytes=LARGE),
+    keys.GRAPH_FINAL: Schema({"demo_id": text(), "skills": SKILL_LIST}, max_bytes=LARGE),
+    keys.GRAPH_CURRENT: Schema({"rev": integer(0), "skills": SKILL_LIST}, max_bytes=LARGE),
+    keys.EXECUTOR_STATUS: Schema(
+        {"t": TIME, "state": one_of("idle", "learning", "running", "done", "error")},
+        optional={"skill_index": integer(-1), "label": text(), "message": text(1024)},
+    ),
+    keys.SIM_TRUTH: Schema({"label": one_of(*SKILLS), "t_start": TIME, "t_end": TIME}),
+    keys.SIM_TEACHER: Schema({"scenario": text()}, optional={"seed": integer(0, 2**32 - 1)}, extra=True),
+}
+
+
+def _schema(key: str) -> Schema:
+    try:
+        return SCHEMAS[key]
+    except KeyError:
+        raise SchemaError(f"no schema for key '{key}'") from None
+
+
+def validate(key: str, msg: Any) -> dict[str, Any]:
+    """Check `msg` against the schema of `key` and return it normalised (numbers as float)."""
+    return _schema(key)(msg)
+
+
+def pack(msg: Mapping[str, Any]) -> bytes:
+    """Pack any map with the project's msgpack settings (schema version added)."""
+    return msgpack.packb({**msg, "v": SCHEMA_VERSION}, use_bin_type=True)
+
+
+def unpack(data: bytes | bytearray | memoryview, max_bytes: int = SMALL) -> dict[str, Any]:
+    """Unpack a msgpack map safely: size cap first, string keys only, schema version checked."""
+    if len(data) > max_bytes:
+        raise SchemaError(f"payload of {len(data)} bytes exceeds the limit of {max_bytes}")
+    try:
+        obj = msgpack.unpackb(
+            bytes(data), raw=False, strict_map_key=True,
+            max_str_len=max_bytes, max_bin_len=max_bytes, max_array_len=max_bytes, max_map_len=max_bytes,
+        )
+    except Exception as e:  # msgpack raises a zoo of exception types for bad bytes
+        raise SchemaError(f"undecodable msgpack payload: {type(e).__name__}: {e}") from None
+    if not isinstance(obj, dict):
+        raise SchemaError(f"payload: expected a map, got {type(obj).__name__}")
+    version = obj.get("v", SCHEMA_VERSION)
+    if version != SCHEMA_VERSION:
+        raise SchemaError(f"payload has schema version {version!r}; this build speaks {SCHEMA_VERSION}")
+    return obj
+
+
+def encode(key: str, msg: Mapping[str, Any]) -> bytes:
+    """Validate `msg` for `key` and pack it."""
+    return pack(validate(key, msg))
+
+
+def decode(key: str, data: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """Unpack and validate a payload received on `key`."""
+    schema = _schema(key)
+    return schema(unpack(data, schema.max_bytes))
+
+
+class TimeGuard:
+    """Refuses samples whose time `t` does not increase (out of order or duplicate), per stream."""
+
+    def __init__(self) -> None:
+        self.last: dict[str, float] = {}
+
+    def check(self, key: str, t: float) -> None:
+        last = self.last.get(key)
+        if last is not None and t <= last:
+            raise SchemaError(f"{key}: time {t:.6f} is not after the previous sample's {last:.6f}")
+        self.last[key] = t
+
+    def reset(self) -> None:
+        self.last.clear()

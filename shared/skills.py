@@ -1,0 +1,77 @@
+"""The skill vocabulary (ARCHITECTURE.md section 4, thesis table 3.1) and the colours people see."""
+
+from __future__ import annotations
+
+MOVE = "move"
+PICK = "pick"
+PLACE = "place"
+CLOSE_GRIPPER = "close_gripper"
+OPEN_GRIPPER = "open_gripper"
+PRESS = "press"
+SLIDE = "slide"
+CONTOUR = "contour"
+PEG_IN_HOLE = "peg_in_hole"
+USER = "user"
+#: the semantic segmentation's general contact class (thesis table 3.2), never stored in a graph
+CONTACT = "contact"
+
+#: every skill id, in the thesis's confusion-matrix order (fig. 3.9)
+SKILLS: tuple[str, ...] = (
+    MOVE, PRESS, SLIDE, CONTOUR, PEG_IN_HOLE, USER, PICK, PLACE, OPEN_GRIPPER, CLOSE_GRIPPER,
+)
+CONTACT_SKILLS: tuple[str, ...] = (PRESS, SLIDE, CONTOUR, PEG_IN_HOLE, USER)
+GRIPPER_SKILLS: tuple[str, ...] = (PICK, PLACE, OPEN_GRIPPER, CLOSE_GRIPPER)
+#: the classes the data-driven SVMs learn (thesis section 3.1.2)
+DATA_DRIVEN_CLASSES: tuple[str, ...] = (MOVE, *CONTACT_SKILLS)
+
+DISPLAY_NAMES: dict[str, str] = {
+    MOVE: "Move",
+    PICK: "Pick",
+    PLACE: "Place",
+    CLOSE_GRIPPER: "Close Gripper",
+    OPEN_GRIPPER: "Open Gripper",
+    PRESS: "Press",
+    SLIDE: "Slide",
+    CONTOUR: "Contour",
+    PEG_IN_HOLE: "Peg-in-hole",
+    USER: "User Interaction",
+    CONTACT: "Contact",
+}
+
+#: RGB colours after the thesis figures 3.2-3.7 (Move light green, Peg-in-hole dark green, Press yellow,
+#: Slide dark blue, User cyan, Pick pink, Close Gripper red, general contact black); the thesis gives
+#: none for Contour, Place and Open Gripper, so those are chosen to stay distinct.
+COLOURS: dict[str, tuple[int, int, int]] = {
+    MOVE: (144, 238, 144),
+    PEG_IN_HOLE: (0, 100, 0),
+    PRESS: (240, 200, 0),
+    SLIDE: (0, 0, 139),
+    CONTOUR: (255, 127, 14),
+    USER: (0, 200, 220),
+    PICK: (255, 105, 180),
+    PLACE: (199, 21, 133),
+    OPEN_GRIPPER: (148, 103, 189),
+    CLOSE_GRIPPER: (214, 39, 40),
+    CONTACT: (0, 0, 0),
+}
+
+#: node status -> colour on the page (thesis section 4.1, fig. 4.3); "executing" is the red of section 4.2
+STATUS_COLOURS: dict[str, tuple[int, int, int]] = {
+    "predicting": (250, 215, 50),
+    "preliminary": (90, 190, 90),
+    "final": (64, 224, 208),
+    "executing": (220, 40, 40),
+}
+STATUSES: tuple[str, ...] = ("predicting", "preliminary", "final")
+
+
+def is_contact(label: str) -> bool:
+    """True for the contact skills and the semantic segmentation's general contact class."""
+    return label in CONTACT_SKILLS or label == CONTACT
+
+
+def check_label(label: object) -> str:
+    """Return `label` if it is a skill id, else raise ValueError naming the valid ids."""
+    if not isinstance(label, str) or label not in SKILLS:
+        raise ValueError(f"unknown skill {label!r}; expected one of: {', '.join(SKILLS)}")
+    return label
