@@ -1,0 +1,320 @@
+"""The service base every InTAP process stands on, and the client side of its queries.
+
+A `Service` opens one Zenoh session, declares its liveliness token `service/<name>` and a
+`service/<name>/health` queryable, and runs one worker thread: Zenoh callbacks only put the raw sample or
+query on a bounded queue (a full queue drops and counts), and the worker decodes, validates and calls the
+handlers. So handlers never run on Zenoh's threads, need no locks, and bad input is counted, logged and
+dropped in one place. SIGINT/SIGTERM stop the loop; the session is always closed.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from shared import keys, schema
+from shared.session import SessionSettings, open_session
+
+log = logging.getLogger(__name__)
+
+MSGPACK = zenoh.Encoding("application/msgpack")
+#: how long a service may miss a service it needs before it refuses to act (ARCHITECTURE.md section 9)
+PRESENCE_GRACE_S = 3.0
+
+
+class QueryError(Exception):
+    """Raised by a query handler: becomes the error reply `{error: code, message}`."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+class RemoteError(Exception):
+    """A query answered with an error reply, no reply, or a timeout (client side)."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"{message} [{code}]")
+        self.code = code
+        self.message = message
+
+
+@dataclass
+class _Sub:
+    key: str
+    handler: Callable[[dict[str, Any]], None]
+    decode: bool  # validate with the key's schema (else: unpack only)
+    time_checked: bool
+
+
+class Service:
+    """Base of a service: subclass, declare subscriptions and queryables in `setup()`, run with `run()`."""
+
+    name = "service"
+    queue_size = 10_000
+    tick_period: float | None = None  # seconds between `on_tick()` calls, None for no ticks
+
+    def __init__(self, settings: SessionSettings | None = None) -> None:
+        self.settings = settings or SessionSettings.from_env()
+        self.counters: Counter[str] = Counter()
+        self.log = logging.getLogger(f"intap.{self.name}")
+        self.session: zenoh.Session | None = None
+        self._queue: queue.Queue[tuple[str, Any, Any]] = queue.Queue(self.queue_size)
+        self._subs: dict[str, _Sub] = {}
+        self._query_handlers: dict[str, Callable[[dict[str, Any], str], dict[str, Any]]] = {}
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._declared: list[Any] = []
+        self._stop = threading.Event()
+        self._ready = threading.Event()
+        self._time_guard = schema.TimeGuard()
+        self._alive: dict[str, bool] = {}
+        self._missing_since: dict[str, float] = {}
+        self.started = time.time()
+
+    # ---- to override -------------------------------------------------------------------------
+    def setup(self) -> None:
+        """Declare subscriptions, queryables and publishers; the session is open."""
+
+    def teardown(self) -> None:
+        """Release what `setup()` took; runs on the worker thread before the session closes."""
+
+    def on_tick(self) -> None:
+        """Called every `tick_period` seconds on the worker thread."""
+
+    def health_details(self) -> dict[str, Any]:
+        """Service-specific fields of the health reply."""
+        return {}
+
+    # ---- declarations (call from setup) ------------------------------------------------------
+    def subscribe(self, key: str, handler: Callable[[dict[str, Any]], None], *, validate: bool = True,
+                  time_checked: bool = False) -> None:
+        """Deliver each valid payload on `key` (wildcards allowed) to `handler(msg)` on the worker thread.
+
+        With `time_checked`, samples whose `t` does not increase (per key) are rejected too.
+        """
+        self._subs[key] = _Sub(key, handler, validate, time_checked)
+        put = self._enqueue
+        self._declared.append(self.session.declare_subscriber(
+            key, lambda s, k=key: put(("sample", k, (str(s.key_expr), s.payload.to_bytes())))))
+
+    def queryable(self, key: str, handler: Callable[[dict[str, Any], str], dict[str, Any]]) -> None:
+        """Answer queries on `key` with `handler(args, key) -> reply map`; raise QueryError for an error reply.
+
+        `args` is the msgpack map of the query's payload merged with its selector parameters.
+        """
+        self._query_handlers[key] = handler
+        put = self._enqueue
+        self._declared.append(self.session.declare_queryable(key, lambda q, k=key: put(("query", k, q))))
+
+    def watch_services(self, names: Iterable[str]) -> None:
+        """Track the liveliness of services this one needs (see `missing()`)."""
+        for n in names:
+            self._alive[n] = False
+            self._missing_since[n] = time.monotonic()
+        put = self._enqueue
+        self._declared.append(self.session.liveliness().declare_subscriber(
+            f"{keys.SERVICE}/*", lambda s: put(("alive", str(s.key_expr), s.kind)), history=True))
+
+    def publish(self, key: str, msg: dict[str, Any], *, drop: bool = False, check: bool = True) -> None:
+        """Validate and publish `msg` on `key`; sensor-like streams pass `drop=True` (never stall)."""
+        pub = self._publishers.get(key)
+        if pub is None:
+            cc = zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK
+            pub = self.session.declare_publisher(key, congestion_control=cc, encoding=MSGPACK)
+            self._publishers[key] = pub
+        pub.put(schema.encode(key, msg) if check else schema.pack(msg))
+        self.counters[f"published.{key}"] += 1
+
+    def missing(self) -> list[str]:
+        """Watched services absent for longer than the grace period."""
+        now = time.monotonic()
+        return [n for n, up in self._alive.items()
+                if not up and now - self._missing_since[n] > PRESENCE_GRACE_S]
+
+    def is_alive(self, name: str) -> bool:
+        return self._alive.get(name, False)
+
+    # ---- running ---------------------------------------------------------------------------
+    def stop(self) -> None:
+        self._stop.set()
+
+    def wait_ready(self, timeout: float = 10.0) -> bool:
+        return self._ready.wait(timeout)
+
+    def run(self, install_signals: bool = True) -> None:
+        """Open the session, serve until stopped (SIGINT/SIGTERM or `stop()`), then close everything."""
+        if install_signals and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: self._stop.set())
+        self.session = open_session(self.settings)
+        try:
+            self._declared.append(self.session.liveliness().declare_token(keys.service_token(self.name)))
+            self.queryable(keys.service_health(self.name), lambda args, key: self.health())
+            self.setup()
+            self.log.info("%s up (namespace %s)", self.name, self.settings.namespace or "-")
+            self._ready.set()
+            self._loop()
+        finally:
+            try:
+                self.teardown()
+            finally:
+                for d in reversed(self._declared):
+                    try:
+                        d.undeclare()
+                    except Exception:  # already gone with a closing session
+                        pass
+                self.session.close()
+                self.log.info("%s stopped", self.name)
+
+    def health(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "uptime_s": round(time.time() - self.started, 3),
+            "queue": self._queue.qsize(),
+            "counters": dict(self.counters),
+            "missing": self.missing(),
+            **self.health_details(),
+        }
+
+    def _enqueue(self, item: tuple[str, Any, Any]) -> None:  # on Zenoh's threads: no blocking, no Zenoh API
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            self.counters["dropped.queue_full"] += 1
+
+    def _loop(self) -> None:
+        next_tick = time.monotonic() + (self.tick_period or 0.0)
+        while not self._stop.is_set():
+            timeout = 0.1
+            if self.tick_period is not None:
+                timeout = max(0.0, min(timeout, next_tick - time.monotonic()))
+            try:
+                item = self._queue.get(timeout=timeout)
+            except queue.Empty:
+                item = None
+            if item is not None:
+                self._dispatch(item)
+            if self.tick_period is not None and time.monotonic() >= next_tick:
+                next_tick += self.tick_period
+                if next_tick < time.monotonic() - 1.0:  # fell far behind: don't try to catch up
+                    next_tick = time.monotonic() + self.tick_period
+                self._guard("tick", self.on_tick)
+
+    def drain(self, max_items: int = 100_000) -> int:
+        """Handle what is queued now (for services whose tick must see the latest inputs)."""
+        n = 0
+        while n < max_items:
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            self._dispatch(item)
+            n += 1
+        return n
+
+    def _guard(self, what: str, fn: Callable[[], Any]) -> Any:
+        try:
+            return fn()
+        except Exception:
+            self.counters[f"errors.{what}"] += 1
+            self.log.exception("%s failed", what)
+            return None
+
+    def _dispatch(self, item: tuple[str, Any, Any]) -> None:
+        kind, key, data = item
+        if kind == "sample":
+            self._on_sample(self._subs[key], *data)
+        elif kind == "query":
+            self._on_query(key, data)
+        elif kind == "alive":
+            name = key.removeprefix(f"{keys.SERVICE}/")
+            if name in self._alive:
+                up = data == zenoh.SampleKind.PUT
+                if self._alive[name] != up:
+                    self.log.log(logging.INFO if up else logging.WARNING,
+                                 "service %s %s", name, "is up" if up else "is gone")
+                self._alive[name] = up
+                self._missing_since[name] = time.monotonic()
+
+    def _on_sample(self, sub: _Sub, key: str, payload: bytes) -> None:
+        rel = _relative(key, self.settings.namespace)
+        try:
+            msg = schema.decode(rel, payload) if sub.decode else schema.unpack(payload, schema.LARGE)
+            if sub.time_checked:
+                self._time_guard.check(rel, msg["t"])
+        except schema.SchemaError as e:
+            self.counters[f"rejected.{rel}"] += 1
+            if self.counters[f"rejected.{rel}"] <= 10 or self.counters[f"rejected.{rel}"] % 1000 == 0:
+                self.log.warning("rejected a payload on %s: %s", rel, e)
+            return
+        self.counters[f"received.{rel}"] += 1
+        msg["_key"] = rel
+        self._guard(f"handler.{sub.key}", lambda: sub.handler(msg))
+
+    def _on_query(self, key: str, query: zenoh.Query) -> None:
+        rel = _relative(str(query.key_expr), self.settings.namespace)
+        try:
+            args: dict[str, Any] = {}
+            if query.payload is not None and len(query.payload.to_bytes()):
+                args.update(schema.unpack(query.payload.to_bytes(), schema.LARGE))
+                args.pop("v", None)
+            for k, v in query.parameters:
+                args.setdefault(k, v)
+            reply = self._query_handlers[key](args, rel)
+            query.reply(query.key_expr, schema.pack(reply), encoding=MSGPACK)
+            self.counters[f"queries.{key}"] += 1
+        except (QueryError, schema.SchemaError) as e:
+            code = e.code if isinstance(e, QueryError) else "bad_request"
+            self.counters[f"query_errors.{key}"] += 1
+            self.log.info("query %s refused: %s", rel, e)
+            query.reply_err(schema.pack({"error": code, "message": str(e)}), encoding=MSGPACK)
+        except Exception as e:
+            self.counters[f"errors.query.{key}"] += 1
+            self.log.exception("query %s failed", rel)
+            query.reply_err(schema.pack({"error": "internal", "message": f"{type(e).__name__}: {e}"}),
+                            encoding=MSGPACK)
+        finally:
+            query.drop()
+
+
+def _relative(key: str, namespace: str) -> str:
+    ns = namespace.strip("/")
+    return key[len(ns) + 1:] if ns and key.startswith(ns + "/") else key
+
+
+def call(session: zenoh.Session, key: str, args: dict[str, Any] | None = None,
+         timeout: float = 5.0) -> dict[str, Any]:
+    """Query `key` with a msgpack map and return the first reply's map; RemoteError on error/no reply."""
+    replies = session.get(key, payload=schema.pack(args or {}), timeout=timeout)
+    for reply in replies:
+        if reply.ok is not None:
+            out = schema.unpack(reply.ok.payload.to_bytes(), schema.LARGE)
+            out.pop("v", None)
+            return out
+        raw = reply.err.payload.to_bytes()
+        try:
+            err = schema.unpack(raw, schema.LARGE)
+            raise RemoteError(str(err.get("error", "error")), str(err.get("message", "")))
+        except schema.SchemaError:
+            text = raw.decode("utf-8", "replace")
+            raise RemoteError("timeout" if "imeout" in text else "error", text) from None
+    raise RemoteError("no_reply", f"no reply on {key} within {timeout:g} s (is the service running?)")
+
+
+def alive_services(session: zenoh.Session, timeout: float = 1.0) -> list[str]:
+    """Names of the services whose liveliness token is present now."""
+    names = []
+    for reply in session.liveliness().get(f"{keys.SERVICE}/*", timeout=timeout):
+        if reply.ok is not None:
+            names.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+    return sorted(set(names))

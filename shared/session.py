@@ -1,0 +1,128 @@
+"""The one place that turns files, environment and flags into a Zenoh session (STYLE.md, zenoh examples).
+
+Precedence, lowest first: Zenoh's defaults, the JSON5 file named by `--config` or `ZENOH_CONFIG`, the
+`INTAP_*` environment variables, command-line flags. Multicast scouting is always off and endpoints are
+explicit; the cell namespace (`intap/cell0` by default) is Zenoh's own `namespace` option, so every key a
+service uses is relative to its cell.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from dataclasses import dataclass, field
+
+import zenoh
+
+from shared import keys
+
+#: link lease in ms: a frozen peer's liveliness token goes after this (ARCHITECTURE.md section 9)
+LEASE_MS = 2000
+
+
+@dataclass
+class SessionSettings:
+    """How to reach the Zenoh network; each field may come from a flag or an `INTAP_*` variable."""
+
+    config_file: str | None = None  # JSON5 Zenoh config (--config, ZENOH_CONFIG)
+    mode: str = "client"  # client (through a router), peer or router (--mode, INTAP_MODE)
+    connect: list[str] = field(default_factory=lambda: [keys.DEFAULT_ROUTER])  # --connect, INTAP_CONNECT
+    listen: list[str] = field(default_factory=list)  # --listen, INTAP_LISTEN
+    namespace: str = keys.DEFAULT_NAMESPACE  # the cell (--namespace, INTAP_NAMESPACE); "" for none
+
+    @classmethod
+    def from_env(cls, env: dict[str, str] | None = None) -> SessionSettings:
+        env = dict(os.environ if env is None else env)
+        s = cls()
+        s.config_file = env.get("ZENOH_CONFIG") or None
+        s.mode = env.get("INTAP_MODE", s.mode)
+        if env.get("INTAP_CONNECT"):
+            s.connect = _endpoints(env["INTAP_CONNECT"])
+        if env.get("INTAP_LISTEN"):
+            s.listen = _endpoints(env["INTAP_LISTEN"])
+        s.namespace = env.get("INTAP_NAMESPACE", s.namespace)
+        return s
+
+
+def _endpoints(text: str) -> list[str]:
+    return [e.strip() for e in text.split(",") if e.strip()]
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
+    """The same Zenoh flags on every command that talks to the network."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--config", dest="zenoh_config", metavar="FILE", help="Zenoh JSON5 config (or ZENOH_CONFIG)")
+    g.add_argument("--mode", dest="zenoh_mode", choices=("client", "peer", "router"), help="session mode")
+    g.add_argument("--connect", dest="zenoh_connect", metavar="ENDPOINT", action="append",
+                   help=f"endpoint to connect to, repeatable (default {keys.DEFAULT_ROUTER})")
+    g.add_argument("--listen", dest="zenoh_listen", metavar="ENDPOINT", action="append",
+                   help="endpoint to listen on, repeatable")
+    g.add_argument("--namespace", dest="zenoh_namespace", metavar="NS",
+                   help=f"the cell's key prefix (default {keys.DEFAULT_NAMESPACE}, or INTAP_NAMESPACE)")
+
+
+def settings_from_args(args: argparse.Namespace | None) -> SessionSettings:
+    s = SessionSettings.from_env()
+    if args is None:
+        return s
+    if getattr(args, "zenoh_config", None):
+        s.config_file = args.zenoh_config
+    if getattr(args, "zenoh_mode", None):
+        s.mode = args.zenoh_mode
+    if getattr(args, "zenoh_connect", None):
+        s.connect = [e for arg in args.zenoh_connect for e in _endpoints(arg)]
+    if getattr(args, "zenoh_listen", None):
+        s.listen = [e for arg in args.zenoh_listen for e in _endpoints(arg)]
+    if getattr(args, "zenoh_namespace", None) is not None:
+        s.namespace = args.zenoh_namespace
+    return s
+
+
+def build_config(s: SessionSettings) -> zenoh.Config:
+    """A `zenoh.Config` from settings; raises ValueError with the reason if the file or a value is bad."""
+    try:
+        conf = zenoh.Config.from_file(s.config_file) if s.config_file else zenoh.Config()
+    except Exception as e:  # zenoh raises ZError with the parser's text
+        raise ValueError(f"cannot load Zenoh config {s.config_file}: {e}") from None
+    _insert(conf, "mode", s.mode)
+    _insert(conf, "scouting/multicast/enabled", False)
+    _insert(conf, "transport/link/tx/lease", LEASE_MS)
+    _insert(conf, "timestamping/enabled", {"router": True, "peer": True, "client": True})
+    if s.connect and s.mode != "router" or (s.connect and s.listen):
+        _insert(conf, "connect/endpoints", s.connect)
+    if s.listen:
+        _insert(conf, "listen/endpoints", s.listen)
+    if s.namespace:
+        _insert(conf, "namespace", s.namespace.strip("/"))
+    return conf
+
+
+def _insert(conf: zenoh.Config, path: str, value: object) -> None:
+    try:
+        conf.insert_json5(path, json.dumps(value))
+    except Exception as e:
+        raise ValueError(f"bad Zenoh setting {path}={value!r}: {e}") from None
+
+
+def open_session(settings: SessionSettings | argparse.Namespace | None = None) -> zenoh.Session:
+    """Open a session; fails with ConnectionError in words when no router answers."""
+    s = settings if isinstance(settings, SessionSettings) else settings_from_args(settings)
+    conf = build_config(s)
+    try:
+        return zenoh.open(conf)
+    except Exception as e:
+        where = ", ".join(s.listen if s.mode == "router" else s.connect) or "(no endpoints)"
+        hint = " — is the router running? start one with `intap up`" if s.mode == "client" else ""
+        reason = str(e).split(" at /")[0].strip()
+        raise ConnectionError(f"cannot open a Zenoh {s.mode} session at {where}{hint} ({reason})") from None
+
+
+def router_settings(listen: list[str] | None = None) -> SessionSettings:
+    """Settings of the hub: a Python session in router mode (no zenohd needed) listening on `listen`."""
+    s = SessionSettings.from_env()
+    s.mode = "router"
+    s.listen = listen or [keys.DEFAULT_ROUTER]
+    s.connect = []
+    s.namespace = ""
+    return s

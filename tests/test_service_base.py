@@ -1,0 +1,98 @@
+"""The service base over a real Zenoh router: health, liveliness, validation counters, errors, shutdown."""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import pytest
+
+from shared import keys, schema
+from shared.service import QueryError, RemoteError, Service, alive_services, call
+from shared.session import open_session
+
+
+class Echo(Service):
+    name = "echo"
+
+    def setup(self) -> None:
+        self.got: list[dict[str, Any]] = []
+        self.subscribe(keys.ROBOT_FT, self.got.append, time_checked=True)
+        self.queryable("test/double", self.double)
+
+    def double(self, args: dict[str, Any], key: str) -> dict[str, Any]:
+        if not isinstance(args.get("x"), int):
+            raise QueryError("bad_argument", "x must be an integer")
+        return {"y": 2 * args["x"]}
+
+
+@pytest.fixture
+def echo(zsettings):
+    svc = Echo(zsettings)
+    th = threading.Thread(target=svc.run, kwargs={"install_signals": False})
+    th.start()
+    assert svc.wait_ready()
+    yield svc
+    svc.stop()
+    th.join(5)
+    assert not th.is_alive()
+
+
+def wait_for(cond, timeout=3.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return cond()
+
+
+def test_valid_samples_delivered_bad_ones_counted(echo, zsettings):
+    with open_session(zsettings) as s:
+        time.sleep(0.2)
+        s.put(keys.ROBOT_FT, schema.encode(keys.ROBOT_FT, {"t": 1.0, "f": [0, 0, 1], "tau": [0, 0, 0]}))
+        s.put(keys.ROBOT_FT, b"\xc1 not msgpack")
+        s.put(keys.ROBOT_FT, schema.pack({"t": 2.0, "f": [0, 0, float("nan")], "tau": [0, 0, 0]}))
+        s.put(keys.ROBOT_FT, schema.pack({"t": 3.0, "f": [0, 0], "tau": [0, 0, 0]}))
+        s.put(keys.ROBOT_FT, schema.encode(keys.ROBOT_FT, {"t": 0.5, "f": [0, 0, 1], "tau": [0, 0, 0]}))
+        s.put(keys.ROBOT_FT, schema.encode(keys.ROBOT_FT, {"t": 4.0, "f": [0, 0, 2], "tau": [0, 0, 0]}))
+        assert wait_for(lambda: len(echo.got) == 2)
+        assert [m["t"] for m in echo.got] == [1.0, 4.0]
+        health = call(s, keys.service_health("echo"))
+        assert health["counters"]["rejected.robot/ft"] == 4
+        assert health["counters"]["received.robot/ft"] == 2
+        assert "echo" in alive_services(s)
+
+
+def test_query_reply_and_error_reply(echo, zsettings):
+    with open_session(zsettings) as s:
+        assert call(s, "test/double", {"x": 21}) == {"y": 42}
+        with pytest.raises(RemoteError) as e:
+            call(s, "test/double", {"x": "21"})
+        assert e.value.code == "bad_argument"
+        with pytest.raises(RemoteError) as e:
+            call(s, "test/nobody", {}, timeout=0.5)
+        assert e.value.code == "no_reply"
+
+
+def test_liveliness_token_goes_with_the_service(zsettings):
+    svc = Echo(zsettings)
+    th = threading.Thread(target=svc.run, kwargs={"install_signals": False})
+    th.start()
+    assert svc.wait_ready()
+    with open_session(zsettings) as s:
+        assert "echo" in alive_services(s)
+        svc.stop()
+        th.join(5)
+        assert wait_for(lambda: "echo" not in alive_services(s, 0.3))
+
+
+def test_namespaces_isolate_cells(echo, zsettings):
+    other = type(zsettings)(mode="client", connect=zsettings.connect, namespace="intap/other")
+    with open_session(other) as s:
+        time.sleep(0.2)
+        s.put(keys.ROBOT_FT, schema.encode(keys.ROBOT_FT, {"t": 9.0, "f": [0, 0, 1], "tau": [0, 0, 0]}))
+        time.sleep(0.3)
+        assert echo.got == []
+        assert "echo" not in alive_services(s, 0.3)
