@@ -1,0 +1,215 @@
+"""System-level commands: run one service, `intap up` (router + all services), `status`, `teach`."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from typing import Any
+
+from shared import keys, schema
+from shared.cli import CliError
+from shared.service import RemoteError, Service, alive_services, call
+from shared.session import add_zenoh_args, open_session, router_settings, settings_from_args
+
+log = logging.getLogger("intap")
+
+#: command name -> "module:Class" of every service; `intap up` starts those that are built
+SERVICES: dict[str, str] = {
+    "sim": "services.sensor_sim.service:SimService",
+    "segmenter": "services.segmenter.service:SegmenterService",
+    "graph-store": "services.graph_store.service:GraphStoreService",
+    "executor": "services.executor.service:ExecutorService",
+    "viewer": "services.viewer.service:ViewerService",
+    "gui": "services.gui.service:GuiService",
+}
+
+
+#: how `intap up` starts a service: this interpreter running the `intap` entry point
+SERVICE_CMD = (sys.executable, "-c", "import sys; from shared.cli import main; sys.exit(main())")
+
+
+def service_class(command: str) -> type[Service] | None:
+    module, cls = SERVICES[command].split(":")
+    try:
+        return getattr(importlib.import_module(module), cls)
+    except ModuleNotFoundError as e:
+        if e.name == module:
+            return None
+        raise
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    for command in SERVICES:
+        cls = service_class(command)
+        if cls is None:
+            continue
+        p = sub.add_parser(command, help=f"run the {cls.name} service until Ctrl-C")
+        add_zenoh_args(p)
+        if hasattr(cls, "add_arguments"):
+            cls.add_arguments(p)
+        p.set_defaults(func=_run_service, service_cls=cls)
+
+    p = sub.add_parser("up", help="one local Zenoh router and all services, until Ctrl-C")
+    p.add_argument("--listen", default=keys.DEFAULT_ROUTER, help="router endpoint (default %(default)s)")
+    p.add_argument("--only", nargs="+", choices=list(SERVICES), help="start only these services")
+    p.add_argument("--without", nargs="+", choices=list(SERVICES), default=[], help="do not start these")
+    p.set_defaults(func=_up)
+
+    p = sub.add_parser("router", help="only the Zenoh router (a Python session in router mode)")
+    p.add_argument("--listen", default=keys.DEFAULT_ROUTER, help="endpoint (default %(default)s)")
+    p.set_defaults(func=_router)
+
+    p = sub.add_parser("status", help="which services are alive, and their health")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    add_zenoh_args(p)
+    p.set_defaults(func=_status)
+
+    p = sub.add_parser("teach", help="the teach pedal, or (simulation) let the simulated person demonstrate")
+    p.add_argument("action", nargs="?", choices=("start", "stop"), help="press the teach pedal to start/stop")
+    p.add_argument("--scenario", help="(simulation) the simulated person demonstrates this scenario")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated demonstration")
+    p.add_argument("--knob", action="append", default=[], metavar="NAME=VALUE",
+                   help="teacher knob for --scenario, repeatable (see `intap dataset generate --help`)")
+    p.add_argument("--timeout", type=float, default=600.0, help="seconds to wait for the demonstration")
+    add_zenoh_args(p)
+    p.set_defaults(func=_teach)
+
+
+def _run_service(args: argparse.Namespace) -> int:
+    cls: type[Service] = args.service_cls
+    svc = cls.from_args(args) if hasattr(cls, "from_args") else cls(settings_from_args(args))
+    svc.run()
+    return 0
+
+
+def _router(args: argparse.Namespace) -> int:
+    stop = _stop_on_signals()
+    with open_session(router_settings([args.listen])):
+        print(f"intap: Zenoh router listening on {args.listen} (Ctrl-C to stop)", flush=True)
+        while not stop:
+            time.sleep(0.2)
+    return 0
+
+
+def _stop_on_signals() -> list[int]:
+    flag: list[int] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda s, _f: flag.append(s))
+    return flag
+
+
+def _up(args: argparse.Namespace) -> int:
+    names = [n for n in (args.only or SERVICES) if n not in args.without and service_class(n) is not None]
+    stop = _stop_on_signals()
+    env = {**os.environ, "INTAP_CONNECT": args.listen, "INTAP_MODE": "client"}
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    with open_session(router_settings([args.listen])):
+        print(f"intap: router on {args.listen}; starting {', '.join(names) or 'no services'}", flush=True)
+        for n in names:
+            procs[n] = subprocess.Popen([*SERVICE_CMD, n], env=env)
+        try:
+            while not stop:
+                for n, p in procs.items():
+                    if p.poll() is not None and not stop:
+                        print(f"intap: service {n} exited with code {p.returncode}; restarting", flush=True)
+                        procs[n] = subprocess.Popen([*SERVICE_CMD, n], env=env)
+                time.sleep(0.5)
+        finally:
+            for p in procs.values():
+                if p.poll() is None:
+                    p.send_signal(signal.SIGTERM)
+            for n, p in procs.items():
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    print(f"intap: {n} did not stop in 10 s; killing it", flush=True)
+                    p.kill()
+        print("intap: all services stopped", flush=True)
+    return 0
+
+
+def _status(args: argparse.Namespace) -> int:
+    with open_session(args) as s:
+        names = alive_services(s)
+        report: dict[str, Any] = {}
+        for n in names:
+            try:
+                report[n] = call(s, keys.service_health(n), timeout=2.0)
+            except RemoteError as e:
+                report[n] = {"error": str(e)}
+    expected = [service_class(n).name for n in SERVICES if service_class(n) is not None]
+    if args.json:
+        print(json.dumps({"alive": names, "missing": [n for n in expected if n not in names],
+                          "health": report}, indent=2))
+        return 0
+    for n in sorted(set(expected) | set(names)):
+        h = report.get(n)
+        if h is None:
+            print(f"  {n:<12} DOWN")
+            continue
+        counters = h.get("counters", {})
+        bad = sum(v for k, v in counters.items() if k.startswith(("rejected", "errors", "dropped")))
+        print(f"  {n:<12} up {h.get('uptime_s', 0):8.1f} s   rejected/errors {bad}   "
+              + ("missing: " + ", ".join(h["missing"]) if h.get("missing") else ""))
+    return 0 if names else 1
+
+
+def _parse_knobs(pairs: list[str]) -> dict[str, Any]:
+    knobs: dict[str, Any] = {}
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        if not sep or not name:
+            raise CliError(f"--knob expects NAME=VALUE, got {pair!r}")
+        try:
+            knobs[name] = json.loads(value)
+        except json.JSONDecodeError:
+            knobs[name] = value
+    return knobs
+
+
+def _teach(args: argparse.Namespace) -> int:
+    if args.scenario is None and args.action is None:
+        raise CliError("teach: give start, stop or --scenario NAME")
+    with open_session(args) as s:
+        if args.scenario:
+            request = {"scenario": args.scenario, "seed": args.seed, **_parse_knobs(args.knob)}
+            print(f"intap: the simulated person demonstrates '{args.scenario}' (seed {args.seed})...", flush=True)
+            try:
+                reply = call(s, keys.SIM_TEACHER, request, timeout=args.timeout)
+            except RemoteError as e:
+                raise CliError(f"teach: {e.message}") from None
+            print(f"intap: demonstration {reply.get('demo_id')} done: {reply.get('duration_s', 0):.1f} s, "
+                  f"{len(reply.get('truth', []))} skills")
+            return 0
+        state = _latest_teach_state(s)
+        recording = bool(state and state["recording"])
+        if (args.action == "start") == recording:
+            print(f"intap: already {'recording' if recording else 'stopped'}")
+            return 0
+        s.put(keys.TEACH_PEDAL, schema.encode(keys.TEACH_PEDAL, {"t": time.time(), "pedal": "teach"}))
+        print(f"intap: teach pedal pressed ({'start' if args.action == 'start' else 'stop'} recording)")
+    return 0
+
+
+def _latest_teach_state(session: Any, wait: float = 1.5) -> dict[str, Any] | None:
+    got: list[dict[str, Any]] = []
+
+    def on(sample: Any) -> None:
+        try:
+            got.append(schema.decode(keys.TEACH_STATE, sample.payload.to_bytes()))
+        except schema.SchemaError:
+            pass
+
+    sub = session.declare_subscriber(keys.TEACH_STATE, on)
+    end = time.monotonic() + wait
+    while not got and time.monotonic() < end:
+        time.sleep(0.05)
+    sub.undeclare()
+    return got[-1] if got else None
