@@ -1,0 +1,495 @@
+"""Recording files (ARCHITECTURE.md section 5): MCAP recordings, CSV recordings and labels CSV.
+
+- MCAP: one channel per contract key, message encoding `msgpack` (payload = `shared.schema.pack`), log
+  time = the message's `t` in ns; the recording's `meta` in a metadata record named `intap`. Chunks carry
+  CRCs and are read with CRC validation; a truncated file yields every complete chunk
+  (`meta["truncated"]`), each message is validated and bad ones are counted (`meta["rejected"]`) and skipped.
+- CSV: `t,fx,fy,fz,tx,ty,tz,x,y,z,qw,qx,qy,qz[,gripper_width,gripper_status]`, read by column name.
+- Labels CSV: `start,end,label`, one row per skill.
+
+`read_recording` / `write_recording` pick the format from the suffix; every problem with a file raises
+`RecordingError` (a ValueError) whose one-line text names the file and what is wrong.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import logging
+import math
+import os
+import struct
+import zlib
+from collections.abc import Iterable, Iterator, Mapping
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
+from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Metadata
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+from mcap.writer import CompressionType, Writer
+from scipy.spatial.transform import Rotation, Slerp
+
+from shared import keys, schema
+from shared.recording import Recording
+
+log = logging.getLogger(__name__)
+
+MESSAGE_ENCODING = "msgpack"
+PROFILE = "intap"
+META_NAME = "intap"
+#: meta entries that describe one read of a file, set by the reader and never written
+READ_META = ("truncated", "rejected")
+#: streams whose samples must have strictly increasing times
+SAMPLED_KEYS = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER)
+
+FT_COLUMNS = ("fx", "fy", "fz", "tx", "ty", "tz")
+POSE_COLUMNS = ("x", "y", "z", "qw", "qx", "qy", "qz")
+GRIPPER_COLUMNS = ("gripper_width", "gripper_status")
+CSV_COLUMNS = ("t", *FT_COLUMNS, *POSE_COLUMNS)
+LABEL_COLUMNS = ("start", "end", "label")
+
+
+class RecordingError(ValueError):
+    """A recording or labels file that cannot be read or written; the text names the file and the problem."""
+
+
+# ---------------------------------------------------------------------------------------------- MCAP
+
+
+def _ns(t: float) -> int:
+    return int(round(t * 1e9))
+
+
+def _json_value(v: Any) -> Any:
+    """json.dumps fallback for the values simulators put in meta (numpy scalars/arrays, dataclasses)."""
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return dataclasses.asdict(v)
+    if isinstance(v, Path):
+        return str(v)
+    raise TypeError(f"{type(v).__name__} is not JSON serialisable")
+
+
+def _meta_record(meta: Mapping[str, Any]) -> dict[str, str]:
+    try:
+        return {str(k): json.dumps(v, default=_json_value) for k, v in meta.items() if k not in READ_META}
+    except (TypeError, ValueError) as e:
+        raise RecordingError(f"recording meta cannot be stored: {e}") from None
+
+
+class McapRecordingWriter:
+    """Writes contract messages to an MCAP file as they come (the live recorder and `write_mcap`).
+
+    Channels are registered on first use; `flush()` closes the current chunk so that a crash loses at most
+    what came after it. Use as a context manager, or call `close()`.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], meta: Mapping[str, Any] | None = None,
+                 chunk_size: int = 1024 * 1024) -> None:
+        self.path = Path(path)
+        metadata = _meta_record(meta or {})
+        self._file: IO[bytes] = open(self.path, "wb")
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD,
+                              enable_crcs=True, enable_data_crcs=True)
+        self._writer.start(profile=PROFILE, library="intap")
+        self._writer.add_metadata(META_NAME, metadata)
+        self._channels: dict[str, int] = {}
+        self._last_t = 0.0
+        self.count = 0
+
+    def write(self, key: str, msg: Mapping[str, Any], t: float | None = None) -> None:
+        """Validate and write one message; `t` (s) defaults to the message's own, else the last time seen."""
+        data = schema.encode(key, msg)
+        self.write_packed(key, data, msg.get("t", self._last_t) if t is None else t)
+
+    def write_packed(self, key: str, data: bytes, t: float) -> None:
+        """Write one already encoded payload at time `t` (s)."""
+        channel = self._channels.get(key)
+        if channel is None:
+            channel = self._writer.register_channel(
+                topic=key, message_encoding=MESSAGE_ENCODING, schema_id=0,
+                metadata={"schema_version": str(schema.SCHEMA_VERSION)},
+            )
+            self._channels[key] = channel
+        ns = _ns(float(t))
+        self._writer.add_message(channel, log_time=ns, data=data, publish_time=ns)
+        self._last_t = max(self._last_t, float(t))
+        self.count += 1
+
+    def flush(self) -> None:
+        self._writer.flush()
+
+    def close(self) -> None:
+        if self._file.closed:
+            return
+        try:
+            self._writer.finish()
+        finally:
+            self._file.close()
+
+    def __enter__(self) -> McapRecordingWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def write_mcap(rec: Recording, path: str | os.PathLike[str]) -> None:
+    """Write `rec` as an MCAP file (atomically: a temporary file renamed into place)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".part")
+    try:
+        with McapRecordingWriter(tmp, rec.meta) as writer:
+            for key, t, msg in rec.messages():
+                try:
+                    writer.write(key, msg, t)
+                except schema.SchemaError as e:
+                    raise RecordingError(f"{path}: cannot write {key} at t={t:.6f}: {e}") from None
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+class _StrictFile:
+    """A read-only file whose short reads raise EndOfFile, so a record cut by truncation is never parsed."""
+
+    def __init__(self, f: IO[bytes]) -> None:
+        self._f = f
+
+    def read(self, n: int = -1) -> bytes:
+        data = self._f.read(n)
+        if n > 0 and len(data) < n:
+            raise EndOfFile()
+        return data
+
+
+@dataclasses.dataclass
+class McapContents:
+    """The validated messages of one MCAP file, in log-time order, and what reading it found."""
+
+    messages: list[tuple[str, float, dict[str, Any]]]  # (key, log time s, payload)
+    meta: dict[str, Any]
+    truncated: bool
+    rejected: int
+
+
+def read_mcap_messages(path: str | os.PathLike[str]) -> McapContents:
+    """Read and validate every message of an MCAP file (see the module docstring for the rules)."""
+    path = Path(path)
+    channels: dict[int, Channel] = {}
+    raw: list[tuple[int, int, str, bytes]] = []  # (log time, order, key, data)
+    meta: dict[str, Any] = {}
+    truncated = False
+    seen_header = False
+
+    def take(records: Iterable[Any]) -> None:
+        for r in records:
+            if isinstance(r, Channel):
+                channels[r.id] = r
+            elif isinstance(r, Message):
+                ch = channels.get(r.channel_id)
+                if ch is None:
+                    raise RecordingError(f"{path}: message on unknown channel {r.channel_id}")
+                raw.append((r.log_time, len(raw), ch.topic, r.data))
+            elif isinstance(r, Metadata) and r.name == META_NAME:
+                for k, v in r.metadata.items():
+                    try:
+                        meta[k] = json.loads(v)
+                    except ValueError:
+                        raise RecordingError(f"{path}: metadata entry {k!r} is not JSON") from None
+
+    try:
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            reader = StreamReader(_StrictFile(f), emit_chunks=True, validate_crcs=True,
+                                  record_size_limit=size)
+            try:
+                for record in reader.records:
+                    if isinstance(record, Header):
+                        seen_header = True
+                        if record.profile != PROFILE:
+                            log.debug("%s: MCAP profile %r (not %r)", path, record.profile, PROFILE)
+                    elif isinstance(record, Chunk):
+                        take(breakup_chunk(record, validate_crc=True))
+                    elif isinstance(record, DataEnd | Footer):
+                        continue
+                    else:
+                        take((record,))
+            except (EndOfFile, RecordLengthLimitExceeded):  # the last record runs past the end of the file
+                if not seen_header:
+                    raise RecordingError(f"{path}: not an MCAP file (too short)") from None
+                truncated = True
+    except RecordingError:
+        raise
+    except OSError as e:
+        raise RecordingError(f"{path}: cannot read: {e.strerror or e}") from None
+    except CRCValidationError as e:
+        raise RecordingError(f"{path}: corrupt MCAP file ({e})") from None
+    except (McapError, zlib.error, struct.error, UnicodeDecodeError, ValueError) as e:
+        what = str(e) or type(e).__name__
+        raise RecordingError(f"{path}: not a readable MCAP file ({what})") from None
+    except Exception as e:  # zstandard/lz4 raise their own error types for corrupt chunk data
+        if type(e).__module__.split(".")[0] in ("zstandard", "lz4", "_lz4"):
+            raise RecordingError(f"{path}: corrupt MCAP chunk ({e})") from None
+        raise
+
+    raw.sort()
+    messages: list[tuple[str, float, dict[str, Any]]] = []
+    guard = schema.TimeGuard()
+    rejected = 0
+    first_error = ""
+    for log_time, _, key, data in raw:
+        try:
+            msg = schema.decode(key, data)
+            if key in SAMPLED_KEYS:
+                guard.check(key, msg["t"])
+        except schema.SchemaError as e:
+            rejected += 1
+            first_error = first_error or f"{key}: {e}"
+            continue
+        messages.append((key, log_time / 1e9, msg))
+    if truncated:
+        log.warning("%s: truncated MCAP file; read the %d messages of its complete chunks", path, len(raw))
+    if rejected:
+        log.warning("%s: skipped %d invalid message(s), the first: %s", path, rejected, first_error)
+    return McapContents(messages, meta, truncated, rejected)
+
+
+def read_mcap(path: str | os.PathLike[str]) -> Recording:
+    """Read an MCAP recording; `meta` gets the file's metadata plus `truncated` and `rejected`."""
+    contents = read_mcap_messages(path)
+    rec = Recording.from_messages(((k, m) for k, _, m in contents.messages), meta=contents.meta)
+    # a tool announcement without its own time was at its log time
+    tool_times = [m.get("t", t) for k, t, m in contents.messages if k == keys.ROBOT_TOOL]
+    rec.tools = [(float(t), tool) for t, (_, tool) in zip(tool_times, rec.tools, strict=True)]
+    rec.meta["truncated"] = contents.truncated
+    rec.meta["rejected"] = contents.rejected
+    if not len(rec.ft_t) and not len(rec.pose_t):
+        log.warning("%s: recording has no force/torque and no pose samples", path)
+    return rec
+
+
+# ----------------------------------------------------------------------------------------------- CSV
+
+
+def _csv_rows(path: Path, required: tuple[str, ...]) -> tuple[list[str], Iterator[tuple[int, list[str]]]]:
+    """Open a CSV file, check its header for `required` columns; return the header and (line, cells)."""
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except OSError as e:
+        raise RecordingError(f"{path}: cannot read: {e.strerror or e}") from None
+    except UnicodeDecodeError:
+        raise RecordingError(f"{path}: not a text (UTF-8) CSV file") from None
+    reader = csv.reader(io.StringIO(text))
+    try:
+        header = [h.strip() for h in next(reader)]
+    except StopIteration:
+        raise RecordingError(f"{path}: empty file (expected a header {','.join(required)})") from None
+    except csv.Error as e:
+        raise RecordingError(f"{path}: line 1: {e}") from None
+    dup = sorted({h for h in header if header.count(h) > 1})
+    if dup:
+        raise RecordingError(f"{path}: duplicate column(s) {', '.join(dup)}")
+    missing = [c for c in required if c not in header]
+    if missing:
+        if set(LABEL_COLUMNS) <= set(header) and required != LABEL_COLUMNS:
+            raise RecordingError(f"{path}: this is a labels file (start,end,label), not a recording")
+        raise RecordingError(f"{path}: missing column(s) {', '.join(missing)} (header: {','.join(header)})")
+
+    def rows() -> Iterator[tuple[int, list[str]]]:
+        try:
+            for cells in reader:
+                if not cells or all(not c.strip() for c in cells):
+                    continue
+                if len(cells) != len(header):
+                    raise RecordingError(
+                        f"{path}: line {reader.line_num}: {len(cells)} values for {len(header)} columns")
+                yield reader.line_num, cells
+        except csv.Error as e:
+            raise RecordingError(f"{path}: line {reader.line_num}: {e}") from None
+
+    return header, rows()
+
+
+def _cell_error(path: Path, line: int, column: str, problem: str) -> RecordingError:
+    return RecordingError(f"{path}: line {line}, column {column}: {problem}")
+
+
+def _number(path: Path, line: int, column: str, cell: str) -> float:
+    try:
+        v = float(cell)
+    except ValueError:
+        raise _cell_error(path, line, column, f"{cell.strip()!r} is not a number") from None
+    if not math.isfinite(v):
+        raise _cell_error(path, line, column, f"{cell.strip()!r} is not finite")
+    return v
+
+
+def read_csv(path: str | os.PathLike[str]) -> Recording:
+    """Read a CSV recording; without gripper columns `grip_t` stays empty (see `gripper_or_default`)."""
+    path = Path(path)
+    header, rows = _csv_rows(path, CSV_COLUMNS)
+    grip_cols = [c for c in GRIPPER_COLUMNS if c in header]
+    if len(grip_cols) == 1:
+        other = next(c for c in GRIPPER_COLUMNS if c not in header)
+        raise RecordingError(f"{path}: column {grip_cols[0]} without {other} (give both or neither)")
+    ignored = [c for c in header if c not in CSV_COLUMNS and c not in GRIPPER_COLUMNS]
+    if ignored:
+        log.warning("%s: ignoring unknown column(s) %s", path, ", ".join(ignored))
+    columns = [*CSV_COLUMNS, *grip_cols]
+    index = [header.index(c) for c in columns]
+    data: list[list[float]] = []
+    last_t = -math.inf
+    for line, cells in rows:
+        row = [_number(path, line, c, cells[i]) for c, i in zip(columns, index, strict=True)]
+        t = row[0]
+        if t < 0:
+            raise _cell_error(path, line, "t", f"time {t:g} is negative")
+        if t <= last_t:
+            what = "duplicates" if t == last_t else "goes back from"
+            raise _cell_error(path, line, "t", f"time {t:g} {what} the previous row's {last_t:g}")
+        last_t = t
+        if not any(row[10:14]):
+            raise _cell_error(path, line, "qw..qz", "the quaternion is zero")
+        if grip_cols:
+            width, status = row[14], row[15]
+            if not 0.0 <= width <= 1.0:
+                raise _cell_error(path, line, "gripper_width", f"{width:g} is outside [0, 1]")
+            if status not in (-1.0, 0.0, 1.0):
+                raise _cell_error(path, line, "gripper_status", f"{status:g} is not -1, 0 or 1")
+        data.append(row)
+    if not data:
+        raise RecordingError(f"{path}: no data rows after the header")
+    a = np.asarray(data, dtype=float)
+    t = a[:, 0].copy()
+    empty = np.empty(0)
+    grip_t, grip = (t, a[:, 14:16].copy()) if grip_cols else (empty, np.empty((0, 2)))
+    return Recording(ft_t=t, ft=a[:, 1:7].copy(), pose_t=t.copy(), pose=a[:, 7:14].copy(),
+                     grip_t=grip_t.copy(), grip=grip, meta={"source": "csv", "file": path.name})
+
+
+def _resample_pose(rec: Recording, t: np.ndarray) -> np.ndarray:
+    """Pose at times `t`: position linear, orientation slerp, held constant outside the pose's time span."""
+    if len(rec.pose_t) == 0:
+        raise RecordingError("cannot export a recording without pose samples to CSV")
+    if len(rec.pose_t) == 1:
+        return np.repeat(rec.pose[:1], len(t), axis=0)
+    tc = np.clip(t, rec.pose_t[0], rec.pose_t[-1])
+    p = np.column_stack([np.interp(tc, rec.pose_t, rec.pose[:, i]) for i in range(3)])
+    wxyz = rec.pose[:, 3:7]
+    q = Slerp(rec.pose_t, Rotation.from_quat(wxyz, scalar_first=True))(tc).as_quat(scalar_first=True)
+    exact = np.isin(tc, rec.pose_t)  # keep the stored quaternion (and its sign) where a sample exists
+    q[exact] = wxyz[np.searchsorted(rec.pose_t, tc[exact])]
+    return np.column_stack([p, q])
+
+
+def _resample_gripper(rec: Recording, t: np.ndarray) -> np.ndarray:
+    """Gripper at times `t`: each sample holds until the next (its first one before it starts)."""
+    i = np.clip(np.searchsorted(rec.grip_t, t, side="right") - 1, 0, len(rec.grip_t) - 1)
+    return rec.grip[i]
+
+
+def _fmt(v: float) -> str:
+    return repr(float(v))
+
+
+def write_csv(rec: Recording, path: str | os.PathLike[str]) -> None:
+    """Write `rec` as a CSV recording on the force/torque time base (pose and gripper resampled onto it)."""
+    path = Path(path)
+    if len(rec.ft_t) == 0:
+        raise RecordingError(f"{path}: cannot export a recording without force/torque samples to CSV")
+    t = rec.ft_t
+    try:
+        pose = _resample_pose(rec, t)
+    except RecordingError as e:
+        raise RecordingError(f"{path}: {e}") from None
+    columns = list(CSV_COLUMNS)
+    table = [t[:, None], rec.ft, pose]
+    if rec.has_gripper:
+        columns += GRIPPER_COLUMNS
+        table.append(_resample_gripper(rec, t))
+    rows = np.hstack(table)
+    status_col = len(columns) - 1 if rec.has_gripper else -1
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(columns)
+        for row in rows:
+            w.writerow([str(int(v)) if i == status_col else _fmt(v) for i, v in enumerate(row)])
+
+
+def read_labels_csv(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """Read a labels CSV (`start,end,label`) as [{label, t_start, t_end}] in time order.
+
+    Labels are any non-empty text (real data may use its own names); start < end and rows in time order.
+    """
+    path = Path(path)
+    header, rows = _csv_rows(path, LABEL_COLUMNS)
+    i_start, i_end, i_label = (header.index(c) for c in LABEL_COLUMNS)
+    out: list[dict[str, Any]] = []
+    for line, cells in rows:
+        start = _number(path, line, "start", cells[i_start])
+        end = _number(path, line, "end", cells[i_end])
+        label = cells[i_label].strip()
+        if not label:
+            raise _cell_error(path, line, "label", "empty label")
+        if start < 0 or end <= start:
+            raise _cell_error(path, line, "end", f"start {start:g}, end {end:g} (need 0 <= start < end)")
+        if out and start < out[-1]["t_start"]:
+            raise _cell_error(path, line, "start", f"{start:g} is before the previous row's")
+        out.append({"label": label, "t_start": start, "t_end": end})
+    return out
+
+
+def write_labels_csv(skills: Iterable[Mapping[str, Any]], path: str | os.PathLike[str]) -> None:
+    """Write skills ({label, t_start, t_end}, as in `Recording.truth` or a segmentation) as a labels CSV."""
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(LABEL_COLUMNS)
+        for s in skills:
+            w.writerow([_fmt(s["t_start"]), _fmt(s["t_end"]), s["label"]])
+
+
+def labels_path(csv_path: str | os.PathLike[str]) -> Path:
+    """The labels file that goes with a CSV recording: `<stem>.labels.csv` beside it."""
+    p = Path(csv_path)
+    return p.with_name(p.stem + ".labels.csv")
+
+
+# ------------------------------------------------------------------------------------------ dispatch
+
+
+def read_recording(path: str | os.PathLike[str]) -> Recording:
+    """Read a .mcap or .csv recording; a CSV's sibling `<stem>.labels.csv`, if present, becomes its truth."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".mcap":
+        return read_mcap(path)
+    if suffix == ".csv":
+        rec = read_csv(path)
+        labels = labels_path(path)
+        if labels.exists():
+            rec.truth = read_labels_csv(labels)
+            rec.meta["labels_file"] = labels.name
+        return rec
+    raise RecordingError(f"{path}: unknown recording format {path.suffix!r} (expected .mcap or .csv)")
+
+
+def write_recording(rec: Recording, path: str | os.PathLike[str]) -> None:
+    """Write `rec` as .mcap or .csv (a CSV's truth, if any, goes to its sibling `<stem>.labels.csv`)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".mcap":
+        write_mcap(rec, path)
+    elif suffix == ".csv":
+        write_csv(rec, path)
+        if rec.truth:
+            write_labels_csv(rec.truth, labels_path(path))
+    else:
+        raise RecordingError(f"{path}: unknown recording format {path.suffix!r} (expected .mcap or .csv)")

@@ -1,0 +1,309 @@
+"""Recording files: MCAP round trip, truncation, corruption and bad messages; CSV and labels CSV."""
+
+from __future__ import annotations
+
+import logging
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.opcode import Opcode
+
+from shared import keys, schema
+from shared.recording import NO_GRIPPER_STATUS, NO_GRIPPER_WIDTH, Recording
+from shared.recording_files import (
+    CSV_COLUMNS,
+    McapRecordingWriter,
+    RecordingError,
+    read_csv,
+    read_labels_csv,
+    read_mcap,
+    read_recording,
+    write_csv,
+    write_labels_csv,
+    write_mcap,
+    write_recording,
+)
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+ARRAYS = ("ft_t", "ft", "pose_t", "pose", "grip_t", "grip")
+
+
+def make_recording(seconds: float = 4.0, seed: int = 0) -> Recording:
+    """A recording with every kind of content: 500 Hz ft, 100 Hz pose, 50 Hz gripper, tool, pedals, truth."""
+    rng = np.random.default_rng(seed)
+    ft_t = np.round(np.arange(0.0, seconds, 0.002), 6)
+    pose_t = ft_t[::5].copy()
+    grip_t = ft_t[::10].copy()
+    q = rng.normal(size=(len(pose_t), 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    pose = np.column_stack([rng.uniform(-0.5, 0.5, (len(pose_t), 3)), q])
+    grip = np.column_stack([rng.uniform(0, 1, len(grip_t)), rng.choice([-1.0, 0.0, 1.0], len(grip_t))])
+    half = seconds / 2
+    return Recording(
+        ft_t=ft_t, ft=rng.normal(0, 3, (len(ft_t), 6)), pose_t=pose_t, pose=pose, grip_t=grip_t, grip=grip,
+        tools=[(0.0, {"name": "parallel_gripper", "mass": 0.9, "com": [0.0, 0.0, 0.06]})],
+        truth=[{"label": "move", "t_start": 0.0, "t_end": half},
+               {"label": "press", "t_start": half, "t_end": float(ft_t[-1])}],
+        pedals=[(0.01, "teach"), (half, "gripper")],
+        states=[(0.01, {"t": 0.01, "recording": True, "demo_id": "demo_0007"})],
+        extra=[(keys.EXECUTOR_STATUS, 1.0,
+                {"t": 1.0, "state": "running", "skill_index": 0, "label": "move"})],
+        meta={"scenario": "stamping", "seed": np.int64(7), "knobs": {"speed": 1.2, "tool": "stamp"}},
+    )
+
+
+def assert_same(a: Recording, b: Recording) -> None:
+    for name in ARRAYS:
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert a.tools == b.tools
+    assert a.truth == b.truth
+    assert a.pedals == b.pedals
+    assert a.states == b.states
+    assert a.extra == b.extra
+
+
+def test_mcap_round_trip(tmp_path: Path) -> None:
+    rec = make_recording()
+    path = tmp_path / "demo.mcap"
+    write_mcap(rec, path)
+    back = read_mcap(path)
+    assert_same(rec, back)
+    assert back.meta == {"scenario": "stamping", "seed": 7, "knobs": {"speed": 1.2, "tool": "stamp"},
+                         "truncated": False, "rejected": 0}
+    assert not list(tmp_path.glob("*.part"))
+
+
+def test_mcap_unstorable_meta_is_a_clear_error(tmp_path: Path) -> None:
+    rec = make_recording(0.1)
+    rec.meta["callback"] = object()
+    with pytest.raises(RecordingError, match="meta"):
+        write_mcap(rec, tmp_path / "x.mcap")
+
+
+def test_mcap_invalid_payload_is_refused_on_write(tmp_path: Path) -> None:
+    rec = make_recording(0.1)
+    rec.ft[3, 0] = np.nan
+    with pytest.raises(RecordingError, match=r"robot/ft at t=0\.006"):
+        write_mcap(rec, tmp_path / "x.mcap")
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def _chunked_file(path: Path, chunks: int, per_chunk: int) -> list[tuple[int, int]]:
+    """Write `chunks` chunks of `per_chunk` ft samples each; return each chunk's (start, end) in the file."""
+    spans = []
+    with McapRecordingWriter(path, {"scenario": "cut"}, chunk_size=1 << 30) as w:
+        w.flush()  # header and metadata reach the file
+        for i in range(chunks * per_chunk):
+            w.write(keys.ROBOT_FT, {"t": i * 0.002, "f": [float(i), 0.0, 0.0], "tau": [0.0, 0.0, 0.0]})
+            if (i + 1) % per_chunk == 0:
+                start = path.stat().st_size
+                w.flush()
+                spans.append((start, path.stat().st_size))
+    return spans
+
+
+@pytest.mark.parametrize("chunks_kept", [0, 1, 3])
+def test_truncated_mcap_yields_every_complete_chunk(tmp_path: Path, chunks_kept: int,
+                                                    caplog: pytest.LogCaptureFixture) -> None:
+    full = tmp_path / "full.mcap"
+    start, _ = _chunked_file(full, chunks=5, per_chunk=100)[chunks_kept]
+    data = full.read_bytes()
+    assert data[start] == Opcode.CHUNK
+    (length,) = struct.unpack_from("<Q", data, start + 1)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: start + 9 + length // 2])  # in the middle of the next chunk record
+    with caplog.at_level(logging.WARNING):
+        rec = read_mcap(cut)
+    assert rec.meta["truncated"] is True
+    assert rec.meta["scenario"] == "cut"
+    np.testing.assert_array_equal(rec.ft[:, 0], np.arange(chunks_kept * 100, dtype=float))
+    assert "truncated" in caplog.text
+
+
+def test_mcap_without_footer_is_complete_but_truncated(tmp_path: Path) -> None:
+    full = tmp_path / "full.mcap"
+    _chunked_file(full, chunks=2, per_chunk=10)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(full.read_bytes()[:-8])  # the closing magic is missing
+    rec = read_mcap(cut)
+    assert len(rec.ft_t) == 20 and rec.meta["truncated"] is True
+
+
+def test_corrupt_chunk_is_a_clear_error(tmp_path: Path) -> None:
+    path = tmp_path / "demo.mcap"
+    write_mcap(make_recording(), path)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 3] ^= 0xFF  # inside the first (compressed) chunk
+    path.write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match=r"demo\.mcap: corrupt MCAP") as e:
+        read_mcap(path)
+    assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize(("content", "match"), [
+    (b"", "too short"),
+    (b"t,fx,fy\n1,2,3\n" * 20, "invalid magic"),
+    (b"\x89MCAP0\r\n", "too short"),
+])
+def test_non_mcap_is_a_clear_error(tmp_path: Path, content: bytes, match: str) -> None:
+    path = tmp_path / "x.mcap"
+    path.write_bytes(content)
+    with pytest.raises(RecordingError, match=match) as e:
+        read_recording(path)
+    assert str(path) in str(e.value)
+
+
+def test_missing_file_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(RecordingError, match="cannot read"):
+        read_mcap(tmp_path / "nope.mcap")
+
+
+def test_invalid_messages_are_counted_and_skipped(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    path = tmp_path / "bad.mcap"
+    good = {"f": [1.0, 2.0, 3.0], "tau": [0.0, 0.0, 0.0]}
+    with McapRecordingWriter(path) as w:
+        w.write(keys.ROBOT_FT, {"t": 0.0, **good})
+        nan = {"t": 0.002, "f": [float("nan"), 0, 0], "tau": [0, 0, 0]}
+        w.write_packed(keys.ROBOT_FT, schema.pack(nan), 0.002)
+        w.write_packed(keys.ROBOT_FT, b"\xc1 not msgpack", 0.003)
+        w.write_packed(keys.ROBOT_FT, schema.pack({"t": 0.0, **good}), 0.004)  # duplicate time
+        w.write_packed(keys.ROBOT_GRIPPER, schema.pack({"t": 0.004, "width": 2.0, "status": 1}), 0.004)
+        w.write(keys.ROBOT_FT, {"t": 0.006, **good})
+    with caplog.at_level(logging.WARNING):
+        rec = read_mcap(path)
+    assert rec.meta["rejected"] == 4
+    np.testing.assert_array_equal(rec.ft_t, [0.0, 0.006])
+    assert not rec.has_gripper
+    assert "skipped 4 invalid" in caplog.text
+
+
+# ------------------------------------------------------------------------------------------------- CSV
+
+
+def test_csv_round_trip_with_gripper(tmp_path: Path) -> None:
+    rec = make_recording(1.0)
+    rec.pose_t, rec.pose = rec.ft_t.copy(), np.repeat(rec.pose, 5, axis=0)[: len(rec.ft_t)]
+    rec.grip_t, rec.grip = rec.ft_t.copy(), np.repeat(rec.grip, 10, axis=0)[: len(rec.ft_t)]
+    path = tmp_path / "demo.csv"
+    write_recording(rec, path)
+    assert (tmp_path / "demo.labels.csv").exists()
+    back = read_recording(path)
+    for name in ARRAYS:
+        np.testing.assert_array_equal(getattr(back, name), getattr(rec, name), err_msg=name)
+    assert back.truth == rec.truth
+
+
+def test_csv_export_resamples_pose_and_gripper_onto_ft_times(tmp_path: Path) -> None:
+    ft_t = np.array([0.0, 0.5, 1.0, 1.5, 2.0])
+    half_turn = [np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)]  # 90 degrees about z
+    rec = Recording(
+        ft_t=ft_t, ft=np.zeros((5, 6)), pose_t=np.array([0.0, 1.0]),
+        pose=np.array([[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], [1.0, 2.0, 0.0, *half_turn]]),
+        grip_t=np.array([0.2, 1.2]), grip=np.array([[1.0, -1.0], [0.0, 1.0]]),
+    )
+    write_csv(rec, tmp_path / "r.csv")
+    back = read_csv(tmp_path / "r.csv")
+    np.testing.assert_allclose(back.pose[:, :3], [[0, 0, 0], [0.5, 1, 0], [1, 2, 0], [1, 2, 0], [1, 2, 0]])
+    angle45 = [np.cos(np.pi / 8), 0.0, 0.0, np.sin(np.pi / 8)]
+    np.testing.assert_allclose(back.pose[1, 3:], angle45, atol=1e-12)
+    np.testing.assert_array_equal(back.grip, [[1, -1], [1, -1], [1, -1], [0, 1], [0, 1]])
+
+
+def _write(path: Path, header: list[str], rows: list[list[object]]) -> Path:
+    path.write_text("\n".join(",".join(map(str, r)) for r in [header, *rows]) + "\n")
+    return path
+
+
+def _row(t: float) -> list[object]:
+    return [t, 0.5, 0.3, 0.1, 0.01, 0.02, 0.0, -0.5, -0.9, 0.5, 1, 0, 0, 0]
+
+
+def test_csv_without_gripper_columns_is_closed_and_holding(tmp_path: Path) -> None:
+    path = _write(tmp_path / "r.csv", list(CSV_COLUMNS), [_row(0.0), _row(0.01), _row(0.02)])
+    rec = read_csv(path)
+    assert not rec.has_gripper and len(rec.grip_t) == 0
+    t, g = rec.gripper_or_default()
+    np.testing.assert_array_equal(t, [0.0, 0.02])
+    np.testing.assert_array_equal(g, [[NO_GRIPPER_WIDTH, NO_GRIPPER_STATUS]] * 2)
+    write_csv(rec, tmp_path / "out.csv")  # still without gripper columns
+    assert (tmp_path / "out.csv").read_text().splitlines()[0] == ",".join(CSV_COLUMNS)
+
+
+def test_csv_columns_are_read_by_name(tmp_path: Path) -> None:
+    header = [*CSV_COLUMNS, "gripper_width", "gripper_status"]
+    rows = [[*_row(0.1 * i), 0.25 * i, -1] for i in range(3)]
+    order = np.random.default_rng(1).permutation(len(header))
+    path = _write(tmp_path / "r.csv", [header[i] for i in order], [[r[i] for i in order] for r in rows])
+    rec = read_csv(path)
+    np.testing.assert_array_equal(rec.ft_t, [0.0, 0.1, 0.2])
+    np.testing.assert_array_equal(rec.pose[:, 0], [-0.5] * 3)
+    np.testing.assert_array_equal(rec.grip, [[0.0, -1], [0.25, -1], [0.5, -1]])
+
+
+GRIP = [*CSV_COLUMNS, "gripper_width", "gripper_status"]
+
+
+@pytest.mark.parametrize(("header", "rows", "match"), [
+    ([c for c in CSV_COLUMNS if c != "fy"], [_row(0.0)[:2] + _row(0.0)[3:]], r"missing column\(s\) fy"),
+    (list(CSV_COLUMNS), [_row(0.0), [0.01, "abc", *_row(0)[2:]]], r"line 3, column fx: 'abc' is not a"),
+    (list(CSV_COLUMNS), [_row(0.0), [0.01, 0, "nan", *_row(0)[3:]]], r"line 3, column fy: 'nan' is not fin"),
+    (list(CSV_COLUMNS), [_row(0.1), _row(0.05)], r"line 3, column t: time 0.05 goes back from"),
+    (list(CSV_COLUMNS), [_row(0.1), _row(0.1)], r"line 3, column t: time 0.1 duplicates"),
+    (list(CSV_COLUMNS), [], "no data rows"),
+    (list(CSV_COLUMNS), [_row(0.0)[:5]], r"line 2: 5 values for 14 columns"),
+    ([*CSV_COLUMNS, "gripper_width"], [[*_row(0.0), 0.5]], "gripper_width without gripper_status"),
+    (GRIP, [[*_row(0.0), 0.5, 2]], "gripper_status: 2 is not"),
+    (GRIP, [[*_row(0.0), 1.5, 1]], "gripper_width: 1.5 is outside"),
+    ([*CSV_COLUMNS, "fx"], [[*_row(0.0), 1]], r"duplicate column\(s\) fx"),
+    (["start", "end", "label"], [[0, 1, "move"]], "this is a labels file"),
+])
+def test_bad_csv_is_a_clear_error(tmp_path: Path, header: list[str], rows: list[list[object]],
+                                  match: str) -> None:
+    path = _write(tmp_path / "bad.csv", header, rows)
+    with pytest.raises(RecordingError, match=match) as e:
+        read_recording(path)
+    assert str(e.value).startswith(str(path)) and "\n" not in str(e.value)
+
+
+def test_empty_csv_file_is_a_clear_error(tmp_path: Path) -> None:
+    path = tmp_path / "empty.csv"
+    path.write_text("")
+    with pytest.raises(RecordingError, match="empty file"):
+        read_csv(path)
+
+
+def test_unknown_suffix_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(RecordingError, match=r"unknown recording format '\.bag'"):
+        read_recording(tmp_path / "x.bag")
+    with pytest.raises(RecordingError, match="unknown recording format"):
+        write_recording(make_recording(0.1), tmp_path / "x.txt")
+
+
+def test_labels_csv_round_trip_and_errors(tmp_path: Path) -> None:
+    skills = [{"label": "move", "t_start": 0.0, "t_end": 1.25},
+              {"label": "phase3", "t_start": 1.25, "t_end": 2.5}]
+    path = tmp_path / "x.labels.csv"
+    write_labels_csv(skills, path)
+    assert read_labels_csv(path) == skills
+    _write(path, ["label", "start", "end"], [["move", 0, 1]])  # any column order
+    assert read_labels_csv(path) == [{"label": "move", "t_start": 0.0, "t_end": 1.0}]
+    for rows, match in [([[1, 0.5, "move"]], "need 0 <= start < end"),
+                        ([[0, 1, ""]], "empty label"),
+                        ([[1, 2, "a"], [0, 1, "b"]], "line 3, column start: 0 is before"),
+                        ([[0, "x", "a"]], "column end: 'x' is not a number")]:
+        _write(path, ["start", "end", "label"], rows)
+        with pytest.raises(RecordingError, match=match):
+            read_labels_csv(path)
+
+
+@pytest.mark.skipif(not (DATA / "peeling" / "demo1.csv").exists(), reason="../shared/data is absent")
+def test_real_peeling_recording_loads() -> None:
+    rec = read_recording(DATA / "peeling" / "demo1.csv")
+    assert rec.ft.shape == (13820, 6) and rec.pose.shape == (13820, 7)
+    np.testing.assert_allclose(np.diff(rec.ft_t), 0.01, atol=1e-9)
+    assert 137 < rec.duration < 139
+    assert not rec.has_gripper
+    np.testing.assert_allclose(np.linalg.norm(rec.pose[:, 3:], axis=1), 1.0, atol=1e-3)
+    assert len(rec.truth) == 45 and rec.truth[0] == {"label": "phase1", "t_start": 0.0, "t_end": 7.56}
