@@ -123,7 +123,12 @@ class McapRecordingWriter:
         self._last_t = max(self._last_t, float(t))
         self.count += 1
 
+    def write_meta(self, meta: Mapping[str, Any]) -> None:
+        """Add a metadata record; a reader merges them in file order (a later entry wins)."""
+        self._writer.add_metadata(META_NAME, _meta_record(meta))
+
     def flush(self) -> None:
+        """Close the current chunk and push everything written so far to the file."""
         self._writer.flush()
 
     def close(self) -> None:

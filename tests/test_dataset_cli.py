@@ -1,0 +1,168 @@
+"""The recording commands: `intap record` / `intap replay` over a real Zenoh hub, `intap export`."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shared import keys
+from shared.cli import main
+from shared.recording import Recording
+from shared.recording_files import read_labels_csv, read_mcap, read_recording, write_mcap
+from shared.session import SessionSettings, open_session, router_settings
+
+ARRAYS = ("ft_t", "ft", "pose_t", "pose", "grip_t", "grip")
+NAMESPACE = "test/recorder"
+
+
+def demo(seconds: float = 1.0) -> Recording:
+    """A small demonstration as a cell publishes it: 500 Hz ft, 100 Hz pose, 50 Hz gripper, teach states."""
+    rng = np.random.default_rng(3)
+    t = np.round(np.arange(0.0, seconds, 0.002), 6) + 10.0
+    t_mid, t_end = 10.0 + seconds / 2, float(t[-1])
+    q = np.tile([0.0, 1.0, 0.0, 0.0], (len(t[::5]), 1))
+    width = np.linspace(1, 0, len(t[::10]))
+    return Recording(
+        ft_t=t, ft=rng.normal(0, 2, (len(t), 6)), pose_t=t[::5].copy(),
+        pose=np.column_stack([rng.uniform(-0.4, 0.4, (len(q), 3)), q]),
+        grip_t=t[::10].copy(), grip=np.column_stack([width, np.zeros(len(width))]),
+        tools=[(10.0, {"name": "parallel_gripper", "mass": 0.9, "com": [0.0, 0.0, 0.06], "t": 10.0})],
+        truth=[{"label": "move", "t_start": 10.0, "t_end": t_mid},
+               {"label": "close_gripper", "t_start": t_mid, "t_end": t_end}],
+        pedals=[(10.0, "teach"), (t_end + 0.01, "teach")],
+        states=[(10.0, {"t": 10.0, "recording": True, "demo_id": "demo_0001"}),
+                (t_end + 0.01, {"t": t_end + 0.01, "recording": False, "demo_id": "demo_0001"})],
+        meta={"scenario": "unit"},
+    )
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def hub() -> Iterator[str]:
+    """A Python Zenoh session in router mode on a free loopback port: the hub every command connects to."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    session = open_session(router_settings([endpoint]))
+    try:
+        yield endpoint
+    finally:
+        session.close()
+
+
+def zenoh_flags(hub: str) -> list[str]:
+    return ["--connect", hub, "--namespace", NAMESPACE]
+
+
+def start_recorder(out: Path, hub: str, *extra: str) -> tuple[threading.Thread, dict[str, int]]:
+    """Run `intap record` in a thread; return once its subscriptions have reached the hub."""
+    result: dict[str, int] = {}
+    argv = ["record", "--out", str(out), *extra, *zenoh_flags(hub)]
+    thread = threading.Thread(target=lambda: result.setdefault("rc", main(argv)))
+    thread.start()
+    probe_settings = SessionSettings(connect=[hub], namespace=NAMESPACE)
+    with open_session(probe_settings) as probe:
+        pub = probe.declare_publisher(keys.RECORDED_KEYS[-1])  # the recorder subscribes to it last
+        deadline = time.monotonic() + 10
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert pub.matching_status.matching, "the recorder never subscribed"
+        pub.undeclare()
+    return thread, result
+
+
+@pytest.mark.timeout(60)
+def test_replay_then_record_gives_the_same_recording(tmp_path: Path, hub: str) -> None:
+    rec = demo()
+    src, dst = tmp_path / "src.mcap", tmp_path / "dst.mcap"
+    write_mcap(rec, src)
+    thread, result = start_recorder(dst, hub, "--duration", "30")
+    assert main(["replay", str(src), "--speed", "0", *zenoh_flags(hub)]) == 0
+    thread.join(20)
+    assert not thread.is_alive() and result["rc"] == 0
+    back = read_mcap(dst)
+    for name in ARRAYS:
+        np.testing.assert_array_equal(getattr(back, name), getattr(rec, name), err_msg=name)
+    assert back.truth == rec.truth and back.tools == rec.tools and back.states == rec.states
+    assert back.meta["stopped"] == "teaching stopped"  # at teach/state recording=false, not the duration
+    assert back.meta["demo_id"] == "demo_0001" and back.meta["namespace"] == NAMESPACE
+
+
+@pytest.mark.timeout(60)
+def test_replay_keeps_time_at_the_given_speed(tmp_path: Path, hub: str) -> None:
+    src = tmp_path / "src.mcap"
+    write_mcap(demo(1.0), src)
+    thread, result = start_recorder(tmp_path / "dst.mcap", hub, "--duration", "30")
+    start = time.monotonic()
+    assert main(["replay", str(src), "--speed", "4", *zenoh_flags(hub)]) == 0
+    took = time.monotonic() - start
+    thread.join(20)
+    assert result["rc"] == 0
+    assert took >= 1.0 / 4  # the 1 s recording, at four times real time, is not sent faster
+    assert len(read_mcap(tmp_path / "dst.mcap").ft_t) == 500
+
+
+@pytest.mark.timeout(60)
+def test_record_stops_after_its_duration(tmp_path: Path, hub: str) -> None:
+    out = tmp_path / "quiet.mcap"
+    thread, result = start_recorder(out, hub, "--duration", "0.5")
+    thread.join(20)
+    assert result["rc"] == 0
+    rec = read_mcap(out)
+    assert rec.meta["stopped"] == "duration" and rec.meta["messages"] == 0 and not rec.meta["truncated"]
+
+
+def test_replay_of_a_csv_recording(tmp_path: Path, hub: str) -> None:
+    rec = demo(0.2)
+    csv = tmp_path / "r.csv"
+    main(["export", str(_mcap(tmp_path, rec)), "--out", str(csv)])
+    with open_session(SessionSettings(connect=[hub], namespace=NAMESPACE)) as s:
+        got: list[bytes] = []
+        sub = s.declare_subscriber(keys.ROBOT_FT, lambda sample: got.append(sample.payload.to_bytes()))
+        assert main(["replay", str(csv), "--speed", "0", *zenoh_flags(hub)]) == 0
+        deadline = time.monotonic() + 5
+        while len(got) < len(rec.ft_t) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        sub.undeclare()
+    assert len(got) == len(rec.ft_t)
+
+
+def _mcap(tmp_path: Path, rec: Recording) -> Path:
+    path = tmp_path / "rec.mcap"
+    write_mcap(rec, path)
+    return path
+
+
+def test_export_mcap_to_csv_and_labels(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rec = demo(0.5)
+    out = tmp_path / "out.csv"
+    assert main(["export", str(_mcap(tmp_path, rec)), "--out", str(out)]) == 0
+    assert "out.csv (+ labels)" in capsys.readouterr().out
+    back = read_recording(out)
+    np.testing.assert_array_equal(back.ft, rec.ft)
+    assert read_labels_csv(tmp_path / "out.labels.csv") == rec.truth
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["replay", "missing.mcap", "--speed", "0"], "missing.mcap: cannot read"),
+    (["replay", "x.mcap", "--speed", "-1"], "--speed must be 0"),
+    (["record", "--out", "x.csv"], "--out must be an .mcap file"),
+    (["record", "--out", "x.mcap", "--duration", "0"], "--duration must be positive"),
+    (["export", "nope.bag", "--out", "x.csv"], "unknown recording format"),
+])
+def test_bad_arguments_fail_in_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                        capsys: pytest.CaptureFixture[str], argv: list[str],
+                                        message: str) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
