@@ -1,0 +1,142 @@
+"""The recorded samples a stored skill carries for execution: buffering, slicing, joining, compact bytes.
+
+Samples live in a `shared.recording.Recording` (ft (N,6), pose (M,7), grip (K,2), with their times, and the
+tools announced). `DemoBuffer` collects the robot streams of one demonstration compactly; `slice_samples`
+cuts one skill's span out of it; `join_samples` concatenates merged skills' samples; `to_blobs` /
+`from_blobs` give the raw float64 little-endian form the store keeps (one blob per array, rows implied
+by the column count); `samples_msg` is the list form of the `skills/<index>` reply.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from shared import keys
+from shared.recording import Recording
+
+#: array name -> columns per row (the times have one)
+COLUMNS: dict[str, int] = {"ft_t": 1, "ft": 6, "pose_t": 1, "pose": 7, "grip_t": 1, "grip": 2}
+#: the (times, values) pairs of a Recording
+STREAMS: tuple[tuple[str, str], ...] = (("ft_t", "ft"), ("pose_t", "pose"), ("grip_t", "grip"))
+_LE_F8 = np.dtype("<f8")
+
+
+def empty_samples() -> Recording:
+    return Recording(*(np.empty((0,) if c == 1 else (0, c)) for c in COLUMNS.values()))
+
+
+class DemoBuffer:
+    """The robot streams of one demonstration, appended as they arrive (validated payloads)."""
+
+    def __init__(self, demo_id: str, tool: dict[str, Any] | None = None,
+                 max_samples: int = 2_000_000) -> None:
+        self.demo_id = demo_id
+        self.max_samples = max_samples  # per stream; later samples are dropped and counted
+        self.rows: dict[str, list[list[float]]] = {k: [] for k in (keys.ROBOT_FT, keys.ROBOT_POSE,
+                                                                   keys.ROBOT_GRIPPER)}
+        self.tools: list[tuple[float, dict[str, Any]]] = [(0.0, tool)] if tool is not None else []
+        self.last_t = 0.0
+
+    def add(self, key: str, msg: Mapping[str, Any]) -> str | None:
+        """Append one validated message of `robot/ft|pose|gripper|tool`; the reason if it was dropped
+        ("time": not after the stream's previous sample, "full": the stream holds `max_samples`)."""
+        if key == keys.ROBOT_TOOL:
+            self.tools.append((float(msg.get("t", self.last_t)), tool_info(msg)))
+            return None
+        rows = self.rows[key]
+        t = float(msg["t"])
+        if rows and t <= rows[-1][0]:
+            return "time"
+        if len(rows) >= self.max_samples:
+            return "full"
+        self.last_t = max(self.last_t, t)
+        if key == keys.ROBOT_FT:
+            rows.append([t, *msg["f"], *msg["tau"]])
+        elif key == keys.ROBOT_POSE:
+            rows.append([t, *msg["p"], *msg["q"]])
+        else:
+            rows.append([t, float(msg["width"]), float(msg["status"])])
+        return None
+
+    def __len__(self) -> int:
+        return sum(map(len, self.rows.values()))
+
+    def recording(self) -> Recording:
+        def split(key: str, cols: int) -> tuple[np.ndarray, np.ndarray]:
+            a = np.asarray(self.rows[key], dtype=float).reshape(-1, cols + 1)
+            return a[:, 0].copy(), a[:, 1:].copy()
+
+        ft_t, ft = split(keys.ROBOT_FT, 6)
+        pose_t, pose = split(keys.ROBOT_POSE, 7)
+        grip_t, grip = split(keys.ROBOT_GRIPPER, 2)
+        return Recording(ft_t, ft, pose_t, pose, grip_t, grip, tools=list(self.tools),
+                         meta={"demo_id": self.demo_id})
+
+
+def tool_info(msg: Mapping[str, Any]) -> dict[str, Any]:
+    """The tool fields worth keeping (`robot/tool` without the transport's extras)."""
+    return {k: v for k, v in msg.items() if k not in ("v", "_key", "t")}
+
+
+def tool_at(rec: Recording, t: float) -> dict[str, Any] | None:
+    """The tool in use at time `t`: the last one announced at or before `t`, else the first announced."""
+    chosen = None
+    for tt, tool in rec.tools:
+        if tt <= t or chosen is None:
+            chosen = tool
+    return chosen
+
+
+def slice_samples(rec: Recording, t_start: float, t_end: float) -> Recording:
+    """The samples with t_start <= t <= t_end of every stream, and the tool in use at t_start."""
+    out: dict[str, np.ndarray] = {}
+    for tname, vname in STREAMS:
+        t = getattr(rec, tname)
+        lo, hi = np.searchsorted(t, t_start, "left"), np.searchsorted(t, t_end, "right")
+        out[tname], out[vname] = t[lo:hi].copy(), getattr(rec, vname)[lo:hi].copy()
+    tool = tool_at(rec, t_start)
+    return Recording(**out, tools=[(t_start, tool)] if tool is not None else [])
+
+
+def join_samples(parts: Sequence[Recording]) -> Recording:
+    """Concatenate in order; a sample whose time is not after the previous part's last is dropped (a
+    boundary sample both neighbours hold). The tool is the first part's."""
+    if not parts:
+        return empty_samples()
+    out: dict[str, np.ndarray] = {}
+    for tname, vname in STREAMS:
+        ts, vs, last = [], [], -np.inf
+        for p in parts:
+            t, v = getattr(p, tname), getattr(p, vname)
+            keep = t > last
+            ts.append(t[keep])
+            vs.append(v[keep])
+            if len(t):
+                last = max(last, float(t[-1]))
+        out[tname], out[vname] = np.concatenate(ts), np.concatenate(vs)
+    tools = next((p.tools[:1] for p in parts if p.tools), [])
+    return Recording(**out, tools=list(tools))
+
+
+def to_blobs(rec: Recording) -> dict[str, bytes]:
+    """Each array as raw float64 little-endian bytes."""
+    return {name: np.ascontiguousarray(getattr(rec, name), dtype=_LE_F8).tobytes() for name in COLUMNS}
+
+
+def from_blobs(blobs: Mapping[str, bytes], tool: dict[str, Any] | None) -> Recording:
+    arrays = {}
+    for name, cols in COLUMNS.items():
+        a = np.frombuffer(blobs[name], dtype=_LE_F8).astype(float)
+        arrays[name] = a if cols == 1 else a.reshape(-1, cols)
+    return Recording(**arrays, tools=[(0.0, tool)] if tool is not None else [])
+
+
+def samples_msg(rec: Recording | None) -> dict[str, Any]:
+    """The samples part of the `skills/<index>` reply: arrays as (nested) lists of floats, and the tool."""
+    rec = rec if rec is not None else empty_samples()
+    msg: dict[str, Any] = {name: getattr(rec, name).tolist() for name in COLUMNS}
+    msg["tool"] = rec.tools[0][1] if rec.tools else None
+    return msg

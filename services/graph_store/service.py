@@ -1,0 +1,227 @@
+"""The graph-store service: Zenoh wiring of the stored task graph (ARCHITECTURE.md section 3).
+
+Queryables `graph/current`, `graph/edit/<op>` and `skills/<index>`; `graph/current` is also published
+after every change (and once at start). While a demonstration is recorded (`teach/state` recording true
+.. false) the robot streams are buffered; when `graph/final` for that demo arrives, its skills are
+appended with their slices of the samples. All logic is in `graph.py`, `store.py` and `samples.py`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from services.graph_store import graph as g
+from services.graph_store import samples as smp
+from services.graph_store.store import GraphStore
+from shared import keys
+from shared.service import QueryError, Service
+from shared.session import SessionSettings, settings_from_args
+
+#: the robot streams buffered during a demonstration
+BUFFERED_KEYS: tuple[str, ...] = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.ROBOT_TOOL)
+
+
+def default_db(env: dict[str, str] | None = None) -> Path:
+    """`$INTAP_DATA/graph.db`, INTAP_DATA defaulting to ~/.local/share/intap."""
+    env = dict(os.environ if env is None else env)
+    return Path(env.get("INTAP_DATA") or Path.home() / ".local/share/intap") / "graph.db"
+
+
+@dataclass
+class StoreSettings:
+    """How the graph store keeps its data; each field has a flag of `intap graph-store`."""
+
+    db: Path = field(default_factory=default_db)  # the SQLite file (--db; default $INTAP_DATA/graph.db)
+    history_limit: int = 1000  # undo steps kept (--history-limit)
+    final_grace_s: float = 2.0  # how long a graph/final waits for its teach/state recording=false
+    keep_unfinished_s: float = 300.0  # a recorded demo whose graph/final never comes is dropped after this
+    max_samples: int = 2_000_000  # per stream and demonstration (--max-samples)
+
+
+@dataclass
+class _Finished:
+    buffer: smp.DemoBuffer
+    since: float  # monotonic time the recording ended
+
+
+class GraphStoreService(Service):
+    name = "graph-store"
+    tick_period = 0.5
+
+    def __init__(self, settings: SessionSettings | None = None, store: StoreSettings | None = None) -> None:
+        super().__init__(settings)
+        self.store_settings = store or StoreSettings()
+        self.store: GraphStore | None = None
+        self.recording: smp.DemoBuffer | None = None
+        self.finished: dict[str, _Finished] = {}
+        self.pending: dict[str, tuple[dict[str, Any], float]] = {}  # demo_id -> (graph/final, since)
+        self.tool: dict[str, Any] | None = None
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        d = StoreSettings
+        parser.add_argument("--db", type=Path, help="the SQLite file (default $INTAP_DATA/graph.db, "
+                            "INTAP_DATA defaulting to ~/.local/share/intap)")
+        parser.add_argument("--history-limit", type=int, default=d.history_limit,
+                            help="undo steps kept (default %(default)s)")
+        parser.add_argument("--max-samples", type=int, default=d.max_samples,
+                            help="samples buffered per stream and demonstration (default %(default)s)")
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> GraphStoreService:
+        if args.history_limit < 1 or args.max_samples < 1:
+            raise ValueError("--history-limit and --max-samples must be at least 1")
+        store = StoreSettings(history_limit=args.history_limit, max_samples=args.max_samples)
+        if args.db is not None:
+            store.db = args.db
+        return cls(settings_from_args(args), store)
+
+    # ---- lifecycle -------------------------------------------------------------------------------
+    def setup(self) -> None:
+        self.store = GraphStore(self.store_settings.db, history_limit=self.store_settings.history_limit)
+        self.log.info("graph store %s: rev %d, %d skills", self.store.path, self.store.rev,
+                      len(self.store.graph))
+        for key in BUFFERED_KEYS:
+            self.subscribe(key, self.on_robot)
+        self.subscribe(keys.TEACH_STATE, self.on_teach_state)
+        self.subscribe(keys.GRAPH_FINAL, self.on_final)
+        self.queryable(keys.GRAPH_CURRENT, self.query_current)
+        self.queryable(keys.edit("*"), self.query_edit)
+        self.queryable(keys.skill("*"), self.query_skill)
+        self.publish(keys.GRAPH_CURRENT, self.store.current())
+
+    def teardown(self) -> None:
+        if self.store is not None:
+            self.store.close()
+
+    def health_details(self) -> dict[str, Any]:
+        st = self.store
+        return {
+            "db": str(self.store_settings.db),
+            "rev": st.rev if st else None,
+            "skills": len(st.graph) if st else None,
+            "can_undo": st.can_undo() if st else False,
+            "can_redo": st.can_redo() if st else False,
+            "recording": self.recording.demo_id if self.recording else None,
+            "buffered_samples": len(self.recording) if self.recording else 0,
+            "awaiting_final": sorted(self.finished),
+            "pending_final": sorted(self.pending),
+        }
+
+    # ---- samples of demonstrations ---------------------------------------------------------------
+    def on_robot(self, msg: dict[str, Any]) -> None:
+        key = msg["_key"]
+        if key == keys.ROBOT_TOOL:
+            self.tool = smp.tool_info(msg)
+        if self.recording is not None:
+            reason = self.recording.add(key, msg)
+            if reason:
+                self.counters[f"rejected.{key}.{reason}"] += 1
+
+    def on_teach_state(self, msg: dict[str, Any]) -> None:
+        demo = msg["demo_id"]
+        if msg["recording"]:
+            if self.recording is not None and self.recording.demo_id == demo:
+                return  # a repeated state
+            if self.recording is not None:
+                self._end_recording()
+            self.recording = smp.DemoBuffer(demo, self.tool, self.store_settings.max_samples)
+            self.log.info("buffering the samples of demonstration %s", demo)
+        elif self.recording is not None and self.recording.demo_id == demo:
+            self._end_recording()
+        if demo in self.pending and (self.recording is None or self.recording.demo_id != demo):
+            self._append(self.pending.pop(demo)[0])
+
+    def _end_recording(self) -> None:
+        buf = self.recording
+        self.recording = None
+        self.finished[buf.demo_id] = _Finished(buf, time.monotonic())
+
+    def on_final(self, msg: dict[str, Any]) -> None:
+        demo = msg["demo_id"]
+        if self.recording is not None and self.recording.demo_id == demo:
+            self.pending[demo] = (msg, time.monotonic())  # the last samples may still be on their way
+        else:
+            self._append(msg)
+
+    def on_tick(self) -> None:
+        now = time.monotonic()
+        for demo, (msg, since) in list(self.pending.items()):
+            if now - since > self.store_settings.final_grace_s:
+                self.log.warning("demonstration %s: no end of recording seen; storing it as buffered", demo)
+                del self.pending[demo]
+                self._append(msg)
+        for demo, fin in list(self.finished.items()):
+            if now - fin.since > self.store_settings.keep_unfinished_s:
+                self.log.warning("demonstration %s: no graph/final came; dropping its samples", demo)
+                self.counters["dropped.unfinished_demo"] += 1
+                del self.finished[demo]
+
+    def _append(self, msg: dict[str, Any]) -> None:
+        demo = msg["demo_id"]
+        fin = self.finished.pop(demo, None)
+        buf = fin.buffer if fin else (self.recording if self.recording and self.recording.demo_id == demo
+                                      else None)
+        skills = msg["skills"]
+        if buf is None:
+            self.counters["final_without_samples"] += 1
+            self.log.warning("demonstration %s: no samples were buffered; its skills will have no data", demo)
+            parts: list[Any] = [None] * len(skills)
+        else:
+            rec = buf.recording()
+            parts = [smp.slice_samples(rec, s["t_start"], s["t_end"]) for s in skills]
+        reply = self.store.append_demo(demo, skills, parts)
+        if reply is None:
+            self.counters["duplicate_final"] += 1
+            self.log.info("demonstration %s was stored before; graph/final ignored", demo)
+            return
+        self.log.info("demonstration %s: %d skills appended (rev %d)", demo, len(skills), reply["rev"])
+        self._published()
+
+    def _published(self) -> None:
+        self.publish(keys.GRAPH_CURRENT, self.store.current())
+
+    # ---- queries ---------------------------------------------------------------------------------
+    def _refuse(self, e: g.EditError) -> QueryError:
+        self.counters[f"refused.{e.code}"] += 1
+        return QueryError(e.code, e.message)
+
+    def query_current(self, args: dict[str, Any], key: str) -> dict[str, Any]:
+        if args:
+            raise self._refuse(g.EditError("bad_request", f"graph/current takes no parameters, got "
+                                                          f"{', '.join(map(str, args))}"))
+        return self.store.current()
+
+    def query_edit(self, args: dict[str, Any], key: str) -> dict[str, Any]:
+        op = key.rsplit("/", 1)[-1]
+        try:
+            reply = self.store.edit(op, args)
+        except g.EditError as e:
+            raise self._refuse(e) from None
+        if reply["changed"]:
+            self._published()
+        return reply
+
+    def query_skill(self, args: dict[str, Any], key: str) -> dict[str, Any]:
+        """One skill's data for execution: its Skill fields, `rev`, `has_data`, the samples as lists
+        (ft_t [N], ft [N][6], pose_t [M], pose [M][7], grip_t [K], grip [K][2]) and `tool`."""
+        try:
+            index = g.parse_index(key.rsplit("/", 1)[-1], "skills/<index>")
+            unknown = sorted(set(args) - {"rev"})
+            if unknown:
+                raise g.EditError("bad_request", f"skills/<index>: unknown parameter(s) {', '.join(unknown)}")
+            if "rev" in args and g.parse_index(args["rev"], "rev") != self.store.rev:
+                raise g.EditError("stale_rev", f"the graph is at rev {self.store.rev}, not {args['rev']}")
+            if index >= len(self.store.graph):
+                raise g.EditError("bad_index", f"no skill {index}; the graph has {len(self.store.graph)}")
+        except g.EditError as e:
+            raise self._refuse(e) from None
+        skill = self.store.graph[index]
+        rec = self.store.samples(index)
+        return {**skill.to_msg(index), "rev": self.store.rev, "has_data": rec is not None,
+                **smp.samples_msg(rec)}

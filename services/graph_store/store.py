@@ -1,0 +1,273 @@
+"""SQLite persistence of the task graph: the skills, their samples, a persistent undo/redo history.
+
+One file in WAL mode with `synchronous=FULL`; every change is one `BEGIN IMMEDIATE` transaction and a
+method returns only after its commit, so an acknowledged edit survives a kill -9 (ARCHITECTURE.md section
+9). One writer: an exclusive lock on `<db>.lock` keeps a second store off the same file. `PRAGMA
+integrity_check` runs at open.
+
+Tables: `skills` (the graph, by position), `skill_data` (sample blocks as raw float64 blobs, see
+`samples.py`; a skill refers to the blocks whose concatenation is its data), `history` (each change as a
+forward `Splice`; `meta.head` is the last applied one: undo applies its inverse, redo the next one; a new
+change drops the redo branch), `replies` (first reply per idempotency key), `meta` (rev, head).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import logging
+import os
+import sqlite3
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from services.graph_store import graph as g
+from services.graph_store import samples as smp
+from shared.recording import Recording
+
+log = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 1
+_TABLES = """
+CREATE TABLE IF NOT EXISTS meta (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
+CREATE TABLE IF NOT EXISTS skills (
+    position INTEGER PRIMARY KEY, id TEXT NOT NULL, label TEXT NOT NULL, t_start REAL NOT NULL,
+    t_end REAL NOT NULL, demo_id TEXT NOT NULL, data TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS skill_data (
+    block TEXT PRIMARY KEY, ft_t BLOB NOT NULL, ft BLOB NOT NULL, pose_t BLOB NOT NULL, pose BLOB NOT NULL,
+    grip_t BLOB NOT NULL, grip BLOB NOT NULL, tool TEXT);
+CREATE TABLE IF NOT EXISTS history (seq INTEGER PRIMARY KEY, op TEXT NOT NULL, splice TEXT NOT NULL,
+    at REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS replies (key TEXT PRIMARY KEY, request TEXT NOT NULL, reply TEXT NOT NULL);
+"""
+
+
+class StoreError(ValueError):
+    """The database cannot be used (locked by another store, corrupt, from a newer version)."""
+
+
+class GraphStore:
+    """The stored graph; all methods run on one thread (the service's worker)."""
+
+    def __init__(self, path: str | os.PathLike[str], *, history_limit: int = 1000,
+                 replies_limit: int = 10_000) -> None:
+        self.path = Path(path)
+        self.history_limit = history_limit
+        self.replies_limit = replies_limit
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = open(f"{self.path}.lock", "w")  # held, with its flock, for the store's lifetime
+        try:
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._lock.close()
+            raise StoreError(f"{self.path} is in use by another graph store (one writer only)") from None
+        try:
+            self._db = self._open()
+            self.graph, self.rev, self.head = self._load()
+        except BaseException:
+            self._lock.close()
+            raise
+
+    def _open(self) -> sqlite3.Connection:
+        try:
+            db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+            problems = [r[0] for r in db.execute("PRAGMA integrity_check")]
+            if problems != ["ok"]:
+                db.close()
+                raise StoreError(f"{self.path} failed the integrity check: {'; '.join(problems[:3])}")
+            version = db.execute("PRAGMA user_version").fetchone()[0]
+            if version > SCHEMA_VERSION:
+                db.close()
+                raise StoreError(f"{self.path} has store schema {version}; this build knows {SCHEMA_VERSION}")
+            mode = db.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+            if mode != "wal":
+                log.warning("%s: journal mode is %s, not WAL", self.path, mode)
+            db.execute("PRAGMA synchronous=FULL")
+            db.executescript(_TABLES)
+            db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+        except sqlite3.DatabaseError as e:
+            raise StoreError(f"cannot use {self.path} as the graph store: {e}") from None
+        return db
+
+    def _load(self) -> tuple[g.Graph, int, int]:
+        rows = self._db.execute("SELECT position, id, label, t_start, t_end, demo_id, data FROM skills "
+                                "ORDER BY position").fetchall()
+        if [r[0] for r in rows] != list(range(len(rows))):
+            raise StoreError(f"{self.path}: skill positions are not 0..{len(rows) - 1}")
+        graph = tuple(g.Skill(r[1], r[2], r[3], r[4], r[5], tuple(json.loads(r[6]))) for r in rows)
+        meta = dict(self._db.execute("SELECT name, value FROM meta").fetchall())
+        return graph, meta.get("rev", 0), meta.get("head", 0)
+
+    def close(self) -> None:
+        self._db.close()
+        self._lock.close()
+
+    # ---- reading ---------------------------------------------------------------------------------
+    def current(self) -> dict[str, Any]:
+        """The `graph/current` payload."""
+        return g.graph_msg(self.graph, self.rev)
+
+    def samples(self, index: int) -> Recording | None:
+        """The samples of skill `index` (its blocks joined), or None if it has none."""
+        blocks = self.graph[index].data
+        if not blocks:
+            return None
+        parts = []
+        for block in blocks:
+            row = self._db.execute(
+                "SELECT ft_t, ft, pose_t, pose, grip_t, grip, tool FROM skill_data WHERE block=?",
+                (block,)).fetchone()
+            if row is None:
+                raise StoreError(f"{self.path}: sample block {block} of skill {index} is missing")
+            parts.append(smp.from_blobs(dict(zip(smp.COLUMNS, row[:6], strict=True)),
+                                        json.loads(row[6]) if row[6] else None))
+        return smp.join_samples(parts)
+
+    def can_undo(self) -> bool:
+        return self._entry(self.head) is not None
+
+    def can_redo(self) -> bool:
+        return self._entry(self.head + 1) is not None
+
+    # ---- changing --------------------------------------------------------------------------------
+    def edit(self, op: str, args: Mapping[str, Any]) -> dict[str, Any]:
+        """Apply `graph/edit/<op>` with its wire arguments (an `id` makes it idempotent); the reply
+        `{ok, rev, changed}` after commit. Raises `graph.EditError` and changes nothing on bad input."""
+        key = g.parse_key(args.get("id"))
+        if op in ("undo", "redo"):
+            unknown = sorted(set(args) - {"id"})
+            if unknown:
+                raise g.EditError("bad_request", f"{op}: unknown field(s) {', '.join(map(str, unknown))}")
+        elif op not in g.EDIT_OPS:
+            raise g.EditError("unknown_op", f"unknown edit '{op}'; expected one of: {', '.join(g.ALL_OPS)}")
+        request = json.dumps({"op": op, "args": {k: v for k, v in args.items() if k != "id"}},
+                             sort_keys=True, default=repr)
+        with self._transaction():
+            if key is not None:
+                first = self._first_reply(key, request)
+                if first is not None:
+                    return first
+            if op == "undo":
+                reply = self._step(back=True)
+            elif op == "redo":
+                reply = self._step(back=False)
+            else:
+                new, inverse = g.apply_edit(self.graph, op, args)
+                reply = self._record(op, new, inverse.inverted())
+            if key is not None:
+                self._db.execute("INSERT INTO replies (key, request, reply) VALUES (?, ?, ?)",
+                                 (key, request, json.dumps(reply)))
+                self._db.execute("DELETE FROM replies WHERE rowid <= (SELECT max(rowid) FROM replies) - ?",
+                                 (self.replies_limit,))
+        return reply
+
+    def append_demo(self, demo_id: str, skills: Sequence[Mapping[str, Any]],
+                    samples: Sequence[Recording | None]) -> dict[str, Any] | None:
+        """Append a final demonstration's skills (label, t_start, t_end) with their samples, once per
+        demo_id: None if this demonstration was appended before."""
+        key = f"final:{demo_id}"
+        request = json.dumps({"op": "append", "demo_id": demo_id})
+        with self._transaction():
+            if self._first_reply(key, request) is not None:
+                return None
+            new_skills = []
+            for s, rec in zip(skills, samples, strict=True):
+                blocks: tuple[str, ...] = ()
+                if rec is not None and any(len(getattr(rec, t)) for t, _ in smp.STREAMS):
+                    blocks = (self._put_block(rec),)
+                new_skills.append(g.Skill(g.new_id(), g.parse_label(s["label"]), float(s["t_start"]),
+                                          float(s["t_end"]), demo_id, blocks))
+            new, inverse = g.append(self.graph, tuple(new_skills))
+            reply = self._record("append", new, inverse.inverted())
+            self._db.execute("INSERT INTO replies (key, request, reply) VALUES (?, ?, ?)",
+                             (key, request, json.dumps(reply)))
+        return reply
+
+    # ---- internals -------------------------------------------------------------------------------
+    @contextmanager
+    def _transaction(self) -> Iterator[None]:
+        """One durable transaction; the in-memory state is restored if it fails."""
+        saved = (self.graph, self.rev, self.head)
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            yield
+            self._db.execute("COMMIT")
+        except BaseException:
+            self._db.execute("ROLLBACK")
+            self.graph, self.rev, self.head = saved
+            raise
+
+    def _first_reply(self, key: str, request: str) -> dict[str, Any] | None:
+        row = self._db.execute("SELECT request, reply FROM replies WHERE key=?", (key,)).fetchone()
+        if row is None:
+            return None
+        if row[0] != request:
+            raise g.EditError("id_reused", f"idempotency key {key!r} was used before for a different edit")
+        return json.loads(row[1])
+
+    def _put_block(self, rec: Recording) -> str:
+        block = g.new_id()
+        blobs = smp.to_blobs(rec)
+        tool = rec.tools[0][1] if rec.tools else None
+        self._db.execute(
+            "INSERT INTO skill_data (block, ft_t, ft, pose_t, pose, grip_t, grip, tool) "
+            "VALUES (?,?,?,?,?,?,?,?)",
+            (block, *(blobs[n] for n in smp.COLUMNS), json.dumps(tool) if tool is not None else None))
+        return block
+
+    def _entry(self, seq: int) -> g.Splice | None:
+        row = self._db.execute("SELECT splice FROM history WHERE seq=?", (seq,)).fetchone()
+        return g.Splice.from_row(json.loads(row[0])) if row else None
+
+    def _record(self, op: str, new: g.Graph, forward: g.Splice) -> dict[str, Any]:
+        """Persist a new change (dropping the redo branch) and return the reply."""
+        if not forward:
+            return {"ok": True, "rev": self.rev, "changed": False}
+        dropped = self._db.execute("DELETE FROM history WHERE seq > ?", (self.head,)).rowcount
+        self.head += 1
+        self._db.execute("INSERT INTO history (seq, op, splice, at) VALUES (?, ?, ?, ?)",
+                         (self.head, op, json.dumps(forward.to_row()), time.time()))
+        dropped += self._db.execute("DELETE FROM history WHERE seq <= ?",
+                                    (self.head - self.history_limit,)).rowcount
+        self._write(new, forward.start)
+        if dropped:
+            self._collect_blocks()
+        return {"ok": True, "rev": self.rev, "changed": True}
+
+    def _step(self, back: bool) -> dict[str, Any]:
+        seq = self.head if back else self.head + 1
+        forward = self._entry(seq)
+        if forward is None:
+            what = "undo" if back else "redo"
+            raise g.EditError(f"nothing_to_{what}", f"there is nothing to {what}")
+        splice = forward.inverted() if back else forward
+        self.head = seq - 1 if back else seq
+        self._write(splice.apply(self.graph), splice.start)
+        return {"ok": True, "rev": self.rev, "changed": True}
+
+    def _write(self, new: g.Graph, start: int) -> None:
+        """Rewrite the skills from position `start` on, bump the revision, keep the head."""
+        self._db.execute("DELETE FROM skills WHERE position >= ?", (start,))
+        self._db.executemany(
+            "INSERT INTO skills (position, id, label, t_start, t_end, demo_id, data) VALUES (?,?,?,?,?,?,?)",
+            [(i, s.id, s.label, s.t_start, s.t_end, s.demo_id, json.dumps(list(s.data)))
+             for i, s in enumerate(new[start:], start)])
+        self.rev += 1
+        self._db.executemany("INSERT OR REPLACE INTO meta (name, value) VALUES (?, ?)",
+                             [("rev", self.rev), ("head", self.head)])
+        self.graph = new
+
+    def _collect_blocks(self) -> None:
+        """Delete sample blocks no skill of the graph or the history refers to any more."""
+        used = {b for s in self.graph for b in s.data}
+        for (text,) in self._db.execute("SELECT splice FROM history"):
+            row = json.loads(text)
+            used.update(b for side in ("removed", "inserted") for s in row[side] for b in s["data"])
+        stored = [r[0] for r in self._db.execute("SELECT block FROM skill_data")]
+        gone = [(b,) for b in stored if b not in used]
+        self._db.executemany("DELETE FROM skill_data WHERE block=?", gone)
+        if gone:
+            log.info("dropped %d sample blocks no longer referenced", len(gone))
