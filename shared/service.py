@@ -49,6 +49,35 @@ class RemoteError(Exception):
         self.message = message
 
 
+class Responder:
+    """A query answered later (by a deferred queryable): call `reply(map)` or `fail(code, message)` once."""
+
+    def __init__(self, query: zenoh.Query, counters: Counter[str], key: str) -> None:
+        self._query: zenoh.Query | None = query
+        self._counters = counters
+        self._key = key
+
+    @property
+    def pending(self) -> bool:
+        return self._query is not None
+
+    def reply(self, msg: dict[str, Any]) -> None:
+        if self._query is not None:
+            self._query.reply(self._query.key_expr, schema.pack(msg), encoding=MSGPACK)
+            self._counters[f"queries.{self._key}"] += 1
+            self._close()
+
+    def fail(self, code: str, message: str) -> None:
+        if self._query is not None:
+            self._query.reply_err(schema.pack({"error": code, "message": message}), encoding=MSGPACK)
+            self._counters[f"query_errors.{self._key}"] += 1
+            self._close()
+
+    def _close(self) -> None:
+        query, self._query = self._query, None
+        query.drop()
+
+
 @dataclass
 class _Sub:
     key: str
@@ -71,7 +100,8 @@ class Service:
         self.session: zenoh.Session | None = None
         self._queue: queue.Queue[tuple[str, Any, Any]] = queue.Queue(self.queue_size)
         self._subs: dict[str, _Sub] = {}
-        self._query_handlers: dict[str, Callable[[dict[str, Any], str], dict[str, Any]]] = {}
+        self._query_handlers: dict[str, Callable[..., Any]] = {}
+        self._deferred: set[str] = set()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list[Any] = []
         self._stop = threading.Event()
@@ -107,12 +137,16 @@ class Service:
         self._declared.append(self.session.declare_subscriber(
             key, lambda s, k=key: put(("sample", k, (str(s.key_expr), s.payload.to_bytes())))))
 
-    def queryable(self, key: str, handler: Callable[[dict[str, Any], str], dict[str, Any]]) -> None:
+    def queryable(self, key: str, handler: Callable[..., Any], *, deferred: bool = False) -> None:
         """Answer queries on `key` with `handler(args, key) -> reply map`; raise QueryError for an error reply.
 
-        `args` is the msgpack map of the query's payload merged with its selector parameters.
+        `args` is the msgpack map of the query's payload merged with its selector parameters. A `deferred`
+        handler is called as `handler(args, key, responder)` and answers later through the `Responder`
+        (raising QueryError still answers at once).
         """
         self._query_handlers[key] = handler
+        if deferred:
+            self._deferred.add(key)
         put = self._enqueue
         self._declared.append(self.session.declare_queryable(key, lambda q, k=key: put(("query", k, q))))
 
@@ -263,6 +297,7 @@ class Service:
 
     def _on_query(self, key: str, query: zenoh.Query) -> None:
         rel = _relative(str(query.key_expr), self.settings.namespace)
+        keep = False
         try:
             args: dict[str, Any] = {}
             if query.payload is not None and len(query.payload.to_bytes()):
@@ -270,6 +305,10 @@ class Service:
                 args.pop("v", None)
             for k, v in query.parameters:
                 args.setdefault(k, v)
+            if key in self._deferred:
+                self._query_handlers[key](args, rel, Responder(query, self.counters, key))
+                keep = True
+                return
             reply = self._query_handlers[key](args, rel)
             query.reply(query.key_expr, schema.pack(reply), encoding=MSGPACK)
             self.counters[f"queries.{key}"] += 1
@@ -284,7 +323,8 @@ class Service:
             query.reply_err(schema.pack({"error": "internal", "message": f"{type(e).__name__}: {e}"}),
                             encoding=MSGPACK)
         finally:
-            query.drop()
+            if not keep:
+                query.drop()
 
 
 def _relative(key: str, namespace: str) -> str:
