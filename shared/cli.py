@@ -16,6 +16,7 @@ from collections.abc import Sequence
 #: modules that contribute commands, in the order they appear in `intap --help`
 COMMAND_MODULES: tuple[str, ...] = (
     "shared.cli_main",
+    "shared.bench",
     "services.sensor_sim.cli",
     "shared.recording_cli",
     "services.segmenter.cli",
