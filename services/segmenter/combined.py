@@ -1,0 +1,189 @@
+"""Combined segmentation (thesis 3.1.3): keyframes, the segment pool of algorithm 2, greedy selection by
+segment-SVM score, gripper skills written over, short segments merged.
+
+The gripper skills of the semantic result are fixed lines (thesis 3.1.4), so the Move/contact part is
+solved separately in each interval between them (`combine_interval`); the online segmenter solves an
+interval as soon as the gripper skill after it ends, with this same function, and its final result is the
+offline one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from services.segmenter.semantic import Segment
+from shared.skills import CONTACT, GRIPPER_SKILLS, MOVE, is_contact
+
+#: scores (n_segments, n_classes) of [start, end) index pairs
+Scorer = Callable[[list[tuple[int, int]]], np.ndarray]
+
+
+def runs(labels: Sequence[str], offset: int = 0) -> list[Segment]:
+    """Run-length segments of a per-sample label sequence (indices from `offset`)."""
+    out: list[Segment] = []
+    start = 0
+    for i in range(1, len(labels) + 1):
+        if i == len(labels) or labels[i] != labels[start]:
+            out.append(Segment(offset + start, offset + i, labels[start]))
+            start = i
+    return out
+
+
+def keyframes(segments: Sequence[Segment]) -> list[tuple[int, str]]:
+    """(index, label of the skill that starts there) where the label changes."""
+    out: list[tuple[int, str]] = []
+    for s in segments:
+        if not out or out[-1][1] != s.label:
+            out.append((s.start, s.label))
+    return out
+
+
+def clip(segments: Sequence[Segment], a: int, b: int) -> list[Segment]:
+    """The parts of `segments` inside [a, b)."""
+    return [Segment(max(s.start, a), min(s.end, b), s.label) for s in segments if s.end > a and s.start < b]
+
+
+def skill_class(label: str) -> str:
+    return CONTACT if is_contact(label) else MOVE
+
+
+def segment_pool(k_s: Sequence[tuple[int, str]], k_d: Sequence[tuple[int, str]], end: int) -> list[Segment]:
+    """Algorithm 2: segments from each keyframe of one result to the next one and to every keyframe of the
+    other result in between (label of the starting keyframe), then the union of every two adjacent pool
+    segments of the same skill class. `end` closes the last keyframe's segment. Sorted, no duplicates."""
+    pool: dict[tuple[int, int], str] = {}
+    for mine, other in ((k_s, k_d), (k_d, k_s)):
+        stops = [k for k, _ in mine[1:]] + [end]
+        for (k, label), nxt in zip(mine, stops, strict=True):
+            for e, _ in other:
+                if k < e < nxt:
+                    pool.setdefault((k, e), label)
+            pool.setdefault((k, nxt), label)
+    by_start: dict[int, list[tuple[int, str]]] = {}
+    for (s, e), label in pool.items():
+        by_start.setdefault(s, []).append((e, label))
+    unions: dict[tuple[int, int], str] = {}
+    for (s, e), label in pool.items():
+        for e2, label2 in by_start.get(e, ()):
+            if skill_class(label) == skill_class(label2):
+                unions.setdefault((s, e2), label)
+    for key, label in unions.items():
+        pool.setdefault(key, label)
+    return [Segment(s, e, label) for (s, e), label in sorted(pool.items())]
+
+
+def greedy_select(pool: Sequence[Segment], scores: np.ndarray, classes: Sequence[str]) -> list[Segment]:
+    """Repeatedly take the best (segment, class) score, drop what overlaps it; sorted by start."""
+    if len(pool) == 0:
+        return []
+    best = np.argmax(scores, axis=1)
+    value = scores[np.arange(len(pool)), best]
+    taken: list[Segment] = []
+    alive = np.isfinite(value)
+    starts = np.array([s.start for s in pool])
+    ends = np.array([s.end for s in pool])
+    while alive.any():
+        k = int(np.flatnonzero(alive)[np.argmax(value[alive])])
+        taken.append(Segment(int(starts[k]), int(ends[k]), classes[int(best[k])]))
+        alive &= (ends <= starts[k]) | (starts >= ends[k])
+    return sorted(taken)
+
+
+def merge_equal(segments: Sequence[Segment]) -> list[Segment]:
+    """Join neighbours with the same label (and no gap between them)."""
+    out: list[Segment] = []
+    for s in segments:
+        if out and out[-1].label == s.label and out[-1].end == s.start:
+            out[-1] = Segment(out[-1].start, s.end, s.label)
+        else:
+            out.append(s)
+    return out
+
+
+def merge_short(segments: Sequence[Segment], min_len: int) -> list[Segment]:
+    """Merge segments shorter than `min_len` samples (shortest first) into their neighbours: into both
+    when they share a label, else split at the middle between them, else into the only neighbour.
+    `segments` must tile an interval."""
+    segs = merge_equal(segments)
+    while len(segs) > 1:
+        lengths = [s.end - s.start for s in segs]
+        k = int(np.argmin(lengths))
+        if lengths[k] >= min_len:
+            break
+        s = segs[k]
+        prev = segs[k - 1] if k > 0 else None
+        nxt = segs[k + 1] if k + 1 < len(segs) else None
+        if prev is not None and nxt is not None and prev.label != nxt.label:
+            mid = (s.start + s.end) // 2
+            segs[k - 1:k + 2] = [Segment(prev.start, mid, prev.label), Segment(mid, nxt.end, nxt.label)]
+        elif prev is not None:
+            segs[k - 1:k + 1] = [Segment(prev.start, s.end, prev.label)]
+        else:
+            assert nxt is not None
+            segs[k:k + 2] = [Segment(s.start, nxt.end, nxt.label)]
+        segs = merge_equal(segs)
+    return segs
+
+
+def fill_uncovered(taken: Sequence[Segment], a: int, b: int, score: Scorer,
+                   classes: Sequence[str], allowed: Callable[[int, int], np.ndarray] | None) -> list[Segment]:
+    """Tile [a, b): each part no selected segment covers is scored as a segment of its own."""
+    gaps: list[tuple[int, int]] = []
+    pos = a
+    for s in taken:
+        if s.start > pos:
+            gaps.append((pos, s.start))
+        pos = s.end
+    if pos < b:
+        gaps.append((pos, b))
+    if not gaps:
+        return list(taken)
+    sc = score(gaps)
+    if allowed is not None:
+        sc = np.where(np.stack([allowed(s, e) for s, e in gaps]), sc, -np.inf)
+    filled = [Segment(s, e, classes[int(np.argmax(row))]) for (s, e), row in zip(gaps, sc, strict=True)]
+    return sorted([*taken, *filled])
+
+
+def combine_interval(sem: Sequence[Segment], dd: Sequence[Segment], a: int, b: int, score: Scorer,
+                     classes: Sequence[str], min_len: int,
+                     contact: np.ndarray | None = None) -> list[Segment]:
+    """Move/contact skills of the interval [a, b) between gripper skills, from the semantic and the
+    data-driven segments that cover it.
+
+    `contact` (per-sample semantic Contact flag, whole recording) enables the semantic gate: a segment
+    may take a contact label only if most of its samples are in contact and Move only if most are not.
+    Without it (the thesis) any label may win.
+    """
+    pool = segment_pool(keyframes(clip(sem, a, b)), keyframes(clip(dd, a, b)), b)
+    spans = [(s.start, s.end) for s in pool]
+    scores = score(spans)
+    allowed = None
+    if contact is not None:
+        contact_cls = np.array([is_contact(c) for c in classes])
+        csum = np.concatenate([[0], np.cumsum(contact)])
+
+        def allowed(s: int, e: int) -> np.ndarray:
+            in_contact = (csum[e] - csum[s]) * 2 > (e - s)
+            return contact_cls == in_contact
+
+        mask = np.stack([allowed(s, e) for s, e in spans])
+        scores = np.where(mask, scores, -np.inf)
+    taken = greedy_select(pool, scores, classes)
+    return merge_short(fill_uncovered(taken, a, b, score, classes, allowed), min_len)
+
+
+def gripper_intervals(sem: Sequence[Segment], n: int) -> list[tuple[int, int]]:
+    """The intervals of [0, n) between the semantic gripper skills."""
+    out: list[tuple[int, int]] = []
+    pos = 0
+    for s in sem:
+        if s.label in GRIPPER_SKILLS:
+            if s.start > pos:
+                out.append((pos, s.start))
+            pos = s.end
+    if pos < n:
+        out.append((pos, n))
+    return out

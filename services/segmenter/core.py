@@ -1,0 +1,111 @@
+"""The offline segmentation of one recording: semantic, data-driven and combined, from the same parts the
+online segmenter uses (`services.segmenter.online`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from services.segmenter import combined as cb
+from services.segmenter.features import sample_channels, segment_features, sliding_features
+from services.segmenter.model import SegmentationModel
+from services.segmenter.resample import DT, Signals, prepare
+from services.segmenter.semantic import Flags, Segment, compute_flags, fill_gaps, semantic_segments
+from shared.recording import Recording
+from shared.skills import GRIPPER_SKILLS
+
+MIN_SEGMENT = 20  # samples: 0.4 s (thesis 3.2)
+
+
+@dataclass(frozen=True)
+class SegmenterConfig:
+    """Choices where this implementation improves on the thesis; `thesis()` gives the thesis's own."""
+
+    contact_ends_on_gripper: bool = True  # semantic: a contact skill ends when the gripper starts moving
+    semantic_gate: bool = True  # combined: contact labels only where the semantic Contact flag says so
+    min_segment: int = MIN_SEGMENT
+
+    @classmethod
+    def thesis(cls) -> SegmenterConfig:
+        return cls(contact_ends_on_gripper=False, semantic_gate=False)
+
+
+@dataclass
+class Segmentation:
+    """The three results of one recording, in 50 Hz sample indices from time `t0`."""
+
+    t0: float
+    n: int
+    semantic: list[Segment]
+    data_driven: list[Segment]
+    combined: list[Segment]
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def time(self, index: int) -> float:
+        return self.t0 + DT * index
+
+    def skills(self, which: str = "combined") -> list[dict[str, Any]]:
+        """[{label, start, end}] in seconds, as `intap segment --json` prints them."""
+        return [{"label": s.label, "start": round(self.time(s.start), 4), "end": round(self.time(s.end), 4)}
+                for s in getattr(self, which)]
+
+
+def data_driven_labels(model: SegmentationModel, channels: np.ndarray, lo: int = 0, hi: int | None = None,
+                       first: bool = True, last: bool = True) -> list[str]:
+    """The window SVM's label of each sample [lo, hi) (see `sliding_features` for the margins)."""
+    x = sliding_features(channels, model.variant, lo, hi, first, last)
+    return [model.window.classes[i] for i in model.window.predict(x)]
+
+
+def segment_scorer(model: SegmentationModel, channels: np.ndarray) -> cb.Scorer:
+    def score(spans: list[tuple[int, int]]) -> np.ndarray:
+        return model.segment.decision(segment_features(channels, spans, model.variant))
+    return score
+
+
+def combine_range(model: SegmentationModel, config: SegmenterConfig, channels: np.ndarray,
+                  sem: list[Segment], dd: list[Segment], contact: np.ndarray, a: int,
+                  b: int) -> list[Segment]:
+    """The combined segmentation of [a, b), an interval between semantic gripper skills."""
+    return cb.combine_interval(sem, dd, a, b, segment_scorer(model, channels), model.segment.classes,
+                               config.min_segment, contact if config.semantic_gate else None)
+
+
+def assemble(sem: list[Segment], parts: list[list[Segment]]) -> list[Segment]:
+    """The final segments: the interval results and the semantic gripper skills, in time order."""
+    grip = [s for s in sem if s.label in GRIPPER_SKILLS]
+    return sorted([*grip, *(s for p in parts for s in p)])
+
+
+def segment_signals(sig: Signals, model: SegmentationModel,
+                    config: SegmenterConfig | None = None) -> Segmentation:
+    """Segment prepared 50 Hz signals."""
+    config = config or SegmenterConfig()
+    n = len(sig)
+    flags: Flags = compute_flags(sig.width, sig.status, sig.wrench)
+    sem = fill_gaps(semantic_segments(flags, config.contact_ends_on_gripper), n)
+    channels = sample_channels(sig)
+    dd = cb.runs(data_driven_labels(model, channels))
+    parts = [combine_range(model, config, channels, sem, dd, flags.contact, a, b)
+             for a, b in cb.gripper_intervals(sem, n)]
+    return Segmentation(float(sig.t[0]), n, sem, dd, assemble(sem, parts),
+                        {"bias": sig.bias.tolist()})
+
+
+def segment_recording(rec: Recording, model: SegmentationModel,
+                      config: SegmenterConfig | None = None) -> Segmentation:
+    """Check, resample and segment one recording."""
+    return segment_signals(prepare(rec), model, config)
+
+
+def truth_segments(rec: Recording, t0: float, n: int) -> list[Segment]:
+    """The ground truth {label, t_start, t_end} on the 50 Hz grid from `t0` (n samples), gaps as Move."""
+    out: list[Segment] = []
+    for s in rec.truth:
+        a = int(np.clip(round((float(s["t_start"]) - t0) / DT), 0, n))
+        b = int(np.clip(round((float(s["t_end"]) - t0) / DT), 0, n))
+        if b > a:
+            out.append(Segment(a, b, str(s["label"])))
+    return fill_gaps(sorted(out), n)

@@ -1,0 +1,297 @@
+"""Input checks, the 50 Hz grid, tool-weight and bias compensation, and the derived signals (thesis 3.1.2).
+
+Every step is local in time: a grid sample depends only on the raw samples that bracket it, a derivative
+only on its two neighbours. So the online segmenter can compute the grid piece by piece with the same
+functions and get the same numbers as the offline run over the whole recording.
+
+Assumptions (documented in README-segmenter.md):
+- the FT sensor frame has the orientation of the tool-centre frame given by `robot/pose` (base frame,
+  gravity along -z);
+- a raw reading is `external + tool weight + bias`, the tool weight being `m * R^T [0, 0, -g]` with the
+  torque `com x F_weight` (com in the sensor frame); each announced tool applies from its time on, the
+  first one also before it; without any tool announcement the mass is taken as zero;
+- the bias is the residual of the weight-compensated wrench in the first still moment (0.4 s with the
+  tool and gripper at rest) within the first `BIAS_SEARCH_S` seconds, assumed to be in free space;
+  without such a moment the bias is zero.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from shared.recording import Recording
+
+log = logging.getLogger(__name__)
+
+RATE_HZ = 50.0
+DT = 1.0 / RATE_HZ
+GRAVITY = 9.81
+#: raw samples further apart than this are a gap the recording cannot be resampled across
+MAX_GAP_S = 0.25
+#: the bias is looked for in this first part of a recording (then the online segmenter need not wait long)
+BIAS_SEARCH_S = 5.0
+BIAS_WINDOW = 20  # samples: 0.4 s
+STILL_SPEED = 0.005  # m/s
+STILL_OMEGA = 0.05  # rad/s
+STILL_FORCE_STD = 0.5  # N
+
+
+@dataclass
+class Raw:
+    """The raw streams of a recording as arrays (checked), the input of `grid_samples`."""
+
+    ft_t: np.ndarray
+    ft: np.ndarray
+    pose_t: np.ndarray
+    pose: np.ndarray
+    grip_t: np.ndarray
+    grip: np.ndarray
+    tool_t: np.ndarray
+    tool_mass: np.ndarray
+    tool_com: np.ndarray
+
+
+@dataclass
+class Grid:
+    """Samples on the 50 Hz grid before derivatives: times, weight-compensated wrench (bias not yet
+    removed), pose and gripper."""
+
+    t: np.ndarray  # (n,)
+    wrench: np.ndarray  # (n, 6) sensor frame
+    pos: np.ndarray  # (n, 3)
+    quat: np.ndarray  # (n, 4) unit [w, x, y, z]
+    width: np.ndarray  # (n,)
+    status: np.ndarray  # (n,)
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def slice(self, a: int, b: int) -> Grid:
+        return Grid(self.t[a:b], self.wrench[a:b], self.pos[a:b], self.quat[a:b], self.width[a:b],
+                    self.status[a:b])
+
+
+@dataclass
+class Signals:
+    """Everything the segmentation reads, one row per 50 Hz sample."""
+
+    t: np.ndarray  # (n,)
+    wrench: np.ndarray  # (n, 6) compensated, sensor frame
+    force_base: np.ndarray  # (n, 3) compensated force in the base frame
+    torque_base: np.ndarray  # (n, 3)
+    pos: np.ndarray  # (n, 3)
+    vel: np.ndarray  # (n, 3) base frame
+    omega: np.ndarray  # (n, 3) base frame
+    euler: np.ndarray  # (n, 3) roll, pitch, yaw (ZYX)
+    width: np.ndarray  # (n,)
+    status: np.ndarray  # (n,)
+    bias: np.ndarray  # (6,)
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+def _check_stream(name: str, t: np.ndarray, x: np.ndarray, width: int, required: bool) -> None:
+    if len(t) == 0:
+        if required:
+            raise ValueError(f"recording has no {name} samples (channel missing or empty)")
+        return
+    if x.ndim != 2 or x.shape != (len(t), width):
+        raise ValueError(f"{name}: expected {width} values per sample, got shape {x.shape}")
+    if not np.all(np.isfinite(t)) or not np.all(np.isfinite(x)):
+        bad = int(np.flatnonzero(~np.isfinite(x).all(axis=1) | ~np.isfinite(t))[0])
+        raise ValueError(f"{name}: NaN or infinite value at sample {bad} (t={t[bad]!r})")
+    dt = np.diff(t)
+    if np.any(dt <= 0):
+        i = int(np.flatnonzero(dt <= 0)[0])
+        raise ValueError(f"{name}: time does not increase at t={t[i + 1]:.4f} s (after {t[i]:.4f} s)")
+    if required and np.any(dt > MAX_GAP_S):
+        i = int(np.flatnonzero(dt > MAX_GAP_S)[0])
+        raise ValueError(f"{name}: gap of {dt[i]:.3f} s at t={t[i]:.3f} s (more than {MAX_GAP_S} s)")
+
+
+def check_recording(rec: Recording) -> Raw:
+    """Check a recording's streams and return them as arrays; raise ValueError with one line if unusable.
+
+    Handled, not refused: any sample rate (resampled), no gripper data (closed and holding, section 5),
+    gripper samples at any spacing (each value held until the next), no tool (mass zero, logged).
+    """
+    ft_t, ft = np.asarray(rec.ft_t, float), np.asarray(rec.ft, float)
+    pose_t, pose = np.asarray(rec.pose_t, float), np.asarray(rec.pose, float)
+    _check_stream("robot/ft", ft_t, ft.reshape(len(ft_t), -1) if ft.size else ft.reshape(0, 6), 6, True)
+    _check_stream("robot/pose", pose_t, pose.reshape(len(pose_t), -1) if pose.size else pose.reshape(0, 7),
+                  7, True)
+    grip_t, grip = (np.asarray(a, float) for a in rec.gripper_or_default())
+    _check_stream("robot/gripper", grip_t, grip.reshape(len(grip_t), -1), 2, False)
+    qn = np.linalg.norm(pose[:, 3:], axis=1)
+    if np.any(qn < 0.5) or np.any(qn > 1.5):
+        i = int(np.flatnonzero((qn < 0.5) | (qn > 1.5))[0])
+        raise ValueError(f"robot/pose: quaternion at t={pose_t[i]:.3f} s is not a unit quaternion")
+    if min(ft_t[-1], pose_t[-1]) - max(ft_t[0], pose_t[0]) < 2 * DT:
+        raise ValueError("robot/ft and robot/pose do not overlap in time for at least two 50 Hz samples")
+    tool_t, mass, com = [], [], []
+    for t, tool in rec.tools:
+        try:
+            m, c = float(tool["mass"]), np.asarray(tool["com"], float).reshape(3)
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"robot/tool at t={t}: needs mass and com [x, y, z] ({e})") from None
+        if not (np.isfinite(m) and np.all(np.isfinite(c)) and m >= 0):
+            raise ValueError(f"robot/tool at t={t}: mass and com must be finite, mass >= 0")
+        tool_t.append(float(t))
+        mass.append(m)
+        com.append(c)
+    if not tool_t:
+        log.warning("recording announces no tool: tool weight taken as zero")
+        tool_t, mass, com = [-np.inf], [0.0], [np.zeros(3)]
+    order = np.argsort(tool_t, kind="stable")
+    return Raw(ft_t, ft, pose_t, pose, grip_t, grip, np.asarray(tool_t)[order], np.asarray(mass)[order],
+               np.asarray(com).reshape(-1, 3)[order])
+
+
+def grid_times(raw: Raw) -> np.ndarray:
+    """The 50 Hz grid: from the later start of ft and pose to the earlier end, in steps of 20 ms."""
+    t0 = max(raw.ft_t[0], raw.pose_t[0])
+    t1 = min(raw.ft_t[-1], raw.pose_t[-1])
+    return t0 + DT * np.arange(int(np.floor((t1 - t0) / DT + 1e-9)) + 1)
+
+
+def rotation_matrices(quat: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) rotations (frame -> base) of unit quaternions [w, x, y, z]."""
+    w, x, y, z = quat.T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def tool_weight_wrench(quat: np.ndarray, mass: np.ndarray, com: np.ndarray) -> np.ndarray:
+    """(n, 6) wrench the tool's weight puts on the sensor, in the sensor frame."""
+    rot = rotation_matrices(quat)
+    f = -GRAVITY * mass[:, None] * rot[:, 2, :]  # R^T [0, 0, -m g]
+    return np.concatenate([f, np.cross(com, f)], axis=1)
+
+
+def _interp_quat(t: np.ndarray, qt: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Normalised linear interpolation between the bracketing raw quaternions (sign-aligned pairwise)."""
+    j = np.clip(np.searchsorted(qt, t, side="right"), 1, len(qt) - 1)
+    a, b = q[j - 1], q[j]
+    b = np.where((np.sum(a * b, axis=1) < 0)[:, None], -b, b)
+    u = np.clip((t - qt[j - 1]) / (qt[j] - qt[j - 1]), 0.0, 1.0)[:, None]
+    out = a + u * (b - a)
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def _hold(t: np.ndarray, st: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The last value at or before each t (the first value before the first sample)."""
+    return x[np.clip(np.searchsorted(st, t, side="right") - 1, 0, len(st) - 1)]
+
+
+def grid_samples(raw: Raw, t: np.ndarray) -> Grid:
+    """The grid samples at times `t`: linear interpolation of wrench and position, normalised linear
+    interpolation of the orientation, the gripper held, the tool weight removed (bias not yet)."""
+    ft = np.stack([np.interp(t, raw.ft_t, raw.ft[:, i]) for i in range(6)], axis=1)
+    pos = np.stack([np.interp(t, raw.pose_t, raw.pose[:, i]) for i in range(3)], axis=1)
+    quat = _interp_quat(t, raw.pose_t, raw.pose[:, 3:] / np.linalg.norm(raw.pose[:, 3:], axis=1,
+                                                                          keepdims=True))
+    grip = _hold(t, raw.grip_t, raw.grip)
+    k = np.clip(np.searchsorted(raw.tool_t, t, side="right") - 1, 0, len(raw.tool_t) - 1)
+    wrench = ft - tool_weight_wrench(quat, raw.tool_mass[k], raw.tool_com[k])
+    return Grid(t, wrench, pos, quat, grip[:, 0].copy(), grip[:, 1].copy())
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    aw, ax, ay, az = a.T
+    bw, bx, by, bz = b.T
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+def _rotvec_between(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
+    """Rotation vectors (base frame) of the rotations taking qa to qb."""
+    inv = qa * np.array([1.0, -1.0, -1.0, -1.0])
+    rel = _quat_mul(qb, inv)
+    rel = np.where((rel[:, :1] < 0), -rel, rel)
+    s = np.linalg.norm(rel[:, 1:], axis=1)
+    angle = 2 * np.arctan2(s, rel[:, 0])
+    scale = np.where(s > 1e-12, angle / np.maximum(s, 1e-300), 2.0)
+    return rel[:, 1:] * scale[:, None]
+
+
+def derivatives(pos: np.ndarray, quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity and angular velocity: central differences inside, one-sided at both ends."""
+    n = len(pos)
+    vel = np.zeros_like(pos)
+    omega = np.zeros_like(pos)
+    if n < 2:
+        return vel, omega
+    vel[1:-1] = (pos[2:] - pos[:-2]) / (2 * DT)
+    vel[0] = (pos[1] - pos[0]) / DT
+    vel[-1] = (pos[-1] - pos[-2]) / DT
+    omega[1:-1] = _rotvec_between(quat[:-2], quat[2:]) / (2 * DT)
+    omega[0] = _rotvec_between(quat[:1], quat[1:2])[0] / DT
+    omega[-1] = _rotvec_between(quat[-2:-1], quat[-1:])[0] / DT
+    return vel, omega
+
+
+def euler_zyx(quat: np.ndarray) -> np.ndarray:
+    """(n, 3) roll, pitch, yaw of unit quaternions."""
+    w, x, y, z = quat.T
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.stack([roll, pitch, yaw], axis=1)
+
+
+def estimate_bias(grid: Grid) -> tuple[np.ndarray, float | None]:
+    """(bias, time of the still moment used or None): the mean compensated wrench over the first 0.4 s
+    within the first `BIAS_SEARCH_S` s where tool and gripper are at rest and the force is steady."""
+    n = min(len(grid), int(round(BIAS_SEARCH_S / DT)))
+    if n < BIAS_WINDOW + 2:
+        return np.zeros(6), None
+    g = grid.slice(0, n)
+    vel, omega = derivatives(g.pos, g.quat)
+    still = ((np.linalg.norm(vel, axis=1) < STILL_SPEED) & (np.linalg.norm(omega, axis=1) < STILL_OMEGA)
+             & (g.status != 0))
+    still[0] = still[-1] = False  # one-sided derivatives there; and the online run sees the same
+    windows = np.lib.stride_tricks.sliding_window_view(still[:n - 1], BIAS_WINDOW)
+    for i in np.flatnonzero(windows.all(axis=1)):
+        w = g.wrench[i:i + BIAS_WINDOW]
+        steady = np.all(w[:, :3].std(axis=0) < STILL_FORCE_STD)
+        if steady and np.all(np.diff(g.width[i:i + BIAS_WINDOW]) == 0):
+            return w.mean(axis=0), float(g.t[i])
+    return np.zeros(6), None
+
+
+def bias_ready(grid_len: int) -> bool:
+    """True once enough grid samples exist for `estimate_bias` to give its final answer."""
+    return grid_len >= int(round(BIAS_SEARCH_S / DT))
+
+
+def signals(grid: Grid, bias: np.ndarray) -> Signals:
+    """The derived signals of grid samples, with the bias removed."""
+    wrench = grid.wrench - bias
+    rot = rotation_matrices(grid.quat)
+    force_base = np.einsum("nij,nj->ni", rot, wrench[:, :3])
+    torque_base = np.einsum("nij,nj->ni", rot, wrench[:, 3:])
+    vel, omega = derivatives(grid.pos, grid.quat)
+    return Signals(grid.t, wrench, force_base, torque_base, grid.pos, vel, omega, euler_zyx(grid.quat),
+                   grid.width, grid.status, np.asarray(bias, float))
+
+
+def prepare(rec: Recording) -> Signals:
+    """Check, resample to 50 Hz, compensate tool weight and bias, derive: the segmentation's input."""
+    raw = check_recording(rec)
+    grid = grid_samples(raw, grid_times(raw))
+    bias, when = estimate_bias(grid)
+    if when is None:
+        log.info("no still moment in the first %.0f s: sensor bias taken as zero", BIAS_SEARCH_S)
+    return signals(grid, bias)
+
+
+def describe_bias(sig: Signals) -> dict[str, Any]:
+    return {"force": sig.bias[:3].tolist(), "torque": sig.bias[3:].tolist()}

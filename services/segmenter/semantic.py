@@ -1,0 +1,190 @@
+"""Semantic segmentation (thesis 3.1.1): the flags, the conditions of table 3.2 and the state machine of
+algorithm 1.
+
+Flags per 50 Hz sample: OpenGripper (width > 0.6), HoldingObject (gripper status, the last value held
+while the gripper moves), GripperMoving (status 0 or the width changing) and Contact (|F| > 5 N or
+|tau| > 2 Nm). Each skill is IDLE until its preconditions (and over-all conditions) hold, then ACTIVE
+until its postconditions hold (DONE: a segment) or its over-all conditions fail (back to IDLE). After a
+DONE every skill is reset and the next skill may start at the same sample, so segments tile the time.
+
+Two readings of the table that the thesis leaves open, chosen here and kept selectable:
+- Move's postconditions "GripperMoving Contact" mean either one (else no Move could ever end).
+- `contact_ends_on_gripper` (default on): a Contact skill also ends (DONE) when the gripper starts
+  moving, like Move; the thesis's strict reading (`False`) drops such a contact segment, which loses a
+  Peg-in-hole that is still pressed when the gripper opens.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+from shared.skills import CLOSE_GRIPPER, CONTACT, MOVE, OPEN_GRIPPER, PICK, PLACE
+
+OPEN_THRESHOLD = 0.6
+FORCE_THRESHOLD = 5.0  # N
+TORQUE_THRESHOLD = 2.0  # Nm
+WIDTH_MOVING = 2e-3  # width change per 20 ms sample that counts as the fingers moving
+
+FLAG_NAMES = ("open", "holding", "moving", "contact")
+
+
+class Segment(NamedTuple):
+    """A labelled part of a recording in 50 Hz sample indices, `end` exclusive."""
+
+    start: int
+    end: int
+    label: str
+
+
+class Flags(NamedTuple):
+    open: np.ndarray
+    holding: np.ndarray
+    moving: np.ndarray
+    contact: np.ndarray
+
+
+def contact_flag(wrench: np.ndarray) -> np.ndarray:
+    """|F| > 5 N or |tau| > 2 Nm per sample of an (n, 6) wrench."""
+    return ((np.linalg.norm(wrench[:, :3], axis=1) > FORCE_THRESHOLD)
+            | (np.linalg.norm(wrench[:, 3:], axis=1) > TORQUE_THRESHOLD))
+
+
+def compute_flags(width: np.ndarray, status: np.ndarray, wrench: np.ndarray,
+                  prev_width: float | None = None, prev_holding: bool = False) -> Flags:
+    """The four flags of consecutive samples; `prev_*` carry the state of the sample before the first
+    (None/False at the start of a recording), so a stream can be flagged piece by piece."""
+    before = width[0] if prev_width is None else prev_width
+    moving = (status == 0) | (np.abs(np.diff(width, prepend=before)) > WIDTH_MOVING)
+    known = status != 0
+    idx = np.where(known, np.arange(len(status)), -1)
+    np.maximum.accumulate(idx, out=idx)
+    holding = np.where(idx >= 0, status[np.maximum(idx, 0)] == 1, prev_holding)
+    return Flags(width > OPEN_THRESHOLD, holding, moving, contact_flag(wrench))
+
+
+Condition = Mapping[str, bool]
+
+
+@dataclass(frozen=True)
+class SemanticSkill:
+    """One row of table 3.2: conditions as {flag: required value}; `post` lists alternatives."""
+
+    name: str
+    pre: Condition
+    overall: Condition = field(default_factory=dict)
+    post: tuple[Condition, ...] = ()
+
+
+def skill_table(contact_ends_on_gripper: bool = True) -> tuple[SemanticSkill, ...]:
+    """Table 3.2 (gripper skills first: they and Move end together when the gripper starts moving)."""
+    contact_post: tuple[Condition, ...] = ({"contact": False},)
+    if contact_ends_on_gripper:
+        contact_post += ({"moving": True},)
+    return (
+        SemanticSkill(PICK, {"holding": False, "open": True, "moving": True},
+                      post=({"holding": True, "open": False, "moving": False},)),
+        SemanticSkill(PLACE, {"holding": True, "open": False, "moving": True},
+                      post=({"holding": False, "open": True, "moving": False},)),
+        SemanticSkill(CLOSE_GRIPPER, {"holding": False, "open": True, "moving": True},
+                      post=({"holding": False, "open": False, "moving": False},)),
+        SemanticSkill(OPEN_GRIPPER, {"holding": False, "open": False, "moving": True},
+                      post=({"holding": False, "open": True, "moving": False},)),
+        SemanticSkill(MOVE, {}, {"moving": False, "contact": False}, ({"moving": True}, {"contact": True})),
+        SemanticSkill(CONTACT, {"contact": True}, {"contact": True, "moving": False}, contact_post),
+    )
+
+
+def _holds(cond: Condition, flags: Mapping[str, bool]) -> bool:
+    return all(flags[k] == v for k, v in cond.items())
+
+
+class SemanticStateMachine:
+    """Algorithm 1, fed one sample at a time (`step`); the offline run feeds only the samples where the
+    flags change, which gives the same result because no skill can start and end on the same flags."""
+
+    def __init__(self, contact_ends_on_gripper: bool = True) -> None:
+        self.skills = skill_table(contact_ends_on_gripper)
+        self.start: dict[str, int | None] = {s.name: None for s in self.skills}
+        self._last: tuple[bool, ...] | None = None
+
+    def active(self) -> list[tuple[str, int]]:
+        """(name, start) of the skills now ACTIVE."""
+        return [(s.name, st) for s in self.skills if (st := self.start[s.name]) is not None]
+
+    def _activate(self, i: int, flags: Mapping[str, bool]) -> None:
+        for s in self.skills:
+            if self.start[s.name] is None and _holds(s.pre, flags) and _holds(s.overall, flags):
+                self.start[s.name] = i
+
+    def step(self, i: int, flags: tuple[bool, bool, bool, bool]) -> Segment | None:
+        """Sample `i` with flags (open, holding, moving, contact); returns the skill that is DONE, if any."""
+        if flags == self._last:
+            return None
+        self._last = flags
+        named = dict(zip(FLAG_NAMES, flags, strict=True))
+        for s in self.skills:
+            start = self.start[s.name]
+            if start is None:
+                if _holds(s.pre, named) and _holds(s.overall, named):
+                    self.start[s.name] = i
+                continue
+            if any(_holds(p, named) for p in s.post):
+                for k in self.start:
+                    self.start[k] = None
+                self._activate(i, named)
+                return Segment(start, i, s.name)
+            if not _holds(s.overall, named):
+                self.start[s.name] = None
+        return None
+
+    def finish(self, n: int) -> Segment | None:
+        """At the end of a recording of `n` samples: the ACTIVE Move or Contact skill closed at `n` (a gripper
+        skill that never met its postconditions is not one)."""
+        open_ = [(st, name) for name, st in self.active() if st < n and name in (MOVE, CONTACT)]
+        if not open_:
+            return None
+        st, name = min(open_)
+        return Segment(st, n, name)
+
+
+def run_state_machine(flags: Flags, contact_ends_on_gripper: bool = True, offset: int = 0,
+                      machine: SemanticStateMachine | None = None) -> list[Segment]:
+    """The DONE segments of consecutive flagged samples (indices from `offset`), in time order."""
+    m = machine or SemanticStateMachine(contact_ends_on_gripper)
+    stacked = np.stack(flags, axis=1)
+    change = np.ones(len(stacked), bool)
+    change[1:] = np.any(stacked[1:] != stacked[:-1], axis=1)
+    out = []
+    for i in np.flatnonzero(change):
+        seg = m.step(offset + int(i), tuple(bool(x) for x in stacked[i]))
+        if seg is not None:
+            out.append(seg)
+    return out
+
+
+def semantic_segments(flags: Flags, contact_ends_on_gripper: bool = True) -> list[Segment]:
+    """Algorithm 1 over a whole recording, the skill still active at the end closed there."""
+    m = SemanticStateMachine(contact_ends_on_gripper)
+    out = run_state_machine(flags, machine=m)
+    last = m.finish(len(flags.open))
+    if last is not None:
+        out.append(last)
+    return out
+
+
+def fill_gaps(segments: list[Segment], n: int, label: str = MOVE) -> list[Segment]:
+    """Tile [0, n): the parts no skill claimed (a dropped skill) get `label`."""
+    out: list[Segment] = []
+    pos = 0
+    for s in segments:
+        if s.start > pos:
+            out.append(Segment(pos, s.start, label))
+        out.append(s)
+        pos = s.end
+    if pos < n:
+        out.append(Segment(pos, n, label))
+    return out

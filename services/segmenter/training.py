@@ -1,0 +1,112 @@
+"""Training the segmentation model from labelled recordings (their `truth`)."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.segmenter.core import truth_segments
+from services.segmenter.features import feature_names, sample_channels, segment_features, sliding_features
+from services.segmenter.model import SegmentationModel, SvmArrays, fit_svm
+from services.segmenter.resample import prepare
+from shared.recording import Recording
+from shared.skills import DATA_DRIVEN_CLASSES
+
+log = logging.getLogger(__name__)
+
+#: at most this many window examples per class (the SVM's cost grows with the square of the examples)
+WINDOWS_PER_CLASS = 700
+#: whole-skill examples also enter the segment SVM with their ends shifted by up to this many samples
+JITTER = 4
+JITTER_COPIES = 2
+
+
+@dataclass
+class Examples:
+    x: np.ndarray
+    y: np.ndarray
+    groups: np.ndarray
+
+
+def _stack(rows: list[np.ndarray], labels: list[str], groups: list[int], n_features: int) -> Examples:
+    x = np.concatenate(rows) if rows else np.zeros((0, n_features))
+    return Examples(x, np.asarray(labels), np.asarray(groups))
+
+
+def collect_examples(recordings: Sequence[Recording], variant: str, seed: int = 0,
+                     progress: Callable[[int], None] | None = None) -> tuple[Examples, Examples]:
+    """(window examples, whole-skill examples) of the Move and contact skills of every recording.
+
+    Window examples: the windows centred on the samples of each skill (parts of it as large as the
+    window, or all of it when shorter); whole-skill examples: each skill as one window, plus copies with
+    slightly shifted ends. The window SVM learns from both, the segment SVM from the whole skills only.
+    """
+    rng = np.random.default_rng(seed)
+    n_feat = len(feature_names(variant))
+    win_rows: dict[str, list[tuple[int, np.ndarray]]] = {c: [] for c in DATA_DRIVEN_CLASSES}
+    seg_rows: list[np.ndarray] = []
+    seg_y: list[str] = []
+    seg_g: list[int] = []
+    for g, rec in enumerate(recordings):
+        sig = prepare(rec)
+        channels = sample_channels(sig)
+        windows = sliding_features(channels, variant)
+        spans, labels = [], []
+        for s in truth_segments(rec, float(sig.t[0]), len(sig)):
+            if s.label not in DATA_DRIVEN_CLASSES:
+                continue
+            win_rows[s.label].append((g, windows[s.start:s.end]))
+            spans.append((s.start, s.end))
+            labels.append(s.label)
+            for _ in range(JITTER_COPIES):
+                a = int(np.clip(s.start + rng.integers(-JITTER, JITTER + 1), 0, len(sig) - 1))
+                b = int(np.clip(s.end + rng.integers(-JITTER, JITTER + 1), a + 1, len(sig)))
+                spans.append((a, b))
+                labels.append(s.label)
+        if spans:
+            seg_rows.append(segment_features(channels, spans, variant))
+            seg_y += labels
+            seg_g += [g] * len(labels)
+        if progress:
+            progress(1)
+    rows, ys, gs = [], [], []
+    for label, parts in win_rows.items():
+        if not parts:
+            continue
+        x = np.concatenate([p for _, p in parts])
+        grp = np.concatenate([np.full(len(p), g) for g, p in parts])
+        keep = np.sort(rng.choice(len(x), size=min(len(x), WINDOWS_PER_CLASS), replace=False))
+        rows.append(x[keep])
+        ys += [label] * len(keep)
+        gs += grp[keep].tolist()
+    segments = _stack(seg_rows, seg_y, seg_g, n_feat)
+    windows_ex = _stack(rows, ys, gs, n_feat)
+    # the window SVM also sees the whole skills (thesis 3.1.2)
+    windows_ex = Examples(*(np.concatenate([getattr(windows_ex, k), getattr(segments, k)])
+                            for k in ("x", "y", "groups")))
+    return windows_ex, segments
+
+
+def train_model(recordings: Sequence[Recording], variant: str = "directional", seed: int = 0,
+                n_jobs: int = 2, progress: Callable[[int], None] | None = None) -> SegmentationModel:
+    """Collect examples and fit both SVMs with a grid search grouped by demonstration."""
+    if len(recordings) < 2:
+        raise ValueError("training needs at least two labelled recordings")
+    windows, segments = collect_examples(recordings, variant, seed, progress)
+    missing = [c for c in DATA_DRIVEN_CLASSES if c not in set(segments.y)]
+    if len(missing) == len(DATA_DRIVEN_CLASSES):
+        raise ValueError("the recordings have no ground-truth Move or contact skills to learn from")
+    if missing:
+        log.warning("no training examples of %s", ", ".join(missing))
+    info = {}
+    fitted = []
+    for name, ex in (("window", windows), ("segment", segments)):
+        pipe, fit_info = fit_svm(ex.x, ex.y, ex.groups, n_jobs=n_jobs)
+        fitted.append(SvmArrays.from_pipeline(pipe))
+        info[name] = fit_info
+        log.info("%s SVM: %s", name, fit_info)
+    info["n_recordings"] = len(recordings)
+    return SegmentationModel(fitted[0], fitted[1], variant, feature_names(variant), info)
