@@ -29,30 +29,42 @@ def empty_samples() -> Recording:
 
 
 class DemoBuffer:
-    """The robot streams of one demonstration, appended as they arrive (validated payloads)."""
+    """The robot streams of one demonstration: the samples with t0 <= t <= t1 (t1 once the recording
+    ended), whatever order they arrive in relative to `teach/state` (Zenoh keeps the order per key only)."""
 
-    def __init__(self, demo_id: str, tool: dict[str, Any] | None = None,
+    def __init__(self, demo_id: str, t0: float, tool: dict[str, Any] | None = None,
                  max_samples: int = 2_000_000) -> None:
         self.demo_id = demo_id
+        self.t0 = t0
+        self.t1: float | None = None
         self.max_samples = max_samples  # per stream; later samples are dropped and counted
         self.rows: dict[str, list[list[float]]] = {k: [] for k in (keys.ROBOT_FT, keys.ROBOT_POSE,
                                                                    keys.ROBOT_GRIPPER)}
-        self.tools: list[tuple[float, dict[str, Any]]] = [(0.0, tool)] if tool is not None else []
-        self.last_t = 0.0
+        self.seen: dict[str, float] = {}  # per stream: the latest time seen, kept or not
+        self.tools: list[tuple[float, dict[str, Any]]] = [(t0, tool)] if tool is not None else []
 
-    def add(self, key: str, msg: Mapping[str, Any]) -> str | None:
-        """Append one validated message of `robot/ft|pose|gripper|tool`; the reason if it was dropped
-        ("time": not after the stream's previous sample, "full": the stream holds `max_samples`)."""
+    def close(self, t1: float) -> None:
+        """The recording ended at `t1`: later samples are not part of it."""
+        self.t1 = t1 if self.t1 is None else min(self.t1, t1)
+
+    def offer(self, key: str, msg: Mapping[str, Any]) -> str | None:
+        """Take one validated message of `robot/ft|pose|gripper|tool` if it belongs to the recording;
+        else say why not: "outside" (before t0 or after t1), "time" (not after the stream's previous
+        sample), "full" (the stream holds `max_samples`)."""
         if key == keys.ROBOT_TOOL:
-            self.tools.append((float(msg.get("t", self.last_t)), tool_info(msg)))
+            if self.t1 is not None:
+                return "outside"
+            self.tools.append((float(msg.get("t", max(self.seen.values(), default=self.t0))), tool_info(msg)))
             return None
-        rows = self.rows[key]
         t = float(msg["t"])
+        self.seen[key] = max(self.seen.get(key, t), t)
+        if t < self.t0 or (self.t1 is not None and t > self.t1):
+            return "outside"
+        rows = self.rows[key]
         if rows and t <= rows[-1][0]:
             return "time"
         if len(rows) >= self.max_samples:
             return "full"
-        self.last_t = max(self.last_t, t)
         if key == keys.ROBOT_FT:
             rows.append([t, *msg["f"], *msg["tau"]])
         elif key == keys.ROBOT_POSE:
@@ -60,6 +72,11 @@ class DemoBuffer:
         else:
             rows.append([t, float(msg["width"]), float(msg["status"])])
         return None
+
+    def complete(self, until: float) -> bool:
+        """True once every stream seen has reached time `until` (each stream arrives in order, so none
+        of its samples before `until` is still on its way)."""
+        return bool(self.seen) and all(t >= until for t in self.seen.values())
 
     def __len__(self) -> int:
         return sum(map(len, self.rows.values()))

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,28 +39,24 @@ class StoreSettings:
 
     db: Path = field(default_factory=default_db)  # the SQLite file (--db; default $INTAP_DATA/graph.db)
     history_limit: int = 1000  # undo steps kept (--history-limit)
-    final_grace_s: float = 2.0  # how long a graph/final waits for its teach/state recording=false
+    final_grace_s: float = 1.0  # how long a graph/final waits for samples up to its end still on their way
     keep_unfinished_s: float = 300.0  # a recorded demo whose graph/final never comes is dropped after this
     max_samples: int = 2_000_000  # per stream and demonstration (--max-samples)
-
-
-@dataclass
-class _Finished:
-    buffer: smp.DemoBuffer
-    since: float  # monotonic time the recording ended
+    preroll: int = 3000  # latest robot samples kept outside recordings (a teach/state may come late)
 
 
 class GraphStoreService(Service):
     name = "graph-store"
-    tick_period = 0.5
+    tick_period = 0.1
 
     def __init__(self, settings: SessionSettings | None = None, store: StoreSettings | None = None) -> None:
         super().__init__(settings)
         self.store_settings = store or StoreSettings()
         self.store: GraphStore | None = None
-        self.recording: smp.DemoBuffer | None = None
-        self.finished: dict[str, _Finished] = {}
+        self.buffers: dict[str, smp.DemoBuffer] = {}  # demo_id -> its samples (recording or awaiting final)
+        self.ended: dict[str, float] = {}  # demo_id -> monotonic time its recording ended
         self.pending: dict[str, tuple[dict[str, Any], float]] = {}  # demo_id -> (graph/final, since)
+        self.preroll: deque[tuple[str, dict[str, Any]]] = deque(maxlen=self.store_settings.preroll)
         self.tool: dict[str, Any] | None = None
 
     @classmethod
@@ -107,9 +104,9 @@ class GraphStoreService(Service):
             "skills": len(st.graph) if st else None,
             "can_undo": st.can_undo() if st else False,
             "can_redo": st.can_redo() if st else False,
-            "recording": self.recording.demo_id if self.recording else None,
-            "buffered_samples": len(self.recording) if self.recording else 0,
-            "awaiting_final": sorted(self.finished),
+            "recording": [d for d, b in self.buffers.items() if b.t1 is None],
+            "buffered_samples": sum(map(len, self.buffers.values())),
+            "awaiting_final": sorted(self.ended),
             "pending_final": sorted(self.pending),
         }
 
@@ -118,55 +115,64 @@ class GraphStoreService(Service):
         key = msg["_key"]
         if key == keys.ROBOT_TOOL:
             self.tool = smp.tool_info(msg)
-        if self.recording is not None:
-            reason = self.recording.add(key, msg)
-            if reason:
+        else:
+            self.preroll.append((key, msg))
+        for buf in self.buffers.values():
+            reason = buf.offer(key, msg)
+            if reason in ("time", "full"):
                 self.counters[f"rejected.{key}.{reason}"] += 1
 
     def on_teach_state(self, msg: dict[str, Any]) -> None:
-        demo = msg["demo_id"]
+        demo, t = msg["demo_id"], msg["t"]
+        buf = self.buffers.get(demo)
         if msg["recording"]:
-            if self.recording is not None and self.recording.demo_id == demo:
+            if buf is not None:
                 return  # a repeated state
-            if self.recording is not None:
-                self._end_recording()
-            self.recording = smp.DemoBuffer(demo, self.tool, self.store_settings.max_samples)
+            for other, b in self.buffers.items():
+                if b.t1 is None:  # a recording whose end we missed ends here
+                    b.close(t)
+                    self.ended[other] = time.monotonic()
+            buf = self.buffers[demo] = smp.DemoBuffer(demo, t, self.tool, self.store_settings.max_samples)
+            for key, sample in self.preroll:
+                buf.offer(key, sample)
             self.log.info("buffering the samples of demonstration %s", demo)
-        elif self.recording is not None and self.recording.demo_id == demo:
-            self._end_recording()
-        if demo in self.pending and (self.recording is None or self.recording.demo_id != demo):
-            self._append(self.pending.pop(demo)[0])
-
-    def _end_recording(self) -> None:
-        buf = self.recording
-        self.recording = None
-        self.finished[buf.demo_id] = _Finished(buf, time.monotonic())
+        elif buf is not None and buf.t1 is None:
+            buf.close(t)
+            self.ended[demo] = time.monotonic()
+        self._store_ready()
 
     def on_final(self, msg: dict[str, Any]) -> None:
-        demo = msg["demo_id"]
-        if self.recording is not None and self.recording.demo_id == demo:
-            self.pending[demo] = (msg, time.monotonic())  # the last samples may still be on their way
-        else:
-            self._append(msg)
+        if self.store.appended(msg["demo_id"]):
+            self.counters["duplicate_final"] += 1
+            self.log.info("demonstration %s was stored before; graph/final ignored", msg["demo_id"])
+            return
+        self.pending[msg["demo_id"]] = (msg, time.monotonic())
+        self._store_ready()
 
     def on_tick(self) -> None:
+        self._store_ready()
         now = time.monotonic()
-        for demo, (msg, since) in list(self.pending.items()):
-            if now - since > self.store_settings.final_grace_s:
-                self.log.warning("demonstration %s: no end of recording seen; storing it as buffered", demo)
-                del self.pending[demo]
-                self._append(msg)
-        for demo, fin in list(self.finished.items()):
-            if now - fin.since > self.store_settings.keep_unfinished_s:
+        for demo, since in list(self.ended.items()):
+            if demo not in self.pending and now - since > self.store_settings.keep_unfinished_s:
                 self.log.warning("demonstration %s: no graph/final came; dropping its samples", demo)
                 self.counters["dropped.unfinished_demo"] += 1
-                del self.finished[demo]
+                del self.ended[demo], self.buffers[demo]
 
-    def _append(self, msg: dict[str, Any]) -> None:
+    def _store_ready(self) -> None:
+        """Append each pending graph/final whose samples are all in (or that waited long enough)."""
+        now = time.monotonic()
+        for demo, (msg, since) in list(self.pending.items()):
+            buf = self.buffers.get(demo)
+            until = max((s["t_end"] for s in msg["skills"]), default=0.0)
+            waited = now - since > self.store_settings.final_grace_s
+            if buf is not None and not buf.complete(until) and not waited:
+                continue
+            del self.pending[demo]
+            self._append(msg, self.buffers.pop(demo, None))
+            self.ended.pop(demo, None)
+
+    def _append(self, msg: dict[str, Any], buf: smp.DemoBuffer | None) -> None:
         demo = msg["demo_id"]
-        fin = self.finished.pop(demo, None)
-        buf = fin.buffer if fin else (self.recording if self.recording and self.recording.demo_id == demo
-                                      else None)
         skills = msg["skills"]
         if buf is None:
             self.counters["final_without_samples"] += 1
@@ -176,10 +182,6 @@ class GraphStoreService(Service):
             rec = buf.recording()
             parts = [smp.slice_samples(rec, s["t_start"], s["t_end"]) for s in skills]
         reply = self.store.append_demo(demo, skills, parts)
-        if reply is None:
-            self.counters["duplicate_final"] += 1
-            self.log.info("demonstration %s was stored before; graph/final ignored", demo)
-            return
         self.log.info("demonstration %s: %d skills appended (rev %d)", demo, len(skills), reply["rev"])
         self._published()
 

@@ -164,15 +164,21 @@ class GraphStore:
                                  (self.replies_limit,))
         return reply
 
+    def appended(self, demo_id: str) -> bool:
+        """Whether this demonstration was appended before (it is never appended twice)."""
+        row = self._db.execute("SELECT 1 FROM replies WHERE key=?", (f"final:{demo_id}",)).fetchone()
+        return row is not None
+
     def append_demo(self, demo_id: str, skills: Sequence[Mapping[str, Any]],
-                    samples: Sequence[Recording | None]) -> dict[str, Any] | None:
+                    samples: Sequence[Recording | None]) -> dict[str, Any]:
         """Append a final demonstration's skills (label, t_start, t_end) with their samples, once per
-        demo_id: None if this demonstration was appended before."""
+        demo_id (a repeat returns the first reply)."""
         key = f"final:{demo_id}"
         request = json.dumps({"op": "append", "demo_id": demo_id})
         with self._transaction():
-            if self._first_reply(key, request) is not None:
-                return None
+            first = self._first_reply(key, request)
+            if first is not None:
+                return first
             new_skills = []
             for s, rec in zip(skills, samples, strict=True):
                 blocks: tuple[str, ...] = ()

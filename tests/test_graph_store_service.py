@@ -1,0 +1,347 @@
+"""The graph-store service over a real Zenoh router: edits, undo, bad input, demonstrations, kill -9, CLI."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+
+from services.graph_store.service import GraphStoreService, StoreSettings, default_db
+from shared import keys, schema
+from shared.cli import main as intap
+from shared.service import RemoteError, call
+from shared.session import open_session
+
+
+@contextlib.contextmanager
+def running(zsettings, db) -> Iterator[GraphStoreService]:
+    svc = GraphStoreService(zsettings, StoreSettings(db=db, final_grace_s=0.5))
+    th = threading.Thread(target=svc.run, kwargs={"install_signals": False})
+    th.start()
+    assert svc.wait_ready()
+    try:
+        yield svc
+    finally:
+        svc.stop()
+        th.join(5)
+        assert not th.is_alive()
+
+
+@pytest.fixture
+def store(zsettings, tmp_path):
+    with running(zsettings, tmp_path / "graph.db") as svc:
+        yield svc
+
+
+@pytest.fixture
+def client(zsettings):
+    with open_session(zsettings) as s:
+        time.sleep(0.2)
+        yield s
+
+
+def wait_for(cond, timeout=3.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return bool(cond())
+
+
+def edit(session, op: str, **args: Any) -> dict[str, Any]:
+    return call(session, keys.edit(op), args)
+
+
+def labels(session) -> list[str]:
+    return [s["label"] for s in call(session, keys.GRAPH_CURRENT)["skills"]]
+
+
+def health(session) -> dict[str, Any]:
+    return call(session, keys.service_health("graph-store"))
+
+
+def test_each_edit_and_undo_redo_over_zenoh(store, client):
+    published: list[dict[str, Any]] = []
+    sub = client.declare_subscriber(keys.GRAPH_CURRENT, lambda s: published.append(
+        schema.decode(keys.GRAPH_CURRENT, s.payload.to_bytes())))
+    time.sleep(0.2)
+    revs = []
+    for i, label in enumerate(["move", "press", "press", "move", "pick"]):
+        skill = {"label": label, "t_start": i, "t_end": i + 1}
+        revs.append(edit(client, "insert", index=i, skill=skill)["rev"])
+    assert labels(client) == ["move", "press", "press", "move", "pick"]
+    revs.append(edit(client, "relabel", index=3, label="slide")["rev"])
+    assert labels(client) == ["move", "press", "press", "slide", "pick"]
+    revs.append(edit(client, "merge")["rev"])
+    graph = call(client, keys.GRAPH_CURRENT)
+    assert [s["label"] for s in graph["skills"]] == ["move", "press", "slide", "pick"]
+    assert (graph["skills"][1]["t_start"], graph["skills"][1]["t_end"]) == (1.0, 3.0)
+    assert [s["index"] for s in graph["skills"]] == [0, 1, 2, 3]
+    revs.append(edit(client, "remove", index=0)["rev"])
+    assert labels(client) == ["press", "slide", "pick"]
+    revs.append(edit(client, "delete_from", index=1)["rev"])
+    assert labels(client) == ["press"]
+    revs.append(edit(client, "clear")["rev"])
+    assert labels(client) == []
+    for expected in (["press"], ["press", "slide", "pick"], ["move", "press", "slide", "pick"],
+                     ["move", "press", "press", "slide", "pick"]):
+        revs.append(edit(client, "undo")["rev"])
+        assert labels(client) == expected
+    revs.append(edit(client, "redo")["rev"])
+    assert labels(client) == ["move", "press", "slide", "pick"]
+    assert revs == list(range(1, len(revs) + 1))
+    assert wait_for(lambda: published and published[-1]["rev"] == revs[-1])
+    assert [p["rev"] for p in published] == revs
+    sub.undeclare()
+    h = health(client)
+    assert h["rev"] == revs[-1] and h["can_undo"] and h["can_redo"]
+
+
+def test_idempotent_edit_over_zenoh(store, client):
+    edit(client, "insert", index=0, skill={"label": "move"})
+    first = edit(client, "insert", index=0, skill={"label": "user"}, id="abc")
+    assert edit(client, "insert", index=0, skill={"label": "user"}, id="abc") == first
+    assert labels(client) == ["user", "move"]
+
+
+BAD = [
+    ("graph/edit/relabel", {"index": 9, "label": "move"}, "bad_index"),
+    ("graph/edit/relabel", {"index": 0, "label": "dance"}, "unknown_label"),
+    ("graph/edit/relabel", {"index": 0, "label": 3}, "unknown_label"),
+    ("graph/edit/relabel", {"label": "move"}, "bad_request"),
+    ("graph/edit/remove", {"index": -1}, "bad_request"),
+    ("graph/edit/remove", {"index": 2.5}, "bad_request"),
+    ("graph/edit/remove", {"index": True}, "bad_request"),
+    ("graph/edit/remove?index=abc", {}, "bad_request"),
+    ("graph/edit/insert", {"index": 0, "skill": {"label": "move", "t_start": "soon"}}, "bad_request"),
+    ("graph/edit/merge", {"all": True}, "bad_request"),
+    ("graph/edit/redo", {}, "nothing_to_redo"),
+    ("graph/edit/explode", {}, "unknown_op"),
+    ("graph/current?x=1", {}, "bad_request"),
+    ("skills/abc", {}, "bad_request"),
+    ("skills/2", {}, "bad_index"),
+    ("skills/0?rev=77", {}, "stale_rev"),
+]
+
+
+def test_bad_input_gets_an_error_reply_a_counter_and_changes_nothing(store, client):
+    edit(client, "insert", index=0, skill={"label": "move"})
+    edit(client, "insert", index=1, skill={"label": "press"})
+    before = call(client, keys.GRAPH_CURRENT)
+    for key, args, code in BAD:
+        with pytest.raises(RemoteError) as e:
+            call(client, key, args)
+        assert e.value.code == code, (key, args, e.value)
+        assert e.value.message, key
+    replies = list(client.get(keys.edit("remove"), payload=b"\xc1\xc1", timeout=2))  # undecodable
+    assert len(replies) == 1 and replies[0].err is not None
+    assert schema.unpack(replies[0].err.payload.to_bytes())["error"] == "bad_request"
+    client.put(keys.GRAPH_FINAL, schema.pack({"demo_id": "dX", "skills": [{"label": "move"}]}))
+    client.put(keys.GRAPH_FINAL, b"\x00garbage")
+    assert wait_for(lambda: health(client)["counters"].get("rejected.graph/final") == 2)
+    assert call(client, keys.GRAPH_CURRENT) == before
+    counters = health(client)["counters"]
+    assert counters["refused.bad_request"] >= 8 and counters["refused.bad_index"] == 2
+    assert counters["refused.unknown_label"] == 2 and counters["refused.stale_rev"] == 1
+    # a selector's index is text: "1" is accepted
+    assert call(client, "graph/edit/remove?index=1", {})["ok"] is True
+    assert labels(client) == ["move"]
+
+
+def put(session, key: str, msg: dict[str, Any]) -> None:
+    session.put(key, schema.encode(key, msg))
+
+
+def demonstrate(session, demo: str, t0: float, n: int = 100, end_state: bool = True, early: int = 0) -> None:
+    """A demonstration as a robot and the teach pedal publish it: 100 Hz, n samples from t0; the first
+    `early` samples come before the teach/state that starts the recording."""
+    for i in range(n):
+        if i == early:
+            time.sleep(0.1)
+            put(session, keys.TEACH_STATE, {"t": t0, "recording": True, "demo_id": demo})
+            time.sleep(0.1)
+        t = t0 + i / 100
+        put(session, keys.ROBOT_FT, {"t": t, "f": [float(i), 0, 1], "tau": [0, 0, 0]})
+        put(session, keys.ROBOT_POSE, {"t": t, "p": [t, 0, 0], "q": [1, 0, 0, 0]})
+        put(session, keys.ROBOT_GRIPPER, {"t": t, "width": 1.0 if i < n // 2 else 0.0, "status": -1})
+    if end_state:
+        put(session, keys.TEACH_STATE, {"t": t0 + n / 100, "recording": False, "demo_id": demo})
+
+
+def final(demo: str, spans: list[tuple[str, float, float]]) -> dict[str, Any]:
+    return {"demo_id": demo, "skills": [
+        {"index": i, "id": f"{demo}-{i}", "label": lab, "t_start": a, "t_end": b, "status": "final",
+         "demo_id": demo} for i, (lab, a, b) in enumerate(spans)]}
+
+
+def test_demonstrations_append_with_their_samples(store, client):
+    put(client, keys.ROBOT_TOOL, {"name": "gripper", "mass": 1.2, "com": [0, 0, 0.08]})
+    demonstrate(client, "d1", 10.0)
+    put(client, keys.GRAPH_FINAL, final("d1", [("move", 10.0, 10.5), ("pick", 10.5, 10.99)]))
+    assert wait_for(lambda: len(labels(client)) == 2)
+    one = call(client, keys.skill(1))
+    assert (one["label"], one["demo_id"], one["status"], one["has_data"]) == ("pick", "d1", "final", True)
+    assert one["ft_t"][0] == pytest.approx(10.5) and one["ft_t"][-1] == pytest.approx(10.99)
+    assert len(one["ft"]) == 50 and [row[0] for row in one["ft"]] == [float(i) for i in range(50, 100)]
+    assert len(one["pose"][0]) == 7 and len(one["grip"][0]) == 2 and one["grip"][-1][0] == 0.0
+    assert one["tool"] == {"name": "gripper", "mass": 1.2, "com": [0, 0, 0.08]}
+    assert one["id"] != "d1-1" and one["rev"] == 1
+
+    # teaching continues from the end; here the teach/state comes after the first samples, and the
+    # graph/final before the end of the recording: the samples are taken by their times
+    demonstrate(client, "d2", 20.0, end_state=False, early=3)
+    put(client, keys.GRAPH_FINAL, final("d2", [("pick", 20.0, 20.3), ("press", 20.3, 20.99)]))
+    assert wait_for(lambda: labels(client) == ["move", "pick", "pick", "press"])
+    put(client, keys.TEACH_STATE, {"t": 21.0, "recording": False, "demo_id": "d2"})
+    second = call(client, keys.skill(2))
+    assert second["ft_t"][0] == 20.0 and second["ft"][0][0] == 0.0 and len(second["ft_t"]) == 31
+    assert len(second["pose_t"]) == 31 and len(second["grip_t"]) == 31
+    press = call(client, keys.skill(3))
+    assert len(press["ft_t"]) == 70 and press["ft_t"][-1] == pytest.approx(20.99)
+
+    put(client, keys.GRAPH_FINAL, final("d2", [("pick", 20.0, 20.3)]))  # the same demo again: ignored
+    assert wait_for(lambda: health(client)["counters"].get("duplicate_final") == 1)
+    edit(client, "merge")
+    merged = call(client, keys.skill(1))
+    assert (merged["t_start"], merged["t_end"]) == (10.5, 20.3)
+    assert len(merged["ft_t"]) == 50 + 31 and merged["ft_t"] == sorted(set(merged["ft_t"]))
+    edit(client, "insert", index=0, skill={"label": "user"})
+    bare = call(client, "skills/0")
+    assert bare["has_data"] is False and bare["ft"] == [] and bare["tool"] is None
+    edit(client, "clear")
+    edit(client, "undo")
+    assert call(client, keys.skill(2)) == {**merged, "index": 2, "rev": merged["rev"] + 3}
+
+    put(client, keys.GRAPH_FINAL, final("d9", [("move", 1.0, 2.0)]))  # nothing was recorded for d9
+    assert wait_for(lambda: len(labels(client)) == 5)
+    assert call(client, keys.skill(4))["has_data"] is False
+    assert health(client)["counters"]["final_without_samples"] == 1
+
+
+def test_restart_serves_the_same_graph(zsettings, tmp_path, client):
+    db = tmp_path / "graph.db"
+    with running(zsettings, db):
+        demonstrate(client, "d1", 0.0)
+        put(client, keys.GRAPH_FINAL, final("d1", [("move", 0.0, 0.5), ("press", 0.5, 0.99)]))
+        assert wait_for(lambda: len(labels(client)) == 2)
+        edit(client, "relabel", index=1, label="slide")
+        before = call(client, keys.GRAPH_CURRENT), call(client, keys.skill(1))
+    with running(zsettings, db):
+        _wait_serving(client)
+        assert (call(client, keys.GRAPH_CURRENT), call(client, keys.skill(1))) == before
+        assert labels(client) == ["move", "slide"]
+        edit(client, "undo")
+        assert labels(client) == ["move", "press"]
+
+
+def _start_store(db, router: str, ns: str, log) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-c", "import sys; from shared.cli import main; sys.exit(main())", "graph-store",
+         "--db", str(db), "--connect", router, "--namespace", ns], stdout=log, stderr=log)
+
+
+def _wait_serving(session, proc: subprocess.Popen | None = None, timeout: float = 20.0) -> None:
+    """Until the store answers on `graph/current` (its queryable takes a moment to reach the router)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        assert proc is None or proc.poll() is None, "the graph store exited"
+        with contextlib.suppress(RemoteError):
+            call(session, keys.GRAPH_CURRENT, timeout=0.5)
+            return
+        time.sleep(0.1)
+    raise AssertionError("the graph store did not come up")
+
+
+def test_sigkill_loses_no_acknowledged_edit(zsettings, router, tmp_path, client):
+    db, ns = tmp_path / "graph.db", zsettings.namespace
+    log = open(tmp_path / "store.log", "wb")
+    proc = _start_store(db, router, ns, log)
+    acked: dict[int, dict[str, Any]] = {}
+    tried: list[int] = []
+    try:
+        _wait_serving(client, proc)
+
+        def stream() -> None:
+            for k in range(10_000):
+                tried.append(k)
+                try:
+                    acked[k] = edit(client, "insert", index=0, id=f"e{k}",
+                                    skill={"label": "move" if k % 2 else "press", "t_start": k, "t_end": k})
+                except RemoteError:
+                    return
+
+        th = threading.Thread(target=stream)
+        th.start()
+        assert wait_for(lambda: len(acked) >= 40, timeout=20)
+        os.kill(proc.pid, signal.SIGKILL)
+        th.join(10)
+        proc.wait(5)
+        assert tried[-1] not in acked and len(acked) == len(tried) - 1
+        proc = _start_store(db, router, ns, log)
+        _wait_serving(client, proc)
+        graph = call(client, keys.GRAPH_CURRENT)
+        stored = [s["t_start"] for s in graph["skills"]]
+        last = max(r["rev"] for r in acked.values())
+        assert set(stored) >= {float(k) for k in acked}, "an acknowledged edit was lost"
+        assert stored == sorted(stored, reverse=True) and len(stored) in (len(acked), len(acked) + 1)
+        assert graph["rev"] == len(stored) and graph["rev"] in (last, last + 1)
+        # the edit in flight, sent again with its key: applied exactly once
+        again = edit(client, "insert", index=0, id=f"e{tried[-1]}",
+                     skill={"label": "move" if tried[-1] % 2 else "press", "t_start": tried[-1],
+                            "t_end": tried[-1]})
+        graph = call(client, keys.GRAPH_CURRENT)
+        assert [s["t_start"] for s in graph["skills"]] == [float(k) for k in reversed(tried)]
+        assert again["rev"] == len(tried)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(10)
+        log.close()
+
+
+def test_cli_show_and_edit(store, zsettings, capsys):
+    z = ["--connect", zsettings.connect[0], "--namespace", zsettings.namespace]
+    assert intap(["graph", "insert", "0", "Peg-in-hole", "--start", "1", "--end", "2.5", *z]) == 0
+    assert intap(["graph", "insert", "1", "press", *z]) == 0
+    assert intap(["graph", "relabel", "1", "close gripper", *z]) == 0
+    assert "graph rev 3" in capsys.readouterr().out
+    assert intap(["graph", "show", "--json", *z]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    assert shown["rev"] == 3 and [s["label"] for s in shown["skills"]] == ["peg_in_hole", "close_gripper"]
+    assert shown["skills"][1]["t_start"] == 2.5
+    assert intap(["graph", "show", *z]) == 0
+    table = capsys.readouterr().out
+    assert "Peg-in-hole" in table and "Close Gripper" in table and "1.50" in table and "manual" in table
+    for argv in (["merge"], ["undo"], ["redo"], ["delete-from", "1"], ["remove", "0"], ["undo"], ["clear"]):
+        assert intap(["graph", *argv, *z]) == 0, argv
+    assert intap(["graph", "show", *z]) == 0
+    assert "empty" in capsys.readouterr().out
+    assert intap(["graph", "remove", "5", *z]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("intap: graph remove: ") and "out of range" in err and err.count("\n") == 1
+    assert intap(["graph", "relabel", "0", "dance", *z]) == 2
+    assert "unknown skill 'dance'" in capsys.readouterr().err
+    assert intap(["graph", "remove", "x", *z]) == 2
+    assert "invalid int value" in capsys.readouterr().err
+
+
+def test_cli_without_a_store_fails_in_one_line(zsettings, capsys):
+    z = ["--connect", zsettings.connect[0], "--namespace", zsettings.namespace, "--timeout", "0.5"]
+    assert intap(["graph", "show", *z]) == 2
+    err = capsys.readouterr().err
+    assert "no reply" in err and err.count("\n") == 1
+
+
+def test_default_db_follows_intap_data(tmp_path):
+    assert default_db({"INTAP_DATA": str(tmp_path)}) == tmp_path / "graph.db"
+    assert str(default_db({})).endswith(".local/share/intap/graph.db")
