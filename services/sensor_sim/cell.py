@@ -1,0 +1,529 @@
+"""The simulated teaching cell: MuJoCo physics of the guided flange, FT sensor, gripper and objects.
+
+`Cell` knows nothing of Zenoh or of the teacher. The flange is pulled toward a target pose by a 6-D
+spring-damper (MuJoCo position actuators with damping on its six joints) plus a feed-forward wrench; in
+teaching the teacher's hand sets that target, in execution `robot/cmd` does. The sensor reading is the
+physical wrench between flange and gripper (see `model.py` for frames and sign), plus noise and a bias
+added here. The gripper status is decided from the fingers' motion and contacts: -1 empty, 0 moving,
+1 holding; a grasp found that way activates a weld so the held object stays put and is weighed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from services.sensor_sim import model as mdl
+from services.sensor_sim.robot import Robot, RobotCommand, RobotSample
+from shared import keys
+from shared.schema import SchemaError, validate
+
+GRAVITY = 9.81
+N_FLANGE_DOF = 6
+
+
+class CommandError(ValueError):
+    """A robot command that cannot be executed (malformed, out of range, outside the workspace)."""
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    """Physics and sensor settings of the simulated cell."""
+
+    force_noise: float = 0.05  # N, white noise std per axis (a good 6-axis sensor: 0.02..0.1)
+    torque_noise: float = 0.003  # Nm, white noise std per axis
+    force_bias: float = 0.02  # N, std of the per-demonstration bias per axis (kept small: weight within 1 %)
+    torque_bias: float = 0.0015  # Nm, std of the per-demonstration bias per axis
+    stiffness: tuple[float, ...] = (800.0, 800.0, 800.0, 20.0, 20.0, 20.0)  # default coupling, N/m and Nm/rad
+    damping_ratio: float = 1.0  # of the coupling, per axis, against the guided mass
+    finger_speed: float = 0.07  # m/s per finger: a full stroke takes about 0.6 s
+    max_stiffness: tuple[float, float] = (5000.0, 200.0)  # accepted translational / rotational stiffness
+    max_force: float = 150.0  # N, accepted feed-forward force
+    max_torque: float = 15.0  # Nm, accepted feed-forward torque
+    workspace_lo: tuple[float, float, float] = (0.0, -0.45, -0.02)  # m, tool-centre targets accepted
+    workspace_hi: tuple[float, float, float] = (0.85, 0.45, 0.60)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis (numpy's np.cross costs ~20 us per call)."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], -1)
+
+
+def quat_to_mat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a unit quaternion [w, x, y, z]."""
+    out = np.empty(9)
+    mujoco.mju_quat2Mat(out, np.asarray(q, float))
+    return out.reshape(3, 3)
+
+
+def quats_to_mats(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (n, 3, 3) of unit quaternions (n, 4) [w, x, y, z]."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], 1)
+
+
+def mat_to_quat(r: np.ndarray) -> np.ndarray:
+    out = np.empty(4)
+    mujoco.mju_mat2Quat(out, np.ascontiguousarray(r, float).reshape(9))
+    return out
+
+
+def tool_wrench(q_sensor: np.ndarray, mass: float, com: np.ndarray) -> np.ndarray:
+    """The static load of a tool on the sensor in the sensor frame (what `robot/ft` reads at rest)."""
+    g_s = quat_to_mat(q_sensor).T @ np.array([0.0, 0.0, -GRAVITY])
+    f = mass * g_s
+    return np.concatenate([f, _cross(np.asarray(com, float), f)])
+
+
+def parse_cmd(msg: Mapping[str, Any], config: CellConfig = CellConfig()) -> RobotCommand:
+    """Validate a `robot/cmd` payload (schema, then ranges and workspace) into a `RobotCommand`.
+
+    Raises `CommandError` saying what is wrong.
+    """
+    try:
+        m = validate(keys.ROBOT_CMD, msg)
+    except SchemaError as e:
+        raise CommandError(f"bad robot/cmd: {e}") from None
+    p = np.array(m["p"])
+    lo, hi = np.array(config.workspace_lo), np.array(config.workspace_hi)
+    if np.any(p < lo) or np.any(p > hi):
+        raise CommandError(f"bad robot/cmd: p={p.round(4).tolist()} is outside the workspace "
+                           f"{lo.tolist()}..{hi.tolist()}")
+    q = np.array(m["q"])
+    n = float(np.linalg.norm(q))
+    if not 0.9 < n < 1.1:
+        raise CommandError(f"bad robot/cmd: q has norm {n:.3g}, expected a unit quaternion [w, x, y, z]")
+    wrench = stiffness = None
+    if "wrench" in m:
+        wrench = np.array(m["wrench"])
+        if np.linalg.norm(wrench[:3]) > config.max_force or np.linalg.norm(wrench[3:]) > config.max_torque:
+            raise CommandError(f"bad robot/cmd: wrench exceeds {config.max_force:g} N / {config.max_torque:g} Nm")
+    if "stiffness" in m:
+        stiffness = np.array(m["stiffness"])
+        kt, kr = config.max_stiffness
+        if np.any(stiffness < 0) or np.any(stiffness[:3] > kt) or np.any(stiffness[3:] > kr):
+            raise CommandError(f"bad robot/cmd: stiffness must lie in [0, {kt:g}] N/m and [0, {kr:g}] Nm/rad")
+    return RobotCommand(p=p, q=q / n, wrench=wrench, stiffness=stiffness, gripper=m.get("gripper"))
+
+
+@dataclass
+class Samples:
+    """What `Cell.step(n)` measured: one row per physics step (500 Hz)."""
+
+    t: np.ndarray  # (n,)
+    ft: np.ndarray  # (n, 6) raw sensor reading incl. noise and bias
+    pose: np.ndarray  # (n, 7) tool-centre pose
+    width: np.ndarray  # (n,) gripper opening 0..1
+
+
+class Cell(Robot):
+    """The physics of one teaching cell for one layout and tool; `t0` continues the clock of a previous cell."""
+
+    def __init__(self, layout: mdl.Layout, tool: mdl.ToolSpec, seed: int = 0,
+                 config: CellConfig = CellConfig(), t0: float = 0.0) -> None:
+        self.layout = layout
+        self.tool_spec = tool
+        self.config = config
+        self.t0 = t0
+        self._rng = np.random.default_rng(seed)
+        self.m: mujoco.MjModel | None = None
+        self.d: mujoco.MjData | None = None
+        self._bias = np.concatenate([self._rng.normal(0, config.force_bias, 3),
+                                     self._rng.normal(0, config.torque_bias, 3)])
+        self._noise_std = np.array([config.force_noise] * 3 + [config.torque_noise] * 3)
+
+    # ----- Robot interface -------------------------------------------------------------------------------
+    def connect(self) -> None:
+        m = mdl.build_model(self.layout, self.tool_spec)
+        d = mujoco.MjData(m)
+        self.m, self.d = m, d
+        self._flange_qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in ("x", "y", "z", "rz", "ry", "rx")])
+        self._finger_qadr = np.array([m.jnt_qposadr[m.joint(f"finger_{s}").id] for s in "lr"])
+        self._finger_dadr = np.array([m.jnt_dofadr[m.joint(f"finger_{s}").id] for s in "lr"])
+        self._gripper_body = m.body("gripper").id
+        self._tcp_site = m.site("tcp").id
+        self._ft_site = m.site("ft").id
+        self._finger_geoms = {m.geom(f"finger_{s}").id for s in "lr"}
+        gripper_geoms = [i for i in range(m.ngeom) if self._in_subtree(m.geom_bodyid[i], self._gripper_body)]
+        self._gripper_geom_mask = np.zeros(m.ngeom, bool)
+        self._gripper_geom_mask[gripper_geoms] = True
+        self._object_body = {n: m.body(n).id for n in self.layout.objects}
+        self._object_geoms = {n: np.flatnonzero(m.geom_bodyid == b) for n, b in self._object_body.items()}
+        self._object_geom_mask = np.zeros(m.ngeom, bool)
+        for g in self._object_geoms.values():
+            self._object_geom_mask[g] = True
+        self._weld = {n: m.equality(f"hold_{n}").id for n in self.layout.objects}
+        self._jac_p = np.zeros((3, m.nv))
+        self._jac_r = np.zeros((3, m.nv))
+        self._stiffness = np.array(self.config.stiffness, float)
+        self._guided_mass = float(m.body_subtreemass[m.body("flange").id])
+        self._set_gains(self._stiffness)
+        self._wrench = np.zeros(6)
+        self._push = np.zeros(6)
+        self.held: str | None = None
+        self._grip_cmd = "open"
+        self._grip_cmd_t = -1.0
+        self._grip_settled = True
+        self._status = -1
+        # home: tool pointing down, fingers open
+        d.qpos[self._finger_qadr] = mdl.FINGER_TRAVEL
+        d.ctrl[6:8] = mdl.FINGER_TRAVEL
+        self._target = self._flange_target(np.array(mdl.HOME_P), np.array(mdl.DOWN_Q))
+        d.qpos[self._flange_qadr] = self._target
+        d.ctrl[:6] = self._target
+        mujoco.mj_forward(m, d)
+        if self.layout.held:
+            self._start_holding(self.layout.held)
+        self._last = RobotSample(self.t, np.zeros(6), self.tcp_pose(), self.width, self._status)
+        self._settle(0.1)
+
+    def disconnect(self) -> None:
+        self.m = self.d = None
+
+    @property
+    def is_connected(self) -> bool:
+        return self.d is not None
+
+    def read(self) -> RobotSample:
+        return self._last
+
+    def send(self, cmd: RobotCommand) -> None:
+        self.set_target(cmd.p, cmd.q, cmd.wrench, cmd.stiffness)
+        if cmd.gripper is not None:
+            self.set_gripper(cmd.gripper)
+
+    @property
+    def tool(self) -> dict[str, Any]:
+        """Gripper (with add-on) plus the held object: mass and centre of mass in the sensor frame."""
+        m, d = self._model()
+        mass = float(m.body_subtreemass[self._gripper_body])
+        com_w = d.subtree_com[self._gripper_body] * mass
+        name = self.tool_spec.name
+        if self.held is not None:
+            b = self._object_body[self.held]
+            om = float(m.body_subtreemass[b])
+            com_w = com_w + d.xipos[b] * om
+            mass += om
+            name = f"{name}+{self.held}"
+        com_w = com_w / mass
+        r = d.site_xmat[self._ft_site].reshape(3, 3)
+        com_s = r.T @ (com_w - d.site_xpos[self._ft_site])
+        return {"name": name, "mass": round(mass, 6), "com": [round(float(c), 6) for c in com_s]}
+
+    # ----- commands ----------------------------------------------------------------------------------------
+    def set_target(self, p: np.ndarray, q: np.ndarray, wrench: np.ndarray | None = None,
+                   stiffness: np.ndarray | None = None) -> None:
+        """Tool-centre target pose (base frame), optional feed-forward wrench at the TCP and stiffness."""
+        self._target = self._flange_target(np.asarray(p, float), np.asarray(q, float))
+        self._wrench = np.zeros(6) if wrench is None else np.asarray(wrench, float)
+        k = np.array(self.config.stiffness, float) if stiffness is None else np.asarray(stiffness, float)
+        if not np.array_equal(k, self._stiffness):
+            self._set_gains(k)
+
+    def push_gripper(self, wrench: np.ndarray | None) -> None:
+        """A person pushes the gripper below the sensor: [force, torque] at the TCP, base frame (None: let go)."""
+        self._push = np.zeros(6) if wrench is None else np.asarray(wrench, float)
+
+    def set_gripper(self, cmd: str) -> None:
+        if cmd not in ("open", "close"):
+            raise CommandError(f"unknown gripper command {cmd!r}; expected 'open' or 'close'")
+        if cmd == self._grip_cmd:
+            return
+        self._grip_cmd = cmd
+        self._grip_cmd_t = self.t
+        self._grip_settled = False
+        self._status = 0
+        if cmd == "open" and self.held is not None:
+            self.d.eq_active[self._weld[self.held]] = False
+            self.held = None
+
+    def toggle_gripper(self) -> str:
+        """The gripper pedal: close an open gripper, open a closed one; returns the new command."""
+        self.set_gripper("close" if self._grip_cmd == "open" else "open")
+        return self._grip_cmd
+
+    # ----- stepping ----------------------------------------------------------------------------------------
+    def step(self, n: int) -> Samples:
+        """Advance n physics steps (2 ms each), moving the flange target linearly to the latest target."""
+        m, d = self._model()
+        c = self.config
+        ctrl = np.empty((n, 8))
+        steps = np.arange(1, n + 1)
+        ctrl[:, :6] = d.ctrl[:6] + (steps / n)[:, None] * (self._target - d.ctrl[:6])
+        goal = 0.0 if self._grip_cmd == "close" else mdl.FINGER_TRAVEL
+        f0 = float(d.ctrl[6])
+        if f0 == goal:
+            ctrl[:, 6:8] = goal
+        else:
+            travel = np.minimum(steps * (c.finger_speed * m.opt.timestep), abs(goal - f0))
+            ctrl[:, 6] = ctrl[:, 7] = f0 + travel if goal > f0 else f0 - travel
+        self._apply_forces()
+        raw = np.empty((n, m.nsensordata))
+        if self.held is None:
+            for i in range(n):
+                d.ctrl[:] = ctrl[i]
+                mujoco.mj_step(m, d)
+                raw[i] = d.sensordata
+            ft = -raw[:, :6]
+        else:
+            b = self._object_body[self.held]
+            hold = np.empty((n, 9))
+            for i in range(n):
+                d.ctrl[:] = ctrl[i]
+                mujoco.mj_step(m, d)
+                raw[i] = d.sensordata
+                hold[i, :6] = d.cfrc_int[b]
+                hold[i, 6:] = d.xipos[b]
+            ft = -raw[:, :6] - self._held_load(hold, raw[:, 6:13])
+        t = self.t0 + d.time - m.opt.timestep * np.arange(n - 1, -1, -1)
+        ft += self._bias + self._rng.standard_normal((n, 6)) * self._noise_std
+        pose = raw[:, 6:13].copy()
+        pose[pose[:, 4] < 0, 3:] *= -1  # one hemisphere: the tool points down, so qx stays positive
+        self._update_gripper()
+        self._last = RobotSample(float(t[-1]), ft[-1], pose[-1], self.width, self._status)
+        width = np.clip(raw[:, 13:15].sum(1) / (2 * mdl.FINGER_TRAVEL), 0.0, 1.0)
+        return Samples(t, ft, pose, width)
+
+    # ----- state ---------------------------------------------------------------------------------------------
+    @property
+    def t(self) -> float:
+        return self.t0 + (self.d.time if self.d is not None else 0.0)
+
+    @property
+    def width(self) -> float:
+        q = self.d.qpos[self._finger_qadr]
+        return float(min(1.0, max(0.0, (q[0] + q[1]) / (2 * mdl.FINGER_TRAVEL))))
+
+    @property
+    def status(self) -> int:
+        return self._status
+
+    @property
+    def gripper_command(self) -> str:
+        return self._grip_cmd
+
+    def tcp_pose(self) -> np.ndarray:
+        d = self.d
+        q = mat_to_quat(d.site_xmat[self._tcp_site])
+        if q[1] < 0:
+            q = -q
+        return np.concatenate([d.site_xpos[self._tcp_site], q])
+
+    def flange_velocity(self) -> np.ndarray:
+        """Linear velocity of the guided flange (= of the TCP up to rotation), base frame."""
+        return self.d.qvel[:3].copy()
+
+    def contact_wrench(self, ft: np.ndarray | None = None) -> np.ndarray:
+        """The latest reading with the tool's static load removed, in the base frame [f, tau about sensor]."""
+        ft = self._last.ft if ft is None else ft
+        tool = self.tool
+        q = self.tcp_pose()[3:]
+        w = ft - tool_wrench(q, tool["mass"], np.array(tool["com"]))
+        r = quat_to_mat(q)
+        return np.concatenate([r @ w[:3], r @ w[3:]])
+
+    def env_contacts(self) -> list[tuple[str, str]]:
+        """Contacts between the robot (gripper, fingers, held object) and the environment, as geom names.
+
+        Finger contacts with a free object that is not held are grasping, not environment contacts.
+        """
+        m, d = self._model()
+        if d.ncon == 0:
+            return []
+        g = d.contact.geom[: d.ncon]
+        robot = self._gripper_geom_mask.copy()
+        if self.held is not None:
+            robot[self._object_geoms[self.held]] = True
+        r1, r2 = robot[g[:, 0]], robot[g[:, 1]]
+        sel = r1 != r2
+        if not sel.any():
+            return []
+        out = []
+        for a, b in g[sel]:
+            rg, eg = (a, b) if robot[a] else (b, a)
+            if rg in self._finger_geoms and self._object_geom_mask[eg]:
+                continue
+            out.append((mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, rg) or str(rg),
+                        mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, eg) or str(eg)))
+        return out
+
+    def in_contact(self) -> bool:
+        return bool(self.env_contacts())
+
+    def object_pose(self, name: str) -> np.ndarray:
+        """[x, y, z, qw, qx, qy, qz] of a movable object's origin (bottom centre)."""
+        b = self._object_body[name]
+        return np.concatenate([self.d.xpos[b], self.d.xquat[b]])
+
+    def reset_objects(self) -> None:
+        """Put every movable object back where the layout has it (for executing a taught task again)."""
+        m, d = self._model()
+        if self.held is not None:
+            d.eq_active[self._weld[self.held]] = False
+            self.held = None
+        for name, (x, y, yaw) in self.layout.objects.items():
+            adr = m.jnt_qposadr[m.joint(name).id]
+            d.qpos[adr:adr + 7] = [x, y, 0.0, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
+            dadr = m.jnt_dofadr[m.joint(name).id]
+            d.qvel[dadr:dadr + 6] = 0
+        mujoco.mj_forward(m, d)
+
+    # ----- internals ---------------------------------------------------------------------------------------
+    def _model(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
+        if self.m is None or self.d is None:
+            raise RuntimeError("the cell is not connected; call connect() first")
+        return self.m, self.d
+
+    def _in_subtree(self, body: int, root: int) -> bool:
+        while body > 0:
+            if body == root:
+                return True
+            body = self.m.body_parentid[body]
+        return False
+
+    def _set_gains(self, k: np.ndarray) -> None:
+        m = self.m
+        self._stiffness = k.copy()
+        inertia = np.array([self._guided_mass] * 3 + [0.012] * 3)
+        kv = 2 * self.config.damping_ratio * np.sqrt(np.maximum(k, 1e-9) * inertia)
+        for i in range(N_FLANGE_DOF):
+            m.actuator_gainprm[i, 0] = k[i]
+            m.actuator_biasprm[i, 1] = -k[i]
+            m.actuator_biasprm[i, 2] = -kv[i]
+
+    def _flange_target(self, p_tcp: np.ndarray, q_tcp: np.ndarray) -> np.ndarray:
+        """Flange joint values (x, y, z, rz, ry, rx) that put the tool-centre point at (p, q)."""
+        r_tcp = quat_to_mat(q_tcp / np.linalg.norm(q_tcp))
+        r_f = r_tcp @ quat_to_mat(np.array(mdl.DOWN_Q)).T
+        pos = p_tcp - r_tcp @ np.array([0.0, 0.0, mdl.SENSOR_TO_TCP])
+        a = math.atan2(r_f[1, 0], r_f[0, 0])
+        b = -math.asin(max(-1.0, min(1.0, r_f[2, 0])))
+        c = math.atan2(r_f[2, 1], r_f[2, 2])
+        # unwrap the yaw to the current one, so a target never spins the flange the long way round
+        if self.d is not None:
+            a0 = self.d.qpos[self._flange_qadr[3]]
+            a = a0 + (a - a0 + math.pi) % (2 * math.pi) - math.pi
+        return np.array([*pos, a, b, c])
+
+    def _apply_forces(self) -> None:
+        """Feed-forward wrench at the TCP and held-object gravity compensation onto the flange joints;
+        the person's push on the gripper body."""
+        m, d = self._model()
+        d.qfrc_applied[:] = 0
+        f = self._wrench[:3].copy()
+        if self.held is not None:
+            b = self._object_body[self.held]
+            mujoco.mj_jacBodyCom(m, d, self._jac_p, None, b)
+            d.qfrc_applied[:N_FLANGE_DOF] += self._jac_p[:, :N_FLANGE_DOF].T @ np.array(
+                [0.0, 0.0, GRAVITY * m.body_subtreemass[b]])
+        if np.any(self._wrench):
+            mujoco.mj_jacSite(m, d, self._jac_p, self._jac_r, self._tcp_site)
+            d.qfrc_applied[:N_FLANGE_DOF] += (self._jac_p[:, :N_FLANGE_DOF].T @ f
+                                              + self._jac_r[:, :N_FLANGE_DOF].T @ self._wrench[3:])
+        xf = d.xfrc_applied[self._gripper_body]
+        xf[:3] = self._push[:3]
+        if np.any(self._push):
+            lever = d.site_xpos[self._tcp_site] - d.xipos[self._gripper_body]
+            xf[3:] = self._push[3:] + _cross(lever, self._push[:3])
+        else:
+            xf[3:] = 0.0
+
+    def _held_load(self, hold: np.ndarray, tcp: np.ndarray) -> np.ndarray:
+        """The held object's load on the sensor (sensor frame), per step: MuJoCo leaves weld forces out of
+        its force sensors, so it is taken from the object's own balance (the force its joint transmits,
+        `cfrc_int`, which for a welded free body is the weld's wrench on it) and moved onto the gripper."""
+        f_o, tau_o, com = hold[:, 3:6], hold[:, 0:3], hold[:, 6:9]
+        r = quats_to_mats(tcp[:, 3:])
+        p_site = tcp[:, :3] - r[:, :, 2] * mdl.SENSOR_TO_TCP
+        tau = tau_o + _cross(com - p_site, f_o)
+        # the weld pulls the gripper with -wrench; the flange balances it, the sensor reads the reverse
+        return np.concatenate([np.einsum("nji,nj->ni", r, f_o), np.einsum("nji,nj->ni", r, tau)], axis=1)
+
+    def _settle(self, seconds: float) -> None:
+        """Let objects come to rest before anything is measured (the clock starts after this)."""
+        m, d = self._model()
+        for _ in range(int(seconds / m.opt.timestep)):
+            mujoco.mj_step(m, d)
+        self.t0 -= d.time
+        self._last = RobotSample(self.t, -d.sensordata[:6] + self._bias, self.tcp_pose(), self.width, self._status)
+
+    def _grasped_object(self) -> str | None:
+        """The object both fingers touch, if any."""
+        d = self.d
+        if d.ncon == 0:
+            return None
+        g = d.contact.geom[: d.ncon]
+        fl, fr = (self.m.geom(f"finger_{s}").id for s in "lr")
+        for name, geoms in self._object_geoms.items():
+            touch_l = np.any((np.isin(g[:, 0], geoms) & (g[:, 1] == fl)) | (np.isin(g[:, 1], geoms) & (g[:, 0] == fl)))
+            touch_r = np.any((np.isin(g[:, 0], geoms) & (g[:, 1] == fr)) | (np.isin(g[:, 1], geoms) & (g[:, 0] == fr)))
+            if touch_l and touch_r:
+                return name
+        return None
+
+    def _update_gripper(self) -> None:
+        """Decide the status from the fingers: moving while they move, then holding or empty."""
+        if self._grip_settled:
+            return
+        d = self.d
+        v = float(np.max(np.abs(d.qvel[self._finger_dadr])))
+        started = self.t - self._grip_cmd_t > 0.04
+        goal = 0.0 if self._grip_cmd == "close" else mdl.FINGER_TRAVEL
+        at_goal = bool(np.all(np.abs(d.qpos[self._finger_qadr] - goal) < 5e-4))
+        if not started or v > 0.003:
+            return
+        if self._grip_cmd == "close":
+            obj = self._grasped_object()
+            if obj is not None:
+                self._start_holding(obj)
+                self._status = 1
+            elif at_goal:
+                self._status = -1
+            else:
+                return
+        elif at_goal:
+            self._status = -1
+        else:
+            return
+        self._grip_settled = True
+
+    def _start_holding(self, name: str) -> None:
+        """Weld the object to the gripper where it is now (a physical grasp was found)."""
+        m, d = self._model()
+        b = self._object_body[name]
+        if self.layout.held == name and not self.held and d.time == 0.0:
+            # start state: the object is already between the closed fingers
+            spec = mdl.OBJECTS[name]
+            tcp = self.tcp_pose()
+            adr = m.jnt_qposadr[m.joint(name).id]
+            d.qpos[adr:adr + 3] = tcp[:3] - np.array([0, 0, spec.grasp_height])
+            d.qpos[adr + 3:adr + 7] = [1, 0, 0, 0]
+            half = spec.parts[-1].half[0]
+            d.qpos[self._finger_qadr] = half
+            d.ctrl[6:8] = 0.0
+            self._grip_cmd = "close"
+            mujoco.mj_forward(m, d)
+        gb = self._gripper_body
+        rel_p = d.xmat[gb].reshape(3, 3).T @ (d.xpos[b] - d.xpos[gb])
+        qinv = np.empty(4)
+        mujoco.mju_negQuat(qinv, d.xquat[gb])
+        rel_q = np.empty(4)
+        mujoco.mju_mulQuat(rel_q, qinv, d.xquat[b])
+        e = self._weld[name]
+        m.eq_data[e, 0:3] = 0.0
+        m.eq_data[e, 3:6] = rel_p
+        m.eq_data[e, 6:10] = rel_q
+        d.eq_active[e] = True
+        self.held = name
+        self._status = 1

@@ -1,0 +1,65 @@
+"""The small robot interface the cell implements and a real driver could implement too (STYLE.md).
+
+It follows LeRobot's `Robot` (connect / read / send / disconnect) and reachy_mini's split between one
+abstract backend and its simulated and real implementations. Payload formats are the contract's
+(ARCHITECTURE.md section 3); nothing here knows of Zenoh.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RobotCommand:
+    """A 6-D impedance target for the tool-centre point, base frame (the `robot/cmd` payload, parsed)."""
+
+    p: np.ndarray  # (3,) m
+    q: np.ndarray  # (4,) [w, x, y, z], unit
+    wrench: np.ndarray | None = None  # (6,) feed-forward [fx, fy, fz, tx, ty, tz] the robot applies at the TCP
+    stiffness: np.ndarray | None = None  # (6,) [kx, ky, kz] N/m, [krx, kry, krz] Nm/rad
+    gripper: str | None = None  # "open" / "close"
+
+
+@dataclass(frozen=True)
+class RobotSample:
+    """The latest reading of every stream, units as in the contract."""
+
+    t: float
+    ft: np.ndarray  # (6,) raw wrench in the sensor frame, tool weight included
+    pose: np.ndarray  # (7,) tool-centre [x, y, z, qw, qx, qy, qz], base frame
+    width: float  # gripper opening 0 (closed) .. 1 (open)
+    status: int  # -1 no object, 0 moving, 1 holding
+
+
+class Robot(ABC):
+    """A robot arm with a wrist force/torque sensor and a two-finger gripper."""
+
+    @abstractmethod
+    def connect(self) -> None:
+        """Open the connection (a simulator: build and settle the scene)."""
+
+    @abstractmethod
+    def disconnect(self) -> None:
+        """Release the robot; further reads and sends are errors."""
+
+    @property
+    @abstractmethod
+    def is_connected(self) -> bool: ...
+
+    @abstractmethod
+    def read(self) -> RobotSample:
+        """The latest sample of all streams."""
+
+    @abstractmethod
+    def send(self, cmd: RobotCommand) -> None:
+        """Set the impedance target (and the gripper, if the command names it)."""
+
+    @property
+    @abstractmethod
+    def tool(self) -> dict[str, Any]:
+        """The payload below the sensor, `{name, mass, com}` (com in the sensor frame), as `robot/tool`."""

@@ -1,0 +1,302 @@
+"""`CellRunner`: the one stepping loop of the simulator, used by the live service and by offline generation.
+
+It owns a `Cell` and, during a demonstration, a `Teacher`; `step(n)` advances the physics by n steps of
+2 ms and returns the contract messages to publish, in time order: `robot/ft` (500 Hz), `robot/pose`
+(250 Hz), `robot/gripper` (100 Hz), `robot/tool` (on change), `teach/pedal`, `teach/state` (on change and
+at 1 Hz), `sim/truth` (when a skill ends). Every payload passes `shared.schema.validate`.
+
+Ground truth (`TruthTracker`) is decided physically: a gripper skill spans the fingers' motion (status 0);
+a contact skill starts at the first contact between robot and environment (or the first touch of the
+person's hand on the gripper for User) and ends when the contact ends, or, when the contact stays
+(a peg left in its hole, an object set down), when the person stops pushing; everything else is Move.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from services.sensor_sim import model as mdl
+from services.sensor_sim.cell import Cell, CellConfig, parse_cmd
+from services.sensor_sim.scenarios import scenario as get_scenario
+from services.sensor_sim.teacher import TICK, PROFILES, Observation, Teacher, TeacherKnobs, TeacherProfile
+from shared import keys
+from shared import skills as sk
+
+log = logging.getLogger(__name__)
+
+Message = tuple[str, dict[str, Any]]
+STEPS_PER_TICK = round(TICK / mdl.TIMESTEP)  # 10
+POSE_EVERY = 2  # 250 Hz
+GRIPPER_EVERY = 5  # 100 Hz
+STATE_EVERY = 500  # 1 Hz
+#: a contact must be gone this long before a contact skill is over (bounces at impact do not end it)
+CONTACT_GAP = 0.06
+#: after the person's intent ended, a remaining contact counts as pushing above this force (N)
+RELEASED_FORCE = 2.0
+
+
+@dataclass
+class DemoInfo:
+    """What a demonstration was: scenario, seed, who, with what, where."""
+
+    demo_id: str
+    scenario: str
+    seed: int
+    teacher: str
+    knobs: dict[str, float]
+    tool: str
+    layout: dict[str, Any]
+
+
+class TruthTracker:
+    """Turns the physical state at each tick into contiguous ground-truth skill segments."""
+
+    def __init__(self, t0: float, status: int) -> None:
+        self.label = sk.MOVE
+        self.start = t0
+        self._prev_status = status
+        self._holding_before = status == 1
+        self._gap_since: float | None = None
+        self.done: list[dict[str, Any]] = []
+
+    def update(self, t: float, status: int, in_contact: bool, intent: str | None, pushing: bool,
+               force: float, gripper_cmd: str) -> list[dict[str, Any]]:
+        """Feed one tick; returns the segments that ended now."""
+        out: list[dict[str, Any]] = []
+        if status == 0 and self._prev_status != 0:
+            self._holding_before = self._prev_status == 1
+        if self._prev_status == 0 and status != 0:
+            if gripper_cmd == "close":
+                label = sk.PICK if status == 1 else sk.CLOSE_GRIPPER
+            else:
+                label = sk.PLACE if self._holding_before else sk.OPEN_GRIPPER
+            self.label = label  # the gripper segment gets its name when the fingers stop
+            out += self._switch(t, sk.MOVE)
+        self._prev_status = status
+        if status == 0:
+            if self.label != "gripper":
+                out += self._switch(t, "gripper")
+            return out
+        want = sk.MOVE
+        if pushing:
+            want = sk.USER
+        elif in_contact and intent in sk.CONTACT_SKILLS:
+            want = intent
+        elif in_contact and self.label in sk.CONTACT_SKILLS and force >= RELEASED_FORCE:
+            want = self.label
+        if want == self.label:
+            self._gap_since = None
+            return out
+        if want == sk.MOVE and self.label in sk.CONTACT_SKILLS and not pushing:
+            # debounce: a contact skill ends where the contact ended, once that lasted CONTACT_GAP
+            if self._gap_since is None:
+                self._gap_since = t
+            if t - self._gap_since < CONTACT_GAP - 1e-9:
+                return out
+            end, self._gap_since = self._gap_since, None
+            return out + self._switch(end, sk.MOVE)
+        self._gap_since = None
+        return out + self._switch(t, want)
+
+    def _switch(self, t: float, label: str) -> list[dict[str, Any]]:
+        seg = []
+        if t > self.start and self.label != "gripper":
+            seg = [{"label": self.label, "t_start": float(self.start), "t_end": float(t)}]
+        self.label, self.start = label, t
+        self.done += seg
+        return seg
+
+    def close(self, t: float) -> list[dict[str, Any]]:
+        """End the recording: the running segment ends at t."""
+        label = self.label if self.label != "gripper" else sk.MOVE
+        if t <= self.start:
+            return []
+        seg = [{"label": label, "t_start": float(self.start), "t_end": float(t)}]
+        self.done += seg
+        self.label, self.start = sk.MOVE, t
+        return seg
+
+
+class CellRunner:
+    """The simulator's loop: a cell, optionally a teacher demonstrating, and the messages they produce."""
+
+    def __init__(self, config: CellConfig = CellConfig(), seed: int = 0) -> None:
+        self.config = config
+        self.cell = Cell(mdl.Layout(), mdl.TOOLS[0], seed=seed, config=config)
+        self.cell.connect()
+        self.teacher: Teacher | None = None
+        self.info: DemoInfo | None = None
+        self.recording = False
+        self.demo_id = ""
+        self.demo_done = False
+        self._truth: TruthTracker | None = None
+        self._steps = 0
+        self._last_tool: dict[str, Any] | None = None
+        self._pending: list[Message] = []
+        self._demos = 0
+
+    # ----- control -----------------------------------------------------------------------------------------
+    @property
+    def t(self) -> float:
+        return self.cell.t
+
+    def start_demo(self, scenario: str, seed: int = 0, knobs: TeacherKnobs | None = None,
+                   teacher: str | None = None) -> DemoInfo:
+        """Build a randomised cell for `scenario` and let a simulated person demonstrate it.
+
+        The person is `teacher` (a profile name), else drawn from the profiles; `knobs` override the
+        profile's. Layout, tool and friction are drawn from `seed`; the clock continues.
+        """
+        sc = get_scenario(scenario)
+        if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**32:
+            raise ValueError(f"seed must be an integer in [0, 2**32), got {seed!r}")
+        rng = np.random.default_rng([seed, sorted(get_scenario_names()).index(scenario)])
+        layout, plan = sc.build(rng)
+        tool = mdl.TOOLS[int(rng.integers(len(mdl.TOOLS)))]
+        who: TeacherProfile = PROFILES[int(rng.integers(len(PROFILES)))]
+        if teacher is not None:
+            who = next((p for p in PROFILES if p.name == teacher), None) or _unknown_teacher(teacher)
+        k = knobs if knobs is not None else who.knobs
+        if self.recording:
+            self._pending += self._set_recording(False)
+        self.cell = Cell(layout, tool, seed=int(rng.integers(2**31)), config=self.config, t0=self.t)
+        self.cell.connect()
+        self._last_tool = None
+        self.teacher = Teacher(plan, layout, k, rng, self.cell.tcp_pose())
+        self._demos += 1
+        self.demo_id = f"sim-{scenario}-{seed}-{self._demos}"
+        self.demo_done = False
+        self.info = DemoInfo(self.demo_id, scenario, seed, who.name if knobs is None else f"{who.name}+knobs",
+                             k.as_dict(), tool.name, layout.as_dict())
+        log.info("demonstration %s: %s by %s with %s", self.demo_id, scenario, self.info.teacher, tool.name)
+        return self.info
+
+    def apply_cmd(self, msg: Mapping[str, Any]) -> None:
+        """Execute a `robot/cmd` payload; raises `CommandError` (a ValueError) on bad input, state unchanged."""
+        cmd = parse_cmd(msg, self.config)
+        if self.teacher is not None and not self.teacher.done:
+            from services.sensor_sim.cell import CommandError
+            raise CommandError("robot/cmd refused: the simulated teacher is guiding the robot")
+        self.cell.send(cmd)
+
+    def press_pedal(self, pedal: str) -> list[Message]:
+        """A pedal pressed by a real person (`intap teach start|stop`); returns the messages it causes."""
+        if pedal not in ("teach", "gripper"):
+            raise ValueError(f"unknown pedal {pedal!r}; expected 'teach' or 'gripper'")
+        msgs = self._pedal(pedal)
+        self._pending += msgs
+        return msgs
+
+    def reset_objects(self) -> None:
+        """Put the objects back where the demonstration found them (to execute the taught task)."""
+        self.cell.reset_objects()
+
+    # ----- stepping ------------------------------------------------------------------------------------------
+    def step(self, n: int) -> list[Message]:
+        """Advance n physics steps (2 ms each); the messages produced, in time order."""
+        out, self._pending = self._pending, []
+        remaining = n
+        while remaining > 0:
+            k = min(remaining, STEPS_PER_TICK - self._steps % STEPS_PER_TICK)
+            self._emit_samples(self.cell.step(k), out)
+            remaining -= k
+            if self._steps % STEPS_PER_TICK == 0:
+                self._tick(out)
+        return out
+
+    def run_demo(self) -> list[Message]:
+        """Step until the current demonstration is over; all its messages."""
+        out: list[Message] = []
+        limit = self._steps + int(600 / mdl.TIMESTEP)
+        while not self.demo_done:
+            if self._steps > limit:
+                raise RuntimeError(f"demonstration {self.demo_id} did not finish within 600 s of sim time")
+            out += self.step(STEPS_PER_TICK * 50)
+        return out
+
+    # ----- internals -----------------------------------------------------------------------------------------
+    def _emit_samples(self, s: Any, out: list[Message]) -> None:
+        t = s.t.tolist()
+        ft = s.ft.tolist()
+        pose = s.pose.tolist()
+        width = s.width.tolist()
+        status = self.cell.status
+        base = self._steps
+        for i, ti in enumerate(t):
+            j = base + i + 1
+            w = ft[i]
+            out.append((keys.ROBOT_FT, {"t": ti, "f": w[:3], "tau": w[3:]}))
+            if j % POSE_EVERY == 0:
+                x = pose[i]
+                out.append((keys.ROBOT_POSE, {"t": ti, "p": x[:3], "q": x[3:]}))
+            if j % GRIPPER_EVERY == 0:
+                out.append((keys.ROBOT_GRIPPER, {"t": ti, "width": width[i], "status": status}))
+            if j % STATE_EVERY == 0 and self.demo_id:
+                out.append((keys.TEACH_STATE, {"t": ti, "recording": self.recording, "demo_id": self.demo_id}))
+        self._steps += len(t)
+        tool = self.cell.tool
+        if tool != self._last_tool:
+            self._last_tool = tool
+            out.append((keys.ROBOT_TOOL, {**tool, "t": t[-1]}))
+
+    def _tick(self, out: list[Message]) -> None:
+        cell = self.cell
+        teacher = self.teacher
+        if teacher is None or teacher.done:
+            return
+        pose = cell.tcp_pose()
+        contact = cell.contact_wrench()
+        in_contact = cell.in_contact()
+        obs = Observation(t=cell.t, pose=pose, contact=contact, in_contact=in_contact, status=cell.status,
+                          width=cell.width, objects={n: cell.object_pose(n) for n in cell.layout.objects})
+        act = teacher.act(obs)
+        cell.set_target(act.p, act.q, act.wrench, act.stiffness)
+        cell.push_gripper(act.push)
+        if self._truth is not None:
+            out += [(keys.SIM_TRUTH, seg) for seg in self._truth.update(
+                cell.t, cell.status, in_contact, act.intent, act.push is not None,
+                float(np.linalg.norm(contact[:3])), cell.gripper_command)]
+        for pedal in act.pedals:
+            out += self._pedal(pedal)
+        if teacher.done and not self.recording:
+            self.demo_done = True
+
+    def _pedal(self, pedal: str) -> list[Message]:
+        t = self.cell.t
+        msgs: list[Message] = [(keys.TEACH_PEDAL, {"t": t, "pedal": pedal})]
+        if pedal == "teach":
+            msgs += self._set_recording(not self.recording)
+        else:
+            self.cell.toggle_gripper()
+        return msgs
+
+    def _set_recording(self, on: bool) -> list[Message]:
+        t = self.cell.t
+        msgs: list[Message] = []
+        if on:
+            if not self.demo_id:
+                self._demos += 1
+                self.demo_id = f"live-{self._demos}"
+            self._truth = TruthTracker(t, self.cell.status) if self.teacher is not None else None
+        elif self._truth is not None:
+            msgs += [(keys.SIM_TRUTH, seg) for seg in self._truth.close(t)]
+            self._truth = None
+        self.recording = on
+        msgs.append((keys.TEACH_STATE, {"t": t, "recording": on, "demo_id": self.demo_id}))
+        if on and self._last_tool is not None:
+            msgs.append((keys.ROBOT_TOOL, {**self._last_tool, "t": t}))
+        return msgs
+
+
+def get_scenario_names() -> list[str]:
+    from services.sensor_sim.scenarios import SCENARIOS
+    return list(SCENARIOS)
+
+
+def _unknown_teacher(name: str) -> TeacherProfile:
+    raise ValueError(f"unknown teacher {name!r}; expected one of: {', '.join(p.name for p in PROFILES)}")
