@@ -11,18 +11,18 @@ Assumptions (documented in README-segmenter.md):
   torque `com x F_weight` (com in the sensor frame); each announced tool applies from its time on, the
   first one also before it; without any tool announcement the mass is taken as zero;
 - the bias is the residual of the weight-compensated wrench in the first still moment (0.4 s with the
-  tool and gripper at rest) within the first `BIAS_SEARCH_S` seconds, assumed to be in free space;
-  without such a moment the bias is zero.
+  tool and gripper at rest, a steady wrench below the contact thresholds, so a Press does not count)
+  within the first `BIAS_SEARCH_S` seconds, assumed to be in free space; without one the bias is zero.
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
+from services.segmenter.semantic import contact_flag
 from shared.recording import Recording
 
 log = logging.getLogger(__name__)
@@ -247,29 +247,34 @@ def euler_zyx(quat: np.ndarray) -> np.ndarray:
     return np.stack([roll, pitch, yaw], axis=1)
 
 
-def estimate_bias(grid: Grid) -> tuple[np.ndarray, float | None]:
-    """(bias, time of the still moment used or None): the mean compensated wrench over the first 0.4 s
-    within the first `BIAS_SEARCH_S` s where tool and gripper are at rest and the force is steady."""
-    n = min(len(grid), int(round(BIAS_SEARCH_S / DT)))
+def estimate_bias(grid: Grid) -> tuple[np.ndarray, float | None, bool]:
+    """(bias, time of the still moment used or None, decided): the mean compensated wrench over the first
+    0.4 s within the first `BIAS_SEARCH_S` s where tool and gripper are at rest and the force is steady.
+
+    `grid` may be the beginning of a recording (online): `decided` says the answer cannot change with more
+    samples (a still moment found away from the end, or the search span covered); the answer for a whole
+    recording is always final.
+    """
+    n_search = int(round(BIAS_SEARCH_S / DT))
+    n = min(len(grid), n_search)
+    decided = len(grid) >= n_search
     if n < BIAS_WINDOW + 2:
-        return np.zeros(6), None
+        return np.zeros(6), None, decided
     g = grid.slice(0, n)
     vel, omega = derivatives(g.pos, g.quat)
     still = ((np.linalg.norm(vel, axis=1) < STILL_SPEED) & (np.linalg.norm(omega, axis=1) < STILL_OMEGA)
              & (g.status != 0))
-    still[0] = still[-1] = False  # one-sided derivatives there; and the online run sees the same
+    still[0] = False  # a one-sided derivative
     windows = np.lib.stride_tricks.sliding_window_view(still[:n - 1], BIAS_WINDOW)
     for i in np.flatnonzero(windows.all(axis=1)):
         w = g.wrench[i:i + BIAS_WINDOW]
+        # a still contact (a Press) is no free space: the bias is far below the contact thresholds
+        if np.any(contact_flag(w)):
+            continue
         steady = np.all(w[:, :3].std(axis=0) < STILL_FORCE_STD)
         if steady and np.all(np.diff(g.width[i:i + BIAS_WINDOW]) == 0):
-            return w.mean(axis=0), float(g.t[i])
-    return np.zeros(6), None
-
-
-def bias_ready(grid_len: int) -> bool:
-    """True once enough grid samples exist for `estimate_bias` to give its final answer."""
-    return grid_len >= int(round(BIAS_SEARCH_S / DT))
+            return w.mean(axis=0), float(g.t[i]), True
+    return np.zeros(6), None, decided
 
 
 def signals(grid: Grid, bias: np.ndarray) -> Signals:
@@ -287,11 +292,8 @@ def prepare(rec: Recording) -> Signals:
     """Check, resample to 50 Hz, compensate tool weight and bias, derive: the segmentation's input."""
     raw = check_recording(rec)
     grid = grid_samples(raw, grid_times(raw))
-    bias, when = estimate_bias(grid)
+    bias, when, _ = estimate_bias(grid)
     if when is None:
         log.info("no still moment in the first %.0f s: sensor bias taken as zero", BIAS_SEARCH_S)
     return signals(grid, bias)
 
-
-def describe_bias(sig: Signals) -> dict[str, Any]:
-    return {"force": sig.bias[:3].tolist(), "torque": sig.bias[3:].tolist()}
