@@ -342,6 +342,19 @@ def test_cli_without_a_store_fails_in_one_line(zsettings, capsys):
     assert "no reply" in err and err.count("\n") == 1
 
 
+def test_service_with_an_unusable_db_fails_in_one_line(zsettings, tmp_path, capsys):
+    junk = tmp_path / "junk.db"
+    junk.write_bytes(b"not sqlite" * 1000)
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        code = intap(["graph-store", "--db", str(junk), "--connect", zsettings.connect[0]])
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("intap: cannot use") and "junk.db" in err and err.count("\n") == 1
+
+
 def test_default_db_follows_intap_data(tmp_path):
     assert default_db({"INTAP_DATA": str(tmp_path)}) == tmp_path / "graph.db"
     assert str(default_db({})).endswith(".local/share/intap/graph.db")

@@ -52,8 +52,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--start", type=float, help="start time in s (default: where the previous skill ends)")
     a.add_argument("--end", type=float, help="end time in s (default: the start)")
     a.set_defaults(func=_edit, op="insert")
-    for name in ("undo", "redo"):
-        a = action(name, f"{name} the last edit")
+    for name, text in (("undo", "undo the last change"), ("redo", "redo the last undone change")):
+        a = action(name, text)
         a.set_defaults(func=_edit, op=name)
 
 

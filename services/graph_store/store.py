@@ -145,6 +145,7 @@ class GraphStore:
             raise g.EditError("unknown_op", f"unknown edit '{op}'; expected one of: {', '.join(g.ALL_OPS)}")
         request = json.dumps({"op": op, "args": {k: v for k, v in args.items() if k != "id"}},
                              sort_keys=True, default=repr)
+        key = None if key is None else f"edit:{key}"  # apart from the keys of appended demonstrations
         with self._transaction():
             if key is not None:
                 first = self._first_reply(key, request)
@@ -211,7 +212,8 @@ class GraphStore:
         if row is None:
             return None
         if row[0] != request:
-            raise g.EditError("id_reused", f"idempotency key {key!r} was used before for a different edit")
+            raise g.EditError("id_reused", f"idempotency key {key.partition(':')[2]!r} was used before "
+                                           "for a different edit")
         return json.loads(row[1])
 
     def _put_block(self, rec: Recording) -> str:
