@@ -196,6 +196,9 @@ def test_demonstrations_append_with_their_samples(store, client):
     assert len(one["pose"][0]) == 7 and len(one["grip"][0]) == 2 and one["grip"][-1][0] == 0.0
     assert one["tool"] == {"name": "gripper", "mass": 1.2, "com": [0, 0, 0.08]}
     assert one["id"] != "d1-1" and one["rev"] == 1
+    put(client, keys.TEACH_STATE, {"t": 11.5, "recording": True, "demo_id": "d1"})  # stored already
+    assert wait_for(lambda: health(client)["counters"]["received.teach/state"] == 3)
+    assert health(client)["recording"] == []
 
     # teaching continues from the end; here the teach/state comes after the first samples, and the
     # graph/final before the end of the recording: the samples are taken by their times

@@ -9,6 +9,7 @@ by the column count); `samples_msg` is the list form of the `skills/<index>` rep
 
 from __future__ import annotations
 
+from array import array
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -22,6 +23,8 @@ COLUMNS: dict[str, int] = {"ft_t": 1, "ft": 6, "pose_t": 1, "pose": 7, "grip_t":
 #: the (times, values) pairs of a Recording
 STREAMS: tuple[tuple[str, str], ...] = (("ft_t", "ft"), ("pose_t", "pose"), ("grip_t", "grip"))
 _LE_F8 = np.dtype("<f8")
+#: values per buffered row (time first) of each robot stream
+_WIDTH: dict[str, int] = {keys.ROBOT_FT: 7, keys.ROBOT_POSE: 8, keys.ROBOT_GRIPPER: 3}
 
 
 def empty_samples() -> Recording:
@@ -33,13 +36,13 @@ class DemoBuffer:
     ended), whatever order they arrive in relative to `teach/state` (Zenoh keeps the order per key only)."""
 
     def __init__(self, demo_id: str, t0: float, tool: dict[str, Any] | None = None,
-                 max_samples: int = 2_000_000) -> None:
+                 max_samples: int = 1_000_000) -> None:
         self.demo_id = demo_id
         self.t0 = t0
         self.t1: float | None = None
         self.max_samples = max_samples  # per stream; later samples are dropped and counted
-        self.rows: dict[str, list[list[float]]] = {k: [] for k in (keys.ROBOT_FT, keys.ROBOT_POSE,
-                                                                   keys.ROBOT_GRIPPER)}
+        self.rows: dict[str, array[float]] = {k: array("d") for k in _WIDTH}  # flat rows [t, values...]
+        self.last: dict[str, float] = {}  # per stream: the time of the last sample kept
         self.seen: dict[str, float] = {}  # per stream: the latest time seen, kept or not
         self.tools: list[tuple[float, dict[str, Any]]] = [(t0, tool)] if tool is not None else []
 
@@ -61,16 +64,17 @@ class DemoBuffer:
         if t < self.t0 or (self.t1 is not None and t > self.t1):
             return "outside"
         rows = self.rows[key]
-        if rows and t <= rows[-1][0]:
+        if key in self.last and t <= self.last[key]:
             return "time"
-        if len(rows) >= self.max_samples:
+        if len(rows) >= self.max_samples * _WIDTH[key]:
             return "full"
+        self.last[key] = t
         if key == keys.ROBOT_FT:
-            rows.append([t, *msg["f"], *msg["tau"]])
+            rows.extend((t, *msg["f"], *msg["tau"]))
         elif key == keys.ROBOT_POSE:
-            rows.append([t, *msg["p"], *msg["q"]])
+            rows.extend((t, *msg["p"], *msg["q"]))
         else:
-            rows.append([t, float(msg["width"]), float(msg["status"])])
+            rows.extend((t, float(msg["width"]), float(msg["status"])))
         return None
 
     def complete(self, until: float) -> bool:
@@ -79,16 +83,16 @@ class DemoBuffer:
         return bool(self.seen) and all(t >= until for t in self.seen.values())
 
     def __len__(self) -> int:
-        return sum(map(len, self.rows.values()))
+        return sum(len(rows) // _WIDTH[k] for k, rows in self.rows.items())
 
     def recording(self) -> Recording:
-        def split(key: str, cols: int) -> tuple[np.ndarray, np.ndarray]:
-            a = np.asarray(self.rows[key], dtype=float).reshape(-1, cols + 1)
+        def split(key: str) -> tuple[np.ndarray, np.ndarray]:
+            a = np.frombuffer(self.rows[key], dtype=float).reshape(-1, _WIDTH[key])
             return a[:, 0].copy(), a[:, 1:].copy()
 
-        ft_t, ft = split(keys.ROBOT_FT, 6)
-        pose_t, pose = split(keys.ROBOT_POSE, 7)
-        grip_t, grip = split(keys.ROBOT_GRIPPER, 2)
+        ft_t, ft = split(keys.ROBOT_FT)
+        pose_t, pose = split(keys.ROBOT_POSE)
+        grip_t, grip = split(keys.ROBOT_GRIPPER)
         return Recording(ft_t, ft, pose_t, pose, grip_t, grip, tools=list(self.tools),
                          meta={"demo_id": self.demo_id})
 

@@ -1,9 +1,10 @@
 """The graph-store service: Zenoh wiring of the stored task graph (ARCHITECTURE.md section 3).
 
 Queryables `graph/current`, `graph/edit/<op>` and `skills/<index>`; `graph/current` is also published
-after every change (and once at start). While a demonstration is recorded (`teach/state` recording true
-.. false) the robot streams are buffered; when `graph/final` for that demo arrives, its skills are
-appended with their slices of the samples. All logic is in `graph.py`, `store.py` and `samples.py`.
+after every change (and once at start). The robot streams of a demonstration (by time: from its
+`teach/state` recording=true to recording=false, since Zenoh keeps the order per key only) are buffered;
+when `graph/final` for that demo arrives and the streams have passed its end, its skills are appended
+with their slices of the samples. All logic is in `graph.py`, `store.py` and `samples.py`.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ class StoreSettings:
     history_limit: int = 1000  # undo steps kept (--history-limit)
     final_grace_s: float = 1.0  # how long a graph/final waits for samples up to its end still on their way
     keep_unfinished_s: float = 300.0  # a recorded demo whose graph/final never comes is dropped after this
-    max_samples: int = 2_000_000  # per stream and demonstration (--max-samples)
+    max_samples: int = 1_000_000  # per stream and demonstration, 33 min at 500 Hz (--max-samples)
     preroll: int = 3000  # latest robot samples kept outside recordings (a teach/state may come late)
 
 
@@ -126,7 +127,7 @@ class GraphStoreService(Service):
         demo, t = msg["demo_id"], msg["t"]
         buf = self.buffers.get(demo)
         if msg["recording"]:
-            if buf is not None:
+            if buf is not None or self.store.appended(demo):
                 return  # a repeated state
             for other, b in self.buffers.items():
                 if b.t1 is None:  # a recording whose end we missed ends here
