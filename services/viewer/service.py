@@ -1,0 +1,114 @@
+"""The viewer service: subscribes to the robot, graph, truth, teach and executor keys and logs them to Rerun.
+
+A thin shell around `core.ViewerBridge`: the base class's worker thread hands each validated message to
+the bridge, and the 50 ms tick flushes the batched robot streams with `send_columns`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import rerun as rr
+
+from services.viewer import core, outputs
+from services.viewer.blueprint import blueprint
+from shared import keys
+from shared.service import Service
+from shared.session import SessionSettings, settings_from_args
+
+#: the streams whose times must increase (the contract rejects out-of-order samples)
+TIME_CHECKED = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.TEACH_STATE, keys.EXECUTOR_STATUS)
+
+
+@dataclass
+class ViewerOptions:
+    """Where the viewer logs to (see `outputs.connect`)."""
+
+    viewer: str = "auto"  # auto (native with a display, else web), native, web or none
+    save: str | None = None  # also write this .rrd file
+    bind: str = "127.0.0.1"  # interface the web viewer listens on
+    web_port: int = 9090  # HTTP port of the web viewer
+    grpc_port: int = 9876  # port of the viewer's gRPC proxy (native viewer or web)
+    compensate: bool = True  # log the tool-compensated wrench too
+
+
+class ViewerService(Service):
+    """Logs the cell's streams to a Rerun viewer and/or an .rrd file."""
+
+    name = "viewer"
+    tick_period = 0.05
+
+    def __init__(self, settings: SessionSettings | None = None, options: ViewerOptions | None = None,
+                 announce: Callable[[str], None] | None = None) -> None:
+        super().__init__(settings)
+        self.options = options or ViewerOptions()
+        self.announce = announce or self.log.info
+        self.bridge: core.ViewerBridge | None = None
+        self.outputs: outputs.Outputs | None = None
+        self._busy_s = 0.0  # time spent in the bridge (handling + flushing)
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        g = parser.add_argument_group("viewer")
+        g.add_argument("--viewer", choices=outputs.VIEWER_MODES, default="auto",
+                       help="native viewer, web viewer, or none (auto: native with a display, else web)")
+        g.add_argument("--save", metavar="FILE", help="also write the recording to this .rrd file")
+        g.add_argument("--bind", default="127.0.0.1",
+                       help="interface the web viewer listens on (default %(default)s; 0.0.0.0 for all)")
+        g.add_argument("--web-port", type=int, default=9090,
+                       help="web viewer HTTP port (default %(default)s)")
+        g.add_argument("--grpc-port", type=int, default=9876, help="viewer gRPC port (default %(default)s)")
+        g.add_argument("--no-compensation", action="store_true",
+                       help="do not log the tool-compensated wrench")
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> ViewerService:
+        options = ViewerOptions(viewer=args.viewer, save=args.save, bind=args.bind, web_port=args.web_port,
+                                grpc_port=args.grpc_port, compensate=not args.no_compensation)
+        return cls(settings_from_args(args), options,
+                   announce=lambda text: print(f"intap: {text}", flush=True))
+
+    def setup(self) -> None:
+        o = self.options
+        recording_id = f"{self.settings.namespace or 'intap'}-{time.time():.0f}"
+        rec = rr.RecordingStream("intap", recording_id=recording_id)
+        self.outputs = outputs.connect(rec, blueprint(), viewer=o.viewer, save=o.save, bind=o.bind,
+                                       web_port=o.web_port, grpc_port=o.grpc_port)
+        compensate = core.tool_weight_compensation if o.compensate else None
+        self.bridge = core.ViewerBridge(rec, compensate=compensate)
+        for key in self.bridge.keys:
+            self.subscribe(key, lambda msg, k=key: self._handle(k, msg), time_checked=key in TIME_CHECKED)
+        self.announce("viewer logging to " + "; ".join(self.outputs.description))
+
+    def _handle(self, key: str, msg: dict[str, Any]) -> None:
+        t0 = time.perf_counter()
+        msg.pop("_key", None)
+        self.bridge.handle(key, msg)
+        self._busy_s += time.perf_counter() - t0
+
+    def on_tick(self) -> None:
+        t0 = time.perf_counter()
+        self.bridge.flush()
+        self._busy_s += time.perf_counter() - t0
+
+    def teardown(self) -> None:
+        if self.bridge is not None:
+            self.bridge.flush()
+        if self.outputs is not None:
+            self.outputs.close()
+
+    def health_details(self) -> dict[str, Any]:
+        logged = dict(self.bridge.counters) if self.bridge else {}
+        n = sum(logged.values())
+        return {
+            "outputs": self.outputs.description if self.outputs else [],
+            "url": self.outputs.web.url if self.outputs and self.outputs.web else None,
+            "logged": logged,
+            "busy_s": round(self._busy_s, 3),
+            "us_per_message": round(1e6 * self._busy_s / n, 2) if n else None,
+            "robot_time": self.bridge.now if self.bridge else None,
+        }
