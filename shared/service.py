@@ -127,15 +127,21 @@ class Service:
 
     # ---- declarations (call from setup) ------------------------------------------------------
     def subscribe(self, key: str, handler: Callable[[dict[str, Any]], None], *, validate: bool = True,
-                  time_checked: bool = False) -> None:
+                  time_checked: bool = False, remote_only: bool = False) -> None:
         """Deliver each valid payload on `key` (wildcards allowed) to `handler(msg)` on the worker thread.
 
-        With `time_checked`, samples whose `t` does not increase (per key) are rejected too.
+        With `time_checked`, samples whose `t` does not increase (per key) are rejected too (see
+        `reset_time_guard`); with `remote_only`, this service's own publications are not delivered.
         """
         self._subs[key] = _Sub(key, handler, validate, time_checked)
         put = self._enqueue
         self._declared.append(self.session.declare_subscriber(
-            key, lambda s, k=key: put(("sample", k, (str(s.key_expr), s.payload.to_bytes())))))
+            key, lambda s, k=key: put(("sample", k, (str(s.key_expr), s.payload.to_bytes()))),
+            allowed_origin=zenoh.Locality.REMOTE if remote_only else None))
+
+    def reset_time_guard(self) -> None:
+        """Forget the last times seen (e.g. when a robot's clock restarts with a new demonstration)."""
+        self._time_guard.reset()
 
     def queryable(self, key: str, handler: Callable[..., Any], *, deferred: bool = False) -> None:
         """Answer queries on `key` with `handler(args, key) -> reply map`; raise QueryError for an error reply.

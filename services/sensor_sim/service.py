@@ -1,0 +1,137 @@
+"""`intap sim`: the simulated teaching cell as a live Zenoh service (thin wiring around `CellRunner`).
+
+Steps the physics in (a multiple of) real time on the service's tick, publishes what the runner
+produces (`robot/*`, `teach/*`, `sim/truth`), executes `robot/cmd` impedance targets, takes pedal presses
+from people (`teach/pedal`), and answers `sim/teacher` by letting the simulated person demonstrate a
+scenario — the reply comes when the demonstration is over.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import fields
+from typing import Any
+
+from services.sensor_sim import model as mdl
+from services.sensor_sim.runner import CellRunner
+from services.sensor_sim.scenarios import SCENARIOS
+from services.sensor_sim.teacher import TeacherKnobs
+from shared import keys
+from shared.service import QueryError, Responder, Service
+from shared.session import SessionSettings, settings_from_args
+
+#: robot streams go out with congestion control DROP: a slow subscriber never stalls the robot
+STREAMS = {keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER}
+#: never step more than this much sim time in one tick (after a stall, the clock jumps instead)
+MAX_CATCH_UP_S = 0.25
+TOOL_EVERY_S = 1.0
+
+
+class SimService(Service):
+    name = "sim"
+    tick_period = 0.01
+
+    def __init__(self, settings: SessionSettings | None = None, speed: float = 1.0, seed: int = 0) -> None:
+        super().__init__(settings)
+        if not speed > 0:
+            raise ValueError(f"--speed must be > 0, got {speed}")
+        self.speed = speed
+        self.seed = seed
+        self.runner: CellRunner | None = None
+        self._teacher_reply: Responder | None = None
+        self._demo_start = 0.0
+        self._truth: list[dict[str, Any]] = []
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--speed", type=float, default=1.0, help="sim time per wall time (default 1)")
+        parser.add_argument("--seed", type=int, default=0, help="seed of the idle cell's layout and noise")
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> SimService:
+        return cls(settings_from_args(args), speed=args.speed, seed=args.seed)
+
+    def setup(self) -> None:
+        self.runner = CellRunner(seed=self.seed)
+        self._wall0, self._sim0 = time.monotonic(), self.runner.t
+        self._last_tool_t = -1e9
+        self.subscribe(keys.ROBOT_CMD, self._on_cmd)
+        self.subscribe(keys.TEACH_PEDAL, self._on_pedal, remote_only=True)
+        self.queryable(keys.SIM_TEACHER, self._on_teacher, deferred=True)
+
+    def health_details(self) -> dict[str, Any]:
+        r = self.runner
+        return {"sim_time": r.t if r else 0.0, "speed": self.speed, "recording": bool(r and r.recording),
+                "demo_id": r.demo_id if r else "", "teaching": self._teacher_reply is not None}
+
+    # ---- inputs ----------------------------------------------------------------------------------------
+    def _on_cmd(self, msg: dict[str, Any]) -> None:
+        msg.pop("_key", None)
+        try:
+            self.runner.apply_cmd(msg)
+        except ValueError as e:
+            self.counters["rejected.robot/cmd.range"] += 1
+            self.log.warning("%s", e)
+
+    def _on_pedal(self, msg: dict[str, Any]) -> None:
+        self._publish_all(self.runner.press_pedal(msg["pedal"]))
+
+    def _on_teacher(self, args: dict[str, Any], key: str, responder: Responder) -> None:
+        if self._teacher_reply is not None:
+            raise QueryError("busy", f"the simulated person is already demonstrating ({self.runner.demo_id})")
+        scenario = args.pop("scenario", None)
+        if scenario not in SCENARIOS:
+            raise QueryError("unknown_scenario",
+                             f"unknown scenario {scenario!r}; expected one of: {', '.join(SCENARIOS)}")
+        seed = args.pop("seed", 0)
+        if isinstance(seed, str) and seed.isdigit():
+            seed = int(seed)
+        teacher = args.pop("teacher", None)
+        unknown = set(args) - {f.name for f in fields(TeacherKnobs)}
+        if unknown:
+            raise QueryError("bad_request", f"unknown teacher knob(s) {', '.join(sorted(unknown))}; expected: "
+                             + ", ".join(f.name for f in fields(TeacherKnobs)))
+        try:
+            knobs = TeacherKnobs(**args) if args else None
+            info = self.runner.start_demo(scenario, seed, knobs, teacher)
+        except (ValueError, TypeError) as e:
+            raise QueryError("bad_request", str(e)) from None
+        self._teacher_reply = responder
+        self._demo_start = self.runner.t
+        self._truth = []
+        self.log.info("demonstrating %s (%s, tool %s)", scenario, info.teacher, info.tool)
+
+    # ---- stepping --------------------------------------------------------------------------------------
+    def on_tick(self) -> None:
+        self.drain()  # apply the commands that arrived before stepping
+        r = self.runner
+        target = self._sim0 + (time.monotonic() - self._wall0) * self.speed
+        lag = target - r.t
+        if lag > MAX_CATCH_UP_S:  # fell behind (stall, slow machine): jump the clock, count it
+            self.counters["clock_jumps"] += 1
+            self._sim0 += lag - MAX_CATCH_UP_S
+            lag = MAX_CATCH_UP_S
+        n = int(lag / mdl.TIMESTEP)
+        if n <= 0:
+            return
+        self._publish_all(r.step(n))
+        if r.t - self._last_tool_t >= TOOL_EVERY_S and r.cell.tool:
+            self._last_tool_t = r.t
+            self.publish(keys.ROBOT_TOOL, {**r.cell.tool, "t": r.t})
+        if self._teacher_reply is not None and r.demo_done:
+            reply, self._teacher_reply = self._teacher_reply, None
+            reply.reply({"demo_id": r.demo_id, "duration_s": r.t - self._demo_start, "truth": self._truth,
+                         "scenario": r.info.scenario if r.info else ""})
+
+    def _publish_all(self, messages: list[tuple[str, dict[str, Any]]]) -> None:
+        for key, msg in messages:
+            if key == keys.SIM_TRUTH:
+                self._truth.append(msg)
+            self.publish(key, msg, drop=key in STREAMS)
+
+    def teardown(self) -> None:
+        if self._teacher_reply is not None:
+            self._teacher_reply.fail("stopped", "the simulator stopped during the demonstration")
+        if self.runner is not None:
+            self.runner.cell.disconnect()
