@@ -66,7 +66,7 @@ def _bench(args: argparse.Namespace) -> int:
             raise ValueError(f"unknown benchmark(s): {', '.join(sorted(unknown))}; see `intap bench --list`")
         benches = {k: v for k, v in benches.items() if k in args.only}
     results = []
-    for name, fn in tqdm(benches.items(), desc="bench", unit="bench", disable=args.json or None):
+    for fn in tqdm(benches.values(), desc="bench", unit="bench", disable=args.json or None):
         t = time.perf_counter()
         r = fn()
         r.detail = (r.detail + " " if r.detail else "") + f"(took {time.perf_counter() - t:.1f} s)"

@@ -88,10 +88,11 @@ class SimService(Service):
         if isinstance(seed, str) and seed.isdigit():
             seed = int(seed)
         teacher = args.pop("teacher", None)
-        unknown = set(args) - {f.name for f in fields(TeacherKnobs)}
+        names = [f.name for f in fields(TeacherKnobs)]
+        unknown = sorted(set(args) - set(names))
         if unknown:
-            raise QueryError("bad_request", f"unknown teacher knob(s) {', '.join(sorted(unknown))}; expected: "
-                             + ", ".join(f.name for f in fields(TeacherKnobs)))
+            raise QueryError("bad_request",
+                             f"unknown teacher knob(s) {', '.join(unknown)}; expected: {', '.join(names)}")
         try:
             knobs = TeacherKnobs(**args) if args else None
             info = self.runner.start_demo(scenario, seed, knobs, teacher)
