@@ -15,7 +15,7 @@ from typing import Any
 import msgpack
 
 from shared import keys
-from shared.skills import SKILLS, STATUSES
+from shared.skills import CONTACT, SKILLS, STATUSES
 
 SCHEMA_VERSION = 1
 #: payload size caps: sensor samples are tiny, whole graphs and skill data are not
@@ -133,7 +133,8 @@ SKILL = Schema(
     {
         "index": integer(0, 100_000),
         "id": text(),
-        "label": one_of(*SKILLS),
+        # "contact": a contact skill whose kind is not guessed yet (only while `predicting`)
+        "label": one_of(*SKILLS, CONTACT),
         "t_start": TIME,
         "t_end": TIME,
         "status": one_of(*STATUSES),
@@ -163,7 +164,8 @@ SCHEMAS: dict[str, Schema] = {
     ),
     keys.TEACH_PEDAL: Schema({"t": TIME, "pedal": one_of("teach", "gripper")}),
     keys.TEACH_STATE: Schema({"t": TIME, "recording": boolean, "demo_id": text()}),
-    keys.GRAPH_PRELIMINARY: Schema({"demo_id": text(), "rev": integer(0), "skills": SKILL_LIST}, max_bytes=LARGE),
+    keys.GRAPH_PRELIMINARY: Schema({"demo_id": text(), "rev": integer(0), "skills": SKILL_LIST},
+                                   max_bytes=LARGE),
     keys.GRAPH_FINAL: Schema({"demo_id": text(), "skills": SKILL_LIST}, max_bytes=LARGE),
     keys.GRAPH_CURRENT: Schema({"rev": integer(0), "skills": SKILL_LIST}, max_bytes=LARGE),
     keys.EXECUTOR_STATUS: Schema(

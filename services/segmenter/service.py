@@ -1,0 +1,171 @@
+"""`intap segmenter`: the online segmenter (thesis 3.1.4) as a Zenoh service, around `OnlineSegmenter`.
+
+While `teach/state` says a demonstration is recorded, every robot sample is pushed into the same core the
+offline `intap segment` uses; each change of the skill list is published on `graph/preliminary`, and when
+the recording ends the whole demonstration is solved by the combined method and published once on
+`graph/final`. Zenoh keeps the order of samples within a key, not across keys, so the start and the end
+of a demonstration are decided by the times in `teach/state`, not by arrival: samples are kept for a
+short pre-roll before the start is heard of, and the end waits until every stream has passed it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from services.segmenter.model import SegmentationModel, load_model
+from services.segmenter.online import OnlineSegmenter
+from shared import keys
+from shared.service import Service
+from shared.session import SessionSettings, settings_from_args
+
+ROBOT_STREAMS = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER)
+#: the packaged default model (trained by the documented `intap train` command)
+DEFAULT_MODEL = Path(__file__).with_name("default_model.npz")
+
+
+@dataclass
+class SegmenterSettings:
+    """Settings of the online segmenter service."""
+
+    model: Path = DEFAULT_MODEL  # the trained segmentation model (--model)
+    preroll_s: float = 2.0  # robot samples kept before the start of a demonstration is heard of
+    end_grace_s: float = 1.0  # longest wait for the streams to pass the end of a demonstration
+
+
+class _Demo:
+    """One demonstration being segmented."""
+
+    def __init__(self, demo_id: str, t0: float, model: SegmentationModel) -> None:
+        self.demo_id = demo_id
+        self.t0 = t0
+        self.t1: float | None = None
+        self.ended_at = 0.0  # monotonic time the end was heard of
+        self.online = OnlineSegmenter(model)
+        self.last_t: dict[str, float] = {}
+
+
+class SegmenterService(Service):
+    name = "segmenter"
+    tick_period = 0.05
+
+    def __init__(self, settings: SessionSettings | None = None, config: SegmenterSettings | None = None,
+                 model: SegmentationModel | None = None) -> None:
+        super().__init__(settings)
+        self.config = config or SegmenterSettings()
+        self.model = model or load_model_or_explain(self.config.model)
+        self.demo: _Demo | None = None
+        self._preroll: deque[tuple[str, dict[str, Any]]] = deque()
+        self._tool: dict[str, Any] | None = None
+        self._finished: set[str] = set()
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="segmentation model (.npz)")
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> SegmenterService:
+        return cls(settings_from_args(args), SegmenterSettings(model=args.model))
+
+    def setup(self) -> None:
+        for key in ROBOT_STREAMS:
+            self.subscribe(key, self._on_sample)
+        self.subscribe(keys.ROBOT_TOOL, self._on_tool)
+        self.subscribe(keys.TEACH_STATE, self._on_state)
+
+    def health_details(self) -> dict[str, Any]:
+        d = self.demo
+        return {"demo_id": d.demo_id if d else "", "recording": bool(d and d.t1 is None),
+                "demos_finished": len(self._finished), "model": str(self.config.model)}
+
+    # ---- inputs --------------------------------------------------------------------------------------
+    def _on_tool(self, msg: dict[str, Any]) -> None:
+        msg.pop("_key", None)
+        if self._tool is not None and {k: msg.get(k) for k in ("name", "mass", "com")} == {
+                k: self._tool.get(k) for k in ("name", "mass", "com")}:
+            return  # the periodic re-announcement of the same tool
+        self._tool = msg
+        if self.demo is not None and self.demo.t1 is None:
+            self._push(self.demo, keys.ROBOT_TOOL, msg, msg.get("t", self.demo.last_t.get(keys.ROBOT_FT, 0.0)))
+
+    def _on_sample(self, msg: dict[str, Any]) -> None:
+        key = msg.pop("_key")
+        self._preroll.append((key, msg))
+        while self._preroll and msg["t"] - self._preroll[0][1]["t"] > self.config.preroll_s:
+            self._preroll.popleft()
+        d = self.demo
+        if d is not None and msg["t"] >= d.t0 and (d.t1 is None or msg["t"] <= d.t1):
+            self._push(d, key, msg)
+
+    def _on_state(self, msg: dict[str, Any]) -> None:
+        d = self.demo
+        if msg["recording"]:
+            if d is None and msg["demo_id"] not in self._finished:
+                self._start(msg["demo_id"], msg["t"])
+        elif d is not None and d.demo_id == msg["demo_id"] and d.t1 is None:
+            d.t1 = msg["t"]
+            d.ended_at = time.monotonic()
+
+    def _start(self, demo_id: str, t0: float) -> None:
+        d = self.demo = _Demo(demo_id, t0, self.model)
+        self.log.info("demonstration %s started at t=%.3f", demo_id, t0)
+        if self._tool is not None:
+            self._push(d, keys.ROBOT_TOOL, self._tool, t0)
+        for key, msg in list(self._preroll):
+            if msg["t"] >= t0:
+                self._push(d, key, msg)
+
+    def _push(self, d: _Demo, key: str, msg: dict[str, Any], t: float | None = None) -> None:
+        try:
+            update = d.online.push(key, msg, t)
+        except ValueError as e:  # out of order within the demonstration, or similar
+            self.counters[f"rejected.{key}.segmenter"] += 1
+            self.log.warning("sample refused by the segmenter: %s", e)
+            return
+        if "t" in msg:
+            d.last_t[key] = msg["t"]
+        if update is not None:
+            self.publish(keys.GRAPH_PRELIMINARY, {"demo_id": d.demo_id, "rev": update.rev,
+                                                  "skills": wire_skills(update.skills, d.demo_id)})
+
+    # ---- the end of a demonstration ----------------------------------------------------------------------
+    def on_tick(self) -> None:
+        d = self.demo
+        if d is None or d.t1 is None:
+            return
+        passed = all(d.last_t.get(k, -1.0) >= d.t1 - 0.011 for k in ROBOT_STREAMS)
+        if passed or time.monotonic() - d.ended_at > self.config.end_grace_s:
+            self._finish(d)
+
+    def _finish(self, d: _Demo) -> None:
+        self.demo = None
+        self._finished.add(d.demo_id)
+        try:
+            seg = d.online.finish()
+        except ValueError as e:
+            self.counters["demos_failed"] += 1
+            self.log.error("demonstration %s could not be segmented: %s", d.demo_id, e)
+            return
+        skills = [{"label": s["label"], "t_start": s["start"], "t_end": s["end"], "status": "final"}
+                  for s in seg.skills("combined")]
+        self.publish(keys.GRAPH_FINAL, {"demo_id": d.demo_id, "skills": wire_skills(skills, d.demo_id)})
+        self.counters["demos_finished"] += 1
+        self.log.info("demonstration %s: %d skills", d.demo_id, len(skills))
+
+
+def wire_skills(skills: list[dict[str, Any]], demo_id: str) -> list[dict[str, Any]]:
+    """The contract `Skill` maps of a demonstration's skill list."""
+    return [{"index": i, "id": f"{demo_id}/{i}", "label": s["label"], "t_start": float(s["t_start"]),
+             "t_end": float(s["t_end"]), "status": s["status"], "demo_id": demo_id}
+            for i, s in enumerate(skills)]
+
+
+def load_model_or_explain(path: Path) -> SegmentationModel:
+    if not Path(path).is_file():
+        raise ValueError(f"no segmentation model at {path}; train one with "
+                         f"`intap dataset generate --out data/train` and `intap train --data data/train --out {path}`")
+    return load_model(path)
