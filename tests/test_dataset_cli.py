@@ -1,7 +1,10 @@
-"""The recording commands: `intap record` / `intap replay` over a real Zenoh hub, `intap export`."""
+"""The recording commands: `intap record` / `intap replay` over a real Zenoh hub, `intap export`, and
+`intap dataset generate` with the real simulator."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import socket
 import threading
 import time
@@ -11,9 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from services.sensor_sim.simulate import SCENARIOS
+from services.sensor_sim.teacher import TeacherKnobs
 from shared import keys
 from shared.cli import main
 from shared.recording import Recording
+from shared.recording_cli import DEFAULT_DEMOS, KNOB_HELP, RANDOM_SHARE, scenario_mix
 from shared.recording_files import read_labels_csv, read_mcap, read_recording, write_mcap
 from shared.session import SessionSettings, open_session, router_settings
 
@@ -166,3 +172,70 @@ def test_bad_arguments_fail_in_one_line(tmp_path: Path, monkeypatch: pytest.Monk
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
+
+
+# ------------------------------------------------------------------------------------ dataset generate
+
+
+def generate(out: Path, *extra: str) -> int:
+    return main(["dataset", "generate", "--out", str(out), "--demos", "2", "--scenario", "stamping-incorrect",
+                 "--speed", "1.8", *extra])
+
+
+@pytest.mark.timeout(300)
+def test_dataset_generate_is_reproducible_from_its_seed(tmp_path: Path) -> None:
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    assert generate(a, "--seed", "5", "--workers", "2") == 0
+    assert generate(b, "--seed", "5", "--workers", "1") == 0  # same data, whatever the process layout
+    assert generate(c, "--seed", "6", "--workers", "1") == 0
+    manifest = json.loads((a / "dataset.json").read_text())
+    assert manifest == json.loads((b / "dataset.json").read_text())
+    assert manifest["seed"] == 5 and manifest["demos"] == 2
+    assert manifest["scenario_mix"] == {"stamping-incorrect": 2}
+    assert manifest["knob_overrides"] == {"speed": 1.8}
+    files = manifest["files"]
+    assert [f["file"] for f in files] == ["demo_0000.mcap", "demo_0001.mcap"]
+    assert files[0]["teacher"] != files[1]["teacher"]  # the teachers take turns
+    assert all(f["knobs"]["speed"] == 1.8 for f in files)
+    totals = {label: sum(f["skills"].get(label, 0) for f in files) for label in manifest["skill_counts"]}
+    assert totals == manifest["skill_counts"] and totals["pick"] == 2
+    for name in ("demo_0000.mcap", "demo_0001.mcap"):
+        ra, rb, rc = (read_mcap(d / name) for d in (a, b, c))
+        for field in ARRAYS:
+            np.testing.assert_array_equal(getattr(ra, field), getattr(rb, field), err_msg=f"{name} {field}")
+        assert ra.truth == rb.truth and ra.meta == rb.meta
+        assert ra.meta["scenario"] == "stamping-incorrect" and ra.meta["knobs"]["speed"] == 1.8
+        assert ra.ft.shape != rc.ft.shape or not np.array_equal(ra.ft, rc.ft)  # another seed, other data
+
+
+def test_default_mix_is_mostly_random_sequences() -> None:
+    mix = scenario_mix(DEFAULT_DEMOS, None)
+    assert sum(mix.values()) == DEFAULT_DEMOS
+    assert mix["random"] == round(RANDOM_SHARE * DEFAULT_DEMOS)
+    assert set(mix) == set(SCENARIOS) and min(mix.values()) >= 6
+    assert scenario_mix(3, ["stamping", "assembly"]) in ({"stamping": 2, "assembly": 1},
+                                                         {"stamping": 1, "assembly": 2})
+
+
+def test_knob_flags_are_the_teachers_knobs() -> None:
+    assert list(KNOB_HELP) == [f.name for f in dataclasses.fields(TeacherKnobs)]
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    (["--speed", "5"], "speed=5.0 is outside its range"),
+    (["--scenario", "juggling"], "unknown scenario 'juggling'"),
+    (["--teacher", "zed"], "unknown teacher profile 'zed'"),
+    (["--demos", "0"], "--demos must be at least 1"),
+])
+def test_dataset_generate_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str],
+                                        message: str) -> None:
+    assert main(["dataset", "generate", "--out", str(tmp_path / "d"), *extra]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
+
+
+def test_dataset_generate_keeps_an_existing_data_set(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "dataset.json").write_text("{}")
+    assert main(["dataset", "generate", "--out", str(tmp_path), "--demos", "1"]) == 2
+    assert "already holds a data set" in capsys.readouterr().err
+    assert (tmp_path / "dataset.json").read_text() == "{}"
