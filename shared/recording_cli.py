@@ -55,7 +55,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("record", help="record what the cell publishes to an MCAP file")
     p.add_argument("--out", required=True, type=Path, help="the .mcap file to write")
     p.add_argument("--duration", type=float, metavar="S",
-                   help="stop after S seconds (default: at Ctrl-C or when teach/state says recording=false)")
+                   help="stop after S seconds (default: at Ctrl-C, or when teaching ends: "
+                   "teach/state recording true, then false)")
     add_zenoh_args(p)
     p.set_defaults(func=_record)
 
@@ -117,8 +118,7 @@ def _record(args: argparse.Namespace) -> int:
     meta: dict[str, Any] = {"source": "intap record", "namespace": settings.namespace,
                             "started": datetime.now(UTC).isoformat(timespec="seconds")}
     rejected = 0
-    sensor_samples = 0
-    teaching_ended = False
+    teaching_seen = teaching_ended = False
     last_t = 0.0
     with _stop_signals(stop), open_session(settings) as session, McapRecordingWriter(out, meta) as writer:
         subs = [session.declare_subscriber(k, listener(k)) for k in keys.RECORDED_KEYS]
@@ -142,10 +142,11 @@ def _record(args: argparse.Namespace) -> int:
                         continue
                     last_t = float(msg.get("t", last_t))
                     writer.write_packed(key, data, last_t)
-                    sensor_samples += key in (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER)
-                    if key == keys.TEACH_STATE:
-                        meta["demo_id"] = msg["demo_id"]
-                        if not msg["recording"] and sensor_samples and not teaching_ended:
+                    if key == keys.TEACH_STATE:  # the end of teaching ends the recording
+                        if msg["recording"]:
+                            teaching_seen = True
+                            meta["demo_id"] = msg["demo_id"]
+                        elif teaching_seen and not teaching_ended:
                             teaching_ended = True
                             end = min(end, time.monotonic() + LINGER_S)
                 if time.monotonic() >= next_flush:

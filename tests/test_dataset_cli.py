@@ -42,7 +42,8 @@ def demo(seconds: float = 1.0) -> Recording:
         truth=[{"label": "move", "t_start": 10.0, "t_end": t_mid},
                {"label": "close_gripper", "t_start": t_mid, "t_end": t_end}],
         pedals=[(10.0, "teach"), (t_end + 0.01, "teach")],
-        states=[(10.0, {"t": 10.0, "recording": True, "demo_id": "demo_0001"}),
+        states=[(10.0, {"t": 10.0, "recording": False, "demo_id": ""}),  # idle: not the end of a recording
+                (10.001, {"t": 10.001, "recording": True, "demo_id": "demo_0001"}),
                 (t_end + 0.01, {"t": t_end + 0.01, "recording": False, "demo_id": "demo_0001"})],
         meta={"scenario": "unit"},
     )
