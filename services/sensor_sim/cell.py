@@ -63,16 +63,6 @@ def quat_to_mat(q: np.ndarray) -> np.ndarray:
     return out.reshape(3, 3)
 
 
-def quats_to_mats(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (n, 3, 3) of unit quaternions (n, 4) [w, x, y, z]."""
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], 1)
-
-
 def mat_to_quat(r: np.ndarray) -> np.ndarray:
     out = np.empty(4)
     mujoco.mju_mat2Quat(out, np.ascontiguousarray(r, float).reshape(9))
@@ -86,7 +76,10 @@ def tool_wrench(q_sensor: np.ndarray, mass: float, com: np.ndarray) -> np.ndarra
     return np.concatenate([f, _cross(np.asarray(com, float), f)])
 
 
-def parse_cmd(msg: Mapping[str, Any], config: CellConfig = CellConfig()) -> RobotCommand:
+DEFAULT_CONFIG = CellConfig()
+
+
+def parse_cmd(msg: Mapping[str, Any], config: CellConfig = DEFAULT_CONFIG) -> RobotCommand:
     """Validate a `robot/cmd` payload (schema, then ranges and workspace) into a `RobotCommand`.
 
     Raises `CommandError` saying what is wrong.
@@ -131,7 +124,7 @@ class Cell(Robot):
     """The physics of one teaching cell for one layout and tool; `t0` continues the clock of a previous cell."""
 
     def __init__(self, layout: mdl.Layout, tool: mdl.ToolSpec, seed: int = 0,
-                 config: CellConfig = CellConfig(), t0: float = 0.0) -> None:
+                 config: CellConfig = DEFAULT_CONFIG, t0: float = 0.0) -> None:
         self.layout = layout
         self.tool_spec = tool
         self.config = config
@@ -149,6 +142,9 @@ class Cell(Robot):
         d = mujoco.MjData(m)
         self.m, self.d = m, d
         self._flange_qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in ("x", "y", "z", "rz", "ry", "rx")])
+        dof0 = int(m.jnt_dofadr[m.joint("x").id])
+        if dof0 != 0 or m.jnt_dofadr[m.joint("rx").id] != N_FLANGE_DOF - 1:
+            raise RuntimeError("the cell model must list the flange joints first")
         self._finger_qadr = np.array([m.jnt_qposadr[m.joint(f"finger_{s}").id] for s in "lr"])
         self._finger_dadr = np.array([m.jnt_dofadr[m.joint(f"finger_{s}").id] for s in "lr"])
         self._gripper_body = m.body("gripper").id
@@ -163,7 +159,10 @@ class Cell(Robot):
         self._object_geom_mask = np.zeros(m.ngeom, bool)
         for g in self._object_geoms.values():
             self._object_geom_mask[g] = True
-        self._weld = {n: m.equality(f"hold_{n}").id for n in self.layout.objects}
+        self._standin = {n: m.body(f"held_{n}").id for n in self.layout.objects}
+        self._standin_geoms = {n: np.flatnonzero(m.geom_bodyid == b) for n, b in self._standin.items()}
+        self._object_rgba = {n: m.geom_rgba[g].copy() for n, g in self._object_geoms.items()}
+        self._subtree = [b for b in range(m.nbody) if self._in_subtree(b, self._gripper_body)]
         self._jac_p = np.zeros((3, m.nv))
         self._jac_r = np.zeros((3, m.nv))
         self._stiffness = np.array(self.config.stiffness, float)
@@ -172,9 +171,11 @@ class Cell(Robot):
         self._wrench = np.zeros(6)
         self._push = np.zeros(6)
         self.held: str | None = None
+        self._finger_goal = mdl.FINGER_TRAVEL
         self._grip_cmd = "open"
         self._grip_cmd_t = -1.0
         self._grip_settled = True
+        self._still_since: float | None = None
         self._status = -1
         # home: tool pointing down, fingers open
         d.qpos[self._finger_qadr] = mdl.FINGER_TRAVEL
@@ -184,7 +185,8 @@ class Cell(Robot):
         d.ctrl[:6] = self._target
         mujoco.mj_forward(m, d)
         if self.layout.held:
-            self._start_holding(self.layout.held)
+            self._hold_from_start(self.layout.held)
+        self._tool = self._compute_tool()
         self._last = RobotSample(self.t, np.zeros(6), self.tcp_pose(), self.width, self._status)
         self._settle(0.1)
 
@@ -206,19 +208,16 @@ class Cell(Robot):
     @property
     def tool(self) -> dict[str, Any]:
         """Gripper (with add-on) plus the held object: mass and centre of mass in the sensor frame."""
+        return self._tool
+
+    def _compute_tool(self) -> dict[str, Any]:
         m, d = self._model()
-        mass = float(m.body_subtreemass[self._gripper_body])
-        com_w = d.subtree_com[self._gripper_body] * mass
-        name = self.tool_spec.name
-        if self.held is not None:
-            b = self._object_body[self.held]
-            om = float(m.body_subtreemass[b])
-            com_w = com_w + d.xipos[b] * om
-            mass += om
-            name = f"{name}+{self.held}"
-        com_w = com_w / mass
+        mujoco.mj_kinematics(m, d)
+        mass = float(sum(m.body_mass[b] for b in self._subtree))
+        com_w = sum(d.xipos[b] * m.body_mass[b] for b in self._subtree) / mass
         r = d.site_xmat[self._ft_site].reshape(3, 3)
         com_s = r.T @ (com_w - d.site_xpos[self._ft_site])
+        name = self.tool_spec.name if self.held is None else f"{self.tool_spec.name}+{self.held}"
         return {"name": name, "mass": round(mass, 6), "com": [round(float(c), 6) for c in com_s]}
 
     # ----- commands ----------------------------------------------------------------------------------------
@@ -244,9 +243,9 @@ class Cell(Robot):
         self._grip_cmd_t = self.t
         self._grip_settled = False
         self._status = 0
+        self._finger_goal = 0.0 if cmd == "close" else mdl.FINGER_TRAVEL
         if cmd == "open" and self.held is not None:
-            self.d.eq_active[self._weld[self.held]] = False
-            self.held = None
+            self._release()
 
     def toggle_gripper(self) -> str:
         """The gripper pedal: close an open gripper, open a closed one; returns the new command."""
@@ -261,7 +260,7 @@ class Cell(Robot):
         ctrl = np.empty((n, 8))
         steps = np.arange(1, n + 1)
         ctrl[:, :6] = d.ctrl[:6] + (steps / n)[:, None] * (self._target - d.ctrl[:6])
-        goal = 0.0 if self._grip_cmd == "close" else mdl.FINGER_TRAVEL
+        goal = self._finger_goal
         f0 = float(d.ctrl[6])
         if f0 == goal:
             ctrl[:, 6:8] = goal
@@ -270,23 +269,12 @@ class Cell(Robot):
             ctrl[:, 6] = ctrl[:, 7] = f0 + travel if goal > f0 else f0 - travel
         self._apply_forces()
         raw = np.empty((n, m.nsensordata))
-        if self.held is None:
-            for i in range(n):
-                d.ctrl[:] = ctrl[i]
-                mujoco.mj_step(m, d)
-                raw[i] = d.sensordata
-            ft = -raw[:, :6]
-        else:
-            b = self._object_body[self.held]
-            hold = np.empty((n, 9))
-            for i in range(n):
-                d.ctrl[:] = ctrl[i]
-                mujoco.mj_step(m, d)
-                raw[i] = d.sensordata
-                hold[i, :6] = d.cfrc_int[b]
-                hold[i, 6:] = d.xipos[b]
-            ft = -raw[:, :6] - self._held_load(hold, raw[:, 6:13])
-        t = self.t0 + d.time - m.opt.timestep * np.arange(n - 1, -1, -1)
+        for i in range(n):
+            d.ctrl[:] = ctrl[i]
+            mujoco.mj_step(m, d)
+            raw[i] = d.sensordata
+        ft = -raw[:, :6]
+        t = np.round(self.t0 + d.time - m.opt.timestep * np.arange(n - 1, -1, -1), 6)
         ft += self._bias + self._rng.standard_normal((n, 6)) * self._noise_std
         pose = raw[:, 6:13].copy()
         pose[pose[:, 4] < 0, 3:] *= -1  # one hemisphere: the tool points down, so qx stays positive
@@ -298,7 +286,7 @@ class Cell(Robot):
     # ----- state ---------------------------------------------------------------------------------------------
     @property
     def t(self) -> float:
-        return self.t0 + (self.d.time if self.d is not None else 0.0)
+        return round(self.t0 + (self.d.time if self.d is not None else 0.0), 6)
 
     @property
     def width(self) -> float:
@@ -336,15 +324,13 @@ class Cell(Robot):
     def env_contacts(self) -> list[tuple[str, str]]:
         """Contacts between the robot (gripper, fingers, held object) and the environment, as geom names.
 
-        Finger contacts with a free object that is not held are grasping, not environment contacts.
+        While the fingers move, their contacts with a free object are grasping, not environment contacts.
         """
         m, d = self._model()
         if d.ncon == 0:
             return []
         g = d.contact.geom[: d.ncon]
-        robot = self._gripper_geom_mask.copy()
-        if self.held is not None:
-            robot[self._object_geoms[self.held]] = True
+        robot = self._gripper_geom_mask
         r1, r2 = robot[g[:, 0]], robot[g[:, 1]]
         sel = r1 != r2
         if not sel.any():
@@ -352,7 +338,7 @@ class Cell(Robot):
         out = []
         for a, b in g[sel]:
             rg, eg = (a, b) if robot[a] else (b, a)
-            if rg in self._finger_geoms and self._object_geom_mask[eg]:
+            if self._status == 0 and rg in self._finger_geoms and self._object_geom_mask[eg]:
                 continue
             out.append((mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, rg) or str(rg),
                         mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, eg) or str(eg)))
@@ -363,15 +349,14 @@ class Cell(Robot):
 
     def object_pose(self, name: str) -> np.ndarray:
         """[x, y, z, qw, qx, qy, qz] of a movable object's origin (bottom centre)."""
-        b = self._object_body[name]
+        b = self._standin[name] if name == self.held else self._object_body[name]
         return np.concatenate([self.d.xpos[b], self.d.xquat[b]])
 
     def reset_objects(self) -> None:
         """Put every movable object back where the layout has it (for executing a taught task again)."""
         m, d = self._model()
         if self.held is not None:
-            d.eq_active[self._weld[self.held]] = False
-            self.held = None
+            self._release()
         for name, (x, y, yaw) in self.layout.objects.items():
             adr = m.jnt_qposadr[m.joint(name).id]
             d.qpos[adr:adr + 7] = [x, y, 0.0, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
@@ -417,16 +402,10 @@ class Cell(Robot):
         return np.array([*pos, a, b, c])
 
     def _apply_forces(self) -> None:
-        """Feed-forward wrench at the TCP and held-object gravity compensation onto the flange joints;
-        the person's push on the gripper body."""
+        """Feed-forward wrench at the TCP onto the flange joints; the person's push on the gripper body."""
         m, d = self._model()
         d.qfrc_applied[:] = 0
         f = self._wrench[:3].copy()
-        if self.held is not None:
-            b = self._object_body[self.held]
-            mujoco.mj_jacBodyCom(m, d, self._jac_p, None, b)
-            d.qfrc_applied[:N_FLANGE_DOF] += self._jac_p[:, :N_FLANGE_DOF].T @ np.array(
-                [0.0, 0.0, GRAVITY * m.body_subtreemass[b]])
         if np.any(self._wrench):
             mujoco.mj_jacSite(m, d, self._jac_p, self._jac_r, self._tcp_site)
             d.qfrc_applied[:N_FLANGE_DOF] += (self._jac_p[:, :N_FLANGE_DOF].T @ f
@@ -438,17 +417,6 @@ class Cell(Robot):
             xf[3:] = self._push[3:] + _cross(lever, self._push[:3])
         else:
             xf[3:] = 0.0
-
-    def _held_load(self, hold: np.ndarray, tcp: np.ndarray) -> np.ndarray:
-        """The held object's load on the sensor (sensor frame), per step: MuJoCo leaves weld forces out of
-        its force sensors, so it is taken from the object's own balance (the force its joint transmits,
-        `cfrc_int`, which for a welded free body is the weld's wrench on it) and moved onto the gripper."""
-        f_o, tau_o, com = hold[:, 3:6], hold[:, 0:3], hold[:, 6:9]
-        r = quats_to_mats(tcp[:, 3:])
-        p_site = tcp[:, :3] - r[:, :, 2] * mdl.SENSOR_TO_TCP
-        tau = tau_o + _cross(com - p_site, f_o)
-        # the weld pulls the gripper with -wrench; the flange balances it, the sensor reads the reverse
-        return np.concatenate([np.einsum("nji,nj->ni", r, f_o), np.einsum("nji,nj->ni", r, tau)], axis=1)
 
     def _settle(self, seconds: float) -> None:
         """Let objects come to rest before anything is measured (the clock starts after this)."""
@@ -482,48 +450,92 @@ class Cell(Robot):
         goal = 0.0 if self._grip_cmd == "close" else mdl.FINGER_TRAVEL
         at_goal = bool(np.all(np.abs(d.qpos[self._finger_qadr] - goal) < 5e-4))
         if not started or v > 0.003:
+            self._still_since = None
             return
+        if self._still_since is None:
+            self._still_since = self.t
+        stalled = self.t - self._still_since > 0.1  # blocked (e.g. a finger against a fixture): it stops
         if self._grip_cmd == "close":
             obj = self._grasped_object()
             if obj is not None:
                 self._start_holding(obj)
                 self._status = 1
-            elif at_goal:
+            elif at_goal or stalled:
                 self._status = -1
             else:
                 return
-        elif at_goal:
+        elif at_goal or stalled:
             self._status = -1
         else:
             return
         self._grip_settled = True
+        self._still_since = None
+
+    def _hold_from_start(self, name: str) -> None:
+        """Start state with `name` already between the closed fingers."""
+        m, d = self._model()
+        spec = mdl.OBJECTS[name]
+        tcp = self.tcp_pose()
+        adr = m.jnt_qposadr[m.joint(name).id]
+        d.qpos[adr:adr + 3] = tcp[:3] - np.array([0, 0, spec.grasp_height])
+        d.qpos[adr + 3:adr + 7] = [1, 0, 0, 0]
+        d.qpos[self._finger_qadr] = spec.parts[-1].half[0]
+        d.ctrl[6:8] = spec.parts[-1].half[0]
+        self._grip_cmd = "close"
+        mujoco.mj_forward(m, d)
+        self._start_holding(name)
 
     def _start_holding(self, name: str) -> None:
-        """Weld the object to the gripper where it is now (a physical grasp was found)."""
+        """A physical grasp was found: the stand-in inside the gripper takes the object's place, pose and mass."""
         m, d = self._model()
-        b = self._object_body[name]
-        if self.layout.held == name and not self.held and d.time == 0.0:
-            # start state: the object is already between the closed fingers
-            spec = mdl.OBJECTS[name]
-            tcp = self.tcp_pose()
-            adr = m.jnt_qposadr[m.joint(name).id]
-            d.qpos[adr:adr + 3] = tcp[:3] - np.array([0, 0, spec.grasp_height])
-            d.qpos[adr + 3:adr + 7] = [1, 0, 0, 0]
-            half = spec.parts[-1].half[0]
-            d.qpos[self._finger_qadr] = half
-            d.ctrl[6:8] = 0.0
-            self._grip_cmd = "close"
-            mujoco.mj_forward(m, d)
-        gb = self._gripper_body
-        rel_p = d.xmat[gb].reshape(3, 3).T @ (d.xpos[b] - d.xpos[gb])
+        b, h, gb = self._object_body[name], self._standin[name], self._gripper_body
+        m.body_pos[h] = d.xmat[gb].reshape(3, 3).T @ (d.xpos[b] - d.xpos[gb])
         qinv = np.empty(4)
         mujoco.mju_negQuat(qinv, d.xquat[gb])
-        rel_q = np.empty(4)
-        mujoco.mju_mulQuat(rel_q, qinv, d.xquat[b])
-        e = self._weld[name]
-        m.eq_data[e, 0:3] = 0.0
-        m.eq_data[e, 3:6] = rel_p
-        m.eq_data[e, 6:10] = rel_q
-        d.eq_active[e] = True
+        mujoco.mju_mulQuat(m.body_quat[h], qinv, d.xquat[b])
+        for attr in ("body_mass", "body_inertia", "body_ipos", "body_iquat"):
+            getattr(m, attr)[h] = getattr(m, attr)[b]
+        m.geom_contype[self._standin_geoms[name]] = mdl.HELD_CONTYPE
+        m.geom_conaffinity[self._standin_geoms[name]] = mdl.HELD_CONAFFINITY
+        m.body_contype[h], m.body_conaffinity[h] = mdl.HELD_CONTYPE, mdl.HELD_CONAFFINITY  # broadphase filter
+        m.geom_rgba[self._standin_geoms[name]] = self._object_rgba[name]
+        self._park(name, True)
+        self._finger_goal = float(np.mean(d.qpos[self._finger_qadr]))
         self.held = name
         self._status = 1
+        mujoco.mj_forward(m, d)
+        self._tool = self._compute_tool()
+
+    def _release(self) -> None:
+        """The fingers open: the free object comes back where the stand-in is, moving as the gripper did."""
+        m, d = self._model()
+        name = self.held
+        h = self._standin[name]
+        adr = m.jnt_qposadr[m.joint(name).id]
+        dadr = m.jnt_dofadr[m.joint(name).id]
+        d.qpos[adr:adr + 3] = d.xpos[h]
+        d.qpos[adr + 3:adr + 7] = d.xquat[h]
+        d.qvel[dadr:dadr + 3] = d.qvel[:3]
+        d.qvel[dadr + 3:dadr + 6] = 0.0
+        self._park(name, False)
+        m.geom_contype[self._standin_geoms[name]] = 0
+        m.geom_conaffinity[self._standin_geoms[name]] = 0
+        m.body_contype[h] = m.body_conaffinity[h] = 0
+        m.geom_rgba[self._standin_geoms[name]] = 0.0
+        m.body_mass[h] = 0.0
+        m.body_inertia[h] = 0.0
+        self.held = None
+        mujoco.mj_forward(m, d)
+        self._tool = self._compute_tool()
+
+    def _park(self, name: str, parked: bool) -> None:
+        """A parked free object floats where it is without collisions or colour (its stand-in is shown)."""
+        m, d = self._model()
+        g = self._object_geoms[name]
+        m.geom_contype[g] = 0 if parked else 1
+        m.geom_conaffinity[g] = 0 if parked else 1
+        m.body_contype[self._object_body[name]] = m.body_conaffinity[self._object_body[name]] = 0 if parked else 1
+        m.geom_rgba[g] = 0.0 if parked else self._object_rgba[name]
+        m.body_gravcomp[self._object_body[name]] = 1.0 if parked else 0.0
+        dadr = m.jnt_dofadr[m.joint(name).id]
+        d.qvel[dadr:dadr + 6] = 0.0

@@ -148,10 +148,12 @@ def _hole_block(x: float, y: float, yaw: float) -> str:
     geoms = [_box("hole_bottom", (w, w, bottom / 2), (0, 0, bottom / 2), rgba)]
     wall_h = (top - bottom) / 2
     # four walls around the hole, each as long as needed to close the corners
-    geoms.append(_box("hole_wall_px", ((w - h) / 2, w, wall_h - c / 2), ((w + h) / 2, 0, bottom + wall_h - c / 2), rgba))
-    geoms.append(_box("hole_wall_nx", ((w - h) / 2, w, wall_h - c / 2), (-(w + h) / 2, 0, bottom + wall_h - c / 2), rgba))
-    geoms.append(_box("hole_wall_py", (h, (w - h) / 2, wall_h - c / 2), (0, (w + h) / 2, bottom + wall_h - c / 2), rgba))
-    geoms.append(_box("hole_wall_ny", (h, (w - h) / 2, wall_h - c / 2), (0, -(w + h) / 2, bottom + wall_h - c / 2), rgba))
+    wz, zc = wall_h - c / 2, bottom + wall_h - c / 2
+    off = (w + h) / 2
+    geoms.append(_box("hole_wall_px", ((w - h) / 2, w, wz), (off, 0, zc), rgba))
+    geoms.append(_box("hole_wall_nx", ((w - h) / 2, w, wz), (-off, 0, zc), rgba))
+    geoms.append(_box("hole_wall_py", (h, (w - h) / 2, wz), (0, off, zc), rgba))
+    geoms.append(_box("hole_wall_ny", (h, (w - h) / 2, wz), (0, -off, zc), rgba))
     # chamfers: a slab per side whose inner face runs from (h, top - c) up to (h + c, top)
     t = c / 4
     face = c * math.sqrt(2) / 2
@@ -199,15 +201,36 @@ def _fixture(name: str, x: float, y: float, yaw: float) -> str:
     raise ValueError(f"unknown fixture {name!r}; expected one of: {', '.join(FIXTURES)}")
 
 
+#: collision bits: the environment and free objects collide with everything; the gripper (housing and
+#: fingers) and the held-object stand-ins collide with the environment but not with each other
+ENV_BITS = 'contype="1" conaffinity="1"'
+GRIPPER_BITS = 'contype="4" conaffinity="1"'
+HELD_CONTYPE, HELD_CONAFFINITY = 2, 1
+
+
 def _object(spec: ObjectSpec, x: float, y: float, yaw: float, z: float = 0.0) -> str:
     geoms = "".join(
-        _box(f"{spec.name}_{i}", p.half, p.pos, spec.rgba, f'mass="{p.mass:.6g}"') for i, p in enumerate(spec.parts)
+        _box(f"{spec.name}_{i}", p.half, p.pos, spec.rgba, f'mass="{p.mass:.6g}" {ENV_BITS}')
+        for i, p in enumerate(spec.parts)
     )
     return (f'<body name="{spec.name}" pos="{x:.6g} {y:.6g} {z:.6g}" quat="{_fmt(_yaw_quat(yaw))}">'
             f'<freejoint name="{spec.name}"/>{geoms}</body>')
 
 
-def _gripper(tool: ToolSpec) -> str:
+def _held_standin(spec: ObjectSpec) -> str:
+    """A copy of an object inside the gripper subtree, inert until the object is grasped.
+
+    On a grasp the cell gives it the object's pose, mass and collisions and parks the free object, so the
+    FT sensor weighs the held object and feels its contacts exactly as MuJoCo computes them (its force
+    sensors leave out equality-constraint forces, so a weld would not be measured)."""
+    geoms = "".join(
+        _box(f"held_{spec.name}_{i}", p.half, p.pos, "0 0 0 0", 'mass="0" contype="0" conaffinity="0"')
+        for i, p in enumerate(spec.parts)
+    )
+    return f'<body name="held_{spec.name}" gravcomp="1">{geoms}</body>'
+
+
+def _gripper(tool: ToolSpec, objects: list[str]) -> str:
     addon = ""
     if tool.addon_mass > 0:
         addon = (f'<geom name="addon" type="box" size="0.015 0.015 0.015" pos="{_fmt(tool.addon_pos)}" '
@@ -217,16 +240,18 @@ def _gripper(tool: ToolSpec) -> str:
         f'<body name="finger_{s}" pos="0 0 0" gravcomp="1">'
         f'<joint name="finger_{s}" type="slide" axis="{sign} 0 0" range="0 {FINGER_TRAVEL}" damping="4" '
         f'armature="0.01"/>'
-        f'<geom name="finger_{s}" type="box" size="{FINGER_HALF_X} 0.011 0.03" pos="{sign * FINGER_HALF_X:.6g} 0 {fz:.6g}" '
-        f'mass="0.05" friction="1.2 0.02 0.001" rgba="0.3 0.3 0.3 1"/></body>'
+        f'<geom name="finger_{s}" type="box" size="{FINGER_HALF_X} 0.011 0.03" '
+        f'pos="{sign * FINGER_HALF_X:.6g} 0 {fz:.6g}" '
+        f'mass="0.05" friction="0.3 0.005 0.0001" rgba="0.3 0.3 0.3 1" {GRIPPER_BITS}/></body>'
         for s, sign in (("l", -1), ("r", 1))
     )
     return (
         f'<body name="gripper" quat="{_fmt(DOWN_Q)}" gravcomp="1">'
         f'<site name="ft" size="0.01"/>'
         f'<geom name="housing" type="box" size="0.05 0.025 0.035" pos="0 0 0.04" mass="{tool.housing_mass:.6g}" '
-        f'rgba="0.5 0.5 0.55 1"/>{addon}'
-        f'<site name="tcp" pos="0 0 {SENSOR_TO_TCP}" size="0.005"/>{fingers}</body>'
+        f'rgba="0.5 0.5 0.55 1" {GRIPPER_BITS}/>{addon}'
+        f'<site name="tcp" pos="0 0 {SENSOR_TO_TCP}" size="0.005"/>{fingers}'
+        + "".join(_held_standin(OBJECTS[n]) for n in objects) + "</body>"
     )
 
 
@@ -234,18 +259,15 @@ def build_xml(layout: Layout, tool: ToolSpec) -> str:
     """The MJCF text of the cell for one layout and tool."""
     fixtures = "".join(_fixture(n, *pose) for n, pose in layout.fixtures.items())
     objects = "".join(_object(OBJECTS[n], *pose) for n, pose in layout.objects.items())
-    welds = "".join(
-        f'<weld name="hold_{n}" body1="gripper" body2="{n}" active="false" solref="0.004 1"/>' for n in layout.objects
-    )
     mu = layout.friction
     return f"""<mujoco model="intap_cell">
-  <option timestep="{TIMESTEP}" integrator="implicitfast" cone="pyramidal" noslip_iterations="0"/>
+  <option timestep="{TIMESTEP}" integrator="implicitfast" cone="pyramidal" iterations="20" ls_iterations="8"
+          tolerance="1e-7"/>
   <default><geom friction="{mu:.4g} 0.005 0.0001" solref="0.01 1" solimp="0.95 0.99 0.001"/></default>
   <worldbody>
     <light pos="0.4 0 1.5" dir="0 0 -1"/>
     <geom name="table" type="box" size="{_fmt(TABLE_HALF)}" pos="{TABLE_CENTRE[0]} {TABLE_CENTRE[1]} {-TABLE_HALF[2]}"
           rgba="0.75 0.7 0.6 1"/>
-    {fixtures}{objects}
     <body name="flange" gravcomp="1">
       <joint name="x" type="slide" axis="1 0 0"/>
       <joint name="y" type="slide" axis="0 1 0"/>
@@ -254,11 +276,11 @@ def build_xml(layout: Layout, tool: ToolSpec) -> str:
       <joint name="ry" type="hinge" axis="0 1 0" armature="0.002"/>
       <joint name="rx" type="hinge" axis="1 0 0" armature="0.002"/>
       <inertial pos="0 0 0" mass="0.4" diaginertia="0.002 0.002 0.002"/>
-      {_gripper(tool)}
+      {_gripper(tool, list(layout.objects))}
     </body>
+    {fixtures}{objects}
   </worldbody>
   <contact><exclude body1="finger_l" body2="finger_r"/></contact>
-  <equality>{welds}</equality>
   <actuator>
     <position name="x" joint="x" kp="800" kv="60"/>
     <position name="y" joint="y" kp="800" kv="60"/>

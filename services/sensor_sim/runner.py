@@ -7,8 +7,9 @@ at 1 Hz), `sim/truth` (when a skill ends). Every payload passes `shared.schema.v
 
 Ground truth (`TruthTracker`) is decided physically: a gripper skill spans the fingers' motion (status 0);
 a contact skill starts at the first contact between robot and environment (or the first touch of the
-person's hand on the gripper for User) and ends when the contact ends, or, when the contact stays
-(a peg left in its hole, an object set down), when the person stops pushing; everything else is Move.
+person's hand on the gripper for User) and ends when the contact ends (gaps under `CONTACT_GAP` are
+bounces), or, when the contact stays (a peg left in its hole, an object pushed onto the table), where
+the gripper starts to open; everything else is Move.
 """
 
 from __future__ import annotations
@@ -21,9 +22,10 @@ from typing import Any
 import numpy as np
 
 from services.sensor_sim import model as mdl
-from services.sensor_sim.cell import Cell, CellConfig, parse_cmd
+from services.sensor_sim.cell import DEFAULT_CONFIG, Cell, CellConfig, CommandError, parse_cmd
+from services.sensor_sim.scenarios import SCENARIOS
 from services.sensor_sim.scenarios import scenario as get_scenario
-from services.sensor_sim.teacher import TICK, PROFILES, Observation, Teacher, TeacherKnobs, TeacherProfile
+from services.sensor_sim.teacher import PROFILES, TICK, Observation, Step, Teacher, TeacherKnobs, profile
 from shared import keys
 from shared import skills as sk
 
@@ -35,9 +37,7 @@ POSE_EVERY = 2  # 250 Hz
 GRIPPER_EVERY = 5  # 100 Hz
 STATE_EVERY = 500  # 1 Hz
 #: a contact must be gone this long before a contact skill is over (bounces at impact do not end it)
-CONTACT_GAP = 0.06
-#: after the person's intent ended, a remaining contact counts as pushing above this force (N)
-RELEASED_FORCE = 2.0
+CONTACT_GAP = 0.15
 
 
 @dataclass
@@ -62,12 +62,20 @@ class TruthTracker:
         self._prev_status = status
         self._holding_before = status == 1
         self._gap_since: float | None = None
+        self._seq = -1
+        self._ended_seq = -1
         self.done: list[dict[str, Any]] = []
 
-    def update(self, t: float, status: int, in_contact: bool, intent: str | None, pushing: bool,
-               force: float, gripper_cmd: str) -> list[dict[str, Any]]:
-        """Feed one tick; returns the segments that ended now."""
+    def update(self, t: float, status: int, in_contact: bool, intent: str | None, intent_seq: int,
+               pushing: bool, gripper_cmd: str) -> list[dict[str, Any]]:
+        """Feed one tick; returns the segments that ended now.
+
+        `intent`/`intent_seq`: the contact skill the person is doing and its number; a skill whose contact
+        has ended is not resumed by a touch under the same number (e.g. while lifting off)."""
         out: list[dict[str, Any]] = []
+        if intent_seq == self._ended_seq:
+            intent = None
+        self._seq = intent_seq
         if status == 0 and self._prev_status != 0:
             self._holding_before = self._prev_status == 1
         if self._prev_status == 0 and status != 0:
@@ -83,12 +91,14 @@ class TruthTracker:
                 out += self._switch(t, "gripper")
             return out
         want = sk.MOVE
-        if pushing:
+        if pushing or (intent == sk.USER and self.label == sk.USER):
             want = sk.USER
+        elif intent == sk.PEG_IN_HOLE and self.label == sk.PEG_IN_HOLE:
+            want = intent  # the peg may hang free in the hole for a moment: still being inserted
         elif in_contact and intent in sk.CONTACT_SKILLS:
             want = intent
-        elif in_contact and self.label in sk.CONTACT_SKILLS and force >= RELEASED_FORCE:
-            want = self.label
+        elif in_contact and self.label in sk.CONTACT_SKILLS and intent is None:
+            want = self.label  # pushing is over but the contact stays (a peg in its hole): until the gripper acts
         if want == self.label:
             self._gap_since = None
             return out
@@ -99,6 +109,7 @@ class TruthTracker:
             if t - self._gap_since < CONTACT_GAP - 1e-9:
                 return out
             end, self._gap_since = self._gap_since, None
+            self._ended_seq = self._seq
             return out + self._switch(end, sk.MOVE)
         self._gap_since = None
         return out + self._switch(t, want)
@@ -125,7 +136,7 @@ class TruthTracker:
 class CellRunner:
     """The simulator's loop: a cell, optionally a teacher demonstrating, and the messages they produce."""
 
-    def __init__(self, config: CellConfig = CellConfig(), seed: int = 0) -> None:
+    def __init__(self, config: CellConfig = DEFAULT_CONFIG, seed: int = 0) -> None:
         self.config = config
         self.cell = Cell(mdl.Layout(), mdl.TOOLS[0], seed=seed, config=config)
         self.cell.connect()
@@ -155,13 +166,19 @@ class CellRunner:
         sc = get_scenario(scenario)
         if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**32:
             raise ValueError(f"seed must be an integer in [0, 2**32), got {seed!r}")
-        rng = np.random.default_rng([seed, sorted(get_scenario_names()).index(scenario)])
+        rng = np.random.default_rng([seed, list(SCENARIOS).index(scenario)])
         layout, plan = sc.build(rng)
+        return self.start_plan(plan, layout, seed, knobs, teacher, scenario, rng)
+
+    def start_plan(self, plan: list[Step], layout: mdl.Layout, seed: int = 0, knobs: TeacherKnobs | None = None,
+                   teacher: str | None = None, name: str = "custom",
+                   rng: np.random.Generator | None = None) -> DemoInfo:
+        """Like `start_demo`, for a plan and layout of your own (e.g. one skill under test)."""
+        rng = np.random.default_rng(seed) if rng is None else rng
         tool = mdl.TOOLS[int(rng.integers(len(mdl.TOOLS)))]
-        who: TeacherProfile = PROFILES[int(rng.integers(len(PROFILES)))]
-        if teacher is not None:
-            who = next((p for p in PROFILES if p.name == teacher), None) or _unknown_teacher(teacher)
+        who = PROFILES[int(rng.integers(len(PROFILES)))] if teacher is None else profile(teacher)
         k = knobs if knobs is not None else who.knobs
+        scenario = name
         if self.recording:
             self._pending += self._set_recording(False)
         self.cell = Cell(layout, tool, seed=int(rng.integers(2**31)), config=self.config, t0=self.t)
@@ -180,7 +197,6 @@ class CellRunner:
         """Execute a `robot/cmd` payload; raises `CommandError` (a ValueError) on bad input, state unchanged."""
         cmd = parse_cmd(msg, self.config)
         if self.teacher is not None and not self.teacher.done:
-            from services.sensor_sim.cell import CommandError
             raise CommandError("robot/cmd refused: the simulated teacher is guiding the robot")
         self.cell.send(cmd)
 
@@ -259,8 +275,8 @@ class CellRunner:
         cell.push_gripper(act.push)
         if self._truth is not None:
             out += [(keys.SIM_TRUTH, seg) for seg in self._truth.update(
-                cell.t, cell.status, in_contact, act.intent, act.push is not None,
-                float(np.linalg.norm(contact[:3])), cell.gripper_command)]
+                cell.t, cell.status, in_contact, act.intent, act.intent_seq, act.push is not None,
+                cell.gripper_command)]
         for pedal in act.pedals:
             out += self._pedal(pedal)
         if teacher.done and not self.recording:
@@ -292,11 +308,3 @@ class CellRunner:
             msgs.append((keys.ROBOT_TOOL, {**self._last_tool, "t": t}))
         return msgs
 
-
-def get_scenario_names() -> list[str]:
-    from services.sensor_sim.scenarios import SCENARIOS
-    return list(SCENARIOS)
-
-
-def _unknown_teacher(name: str) -> TeacherProfile:
-    raise ValueError(f"unknown teacher {name!r}; expected one of: {', '.join(p.name for p in PROFILES)}")

@@ -30,7 +30,9 @@ class Scenario:
     build: Callable[[np.random.Generator], tuple[mdl.Layout, list[Step]]]
 
 
-def _jit(rng: np.random.Generator, x: float, y: float, d: float = 0.025, yaw: float = 0.3) -> tuple[float, float, float]:
+def _jit(rng: np.random.Generator, x: float, y: float, d: float = 0.025,
+         yaw: float = 0.3) -> tuple[float, float, float]:
+    """A nominal spot moved by up to d and turned by up to yaw."""
     return (float(x + rng.uniform(-d, d)), float(y + rng.uniform(-d, d)), float(rng.uniform(-yaw, yaw)))
 
 
@@ -48,7 +50,8 @@ def _stamping(correct: bool) -> Callable[[np.random.Generator], tuple[mdl.Layout
         s = _mirror(rng)
         stamp = _jit(rng, 0.34, -0.16 * s)
         layout = mdl.Layout(objects={"stamp": stamp},
-                            fixtures={"ink_pad": _jit(rng, 0.47, 0.0, yaw=0.2), "paper": _jit(rng, 0.38, 0.19 * s, yaw=0.2)},
+                            fixtures={"ink_pad": _jit(rng, 0.47, 0.0, yaw=0.2),
+                                      "paper": _jit(rng, 0.38, 0.19 * s, yaw=0.2)},
                             friction=_friction(rng))
         plan = [Step(sk.PICK, "stamp"), Step(sk.PRESS, "ink_pad")]
         if correct:
@@ -98,8 +101,8 @@ def _thesis_sequence(rng: np.random.Generator) -> tuple[mdl.Layout, list[Step]]:
     return layout, plan
 
 
-#: free table spots of the random layout (away from its fixtures and objects)
-_RANDOM_SPOTS = ((0.42, 0.0), (0.30, 0.02), (0.55, 0.0))
+#: free table spots of the random layout (away from its fixtures and objects); y of the last one mirrored
+_RANDOM_SPOTS = ((0.42, 0.0), (0.30, 0.0), (0.56, 0.0), (0.42, -0.16))
 
 
 def _random(rng: np.random.Generator) -> tuple[mdl.Layout, list[Step]]:
@@ -110,21 +113,26 @@ def _random(rng: np.random.Generator) -> tuple[mdl.Layout, list[Step]]:
                                   "disc": _jit(rng, 0.55, 0.17 * s, d=0.02, yaw=0.0)},
                         friction=_friction(rng))
 
+    free = [int(i) for i in rng.permutation(len(_RANDOM_SPOTS))]
+
     def spot() -> tuple[float, float]:
-        x, y = _RANDOM_SPOTS[int(rng.integers(len(_RANDOM_SPOTS)))]
-        return float(x + rng.uniform(-0.03, 0.03)), float(y + rng.uniform(-0.04, 0.04))
+        """A table spot no other step of this plan uses (so nothing is pressed onto a set-down block)."""
+        x, y = _RANDOM_SPOTS[free.pop()]
+        return float(x + rng.uniform(-0.02, 0.02)), float(s * y + rng.uniform(-0.02, 0.02))
 
     def slide_from(p: tuple[float, float]) -> dict[str, tuple[float, float]]:
-        a, length = rng.uniform(0, 2 * math.pi), rng.uniform(0.05, 0.1)
+        a, length = rng.uniform(0, 2 * math.pi), rng.uniform(0.04, 0.07)
         return {"to": (p[0] + length * math.cos(a), p[1] + length * math.sin(a))}
 
     def contact_step(kind: str) -> Step:
+        if kind == sk.CONTOUR:
+            return Step(sk.CONTOUR, "disc")
         p = spot()
         if kind == sk.SLIDE:
             return Step(sk.SLIDE, at=p, extra=slide_from(p))
         if kind == "press_slide":
             return Step(sk.PRESS, at=p, then_slide=True, extra={"slide_to": slide_from(p)["to"]})
-        return Step(kind, at=p if kind == sk.PRESS else None)
+        return Step(kind, at=p)
 
     # with the gripper closed: Press, Slide and Contour (in any order, maybe a Press straight into a Slide)
     closed_kinds = [sk.PRESS, sk.SLIDE, sk.CONTOUR]
@@ -170,6 +178,3 @@ def scenario(name: str) -> Scenario:
     except KeyError:
         raise ValueError(f"unknown scenario {name!r}; expected one of: {', '.join(SCENARIOS)}") from None
 
-
-def tools() -> tuple[mdl.ToolSpec, ...]:
-    return mdl.TOOLS

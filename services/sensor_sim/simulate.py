@@ -8,7 +8,8 @@ generated recording is exactly what a live recording of the simulator would be. 
 from __future__ import annotations
 
 from services.sensor_sim.runner import CellRunner, Message
-from services.sensor_sim.scenarios import SCENARIOS, scenario as get_scenario
+from services.sensor_sim.scenarios import SCENARIOS
+from services.sensor_sim.scenarios import scenario as get_scenario
 from services.sensor_sim.teacher import TeacherKnobs
 from shared import keys
 from shared.recording import Recording
@@ -23,12 +24,10 @@ def demo_messages(scenario: str, seed: int = 0, knobs: TeacherKnobs | None = Non
     runner = CellRunner(seed=seed)
     info = runner.start_demo(scenario, seed, knobs, teacher)
     messages = runner.run_demo()
-    states = [m["t"] for k, m in messages if k == keys.TEACH_STATE and "t" in m]
-    starts = [m["t"] for k, m in messages if k == keys.TEACH_STATE and m["recording"]]
-    stops = [m["t"] for k, m in messages if k == keys.TEACH_STATE and not m["recording"]]
-    if not starts or not stops or not states:
+    pedals = [m["t"] for k, m in messages if k == keys.TEACH_PEDAL and m["pedal"] == "teach"]
+    if len(pedals) < 2:
         raise RuntimeError(f"demonstration {info.demo_id} has no complete recording")
-    t0, t1 = starts[0], stops[-1]
+    t0, t1 = pedals[0], pedals[1]
     kept: list[Message] = []
     for key, m in messages:
         t = m.get("t")

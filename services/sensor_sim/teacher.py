@@ -32,7 +32,7 @@ Script = Generator[None, None, None]
 class TeacherKnobs:
     """How a person demonstrates; each field: meaning, documented range, default."""
 
-    speed: float = 1.0  # scale of free-motion speed; 0.4..2.0; 1.0: peak 0.15..0.35 m/s
+    speed: float = 1.0  # scale of free-motion speed; 0.4..2.0; 1.0: peak 0.2..0.4 m/s
     force: float = 1.0  # scale of contact forces; 0.5..2.0; 1.0: Press 10..20 N, Slide 6..14 N
     tremor: float = 1.0  # scale of the 1-3 Hz hand tremor; 0..3; 1.0: ~0.6 mm and ~4 % of the force
     hesitation: float = 0.3  # probability that a move pauses midway; 0..1
@@ -91,6 +91,7 @@ class Step:
     at: tuple[float, ...] | None = None
     then_slide: bool = False  # a Press followed by a Slide without breaking contact
     forceful: bool | None = None  # a Place: force a forceful set-down (None: the knob decides)
+    #: further parameters: "to"/"slide_to" (x, y) slide end, "on" surface of a Place, "force" (N) of a Press
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -118,6 +119,7 @@ class HandAction:
     push: np.ndarray | None  # (6,) a push on the gripper below the sensor (User Interaction)
     pedals: list[str]
     intent: str | None  # the contact skill being performed, if any
+    intent_seq: int  # counts the contact skills begun: a new skill, even of the same kind, has a new number
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -166,6 +168,7 @@ class Teacher:
         self.stiffness: np.ndarray | None = None
         self.push: np.ndarray | None = None
         self.intent: str | None = None
+        self.intent_seq = 0
         self._pedals: list[str] = []
         self.obs: Observation | None = None
         self.done = False
@@ -188,7 +191,7 @@ class Teacher:
         pedals, self._pedals = self._pedals, []
         return HandAction(p=self.p + self._tremor(obs.t)[:3], q=self.q, wrench=self.wrench.copy(),
                           stiffness=self.stiffness, push=None if self.push is None else self.push.copy(),
-                          pedals=pedals, intent=self.intent)
+                          pedals=pedals, intent=self.intent, intent_seq=self.intent_seq)
 
     def _tremor(self, t: float) -> np.ndarray:
         return self._trem_a * np.sin(2 * math.pi * self._trem_f * t + self._trem_ph).sum(0)
@@ -205,14 +208,14 @@ class Teacher:
             yield
 
     def _pause(self) -> Script:
-        yield from self._wait(self._u(0.15, 0.6) * self.k.pause + 0.05)
+        yield from self._wait(self._u(0.1, 0.4) * self.k.pause + 0.05)
 
     def _pedal(self, name: str) -> Script:
         self._pedals.append(name)
         yield
 
     def _peak_speed(self) -> float:
-        return min(0.5, max(0.1, self.k.speed * self._u(0.15, 0.35)))
+        return min(0.5, max(0.1, self.k.speed * self._u(0.2, 0.4)))
 
     def _move(self, p: np.ndarray, q: np.ndarray | None = None, speed: float | None = None,
               hesitate: bool = True) -> Script:
@@ -265,9 +268,15 @@ class Teacher:
         step = direction * speed * TICK
         for _ in range(int(max_dist / (speed * TICK))):
             if self.obs is not None and self.obs.in_contact:
+                self.p = self.obs.pose[:3].copy()  # a person stops where the touch is felt
                 return
             self.p = self.p + step
             yield
+
+    def _begin(self, label: str) -> None:
+        """Start a contact skill (the truth takes its start from the physics, not from here)."""
+        self.intent = label
+        self.intent_seq += 1
 
     def _felt(self, normal: np.ndarray) -> float:
         return float(np.dot(self.obs.contact[:3], normal)) if self.obs is not None else 0.0
@@ -301,13 +310,15 @@ class Teacher:
 
     def _ramp_profile(self, level: float, hold: float, energetic: bool) -> tuple[Callable[[float], float], float]:
         rise, fall = self._u(0.2, 0.5), self._u(0.15, 0.35)
-        over, over_t = (self._u(1.4, 1.9), self._u(0.12, 0.3)) if energetic else (1.0, 0.0)
+        over, over_t = (self._u(1.3, 1.7), self._u(0.15, 0.35)) if energetic else (1.0, 0.0)
+        if energetic:
+            rise = self._u(0.05, 0.12)
         dip_t = self._u(0.3, 0.7) * hold if self.rng.random() < self.k.hesitation else -1.0
         total = rise + hold + fall
 
         def f(tau: float) -> float:
-            if energetic and tau < over_t:
-                return level * over * math.sin(math.pi * tau / over_t) + level * min(1.0, tau / rise)
+            if energetic and tau < over_t:  # a burst on top of a fast rise
+                return level * ((over - 1) * math.sin(math.pi * tau / over_t) + min_jerk(tau / rise))
             if tau < rise:
                 v = level * min_jerk(tau / rise)
             elif tau < rise + hold:
@@ -333,14 +344,14 @@ class Teacher:
         return self._holding
 
     def _press(self, xy: np.ndarray, surface_z: float, then_slide: bool = False,
-               slide_to: np.ndarray | None = None) -> Script:
+               slide_to: np.ndarray | None = None, force: float | None = None) -> Script:
         z_c = self._contact_height(surface_z)
         energetic = self._energetic()
         yield from self._transit(np.array([xy[0], xy[1], z_c + self._u(0.02, 0.05)]), self._tilted())
-        self.intent = skills.PRESS
+        self._begin(skills.PRESS)
         speed = self._u(0.08, 0.15) if energetic else self._u(0.015, 0.04)
         yield from self._approach(np.array([0, 0, -1.0]), speed, 0.12)
-        level = self.k.force * self._u(10, 20)
+        level = self.k.force * self._u(10, 20) if force is None else force
         hold = self.k.duration * self._u(0.8, 2.0)
         prof, total = self._ramp_profile(level, hold, energetic)
         up = np.array([0, 0, 1.0])
@@ -357,7 +368,7 @@ class Teacher:
         z_c = self._contact_height(surface_z)
         energetic = self._energetic()
         yield from self._transit(np.array([xy[0], xy[1], z_c + self._u(0.02, 0.04)]), self._tilted())
-        self.intent = skills.SLIDE
+        self._begin(skills.SLIDE)
         speed = self._u(0.06, 0.12) if energetic else self._u(0.015, 0.04)
         yield from self._approach(np.array([0, 0, -1.0]), speed, 0.12)
         yield from self._slide_from_here(to, self.k.force * self._u(6, 14), energetic, ramp_in=True)
@@ -367,12 +378,13 @@ class Teacher:
         if ramp_in:
             prof, _ = self._ramp_profile(level, 10.0, energetic)
             yield from self._hold_force(up, prof, self._u(0.3, 0.6))
-        self.intent = skills.SLIDE
+        if self.intent != skills.SLIDE:
+            self._begin(skills.SLIDE)
         start = self.p.copy()
         end = np.array([to[0], to[1], start[2]])
         strokes = int(self.rng.integers(1, 3))
         length = float(np.linalg.norm(end - start)) * strokes
-        duration = max(0.6, 1.875 * length / (self.k.speed * self._u(0.04, 0.1))) * min(1.5, self.k.duration)
+        duration = max(0.6, 1.875 * length / (self.k.speed * self._u(0.06, 0.15))) * min(1.3, self.k.duration)
 
         def path(tau: float) -> np.ndarray:
             s = min_jerk(tau / duration) * strokes
@@ -406,7 +418,7 @@ class Teacher:
         energetic = self._energetic()
         yield from self._transit(np.array([*(centre[:2] + radial[:2] * (r_c + self._u(0.02, 0.04))), h]),
                                  self._tilted())
-        self.intent = skills.CONTOUR
+        self._begin(skills.CONTOUR)
         yield from self._approach(-radial, self._u(0.06, 0.1) if energetic else self._u(0.015, 0.035), 0.08)
         level = self.k.force * self._u(6, 12)
         duration = max(1.0, abs(sweep) * r_c / (self.k.speed * self._u(0.03, 0.07))) * min(1.5, self.k.duration)
@@ -439,7 +451,7 @@ class Teacher:
         xy = np.array([hx + e * math.cos(ang), hy + e * math.sin(ang)])
         q = tool_quat(self._nearest_yaw(yaw), *(self.rng.normal(0, math.radians(1.0), 2)))
         yield from self._transit(np.array([xy[0], xy[1], z_top + self._u(0.01, 0.025)]), q)
-        self.intent = skills.PEG_IN_HOLE
+        self._begin(skills.PEG_IN_HOLE)
         k_lat = self._u(150, 300)
         self.stiffness = np.array([k_lat, k_lat, 800.0, 6.0, 6.0, 6.0])
         push = self.k.force * self._u(3, 6)
@@ -466,12 +478,12 @@ class Teacher:
         yield from self._move(self.p + np.array([self._u(-0.05, 0.05), self._u(-0.05, 0.05), self._u(0.0, 0.05)]))
         yield from self._pause()
         pushes = int(self.rng.integers(1, 3))
-        self.intent = skills.USER
+        self._begin(skills.USER)
         self.stiffness = np.array([700, 700, 700, 15, 15, 15.0])
         for _ in range(pushes):
             d = self.rng.normal(0, 1, 3) * np.array([1, 1, 0.4])
             d /= np.linalg.norm(d)
-            level = self.k.force * self._u(8, 20)
+            level = min(25.0, self.k.force * self._u(8, 18))
             twist = self.rng.normal(0, 0.4, 3)
             prof, total = self._ramp_profile(level, self.k.duration * self._u(0.4, 1.2), self._energetic())
             for i in range(round(total / TICK)):
@@ -516,12 +528,13 @@ class Teacher:
         forceful = bool(self.rng.random() < self.k.forceful_setdown) if forceful is None else forceful
         yield from self._transit(np.array([at[0], at[1], z_c + self._u(0.015, 0.03)]), q)
         if forceful:
-            self.intent = skills.PRESS
+            self._begin(skills.PRESS)
             yield from self._approach(np.array([0, 0, -1.0]), self._u(0.08, 0.15), 0.08)
             level = self.k.force * self._u(8, 18)
             prof, total = self._ramp_profile(level, self._u(0.15, 0.5), True)
             yield from self._hold_force(np.array([0, 0, 1.0]), prof, total)
             self.wrench = np.zeros(6)
+            self.p[2] = self.obs.pose[2] + 0.0005
             yield from self._wait(self._u(0.05, 0.15))
             self.intent = None
         else:
@@ -541,7 +554,7 @@ class Teacher:
         yield from self._wait(self._u(0.1, 0.3))
 
     def _gripper_in_air(self) -> Script:
-        yield from self._move(self.p + np.array([self._u(-0.06, 0.06), self._u(-0.06, 0.06), self._u(0.0, 0.06)]))
+        yield from self._move(self.p + np.array([self._u(-0.04, 0.04), self._u(-0.04, 0.04), self._u(0.05, 0.1)]))
         yield from self._pause()
         yield from self._open_or_close()
 
@@ -600,7 +613,7 @@ class Teacher:
         elif s == skills.PRESS:
             to = step.extra.get("slide_to")
             yield from self._press(self._where(step) + jitter, self._surface_z(step.target), step.then_slide,
-                                   None if to is None else np.array(to, float))
+                                   None if to is None else np.array(to, float), step.extra.get("force"))
         elif s == skills.SLIDE:
             yield from self._slide(self._where(step) + jitter, self._surface_z(step.target),
                                    np.array(step.extra["to"], float))

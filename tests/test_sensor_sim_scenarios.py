@@ -1,0 +1,100 @@
+"""Simulated demonstrations end to end on real MuJoCo: truth per scenario, determinism, message schemas."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.sensor_sim.simulate import SCENARIOS, demo_messages, simulate
+from services.sensor_sim.teacher import TeacherKnobs
+from shared import keys
+from shared import skills as sk
+from shared.schema import TimeGuard, validate
+
+CALM = TeacherKnobs(forceful_setdown=0.0)
+
+#: the skills of each scenario in order, Moves left out (thesis section 5.3 and fig. 3.2)
+EXPECTED = {
+    "stamping": [sk.PICK, sk.PRESS, sk.PRESS, sk.PLACE],
+    "stamping-incorrect": [sk.PICK, sk.PRESS, sk.PLACE],
+    "assembly": [sk.PICK, sk.SLIDE, sk.PLACE, sk.PICK, sk.PLACE, sk.PRESS],
+    "assembly-incorrect": [sk.PICK, sk.SLIDE, sk.PLACE, sk.PRESS],
+}
+
+
+def _labels(truth: list[dict]) -> list[str]:
+    return [s["label"] for s in truth]
+
+
+def _check_contiguous(rec) -> None:  # noqa: ANN001
+    truth = rec.truth
+    assert truth[0]["t_start"] == pytest.approx(rec.meta["t_start"])
+    assert truth[-1]["t_end"] == pytest.approx(rec.meta["t_end"])
+    for a, b in zip(truth, truth[1:], strict=False):
+        assert a["t_end"] == pytest.approx(b["t_start"])
+        assert a["label"] != b["label"]
+    assert all(s["t_end"] > s["t_start"] for s in truth)
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+def test_each_task_scenario_has_its_skills_in_order(name: str) -> None:
+    rec = simulate(name, 7, CALM)
+    _check_contiguous(rec)
+    assert [x for x in _labels(rec.truth) if x != sk.MOVE] == EXPECTED[name]
+    assert rec.meta["scenario"] == name and rec.meta["seed"] == 7
+    assert {"knobs", "teacher", "tool", "layout"} <= set(rec.meta)
+
+
+def test_the_thesis_sequence_is_reproduced_with_press_then_slide_in_one_contact() -> None:
+    rec = simulate("thesis-sequence", 3, CALM)
+    _check_contiguous(rec)
+    assert _labels(rec.truth) == [sk.MOVE, sk.PEG_IN_HOLE, sk.PLACE, sk.MOVE, sk.CLOSE_GRIPPER, sk.MOVE, sk.PRESS,
+                                  sk.SLIDE, sk.MOVE, sk.USER, sk.MOVE]
+
+
+def test_a_forceful_set_down_creates_the_surplus_press_before_the_place() -> None:
+    rec = simulate("stamping", 7, TeacherKnobs(forceful_setdown=1.0))
+    labels = [x for x in _labels(rec.truth) if x != sk.MOVE]
+    assert labels == [sk.PICK, sk.PRESS, sk.PRESS, sk.PRESS, sk.PLACE]
+
+
+def test_random_demonstrations_cover_every_skill() -> None:
+    rec = simulate("random", 11)
+    _check_contiguous(rec)
+    assert set(_labels(rec.truth)) == set(sk.SKILLS)
+
+
+def test_simulation_is_deterministic_by_seed() -> None:
+    a, b, c = simulate("stamping-incorrect", 4), simulate("stamping-incorrect", 4), simulate("stamping-incorrect", 5)
+    assert np.array_equal(a.ft, b.ft) and np.array_equal(a.pose, b.pose) and a.truth == b.truth
+    assert a.meta == b.meta
+    assert a.ft.shape != c.ft.shape or not np.array_equal(a.ft, c.ft)
+
+
+def test_every_message_passes_its_schema_in_time_order() -> None:
+    messages, meta = demo_messages("thesis-sequence", 2)
+    guard = TimeGuard()
+    seen = set()
+    for key, msg in messages:
+        validate(key, msg)
+        seen.add(key)
+        if key in (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.TEACH_PEDAL):
+            guard.check(key, msg["t"])
+    assert {keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.ROBOT_TOOL, keys.TEACH_PEDAL,
+            keys.TEACH_STATE, keys.SIM_TRUTH} <= seen
+    ft_t = np.array([m["t"] for k, m in messages if k == keys.ROBOT_FT])
+    assert np.allclose(np.diff(ft_t), 0.002, atol=1e-6)  # 500 Hz
+    pedals = [m["pedal"] for k, m in messages if k == keys.TEACH_PEDAL]
+    assert pedals[0] == "teach" and pedals[-1] == "teach" and "gripper" in pedals
+
+
+def test_an_unknown_scenario_is_a_clear_error() -> None:
+    with pytest.raises(ValueError, match="unknown scenario 'stomping'.*stamping"):
+        simulate("stomping", 0)
+    assert {"stamping", "stamping-incorrect", "assembly", "assembly-incorrect", "thesis-sequence",
+            "random"} <= set(SCENARIOS)
+
+
+def test_knobs_out_of_range_are_refused() -> None:
+    with pytest.raises(ValueError, match="speed"):
+        TeacherKnobs(speed=10.0)
