@@ -308,10 +308,6 @@ class Cell(Robot):
             q = -q
         return np.concatenate([d.site_xpos[self._tcp_site], q])
 
-    def flange_velocity(self) -> np.ndarray:
-        """Linear velocity of the guided flange (= of the TCP up to rotation), base frame."""
-        return self.d.qvel[:3].copy()
-
     def contact_wrench(self, ft: np.ndarray | None = None) -> np.ndarray:
         """The latest reading with the tool's static load removed, in the base frame [f, tau about sensor]."""
         ft = self._last.ft if ft is None else ft
