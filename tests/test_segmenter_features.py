@@ -18,6 +18,7 @@ from services.segmenter.features import (
     feature_names,
     segment_features,
     sliding_features,
+    window_matrix_features,
 )
 
 N_TS = len(SERIES) * len(TSFRESH_MINIMAL)
@@ -111,3 +112,14 @@ def test_directional_features_tell_pressing_down_from_pressing_sideways() -> Non
     assert set(DIRECTIONAL_FEATURES) <= set(fd)
     with pytest.raises(ValueError, match="unknown feature variant"):
         segment_features(down, [(0, 20)], "other")
+
+
+def test_segment_features_equal_per_segment_windows() -> None:
+    """The ragged computation over many segments equals each segment computed as one window."""
+    ch = _channels(120, seed=3)
+    ch[:, 11:14] /= np.linalg.norm(ch[:, 11:14], axis=1, keepdims=True)
+    spans = [(0, 1), (0, 2), (3, 20), (10, 35), (40, 41), (50, 120)]
+    ours = segment_features(ch, spans, "directional")
+    for row, (a, b) in zip(ours, spans, strict=True):
+        ref = window_matrix_features(ch[a:b].T[None], "directional")[0]
+        np.testing.assert_allclose(row, ref, rtol=1e-10, atol=1e-12)

@@ -5,7 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.segmenter.semantic import Flags, Segment, compute_flags, fill_gaps, semantic_segments
+from services.segmenter.semantic import (
+    ContactRule,
+    Flags,
+    Segment,
+    compute_flags,
+    contact_flag,
+    contact_from_levels,
+    fill_gaps,
+    semantic_segments,
+)
 from shared.skills import CLOSE_GRIPPER, CONTACT, MOVE, OPEN_GRIPPER, PICK, PLACE
 
 
@@ -72,11 +81,27 @@ def test_flags_from_measurements() -> None:
     wrench = np.zeros((7, 6))
     wrench[5, 2] = 5.5  # just over 5 N
     wrench[6, 3:] = [1.5, 1.5, 0]  # |tau| 2.12 Nm
-    f = compute_flags(width, status, wrench)
+    f = compute_flags(width, status, contact_flag(wrench))
     assert f.open.tolist() == [True, True, True, False, False, False, False]
     assert f.moving.tolist() == [False, False, True, True, True, False, False]
     assert f.holding.tolist() == [False] * 5 + [True, True]  # last value held while moving
     assert f.contact.tolist() == [False] * 5 + [True, True]
     # carried state: a piece that starts while moving keeps the holding flag of the piece before
-    g = compute_flags(width[2:], status[2:], wrench[2:], prev_width=1.0, prev_holding=True)
+    g = compute_flags(width[2:], status[2:], contact_flag(wrench[2:]), prev_holding=True)
     assert g.holding.tolist()[:3] == [True] * 3 and g.moving[0]
+
+
+def test_contact_rule_hysteresis_and_onset() -> None:
+    force = np.array([0, 1, 3, 4, 6, 4, 3, 6, 1.5, 0, 3, 3, 0, 2.5, 6])
+    wrench = np.zeros((len(force), 6))
+    wrench[:, 2] = force
+    thesis = ContactRule.thesis()
+    assert contact_from_levels(*thesis.levels(wrench), thesis.lookahead).tolist() == (force > 5).tolist()
+    rule = ContactRule(lookahead=2)
+    got = contact_from_levels(*rule.levels(wrench), rule.lookahead)
+    # 3 N at index 2 is two samples before 6 N: onset; stays through 4, 3 N; released at 1.5 N;
+    # the 3 N bump at 10-11 never reaches 5 N; at 13 the onset is one sample before 6 N
+    expected = [0, 0, 1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0, 1, 1]
+    assert got.astype(int).tolist() == expected
+    # the same flags from a piece that starts at a run start (as the online segmenter computes them)
+    np.testing.assert_array_equal(contact_from_levels(*rule.levels(wrench[9:]), 2), got[9:])

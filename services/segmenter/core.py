@@ -12,7 +12,15 @@ from services.segmenter import combined as cb
 from services.segmenter.features import sample_channels, segment_features, sliding_features
 from services.segmenter.model import SegmentationModel
 from services.segmenter.resample import DT, Signals, prepare
-from services.segmenter.semantic import Flags, Segment, compute_flags, fill_gaps, semantic_segments
+from services.segmenter.semantic import (
+    ContactRule,
+    Flags,
+    Segment,
+    compute_flags,
+    contact_from_levels,
+    fill_gaps,
+    semantic_segments,
+)
 from shared.recording import Recording
 from shared.skills import GRIPPER_SKILLS
 
@@ -23,13 +31,14 @@ MIN_SEGMENT = 20  # samples: 0.4 s (thesis 3.2)
 class SegmenterConfig:
     """Choices where this implementation improves on the thesis; `thesis()` gives the thesis's own."""
 
+    contact: ContactRule = ContactRule()  # semantic: hysteresis and onset look-ahead of the Contact flag
     contact_ends_on_gripper: bool = True  # semantic: a contact skill ends when the gripper starts moving
-    semantic_gate: bool = True  # combined: contact labels only where the semantic Contact flag says so
+    semantic_gate: bool = False  # combined: contact labels only where the semantic Contact flag says so
     min_segment: int = MIN_SEGMENT
 
     @classmethod
     def thesis(cls) -> SegmenterConfig:
-        return cls(contact_ends_on_gripper=False, semantic_gate=False)
+        return cls(contact=ContactRule.thesis(), contact_ends_on_gripper=False, semantic_gate=False)
 
 
 @dataclass
@@ -84,7 +93,9 @@ def segment_signals(sig: Signals, model: SegmentationModel,
     """Segment prepared 50 Hz signals."""
     config = config or SegmenterConfig()
     n = len(sig)
-    flags: Flags = compute_flags(sig.width, sig.status, sig.wrench)
+    high, low = config.contact.levels(sig.wrench)
+    contact = contact_from_levels(high, low, config.contact.lookahead)
+    flags: Flags = compute_flags(sig.width, sig.status, contact)
     sem = fill_gaps(semantic_segments(flags, config.contact_ends_on_gripper), n)
     channels = sample_channels(sig)
     dd = cb.runs(data_driven_labels(model, channels))

@@ -78,19 +78,23 @@ def sample_channels(sig: Signals, a: int = 0, b: int | None = None) -> np.ndarra
 
 
 def tsfresh_minimal(x: np.ndarray) -> np.ndarray:
-    """(..., 10) tsfresh's minimal features of series along the last axis, calculator by calculator."""
-    return np.stack([
-        np.sum(x, axis=-1),
-        np.median(x, axis=-1),
-        np.mean(x, axis=-1),
-        np.full(x.shape[:-1], float(x.shape[-1])),
-        np.std(x, axis=-1),
-        np.var(x, axis=-1),
-        np.sqrt(np.mean(np.square(x), axis=-1)),
-        np.max(x, axis=-1),
-        np.max(np.absolute(x), axis=-1),
-        np.min(x, axis=-1),
-    ], axis=-1)
+    """(..., 10) tsfresh's minimal features of series along the last axis.
+
+    The same arithmetic as tsfresh's calculators (numpy's own reductions), sharing the intermediate
+    results: np.mean is the sum over the length, np.std the root of np.var, the absolute maximum the
+    larger of |max| and |min|, the median the middle (or mean of the two middle) of a partition.
+    """
+    n = x.shape[-1]
+    x = np.ascontiguousarray(x)
+    total = np.sum(x, axis=-1)
+    mean = total / n
+    var = np.var(x, axis=-1)
+    hi, lo = np.max(x, axis=-1), np.min(x, axis=-1)
+    k = n // 2
+    part = np.partition(x, (k - 1, k) if n % 2 == 0 else k, axis=-1)
+    median = (part[..., k - 1] + part[..., k]) / 2 if n % 2 == 0 else part[..., k]
+    return np.stack([total, median, mean, np.full(total.shape, float(n)), np.sqrt(var), var,
+                     np.sqrt(np.mean(np.square(x), axis=-1)), hi, np.maximum(np.abs(hi), np.abs(lo)), lo], axis=-1)
 
 
 def _contact_features(win: np.ndarray) -> np.ndarray:
@@ -165,17 +169,75 @@ def sliding_features(channels: np.ndarray, variant: str, lo: int = 0, hi: int | 
     return window_matrix_features(win, variant)
 
 
+def _ragged_minimal(v: np.ndarray, seg: np.ndarray, offsets: np.ndarray, lengths: np.ndarray,
+                    mean: np.ndarray) -> np.ndarray:
+    """(P, C, 10) tsfresh's minimal features of P consecutive runs of the rows of v (T, C)."""
+    n = lengths[:, None].astype(float)
+    total = np.add.reduceat(v, offsets, axis=0)
+    dev = v - mean[seg]
+    var = np.add.reduceat(dev * dev, offsets, axis=0) / n
+    hi, lo = np.maximum.reduceat(v, offsets, axis=0), np.minimum.reduceat(v, offsets, axis=0)
+    lo_mid, hi_mid = offsets + (lengths - 1) // 2, offsets + lengths // 2
+    median = np.empty_like(total)
+    for c in range(v.shape[1]):
+        ordered = v[np.lexsort((v[:, c], seg)), c]
+        median[:, c] = (ordered[lo_mid] + ordered[hi_mid]) / 2
+    rms = np.sqrt(np.add.reduceat(v * v, offsets, axis=0) / n)
+    return np.stack([total, median, mean, np.broadcast_to(n, total.shape), np.sqrt(var), var, rms, hi,
+                     np.maximum(np.abs(hi), np.abs(lo)), lo], axis=-1)
+
+
 def segment_features(channels: np.ndarray, segments: list[tuple[int, int]], variant: str) -> np.ndarray:
-    """(len(segments), n_features): each [start, end) of `channels` as one window; same-length segments
-    are computed together."""
-    out = np.empty((len(segments), len(feature_names(variant))))
-    by_len: dict[int, list[int]] = {}
-    for k, (s, e) in enumerate(segments):
-        if e <= s:
-            raise ValueError(f"empty segment [{s}, {e})")
-        by_len.setdefault(e - s, []).append(k)
-    for length, ks in by_len.items():
-        starts = np.array([segments[k][0] for k in ks])
-        win = channels[starts[:, None] + np.arange(length)].transpose(0, 2, 1)
-        out[ks] = window_matrix_features(win, variant)
-    return out
+    """(len(segments), n_features): each [start, end) of `channels` as one window of its own length.
+
+    All segments at once over their concatenated samples (numpy's `reduceat`), so a pool of segments of
+    many lengths costs a few array operations; the values equal `window_matrix_features` of each segment
+    up to the order of summation.
+    """
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown feature variant {variant!r}; expected one of {', '.join(VARIANTS)}")
+    bounds = np.asarray(segments, dtype=np.int64).reshape(-1, 2)
+    starts, ends = bounds[:, 0], bounds[:, 1]
+    if np.any(ends <= starts):
+        k = int(np.flatnonzero(ends <= starts)[0])
+        raise ValueError(f"empty segment [{starts[k]}, {ends[k]})")
+    lengths = ends - starts
+    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    seg = np.repeat(np.arange(len(bounds)), lengths)
+    local = np.arange(len(seg)) - offsets[seg]
+    x = channels[starts[seg] + local]
+    n = lengths[:, None].astype(float)
+    mean = np.add.reduceat(x, offsets, axis=0) / n  # (P, C): every channel's mean
+    parts = [_ragged_minimal(x[:, _NORMS], seg, offsets, lengths, mean[:, _NORMS]).reshape(len(bounds), -1)]
+
+    force, torque, contact = x[:, 3], x[:, 4], x[:, _CONTACT] > 0.5
+    big = np.iinfo(np.int64).max
+    has = np.add.reduceat(contact.astype(np.int64), offsets) > 0
+    first = np.minimum.reduceat(np.where(contact, local, big), offsets)
+    last = np.maximum.reduceat(np.where(contact, local, -1), offsets)
+    masked = np.where(contact, force, -np.inf)
+    peak_force = np.maximum.reduceat(masked, offsets)
+    peak = np.minimum.reduceat(np.where(contact & (masked == peak_force[seg]), local, big), offsets)
+    first, last, peak = (np.where(has, i, 0) for i in (first, last, peak))
+    f_first, f_peak, f_last = (force[offsets + i] for i in (first, peak, last))
+    slope_to = np.where(has & (peak > first), (f_peak - f_first) / (np.maximum(peak - first, 1) * DT), 0.0)
+    slope_from = np.where(has & (last > peak), (f_last - f_peak) / (np.maximum(last - peak, 1) * DT), 0.0)
+    movement = np.linalg.norm(channels[ends - 1, _POS] - channels[starts, _POS], axis=1)
+    fc, tc = force - mean[seg, 3], torque - mean[seg, 4]
+    denom = np.sqrt(np.add.reduceat(fc * fc, offsets) * np.add.reduceat(tc * tc, offsets))
+    corr = np.where(denom > 1e-12, np.add.reduceat(fc * tc, offsets) / np.maximum(denom, 1e-300), 0.0)
+    parts.append(np.stack([mean[:, _POWER_F], mean[:, _POWER_T], slope_to, slope_from,
+                           np.add.reduceat(contact.astype(float), offsets) * DT, movement, corr], axis=1))
+
+    if variant == "directional":
+        half = lengths // 2
+        padded = np.concatenate([x[:, _FDIR], np.zeros((1, 3))])
+        first_half = np.add.reduceat(padded, np.stack([offsets, offsets + np.maximum(half, 1)], 1).ravel(),
+                                     axis=0)[::2] / np.maximum(half, 1)[:, None]
+        second_half = np.add.reduceat(padded, np.stack([offsets + half, offsets + lengths], 1).ravel(),
+                                      axis=0)[::2] / (lengths - half)[:, None]
+        parts.append(np.stack([
+            mean[:, _VERTICAL], mean[:, _ALIGN], np.linalg.norm(mean[:, _FDIR], axis=1),
+            np.linalg.norm(mean[:, _VDIR], axis=1), _angle(first_half, second_half), mean[:, _TAU_PER_F],
+        ], axis=1))
+    return np.concatenate(parts, axis=1)

@@ -60,10 +60,26 @@ class SvmArrays:
     dual_coef: np.ndarray
     intercept: np.ndarray
     n_support: np.ndarray
-    _sv_sq: np.ndarray = field(init=False, repr=False)
+    _sv_scaled: np.ndarray = field(init=False, repr=False)
+    _sv_term: np.ndarray = field(init=False, repr=False)
+    _pair_coef: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        self._sv_sq = np.sum(self.sv * self.sv, axis=1)
+        # exp(-g |z - s|^2) = exp(2g z.s - g |z|^2 - g |s|^2); one matrix holds every pair's coefficients
+        self._sv_scaled = np.ascontiguousarray((2.0 * self.gamma) * self.sv.T)
+        self._sv_term = self.gamma * np.sum(self.sv * self.sv, axis=1)
+        n = len(self.classes)
+        starts = np.concatenate([[0], np.cumsum(self.n_support)])
+        coef = np.zeros((len(self.sv), n * (n - 1) // 2))
+        k = 0
+        for i in range(n):
+            si = slice(starts[i], starts[i + 1])
+            for j in range(i + 1, n):
+                sj = slice(starts[j], starts[j + 1])
+                coef[si, k] = self.dual_coef[j - 1, si]
+                coef[sj, k] = self.dual_coef[i, sj]
+                k += 1
+        self._pair_coef = coef
 
     @classmethod
     def from_pipeline(cls, pipe: Pipeline) -> SvmArrays:
@@ -77,20 +93,12 @@ class SvmArrays:
     def ovo(self, x: np.ndarray) -> np.ndarray:
         """(n, n_pairs) one-vs-one decision values, pairs (0,1), (0,2), ... as libsvm."""
         z = (x - self.mean) / self.scale
-        d2 = np.sum(z * z, axis=1)[:, None] + self._sv_sq[None, :] - 2.0 * z @ self.sv.T
-        kern = np.exp(-self.gamma * np.maximum(d2, 0.0))
-        starts = np.concatenate([[0], np.cumsum(self.n_support)])
-        n = len(self.classes)
-        out = np.empty((len(x), n * (n - 1) // 2))
-        k = 0
-        for i in range(n):
-            si = slice(starts[i], starts[i + 1])
-            for j in range(i + 1, n):
-                sj = slice(starts[j], starts[j + 1])
-                out[:, k] = (kern[:, si] @ self.dual_coef[j - 1, si] + kern[:, sj] @ self.dual_coef[i, sj]
-                             + self.intercept[k])
-                k += 1
-        return out
+        arg = z @ self._sv_scaled
+        arg -= self._sv_term
+        arg -= (self.gamma * np.sum(z * z, axis=1))[:, None]
+        np.minimum(arg, 0.0, out=arg)  # the squared distance is never negative
+        np.exp(arg, out=arg)
+        return arg @ self._pair_coef + self.intercept
 
     def decision(self, x: np.ndarray) -> np.ndarray:
         """(n, n_classes) one-vs-rest scores (sklearn's `decision_function` with shape "ovr")."""

@@ -45,6 +45,7 @@ from services.segmenter.semantic import (
     Segment,
     SemanticStateMachine,
     compute_flags,
+    contact_from_levels,
     fill_gaps,
 )
 from shared import keys
@@ -103,8 +104,8 @@ class OnlineSegmenter:
         self._bias: np.ndarray | None = None
         self._machine = SemanticStateMachine(self.config.contact_ends_on_gripper)
         self._flagged = 0  # grid samples stepped through the state machine
-        self._prev_width: float | None = None
         self._prev_holding = False
+        self._levels = _Rows(2)  # per grid sample: above the contact thresholds, above the release levels
         self._contact: list[bool] = []
         self._sem: list[Segment] = []
         self._guesses: dict[int, str] = {}  # contact segment start -> guessed label
@@ -193,17 +194,25 @@ class OnlineSegmenter:
             if decided or final:
                 self._bias = bias
         if self._bias is not None:
-            self._step_semantic()
+            self._step_semantic(final)
             self._solve_ready(final)
 
-    def _step_semantic(self) -> None:
-        a, b = self._flagged, self._grid.n
+    def _step_semantic(self, final: bool) -> None:
+        rule = self.config.contact
+        n = self._grid.n
+        if n > self._levels.n:
+            high, low = rule.levels(self._grid.view[self._levels.n:n, 1:7] - self._bias)
+            self._levels.extend(np.column_stack([high, low]))
+        a, b = self._flagged, n if final else n - rule.delay()
         if b <= a:
             return
+        high, low = (self._levels.view[:, 0] > 0.5), (self._levels.view[:, 1] > 0.5)
+        before = np.flatnonzero(~low[:a])
+        s = int(before[-1]) + 1 if len(before) else 0  # the contact rule looks back to this run's start
+        contact = contact_from_levels(high[s:n], low[s:n], rule.lookahead)[a - s:b - s]
         g = self._grid.view[a:b]
-        wrench = g[:, 1:7] - self._bias
-        flags = compute_flags(g[:, 14], g[:, 15], wrench, self._prev_width, self._prev_holding)
-        self._prev_width, self._prev_holding = float(g[-1, 14]), bool(flags.holding[-1])
+        flags = compute_flags(g[:, 14], g[:, 15], contact, self._prev_holding)
+        self._prev_holding = bool(flags.holding[-1])
         self._contact.extend(flags.contact.tolist())
         for i, row in enumerate(zip(*flags, strict=True)):
             seg = self._machine.step(a + i, tuple(bool(x) for x in row))

@@ -35,8 +35,8 @@ MAX_GAP_S = 0.25
 #: the bias is looked for in this first part of a recording (then the online segmenter need not wait long)
 BIAS_SEARCH_S = 5.0
 BIAS_WINDOW = 20  # samples: 0.4 s
-STILL_SPEED = 0.005  # m/s
-STILL_OMEGA = 0.05  # rad/s
+STILL_SPEED = 0.02  # m/s: a hand-guided robot at rest still trembles a little
+STILL_OMEGA = 0.1  # rad/s
 STILL_FORCE_STD = 0.5  # N
 
 

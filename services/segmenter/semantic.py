@@ -2,10 +2,12 @@
 algorithm 1.
 
 Flags per 50 Hz sample: OpenGripper (width > 0.6), HoldingObject (gripper status, the last value held
-while the gripper moves), GripperMoving (status 0 or the width changing) and Contact (|F| > 5 N or
-|tau| > 2 Nm). Each skill is IDLE until its preconditions (and over-all conditions) hold, then ACTIVE
-until its postconditions hold (DONE: a segment) or its over-all conditions fail (back to IDLE). After a
-DONE every skill is reset and the next skill may start at the same sample, so segments tile the time.
+while the gripper moves), GripperMoving (status 0: the gripper's own report; a width that changes while
+the gripper reports no motion is the fingers yielding to a contact, not a gripper action) and Contact
+(|F| > 5 N or |tau| > 2 Nm, see `ContactRule`). Each skill is IDLE until its preconditions (and
+over-all conditions) hold, then ACTIVE until its postconditions hold (DONE: a segment) or its over-all
+conditions fail (back to IDLE). After a DONE every skill is reset and the next skill may start at the
+same sample, so segments tile the time.
 
 Two readings of the table that the thesis leaves open, chosen here and kept selectable:
 - Move's postconditions "GripperMoving Contact" mean either one (else no Move could ever end).
@@ -27,7 +29,6 @@ from shared.skills import CLOSE_GRIPPER, CONTACT, MOVE, OPEN_GRIPPER, PICK, PLAC
 OPEN_THRESHOLD = 0.6
 FORCE_THRESHOLD = 5.0  # N
 TORQUE_THRESHOLD = 2.0  # Nm
-WIDTH_MOVING = 2e-3  # width change per 20 ms sample that counts as the fingers moving
 
 FLAG_NAMES = ("open", "holding", "moving", "contact")
 
@@ -47,23 +48,75 @@ class Flags(NamedTuple):
     contact: np.ndarray
 
 
-def contact_flag(wrench: np.ndarray) -> np.ndarray:
-    """|F| > 5 N or |tau| > 2 Nm per sample of an (n, 6) wrench."""
-    return ((np.linalg.norm(wrench[:, :3], axis=1) > FORCE_THRESHOLD)
-            | (np.linalg.norm(wrench[:, 3:], axis=1) > TORQUE_THRESHOLD))
+def contact_flag(wrench: np.ndarray, force: float = FORCE_THRESHOLD,
+                 torque: float = TORQUE_THRESHOLD) -> np.ndarray:
+    """|F| > force or |tau| > torque per sample of an (n, 6) wrench (thesis: 5 N, 2 Nm)."""
+    return ((np.linalg.norm(wrench[:, :3], axis=1) > force)
+            | (np.linalg.norm(wrench[:, 3:], axis=1) > torque))
 
 
-def compute_flags(width: np.ndarray, status: np.ndarray, wrench: np.ndarray,
-                  prev_width: float | None = None, prev_holding: bool = False) -> Flags:
-    """The four flags of consecutive samples; `prev_*` carry the state of the sample before the first
-    (None/False at the start of a recording), so a stream can be flagged piece by piece."""
-    before = width[0] if prev_width is None else prev_width
-    moving = (status == 0) | (np.abs(np.diff(width, prepend=before)) > WIDTH_MOVING)
+@dataclass(frozen=True)
+class ContactRule:
+    """When the Contact flag is set. The thesis: |F| > 5 N or |tau| > 2 Nm, sample by sample.
+
+    With `release_*` set (the default here), a contact lasts until the wrench falls below these lower
+    levels (hysteresis: no flicker while a Slide's force varies around 5 N), and it starts where the
+    wrench first rose above them if it reaches the thresholds within `lookahead` samples (a slowly
+    rising Peg-in-hole force is flagged from its onset). The online flag of a sample is then known
+    `lookahead` samples later.
+    """
+
+    force: float = FORCE_THRESHOLD
+    torque: float = TORQUE_THRESHOLD
+    release_force: float | None = 2.0
+    release_torque: float | None = 0.8
+    lookahead: int = 15
+
+    @classmethod
+    def thesis(cls) -> ContactRule:
+        return cls(release_force=None, release_torque=None, lookahead=0)
+
+    def levels(self, wrench: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(above the thresholds, above the release levels) per sample."""
+        high = contact_flag(wrench, self.force, self.torque)
+        if self.release_force is None or self.release_torque is None:
+            return high, high
+        return high, high | contact_flag(wrench, self.release_force, self.release_torque)
+
+    def delay(self) -> int:
+        return self.lookahead if self.release_force is not None else 0
+
+
+def contact_from_levels(high: np.ndarray, low: np.ndarray, lookahead: int) -> np.ndarray:
+    """The Contact flag of samples that start a recording or a run of `low` (see `ContactRule`): a sample
+    above the release level is in contact if its run of such samples reached the thresholds before it or
+    reaches them within `lookahead` samples after it. Exact for the samples `lookahead` before the end."""
+    n = len(high)
+    idx = np.arange(n)
+    run_start = np.where(low & ~np.concatenate([[False], low[:-1]]), idx, 0)
+    np.maximum.accumulate(run_start, out=run_start)
+    last_high = np.where(high, idx, -1)
+    np.maximum.accumulate(last_high, out=last_high)
+    seen = last_high >= run_start
+    brk = np.where(~low, idx, n)
+    run_end = np.minimum.accumulate(brk[::-1])[::-1]
+    next_high = np.where(high, idx, n)
+    next_high = np.minimum.accumulate(next_high[::-1])[::-1]
+    ahead = (next_high <= idx + lookahead) & (next_high < run_end)
+    return low & (seen | ahead)
+
+
+def compute_flags(width: np.ndarray, status: np.ndarray, contact: np.ndarray,
+                  prev_holding: bool = False) -> Flags:
+    """The four flags of consecutive samples (`contact` from `contact_from_levels`); `prev_holding`
+    carries the HoldingObject flag of the sample before the first (False at the start of a recording),
+    so a stream can be flagged piece by piece."""
+    moving = status == 0
     known = status != 0
     idx = np.where(known, np.arange(len(status)), -1)
     np.maximum.accumulate(idx, out=idx)
     holding = np.where(idx >= 0, status[np.maximum(idx, 0)] == 1, prev_holding)
-    return Flags(width > OPEN_THRESHOLD, holding, moving, contact_flag(wrench))
+    return Flags(width > OPEN_THRESHOLD, holding, moving, contact)
 
 
 Condition = Mapping[str, bool]
