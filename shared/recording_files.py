@@ -26,6 +26,7 @@ from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import IO, Any
 
+import msgpack
 import numpy as np
 from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
 from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Metadata
@@ -162,6 +163,52 @@ def write_mcap(rec: Recording, path: str | os.PathLike[str]) -> None:
         tmp.unlink(missing_ok=True)
 
 
+#: the vectors of the high-rate streams' payloads, for the fast path of `decode_sample`
+_VECTORS: dict[str, tuple[tuple[str, int], ...]] = {
+    keys.ROBOT_FT: (("f", 3), ("tau", 3)),
+    keys.ROBOT_POSE: (("p", 3), ("q", 4)),
+}
+
+
+def _fast_sample(key: str, data: bytes) -> dict[str, Any] | None:
+    """The payload if it has the exact form every writer of this project produces (all floats), else None."""
+    try:
+        m = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception:  # left to schema.decode, which says what is wrong
+        return None
+    if type(m) is not dict or m.get("v", schema.SCHEMA_VERSION) != schema.SCHEMA_VERSION:
+        return None
+    t = m.get("t")
+    if type(t) is not float or not 0.0 <= t <= 1e10:
+        return None
+    out: dict[str, Any] = {"t": t}
+    if key == keys.ROBOT_GRIPPER:
+        width, status = m.get("width"), m.get("status")
+        if type(width) is not float or not 0.0 <= width <= 1.0 or type(status) is not int or status not in (-1, 0, 1):
+            return None
+        out["width"], out["status"] = width, status
+    else:
+        for name, n in _VECTORS[key]:
+            v = m.get(name)
+            if type(v) is not list or len(v) != n or not all(type(x) is float and math.isfinite(x) for x in v):
+                return None
+            out[name] = v
+    return out if len(m) == len(out) + ("v" in m) else None
+
+
+def decode_sample(key: str, data: bytes) -> dict[str, Any]:
+    """`schema.decode(key, data)`, with a fast path for the common exact form of the high-rate streams.
+
+    The fast path accepts a subset of what the schema accepts (floats where the schema takes numbers) and
+    returns the same map; anything else goes through `schema.decode`, which decides and explains.
+    """
+    if key in SAMPLED_KEYS and len(data) <= schema.SMALL:
+        msg = _fast_sample(key, data)
+        if msg is not None:
+            return msg
+    return schema.decode(key, data)
+
+
 class _StrictFile:
     """A read-only file whose short reads raise EndOfFile, so a record cut by truncation is never parsed."""
 
@@ -252,7 +299,7 @@ def read_mcap_messages(path: str | os.PathLike[str]) -> McapContents:
     first_error = ""
     for log_time, _, key, data in raw:
         try:
-            msg = schema.decode(key, data)
+            msg = decode_sample(key, data)
             if key in SAMPLED_KEYS:
                 guard.check(key, msg["t"])
         except schema.SchemaError as e:

@@ -6,6 +6,7 @@ import logging
 import struct
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
 from mcap.opcode import Opcode
@@ -14,8 +15,10 @@ from shared import keys, schema
 from shared.recording import NO_GRIPPER_STATUS, NO_GRIPPER_WIDTH, Recording
 from shared.recording_files import (
     CSV_COLUMNS,
+    SAMPLED_KEYS,
     McapRecordingWriter,
     RecordingError,
+    decode_sample,
     read_csv,
     read_labels_csv,
     read_mcap,
@@ -307,3 +310,42 @@ def test_real_peeling_recording_loads() -> None:
     assert not rec.has_gripper
     np.testing.assert_allclose(np.linalg.norm(rec.pose[:, 3:], axis=1), 1.0, atol=1e-3)
     assert len(rec.truth) == 45 and rec.truth[0] == {"label": "phase1", "t_start": 0.0, "t_end": 7.56}
+
+
+# ------------------------------------------------------------------------------- fast sample decoding
+
+#: values at and beyond the schemas' edges (ranges, finiteness, types); the schema decides about each
+ODD = [-1e-9, 0.0, 1.0, 1.0000001, 1.5, -0.5, 1e10, 1.0000001e10, float("nan"), float("inf"), -float("inf"),
+       True, False, 1, 0, -1, 2, "1.0", None, [1.0]]
+VALID = {keys.ROBOT_FT: {"t": 1.5, "f": [1.0, -2.0, 3.0], "tau": [0.1, 0.0, -0.2]},
+         keys.ROBOT_POSE: {"t": 1.5, "p": [0.4, 0.0, 0.3], "q": [0.0, 1.0, 0.0, 0.0]},
+         keys.ROBOT_GRIPPER: {"t": 1.5, "width": 0.5, "status": 1}}
+
+
+def _variants(valid: dict[str, object]) -> list[dict[str, object]]:
+    """The valid payload and many near it: each field (or vector item) odd, a field missing or extra."""
+    out: list[dict[str, object]] = [valid, {**valid, "extra": 1}]
+    out += [{**valid, "v": v} for v in (1, 2, True, 1.0, "1")]
+    for name, value in valid.items():
+        out.append({k: v for k, v in valid.items() if k != name})
+        out += [{**valid, name: odd} for odd in ODD]
+        if isinstance(value, list):
+            out += [{**valid, name: value[:-1]}, {**valid, name: [*value, 0.5]}]
+            out += [{**valid, name: [odd if j == i else x for j, x in enumerate(value)]}
+                    for i in range(len(value)) for odd in ODD]
+    return out
+
+
+@pytest.mark.parametrize("key", SAMPLED_KEYS)
+def test_fast_sample_decoding_agrees_with_the_schema(key: str) -> None:
+    for payload in _variants(VALID[key]):
+        packed = msgpack.packb(payload, use_bin_type=True)
+        try:
+            expected = schema.decode(key, packed)
+        except schema.SchemaError:
+            with pytest.raises(schema.SchemaError):
+                decode_sample(key, packed)
+            continue
+        got = decode_sample(key, packed)
+        assert got == expected, payload
+        assert [type(v) for v in got.values()] == [type(v) for v in expected.values()], payload
