@@ -11,8 +11,9 @@ from services.viewer import core
 _LINKED = rrb.TimeAxis(link=rrb.components.LinkAxis.LinkToGlobal)
 
 
-def _plot(name: str, *paths: str) -> rrb.TimeSeriesView:
+def _plot(name: str, *paths: str, y_range: tuple[float, float] | None = None) -> rrb.TimeSeriesView:
     return rrb.TimeSeriesView(name=name, origin="/", contents=list(paths), axis_x=_LINKED,
+                              axis_y=rrb.ScalarAxis(range=y_range) if y_range else None,
                               plot_legend=rrb.PlotLegend(corner="LeftTop"))
 
 
@@ -24,7 +25,7 @@ def blueprint() -> rrb.Blueprint:
             _plot("Torque [Nm] (pale: raw)", core.TORQUE_RAW, core.TORQUE_COMP),
         ),
         rrb.Horizontal(
-            _plot("Gripper width", core.GRIPPER_WIDTH),
+            _plot("Gripper width (1: open)", core.GRIPPER_WIDTH, y_range=(-0.05, 1.05)),
             _plot("Position [m]", core.POSITION),
         ),
         rrb.StateTimelineView(name="Skills: segmentation stages, truth, execution, gripper", origin="lanes",

@@ -36,7 +36,7 @@ import rerun as rr
 
 from shared import keys
 from shared.recording import Recording
-from shared.skills import COLOURS, DISPLAY_NAMES, SKILLS, STATUS_COLOURS
+from shared.skills import COLOURS, CONTACT, DISPLAY_NAMES, SKILLS, STATUS_COLOURS
 
 log = logging.getLogger(__name__)
 
@@ -116,8 +116,9 @@ def log_setup(rec: rr.RecordingStream) -> None:
     rec.log(GRIPPER_STATUS, rr.StateConfiguration(
         values=[str(k) for k in GRIPPER_STATES], labels=list(GRIPPER_STATES.values()),
         colors=[_rgb(GRIPPER_STATE_COLOURS[k]) for k in GRIPPER_STATES]), static=True)
-    skill_config = rr.StateConfiguration(values=list(SKILLS), labels=[DISPLAY_NAMES[s] for s in SKILLS],
-                                         colors=[_rgb(COLOURS[s]) for s in SKILLS])
+    states = (*SKILLS, CONTACT)  # the semantic segmentation's general contact class too
+    skill_config = rr.StateConfiguration(values=list(states), labels=[DISPLAY_NAMES[s] for s in states],
+                                         colors=[_rgb(COLOURS[s]) for s in states])
     for lane, path in LANES.items():
         if lane == "teaching":
             rec.log(path, rr.StateConfiguration(values=["recording"], labels=["recording"],
