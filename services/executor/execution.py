@@ -1,0 +1,212 @@
+"""Running a chain of skill plans against the robot's streams: the one command loop of the executor; pure.
+
+`RobotState` folds the contract messages `robot/ft|pose|gripper|tool` into the latest observation (pose,
+contact force in the base frame with the tool's weight removed, gripper status). `Execution.update(obs)`
+is called once per control period with that observation and returns the `robot/cmd` payload to send;
+plan time follows the robot's clock, so a faster or slower simulation is followed exactly. It checks every
+command and the measured force (`safety`), waits for the gripper to settle in gripper skills, and queues
+`executor/status` events whenever the skill (or the state) changes. The live service and the offline
+`run_on_runner` both use it.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from services.executor.learning import contact_force
+from services.executor.plan import SkillPlan
+from services.executor.safety import Limits, SafetyError, check_force, check_step
+from shared import keys
+
+log = logging.getLogger(__name__)
+
+#: a gripper skill waits at most this long beyond its demonstrated duration for the fingers to settle (s)
+GRIPPER_TIMEOUT_S = 3.0
+#: the gripper status may take this long to show the fingers moving after a command (s)
+GRIPPER_START_S = 0.3
+
+
+@dataclass
+class Observation:
+    """The robot at one moment."""
+
+    t: float
+    pose: np.ndarray  # (7,)
+    force: np.ndarray  # (3,) contact force on the tool, base frame
+    status: int  # gripper -1/0/1
+    width: float
+
+
+class RobotState:
+    """The latest robot observation, from the robot's own messages."""
+
+    def __init__(self) -> None:
+        self.t: float | None = None  # time of the latest robot/ft
+        self.ft: np.ndarray | None = None
+        self.pose: np.ndarray | None = None
+        self.status = -1
+        self.width = 1.0
+        self.tool: dict[str, Any] | None = None
+
+    def offer(self, key: str, msg: Mapping[str, Any]) -> None:
+        if key == keys.ROBOT_FT:
+            self.t = float(msg["t"])
+            self.ft = np.array([*msg["f"], *msg["tau"]], float)
+        elif key == keys.ROBOT_POSE:
+            self.pose = np.array([*msg["p"], *msg["q"]], float)
+        elif key == keys.ROBOT_GRIPPER:
+            self.status = int(msg["status"])
+            self.width = float(msg["width"])
+        elif key == keys.ROBOT_TOOL:
+            self.tool = {"mass": float(msg["mass"]), "com": list(msg["com"])}
+
+    @property
+    def ready(self) -> bool:
+        return self.t is not None and self.pose is not None and self.ft is not None
+
+    def observation(self) -> Observation:
+        if not self.ready:
+            raise RuntimeError("no robot/ft and robot/pose received yet")
+        q = self.pose[3:] / np.linalg.norm(self.pose[3:])
+        f = contact_force(self.ft[None], q[None], self.tool)[0]
+        return Observation(self.t, self.pose.copy(), f, self.status, self.width)
+
+
+@dataclass
+class Span:
+    """When one plan ran, on the robot's clock."""
+
+    skill_index: int
+    label: str
+    kind: str
+    t_start: float
+    t_end: float
+
+
+@dataclass
+class Execution:
+    """Sends the targets of `plans` in order; `state` running / done / error / stopped."""
+
+    plans: list[SkillPlan]
+    limits: Limits = field(default_factory=Limits)
+    state: str = "running"
+    message: str = ""
+    events: list[dict[str, Any]] = field(default_factory=list)  # executor/status payloads without t
+    spans: list[Span] = field(default_factory=list)
+    _i: int = 0
+    _t0: float | None = None
+    _last: tuple[np.ndarray, float] | None = None  # last commanded pose and its plan clock
+    _clock: float = 0.0  # plan time sent so far, over all plans
+    _gripper: str | None = None
+    _seen_moving: bool = False
+    _reported: int = -2
+
+    def __post_init__(self) -> None:
+        if not self.plans:
+            self.state = "done"
+
+    @property
+    def finished(self) -> bool:
+        return self.state != "running"
+
+    @property
+    def current(self) -> SkillPlan | None:
+        return self.plans[self._i] if self._i < len(self.plans) else None
+
+    def update(self, obs: Observation) -> dict[str, Any] | None:
+        """The command for this control period (None when finished)."""
+        if self.finished:
+            return None
+        try:
+            return self._update(obs)
+        except SafetyError as e:
+            return self.fail(str(e), obs)
+
+    def fail(self, message: str, obs: Observation | None) -> dict[str, Any] | None:
+        """Stop with an error: the robot is told to hold where it is (no force)."""
+        return self._halt("error", message, obs)
+
+    def stop(self, obs: Observation | None, message: str = "stopped on request") -> dict[str, Any] | None:
+        """Stop on request: hold where the robot is."""
+        return self._halt("stopped", message, obs)
+
+    def _halt(self, state: str, message: str, obs: Observation | None) -> dict[str, Any] | None:
+        if self.finished:
+            return None
+        self._close_span(obs.t if obs is not None else None)
+        self.state, self.message = state, message
+        plan = self.current
+        self._event(state, plan, message)
+        log.log(logging.WARNING if state == "error" else logging.INFO, "execution %s: %s", state, message)
+        return None if obs is None else hold_command(obs)
+
+    def _event(self, state: str, plan: SkillPlan | None, message: str = "") -> None:
+        ev: dict[str, Any] = {"state": state, "skill_index": plan.skill_index if plan else -1,
+                              "label": plan.label if plan else ""}
+        if message:
+            ev["message"] = message
+        self.events.append(ev)
+
+    def _close_span(self, t: float | None) -> None:
+        if self._t0 is not None and t is not None and self.current is not None:
+            p = self.current
+            self.spans.append(Span(p.skill_index, p.label, p.kind, self._t0, t))
+
+    def _update(self, obs: Observation) -> dict[str, Any] | None:
+        plan = self.current
+        if self._t0 is None:
+            self._t0 = obs.t
+            self._seen_moving = False
+            if plan.gripper is not None:
+                self._gripper = plan.gripper
+            if plan.skill_index != self._reported:
+                self._reported = plan.skill_index
+                self._event("running", plan)
+        tau = obs.t - self._t0
+        check_force(obs.force, plan.allowed_force,
+                    f"skill {plan.skill_index} ({plan.label}{', transition' if plan.kind == 'transition' else ''})")
+        if plan.kind == "gripper" and obs.status == 0:
+            self._seen_moving = True
+        if self._plan_over(plan, tau, obs):
+            self._close_span(obs.t)
+            self._i += 1
+            self._t0 = None
+            self._clock += plan.duration
+            if self.current is None:
+                self.state = "done"
+                last = self.plans[-1]
+                self._event("done", last, f"executed {len({p.skill_index for p in self.plans})} skills")
+                return None  # the robot stays where the last skill ended (its last target stands)
+            return self._update(obs)
+        pose, wrench = plan.at(tau)
+        clock = self._clock + min(tau, plan.duration)
+        if self._last is not None:
+            check_step(self._last[0][:3], self._last[0][3:], pose[:3], pose[3:], clock - self._last[1], self.limits)
+        self._last = (pose, clock)
+        cmd: dict[str, Any] = {"t": obs.t, "p": pose[:3].tolist(), "q": pose[3:].tolist()}
+        if wrench is not None:
+            cmd["wrench"] = wrench.tolist()
+        if self._gripper is not None:
+            cmd["gripper"] = self._gripper
+        return cmd
+
+    def _plan_over(self, plan: SkillPlan, tau: float, obs: Observation) -> bool:
+        if tau < plan.duration:
+            return False
+        if plan.kind != "gripper":
+            return True
+        settled = obs.status != 0 and (self._seen_moving or tau > plan.duration + GRIPPER_START_S)
+        if not settled and tau > plan.duration + GRIPPER_TIMEOUT_S:
+            log.warning("skill %d (%s): the gripper did not settle in time; going on", plan.skill_index, plan.label)
+            return True
+        return settled
+
+
+def hold_command(obs: Observation) -> dict[str, Any]:
+    """Stay where the robot is, without force."""
+    return {"t": obs.t, "p": obs.pose[:3].tolist(), "q": (obs.pose[3:] / np.linalg.norm(obs.pose[3:])).tolist()}

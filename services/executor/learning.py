@@ -1,0 +1,264 @@
+"""Per-skill motion learning (thesis section 4.1 after [WEL20]): a GMM over time-indexed pose and contact
+force, Gaussian mixture regression (GMR) for the reference; pure (no network, no simulator).
+
+The samples a stored skill carries (`skills/<index>`: raw ft, pose, gripper and the tool) are split into
+demonstrations at time gaps (a merged skill holds several), each resampled to 50 Hz, its time normalised to
+s in [0, 1], the tool weight removed from the wrench and the force turned into the base frame. One
+`sklearn.mixture.GaussianMixture` is fitted to all of them together (demonstrations and the robot's replays
+alike) in standardised coordinates, its number of components chosen by BIC. GMR conditions the mixture
+on s and gives the reference pose (and, for contact skills, the force the environment exerts on the tool).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from sklearn.mixture import GaussianMixture
+from threadpoolctl import threadpool_limits
+
+from services.segmenter.resample import rotation_matrices, tool_weight_wrench
+from shared import skills as sk
+from shared.recording import Recording
+
+log = logging.getLogger(__name__)
+
+RATE_HZ = 50.0
+#: samples further apart than this belong to different demonstrations (a merged skill)
+DEMO_GAP_S = 0.1
+#: the largest number of mixture components BIC chooses from
+MAX_COMPONENTS = 12
+#: fewest samples per component (BIC tries no more components than the samples allow)
+SAMPLES_PER_COMPONENT = 8
+#: BIC search stops after this many components in a row without a lower BIC
+BIC_PATIENCE = 2
+#: regularisation of the covariances, in standardised units
+REG_COVAR = 1e-4
+#: smallest spread used to standardise a dimension: position m, quaternion, force N
+SCALE_FLOOR = {"pos": 2e-3, "quat": 2e-3, "force": 0.2}
+#: a sample is in contact when the contact force exceeds this (N); the demonstrated force is averaged there
+CONTACT_FORCE_N = 2.0
+#: gripper command of each gripper skill
+GRIPPER_COMMAND = {sk.PICK: "close", sk.CLOSE_GRIPPER: "close", sk.PLACE: "open", sk.OPEN_GRIPPER: "open"}
+
+
+class LearningError(ValueError):
+    """A skill that cannot be learned (no samples, too few, malformed); the message says which and why."""
+
+
+@dataclass
+class Demo:
+    """One demonstration (or replay) of a skill on a 50 Hz grid, time from its start."""
+
+    t: np.ndarray  # (n,) s
+    pose: np.ndarray  # (n, 7) [x, y, z, qw, qx, qy, qz], base frame
+    force: np.ndarray  # (n, 3) contact force on the tool (tool weight removed), base frame
+    status: np.ndarray  # (n,) gripper status -1/0/1
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1] - self.t[0]) if len(self.t) > 1 else 0.0
+
+
+def _hold(t: np.ndarray, st: np.ndarray, x: np.ndarray) -> np.ndarray:
+    return x[np.clip(np.searchsorted(st, t, side="right") - 1, 0, len(st) - 1)]
+
+
+def align_quats(q: np.ndarray, ref: np.ndarray | None = None) -> np.ndarray:
+    """Unit quaternions flipped into the hemisphere of `ref` (default: the first), so they can be averaged."""
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    ref = q[0] if ref is None else np.asarray(ref, float)
+    return np.where((q @ ref < 0)[:, None], -q, q)
+
+
+def contact_force(ft: np.ndarray, quat: np.ndarray, tool: dict[str, Any] | None) -> np.ndarray:
+    """(n, 3) contact force on the tool in the base frame: raw reading minus the tool's weight, rotated."""
+    mass = float(tool["mass"]) if tool else 0.0
+    com = np.asarray(tool["com"] if tool else [0.0, 0.0, 0.0], float)
+    n = len(ft)
+    w = ft - tool_weight_wrench(quat, np.full(n, mass), np.tile(com, (n, 1)))
+    return np.einsum("nij,nj->ni", rotation_matrices(quat), w[:, :3])
+
+
+def demos_from_samples(rec: Recording, gap_s: float = DEMO_GAP_S) -> list[Demo]:
+    """The demonstrations in one skill's samples: split where the pose stream has a gap, on a 50 Hz grid."""
+    if len(rec.pose_t) < 2 or len(rec.ft_t) < 2:
+        raise LearningError(f"too few samples ({len(rec.pose_t)} poses, {len(rec.ft_t)} wrenches)")
+    tool = rec.tools[0][1] if rec.tools else None
+    cuts = np.flatnonzero(np.diff(rec.pose_t) > gap_s) + 1
+    demos = []
+    for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(rec.pose_t)], strict=True):
+        pt, pose = rec.pose_t[lo:hi], rec.pose[lo:hi]
+        if len(pt) < 2 or pt[-1] - pt[0] < 2 / RATE_HZ:
+            continue
+        t = pt[0] + np.arange(int((pt[-1] - pt[0]) * RATE_HZ) + 1) / RATE_HZ
+        pos = np.stack([np.interp(t, pt, pose[:, i]) for i in range(3)], 1)
+        q = align_quats(pose[:, 3:])
+        quat = np.stack([np.interp(t, pt, q[:, i]) for i in range(4)], 1)
+        quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+        inside = (rec.ft_t >= pt[0] - gap_s) & (rec.ft_t <= pt[-1] + gap_s)
+        if inside.sum() < 2:
+            continue
+        ft = np.stack([np.interp(t, rec.ft_t[inside], rec.ft[inside, i]) for i in range(6)], 1)
+        status = (_hold(t, rec.grip_t, rec.grip[:, 1]) if len(rec.grip_t) else np.ones(len(t)))
+        demos.append(Demo(t - t[0], np.concatenate([pos, quat], 1), contact_force(ft, quat, tool), status))
+    if not demos:
+        raise LearningError("no stretch of samples long enough to learn from")
+    return demos
+
+
+# ---- Gaussian mixture regression ---------------------------------------------------------------------
+@dataclass
+class Mixture:
+    """A Gaussian mixture's parameters: weights (k,), means (k, d), covariances (k, d, d)."""
+
+    weights: np.ndarray
+    means: np.ndarray
+    covariances: np.ndarray
+
+    @classmethod
+    def from_sklearn(cls, gmm: GaussianMixture) -> Mixture:
+        return cls(gmm.weights_.copy(), gmm.means_.copy(), gmm.covariances_.copy())
+
+
+def gmr(mix: Mixture, x: np.ndarray, in_dims: Sequence[int] = (0,)) -> tuple[np.ndarray, np.ndarray]:
+    """Condition the mixture on the inputs: E[y | x] (m, d_out) and Cov[y | x] (m, d_out, d_out).
+
+    `x` is (m,) or (m, d_in) for the dimensions `in_dims`; y are all other dimensions, in order. Each
+    component gives the Gaussian conditional mu_o + S_oi S_ii^-1 (x - mu_i) with covariance
+    S_oo - S_oi S_ii^-1 S_io; the responsibilities h_k(x) ~ w_k N(x; mu_i, S_ii) weight them (law of
+    total expectation and variance).
+    """
+    x = np.asarray(x, float).reshape(len(x), -1)
+    d = mix.means.shape[1]
+    i_dims = np.asarray(in_dims)
+    o_dims = np.setdiff1d(np.arange(d), i_dims)
+    mu_i, mu_o = mix.means[:, i_dims], mix.means[:, o_dims]
+    s_ii = mix.covariances[:, i_dims[:, None], i_dims]
+    s_oi = mix.covariances[:, o_dims[:, None], i_dims]
+    s_oo = mix.covariances[:, o_dims[:, None], o_dims]
+    inv_ii = np.linalg.inv(s_ii)  # (k, di, di)
+    diff = x[:, None, :] - mu_i[None]  # (m, k, di)
+    maha = np.einsum("mki,kij,mkj->mk", diff, inv_ii, diff)
+    _, logdet = np.linalg.slogdet(s_ii)
+    log_h = np.log(mix.weights)[None] - 0.5 * (maha + logdet[None] + len(i_dims) * np.log(2 * np.pi))
+    log_h -= log_h.max(axis=1, keepdims=True)
+    h = np.exp(log_h)
+    h /= h.sum(axis=1, keepdims=True)  # (m, k)
+    gain = np.einsum("koi,kij->koj", s_oi, inv_ii)  # (k, do, di)
+    cond_mu = mu_o[None] + np.einsum("koj,mkj->mko", gain, diff)  # (m, k, do)
+    mean = np.einsum("mk,mko->mo", h, cond_mu)
+    cond_cov = s_oo - np.einsum("koj,kpj->kop", gain, s_oi)  # (k, do, do)
+    dev = cond_mu - mean[:, None]
+    cov = np.einsum("mk,kop->mop", h, cond_cov) + np.einsum("mk,mko,mkp->mop", h, dev, dev)
+    return mean, cov
+
+
+def fit_bic(x: np.ndarray, max_components: int = MAX_COMPONENTS, seed: int = 0) -> tuple[GaussianMixture, list[float]]:
+    """The full-covariance GMM with the lowest BIC among 1..max_components components (searched upwards,
+    stopping once BIC rose `BIC_PATIENCE` times in a row), and the BICs tried."""
+    k_max = int(max(1, min(max_components, len(x) // SAMPLES_PER_COMPONENT)))
+    best: GaussianMixture | None = None
+    bics: list[float] = []
+    for k in range(1, k_max + 1):
+        gmm = GaussianMixture(k, covariance_type="full", reg_covar=REG_COVAR, random_state=seed, n_init=1,
+                              init_params="kmeans", max_iter=200)
+        with threadpool_limits(1):  # tiny matrices: BLAS threads only contend (100x slower on a busy machine)
+            gmm.fit(x)
+        bics.append(float(gmm.bic(x)))
+        if best is None or bics[-1] < min(bics[:-1]):
+            best = gmm
+        elif k - int(np.argmin(bics)) - 1 >= BIC_PATIENCE:
+            break  # BIC rose for BIC_PATIENCE more components in a row: more will not help
+    assert best is not None
+    return best, bics
+
+
+# ---- a learned skill ---------------------------------------------------------------------------------
+def skill_kind(label: str) -> str:
+    """'gripper', 'contact' or 'motion': what the executor reproduces besides the path."""
+    if label in sk.GRIPPER_SKILLS:
+        return "gripper"
+    return "contact" if label in sk.CONTACT_SKILLS else "motion"
+
+
+@dataclass
+class LearnedSkill:
+    """What the executor knows of one skill: the mixture in standardised coordinates and how to unscale."""
+
+    label: str
+    kind: str  # gripper / contact / motion
+    duration: float  # s, mean of the demonstrations'
+    mixture: Mixture  # over [s, x, y, z, qw, qx, qy, qz(, fx, fy, fz)], standardised
+    centre: np.ndarray  # (d,) mean per dimension
+    scale: np.ndarray  # (d,) spread per dimension
+    quat_ref: np.ndarray  # (4,) hemisphere of the orientations
+    bics: list[float]
+    n_demos: int
+    force_mean: float  # N, demonstrated mean contact force where in contact (0 when never in contact)
+    force_peak: float  # N, demonstrated largest contact force
+    gripper: str | None = None  # "open" / "close" for gripper skills
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_components(self) -> int:
+        return len(self.mixture.weights)
+
+    @property
+    def has_force(self) -> bool:
+        return self.mixture.means.shape[1] > 8
+
+    def reference(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """GMR at normalised times s (m,): pose (m, 7) with unit quaternions, contact force (m, 3)."""
+        s = np.clip(np.asarray(s, float), 0.0, 1.0)
+        z = (s - self.centre[0]) / self.scale[0]
+        mean, _ = gmr(self.mixture, z)
+        y = mean * self.scale[1:] + self.centre[1:]
+        pose = y[:, :7].copy()
+        pose[:, 3:] /= np.linalg.norm(pose[:, 3:], axis=1, keepdims=True)
+        force = y[:, 7:10] if self.has_force else np.zeros((len(s), 3))
+        return pose, force
+
+
+def _scale_floor(with_force: bool) -> np.ndarray:
+    f = SCALE_FLOOR
+    return np.array([1e-3] + [f["pos"]] * 3 + [f["quat"]] * 4 + ([f["force"]] * 3 if with_force else []))
+
+
+def learn_skill(label: str, demos: Sequence[Demo], seed: int = 0,
+                max_components: int = MAX_COMPONENTS) -> LearnedSkill:
+    """Fit the skill's GMM (components by BIC) to all its demonstrations, time-normalised."""
+    sk.check_label(label)
+    demos = [d for d in demos if len(d.t) >= 3]
+    if not demos:
+        raise LearningError(f"{label}: no demonstration with at least 3 samples")
+    kind = skill_kind(label)
+    with_force = kind == "contact"
+    quat_ref = demos[0].pose[0, 3:]
+    rows = []
+    for d in demos:
+        s = d.t / max(d.t[-1], 1e-9)
+        cols = [s[:, None], d.pose[:, :3], align_quats(d.pose[:, 3:], quat_ref)]
+        if with_force:
+            cols.append(d.force)
+        rows.append(np.concatenate(cols, 1))
+    x = np.concatenate(rows)
+    centre = x.mean(0)
+    scale = np.maximum(x.std(0), _scale_floor(with_force))
+    gmm, bics = fit_bic((x - centre) / scale, max_components, seed)
+    force = np.concatenate([np.linalg.norm(d.force, axis=1) for d in demos])
+    touching = force[force > CONTACT_FORCE_N]
+    return LearnedSkill(
+        label=label, kind=kind, duration=float(np.mean([d.duration for d in demos])),
+        mixture=Mixture.from_sklearn(gmm), centre=centre, scale=scale, quat_ref=quat_ref, bics=bics,
+        n_demos=len(demos), force_mean=float(touching.mean()) if len(touching) else 0.0,
+        force_peak=float(force.max()), gripper=GRIPPER_COMMAND.get(label))
+
+
+def learn_from_samples(label: str, samples: Sequence[Recording], seed: int = 0) -> LearnedSkill:
+    """Learn a skill from sample sets (its stored samples, then e.g. the robot's replays of them)."""
+    demos = [d for rec in samples for d in demos_from_samples(rec)]
+    return learn_skill(label, demos, seed)

@@ -1,0 +1,176 @@
+"""Turn learned skills into streams of impedance targets for `robot/cmd`, limits applied; pure.
+
+A `SkillPlan` is one skill's targets at `RATE_HZ` (time from the skill's start, pose, feed-forward wrench,
+gripper command, the contact force allowed). `plan_skill` samples a learned skill's GMR reference and
+slows it down where it would exceed the speed limits; `plan_demo` does the same from a demonstration's
+own samples (the replay of thesis section 4.1); `transition` joins the robot's pose to a skill's start
+(lift, travel, lower when far). `plan_graph` chains them and checks the whole stream before anything moves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.executor.learning import GRIPPER_COMMAND, Demo, LearnedSkill, align_quats, skill_kind
+from services.executor.safety import Limits, check_speeds, check_workspace
+from shared import skills as sk
+
+RATE_HZ = 100.0
+#: plans are slowed to this share of the speed limits (margin for the interpolation of the command loop)
+SPEED_SHARE = 0.9
+#: peak speed of the executor's own transitions between skills (m/s), before the limits
+TRANSIT_SPEED = 0.15
+#: a skill that starts further than this from where the robot is gets a lift-travel-lower transition (m)
+FAR = 0.03
+#: height of a far transition's travel above the higher of its two ends (m)
+TRANSIT_LIFT = 0.05
+#: a gap smaller than this between skills needs no transition (m)
+NEAR = 5e-4
+
+
+@dataclass
+class SkillPlan:
+    """The targets of one skill (or of a transition to one) in the order they are sent."""
+
+    skill_index: int  # index in the task graph of the skill this belongs to
+    label: str
+    kind: str  # gripper / contact / motion / transition
+    t: np.ndarray  # (m,) s from the plan's start, increasing, t[0] = 0
+    pose: np.ndarray  # (m, 7)
+    wrench: np.ndarray | None  # (m, 6) feed-forward the robot applies at the TCP, base frame
+    gripper: str | None  # "open" / "close": commanded when the plan starts
+    allowed_force: float  # N: the measured contact force that stops the robot
+    slowed: float = 1.0  # how much the plan was slowed to respect the speed limits
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1])
+
+    def at(self, tau: float) -> tuple[np.ndarray, np.ndarray | None]:
+        """Interpolated pose (7,) and wrench (6,) or None at plan time tau (held beyond the ends)."""
+        tau = float(np.clip(tau, 0.0, self.t[-1]))
+        j = int(np.clip(np.searchsorted(self.t, tau, side="right"), 1, len(self.t) - 1)) if len(self.t) > 1 else 0
+        if len(self.t) == 1:
+            return self.pose[0].copy(), None if self.wrench is None else self.wrench[0].copy()
+        u = (tau - self.t[j - 1]) / (self.t[j] - self.t[j - 1])
+        pose = self.pose[j - 1] + u * (self.pose[j] - self.pose[j - 1])
+        pose[3:] /= np.linalg.norm(pose[3:])
+        wrench = None if self.wrench is None else self.wrench[j - 1] + u * (self.wrench[j] - self.wrench[j - 1])
+        return pose, wrench
+
+
+def _slow_factor(t: np.ndarray, pose: np.ndarray, limits: Limits) -> float:
+    dt = np.diff(t)
+    if len(dt) == 0:
+        return 1.0
+    v = np.linalg.norm(np.diff(pose[:, :3], axis=0), axis=1) / dt
+    dot = np.clip(np.abs(np.sum(pose[:-1, 3:] * pose[1:, 3:], axis=1)), 0.0, 1.0)
+    w = 2 * np.arccos(dot) / dt
+    return float(max(1.0, v.max() / (SPEED_SHARE * limits.speed), w.max() / (SPEED_SHARE * limits.max_angular_speed)))
+
+
+def plan_reference(skill_index: int, label: str, kind: str, t: np.ndarray, pose: np.ndarray,
+                   force: np.ndarray | None, limits: Limits, force_peak: float = 0.0) -> SkillPlan:
+    """A plan from a reference sampled at times t (s from its start): resampled to RATE_HZ, slowed to
+    the speed limits, and for contact skills the feed-forward wrench that reproduces the contact force."""
+    t = np.asarray(t, float) - float(t[0])
+    pose = np.asarray(pose, float).copy()
+    pose[:, 3:] = align_quats(pose[:, 3:])
+    slowed = _slow_factor(t, pose, limits)
+    t = t * slowed
+    n = max(2, int(np.ceil(t[-1] * RATE_HZ)) + 1)
+    tt = np.linspace(0.0, max(t[-1], 1.0 / RATE_HZ), n)
+    p = np.stack([np.interp(tt, t, pose[:, i]) for i in range(7)], 1)
+    p[:, 3:] /= np.linalg.norm(p[:, 3:], axis=1, keepdims=True)
+    wrench = None
+    allowed = limits.allowed_force(kind == "contact", force_peak)
+    if kind == "contact" and force is not None:
+        f = np.stack([np.interp(tt, t, force[:, i]) for i in range(3)], 1)
+        # the environment pushed the tool with f: the robot pushes with -f, never more than allowed
+        norm = np.linalg.norm(f, axis=1, keepdims=True)
+        f = np.where(norm > 0.8 * allowed, f * (0.8 * allowed / np.maximum(norm, 1e-9)), f)
+        wrench = np.concatenate([-f, np.zeros_like(f)], 1)
+    gripper = GRIPPER_COMMAND[label] if kind == "gripper" else None
+    return SkillPlan(skill_index, label, kind, tt, p, wrench, gripper, allowed, slowed)
+
+
+def plan_skill(skill_index: int, skill: LearnedSkill, limits: Limits) -> SkillPlan:
+    """The targets of a learned skill: its GMR reference over its mean duration."""
+    n = max(2, int(np.ceil(skill.duration * RATE_HZ)) + 1)
+    s = np.linspace(0.0, 1.0, n)
+    pose, force = skill.reference(s)
+    return plan_reference(skill_index, skill.label, skill.kind, s * skill.duration, pose,
+                          force if skill.has_force else None, limits, skill.force_peak)
+
+
+def plan_demo(skill_index: int, label: str, demo: Demo, limits: Limits) -> SkillPlan:
+    """The targets that replay one demonstration of a skill as it was shown."""
+    kind = skill_kind(label)
+    peak = float(np.linalg.norm(demo.force, axis=1).max())
+    return plan_reference(skill_index, label, kind, demo.t, demo.pose, demo.force if kind == "contact" else None,
+                          limits, peak)
+
+
+def _min_jerk(s: np.ndarray) -> np.ndarray:
+    s = np.clip(s, 0.0, 1.0)
+    return s ** 3 * (10 - 15 * s + 6 * s * s)
+
+
+def _straight(p0: np.ndarray, p1: np.ndarray, speed: float, angular: float) -> tuple[np.ndarray, np.ndarray]:
+    """Minimum-jerk segment between two poses: times and poses at RATE_HZ (peak speed = 1.875 mean)."""
+    dist = float(np.linalg.norm(p1[:3] - p0[:3]))
+    q1 = p1[3:] if np.dot(p0[3:], p1[3:]) >= 0 else -p1[3:]
+    ang = 2 * float(np.arccos(np.clip(abs(np.dot(p0[3:], q1)), 0.0, 1.0)))
+    duration = max(0.1, 1.875 * dist / speed, 1.875 * ang / angular)
+    t = np.linspace(0.0, duration, max(2, int(np.ceil(duration * RATE_HZ)) + 1))
+    s = _min_jerk(t / duration)[:, None]
+    pos = p0[:3] + s * (p1[:3] - p0[:3])
+    quat = p0[3:] + s * (q1 - p0[3:])
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    return t, np.concatenate([pos, quat], 1)
+
+
+def transition(skill_index: int, label: str, start: np.ndarray, goal: np.ndarray, limits: Limits) -> SkillPlan | None:
+    """Targets from pose `start` to pose `goal` (a skill's first target), or None when they are close;
+    far apart, the tool is lifted, carried above the goal and lowered onto it."""
+    start, goal = np.asarray(start, float), np.asarray(goal, float)
+    dist = float(np.linalg.norm(goal[:3] - start[:3]))
+    if dist < NEAR and abs(float(np.dot(start[3:], goal[3:]))) > 1 - 1e-6:
+        return None
+    speed = min(TRANSIT_SPEED, SPEED_SHARE * limits.speed)
+    angular = SPEED_SHARE * limits.max_angular_speed / 2
+    if dist < FAR:
+        waypoints = [start, goal]
+    else:
+        z = min(max(start[2], goal[2]) + TRANSIT_LIFT, limits.workspace_hi[2] - 0.01)
+        waypoints = [start, np.r_[start[:2], max(z, start[2]), start[3:]],
+                     np.r_[goal[:2], max(z, goal[2]), goal[3:]], goal]
+    ts, ps = [np.zeros(1)], [start[None]]
+    for a, b in zip(waypoints[:-1], waypoints[1:], strict=True):
+        if np.linalg.norm(b[:3] - a[:3]) < 1e-9 and abs(float(np.dot(a[3:], b[3:]))) > 1 - 1e-9:
+            continue
+        t, p = _straight(a, b, speed, angular)
+        ts.append(ts[-1][-1] + t[1:])
+        ps.append(p[1:])
+    t, p = np.concatenate(ts), np.concatenate(ps)
+    return SkillPlan(skill_index, label, "transition", t, p, None, None, limits.free_force)
+
+
+def plan_graph(skills: list[tuple[int, str, SkillPlan]], start_pose: np.ndarray, limits: Limits) -> list[SkillPlan]:
+    """Chain skill plans `(graph index, label, plan)` from the robot's pose, with transitions between them,
+    and check the whole stream (workspace, speeds): a plan that would leave the limits is refused here,
+    before the robot moves, with a `SafetyError` naming the skill."""
+    out: list[SkillPlan] = []
+    here = np.asarray(start_pose, float)
+    for index, label, plan in skills:
+        sk.check_label(label)
+        move = transition(index, label, here, plan.pose[0], limits)
+        for p in ([move] if move is not None else []) + [plan]:
+            what = f"skill {index} ({label}{', transition' if p.kind == 'transition' else ''})"
+            check_workspace(p.pose[:, :3], limits, f"{what}: target")
+            check_speeds(p.t, p.pose, limits, f"{what}: the targets would")
+            out.append(p)
+        here = plan.pose[-1]
+    return out
