@@ -21,6 +21,7 @@ BENCH_MODULES: tuple[str, ...] = (
     "services.segmenter.bench",
     "services.graph_store.bench",
     "services.executor.bench",
+    "services.viewer.bench",
 )
 
 
