@@ -262,7 +262,9 @@ def build_xml(layout: Layout, tool: ToolSpec) -> str:
     mu = layout.friction
     return f"""<mujoco model="intap_cell">
   <option timestep="{TIMESTEP}" integrator="implicitfast" cone="pyramidal" iterations="20" ls_iterations="8"
-          tolerance="1e-7"/>
+          tolerance="1e-7">
+    <flag sleep="enable"/>
+  </option>
   <default><geom friction="{mu:.4g} 0.005 0.0001" solref="0.01 1" solimp="0.95 0.99 0.001"/></default>
   <worldbody>
     <light pos="0.4 0 1.5" dir="0 0 -1"/>
