@@ -1,0 +1,346 @@
+"""Pure logic of the tablet page: the view of the task graph, the page's commands, errors in words, access.
+
+Nothing here touches Zenoh, sockets or threads, so the tests run it directly:
+
+- `GuiState` folds the stored graph (`graph/current`), the running demonstration (`graph/preliminary`,
+  `graph/final`), `teach/state` and `executor/status` into the one snapshot the page draws: a row of nodes
+  with names a person understands, each with its stage colour (thesis section 4.1, fig. 4.3; red while
+  executed, section 4.2).
+- `parse_command` checks one websocket message from the page and returns a `Command` or raises
+  `CommandError` with what is wrong.
+- `say` turns an error code of another service into a sentence for a shop-floor worker.
+- `check_host`, `check_origin`, `check_token` decide whether a websocket connection is allowed.
+"""
+
+from __future__ import annotations
+
+import hmac
+import ipaddress
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from shared import skills as sk
+
+#: longest websocket message the page may send
+MAX_MESSAGE_BYTES = 16 * 1024
+#: longest idempotency key (the graph store's limit)
+MAX_ID_LEN = 128
+#: the services the page reports on, with the words it uses for them
+SERVICE_NAMES: dict[str, str] = {
+    "graph-store": "task store",
+    "segmenter": "skill recognition",
+    "executor": "robot program runner",
+    "sim": "simulated cell",
+}
+EXECUTOR_STATES = ("idle", "learning", "running", "done", "error")
+
+
+def _hex(rgb: tuple[int, int, int]) -> str:
+    return "#{:02x}{:02x}{:02x}".format(*rgb)
+
+
+def page_config() -> dict[str, Any]:
+    """What the page needs to know of the vocabulary: skills in order, names, skill and stage colours."""
+    return {
+        "skills": list(sk.SKILLS),
+        "names": {s: sk.DISPLAY_NAMES[s] for s in sk.SKILLS},
+        "colours": {s: _hex(sk.COLOURS[s]) for s in sk.SKILLS},
+        "status_colours": {s: _hex(c) for s, c in sk.STATUS_COLOURS.items()},
+        "contact_skills": list(sk.CONTACT_SKILLS),
+        "services": SERVICE_NAMES,
+    }
+
+
+# ---- the view --------------------------------------------------------------------------------------------
+@dataclass
+class GuiState:
+    """Everything the page shows, updated from the services' messages (handlers return True on a change)."""
+
+    stored: list[dict[str, Any]] = field(default_factory=list)  # the Skill maps of graph/current
+    rev: int | None = None  # the stored graph's revision, None until it is known
+    preliminary: dict[str, Any] | None = None  # {demo_id, rev, skills, final} of the running demonstration
+    recording: bool = False
+    demo_id: str = ""
+    executor: dict[str, Any] = field(default_factory=lambda: {"state": "idle", "skill_index": -1})
+    teaching: dict[str, Any] | None = None  # {scenario, seed} while the simulated person demonstrates
+    services: dict[str, bool] = field(default_factory=lambda: dict.fromkeys(SERVICE_NAMES, False))
+    scenarios: list[dict[str, str]] = field(default_factory=list)  # [{name, description}] in simulation
+
+    def _stored_demos(self) -> set[str]:
+        return {s["demo_id"] for s in self.stored}
+
+    def on_current(self, msg: dict[str, Any]) -> bool:
+        """The stored graph; an older revision than the one shown is ignored."""
+        if self.rev is not None and msg["rev"] < self.rev:
+            return False
+        changed = msg["rev"] != self.rev or msg["skills"] != self.stored
+        self.rev, self.stored = msg["rev"], list(msg["skills"])
+        if self.preliminary is not None and self.preliminary["demo_id"] in self._stored_demos():
+            self.preliminary = None  # the demonstration is in the store now: show it from there
+            changed = True
+        return changed
+
+    def on_preliminary(self, msg: dict[str, Any]) -> bool:
+        """The skills of the running demonstration so far; stale or already stored ones are ignored."""
+        demo = msg["demo_id"]
+        p = self.preliminary
+        if demo in self._stored_demos():
+            return False
+        if p is not None and p["demo_id"] == demo and (p["final"] or msg["rev"] <= p["rev"]):
+            return False
+        self.preliminary = {"demo_id": demo, "rev": msg["rev"], "skills": list(msg["skills"]), "final": False}
+        return True
+
+    def on_final(self, msg: dict[str, Any]) -> bool:
+        """The demonstration's final skills, shown until the store has appended them."""
+        demo = msg["demo_id"]
+        if demo in self._stored_demos() or not msg["skills"]:
+            changed = self.preliminary is not None and self.preliminary["demo_id"] == demo
+            if changed:
+                self.preliminary = None
+            return changed
+        rev = self.preliminary["rev"] if self.preliminary and self.preliminary["demo_id"] == demo else 0
+        self.preliminary = {"demo_id": demo, "rev": rev, "skills": list(msg["skills"]), "final": True}
+        return True
+
+    def on_teach_state(self, msg: dict[str, Any]) -> bool:
+        changed = (msg["recording"], msg["demo_id"]) != (self.recording, self.demo_id)
+        self.recording, self.demo_id = msg["recording"], msg["demo_id"]
+        return changed
+
+    def on_executor(self, msg: dict[str, Any]) -> bool:
+        new = {"state": msg["state"], "skill_index": msg.get("skill_index", -1),
+               "label": msg.get("label", ""), "message": msg.get("message", "")}
+        changed = new != self.executor
+        self.executor = new
+        return changed
+
+    def nodes(self) -> list[dict[str, Any]]:
+        """The row of nodes: the stored skills, then those of the running demonstration."""
+        running = self.executor["state"] == "running"
+        out = []
+        for i, s in enumerate(self.stored):
+            status = "executing" if running and self.executor.get("skill_index") == i else "final"
+            out.append(_node(len(out), s, status, stored=True))
+        for s in (self.preliminary or {}).get("skills", []):
+            out.append(_node(len(out), s, s["status"], stored=False))
+        return out
+
+    def snapshot(self) -> dict[str, Any]:
+        """The `state` message the page draws."""
+        return {
+            "type": "state",
+            "rev": self.rev,
+            "stored": len(self.stored),
+            "nodes": self.nodes(),
+            "demo": None if self.preliminary is None else {
+                "demo_id": self.preliminary["demo_id"], "final": self.preliminary["final"]},
+            "recording": self.recording,
+            "demo_id": self.demo_id,
+            "executor": dict(self.executor),
+            "teaching": self.teaching,
+            "services": dict(self.services),
+            "scenarios": self.scenarios if self.services.get("sim") else [],
+        }
+
+
+def _node(position: int, skill: dict[str, Any], status: str, *, stored: bool) -> dict[str, Any]:
+    label = skill["label"]
+    return {"index": position, "label": label, "name": sk.DISPLAY_NAMES.get(label, label), "status": status,
+            "stored": stored, "demo_id": skill["demo_id"],
+            "duration": round(max(0.0, skill["t_end"] - skill["t_start"]), 2)}
+
+
+# ---- commands from the page ------------------------------------------------------------------------------
+class CommandError(ValueError):
+    """A websocket message from the page that is not a valid command; the text says why."""
+
+
+@dataclass(frozen=True)
+class Command:
+    """One checked command: `op`, its arguments, and the page's request number `req` for the reply."""
+
+    op: str
+    args: dict[str, Any]
+    req: int | None = None
+
+
+def _index(v: Any, where: str) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 100_000:
+        raise CommandError(f"{where} must be a skill position 0..100000, got {v!r}")
+    return v
+
+
+def _optional_index(v: Any, where: str) -> int | None:
+    return None if v is None else _index(v, where)
+
+
+def _label(v: Any, where: str) -> str:
+    if v not in sk.SKILLS:
+        raise CommandError(f"{where} must be one of {', '.join(sk.SKILLS)}, got {v!r}")
+    return v
+
+
+def _key(v: Any, where: str) -> str:
+    if not isinstance(v, str) or not 0 < len(v) <= MAX_ID_LEN:
+        raise CommandError(f"{where} must be a string of 1..{MAX_ID_LEN} characters")
+    return v
+
+
+def _seed(v: Any, where: str) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < 2**32:
+        raise CommandError(f"{where} must be an integer 0..4294967295, got {v!r}")
+    return v
+
+
+def _scenario(v: Any, where: str) -> str:
+    if not isinstance(v, str) or not 0 < len(v) <= 64:
+        raise CommandError(f"{where} must be a scenario name")
+    return v
+
+
+_FIELD_CHECKS = {"index": _index, "from_index": _optional_index, "label": _label, "rev": _index, "id": _key,
+                 "seed": _seed, "scenario": _scenario}
+#: op -> (required fields, optional fields); every op may carry `req`
+COMMANDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "relabel": (("index", "label", "rev", "id"), ()),
+    "delete_from": (("index", "rev", "id"), ()),
+    "remove": (("index", "rev", "id"), ()),
+    "insert": (("index", "label", "rev", "id"), ()),
+    "clear": (("rev", "id"), ()),
+    "undo": (("id",), ()),
+    "redo": (("id",), ()),
+    "reload": (("id",), ()),  # fetch the stored graph again and merge consecutive equal skills
+    "play": (("rev",), ("from_index",)),  # execute the stored graph
+    "stop": ((), ()),  # stop the execution
+    "pedal": ((), ()),  # press the teach pedal (start/stop recording)
+    "demonstrate": (("scenario",), ("seed",)),  # simulation: the simulated person demonstrates
+    "exit": ((), ()),
+}
+#: commands that change the stored graph at a position of the page's view, which must be current
+INDEXED_EDITS = ("relabel", "delete_from", "remove", "insert")
+
+
+def parse_command(text: str | bytes) -> Command:
+    """Check one websocket message from the page; raises CommandError saying what is wrong."""
+    if isinstance(text, bytes):
+        raise CommandError("binary messages are not accepted; send JSON text")
+    if len(text.encode("utf-8", "replace")) > MAX_MESSAGE_BYTES:
+        raise CommandError(f"message longer than {MAX_MESSAGE_BYTES} bytes")
+    try:
+        msg = json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as e:
+        raise CommandError(f"not JSON: {e}") from None
+    if not isinstance(msg, dict):
+        raise CommandError(f"expected a JSON object, got {type(msg).__name__}")
+    op = msg.get("op")
+    if op not in COMMANDS:
+        raise CommandError(f"unknown op {op!r}; expected one of: {', '.join(COMMANDS)}")
+    req = msg.get("req")
+    if req is not None and (isinstance(req, bool) or not isinstance(req, int) or not 0 <= req < 2**53):
+        raise CommandError(f"req must be a non-negative integer, got {req!r}")
+    required, optional = COMMANDS[op]
+    missing = [f for f in required if f not in msg]
+    if missing:
+        raise CommandError(f"{op}: missing field(s) {', '.join(missing)}")
+    unknown = sorted(set(msg) - set(required) - set(optional) - {"op", "req"})
+    if unknown:
+        raise CommandError(f"{op}: unknown field(s) {', '.join(unknown)}")
+    args = {f: _FIELD_CHECKS[f](msg[f], f"{op}.{f}") for f in (*required, *optional) if f in msg}
+    return Command(op, args, req)
+
+
+def check_command(state: GuiState, cmd: Command) -> None:
+    """Refuse a command that does not fit what is shown now (CommandError in words for the person)."""
+    a = cmd.args
+    if cmd.op in INDEXED_EDITS or cmd.op in ("clear", "play"):
+        if state.rev is None:
+            raise CommandError("The task is not loaded yet. Is the task store running?")
+        if a["rev"] != state.rev:
+            raise CommandError("The task changed meanwhile. Look at it again and repeat.")
+    n = len(state.stored)
+    if cmd.op in INDEXED_EDITS:
+        hi = n if cmd.op == "insert" else n - 1
+        if a["index"] > hi:
+            if a["index"] < len(state.nodes()):
+                raise CommandError("This skill is still being taught. Wait until the demonstration ends.")
+            raise CommandError(f"There is no skill {a['index'] + 1}.")
+    if cmd.op == "play":
+        if n == 0:
+            raise CommandError("There is nothing to run yet. Teach the task first.")
+        if a.get("from_index") is not None and a["from_index"] >= n:
+            raise CommandError(f"There is no skill {a['from_index'] + 1} to start from.")
+    if cmd.op == "demonstrate" and not state.services.get("sim"):
+        raise CommandError("There is no simulated cell: demonstrate by hand.")
+
+
+# ---- errors in words -------------------------------------------------------------------------------------
+_SAYINGS = {
+    "nothing_to_undo": "There is nothing to undo.",
+    "nothing_to_redo": "There is nothing to redo.",
+    "bad_index": "That skill is not there any more: the task changed. Look at it again.",
+    "conflict": "The task changed meanwhile. Look at it again and repeat.",
+    "busy": "Busy: {message}",
+    "unknown_scenario": "Unknown demonstration: {message}",
+    "stopped": "The simulation stopped during the demonstration.",
+}
+
+
+def say(code: str, message: str, service: str) -> str:
+    """An error of `service` (a key of SERVICE_NAMES) in words a shop-floor worker understands."""
+    who = SERVICE_NAMES.get(service, service)
+    if code in ("no_reply", "timeout"):
+        return f"The {who} is not answering. Is it running?"
+    template = _SAYINGS.get(code)
+    if template is not None:
+        return template.format(message=message)
+    first = message[:1].upper() + message[1:] if message else f"failed ({code})"
+    return f"The {who} refused: {first}"
+
+
+# ---- who may connect -------------------------------------------------------------------------------------
+def is_loopback(host: str) -> bool:
+    """Whether `host` (a name or address, [::1] brackets allowed) is this machine only."""
+    h = host.strip("[]").lower()
+    if h == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(h).is_loopback
+    except ValueError:
+        return False
+
+
+def _split_host(host_port: str) -> str:
+    if host_port.startswith("["):
+        return host_port[:host_port.find("]") + 1]
+    return host_port.rsplit(":", 1)[0] if host_port.count(":") == 1 else host_port
+
+
+def check_host(host_header: str | None, loopback_only: bool) -> str | None:
+    """Why a request's Host header is refused (None if fine): a server bound to loopback answers only
+    to loopback names, so a foreign page cannot reach it through DNS rebinding."""
+    if not host_header:
+        return "no Host header"
+    if loopback_only and not is_loopback(_split_host(host_header)):
+        return f"host {host_header!r} is not this machine"
+    return None
+
+
+def check_origin(origin: str | None, host_header: str | None,
+                 allowed: frozenset[str] = frozenset()) -> str | None:
+    """Why a websocket's Origin is refused (None if fine): it must be the page's own origin
+    (`http://<Host>`) or one of `allowed`."""
+    if not origin:
+        return "no Origin header"
+    if origin in allowed or (host_header and origin.lower() in (f"http://{host_header}".lower(),
+                                                                f"https://{host_header}".lower())):
+        return None
+    return f"origin {origin!r} is not allowed"
+
+
+def check_token(expected: str | None, given: str | None) -> bool:
+    """Whether the operator token is right (always, when none is configured); constant-time."""
+    if not expected:
+        return True
+    return given is not None and hmac.compare_digest(expected.encode(), given.encode())

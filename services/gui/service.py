@@ -1,0 +1,249 @@
+"""`intap gui`: the tablet page's service — Zenoh on one side, the page server (`web.py`) on the other.
+
+Subscriptions (`graph/current`, `graph/preliminary`, `graph/final`, `teach/state`, `executor/status`) feed
+a `core.GuiState` on the worker thread; on each tick the worker handles the pages' commands (edits with an
+idempotency key, RELOAD = fetch + merge, PLAY = teach pedal or `executor/run`, STOP, EXIT) and, when
+something changed, broadcasts the state. The simulated person's demonstration (`sim/teacher`, answered
+only when it is over) is asked from a thread of its own, so the worker never waits for it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import queue
+import threading
+import time
+from typing import Any
+
+from services.gui import core
+from services.gui.web import Inbound, WebServer, WebSettings, parse_origins
+from shared import keys
+from shared.service import RemoteError, Service, call
+from shared.session import SessionSettings, settings_from_args
+
+#: how long the worker waits for a reply of the store or the executor
+CALL_TIMEOUT_S = 3.0
+#: longest demonstration of the simulated person waited for
+TEACHER_TIMEOUT_S = 900.0
+
+
+def scenario_list() -> list[dict[str, str]]:
+    """The simulated person's scenarios (only asked when the `sim` service is alive, i.e. in simulation)."""
+    from services.sensor_sim.scenarios import SCENARIOS
+
+    return [{"name": s.name, "description": s.description} for s in SCENARIOS.values()]
+
+
+class GuiService(Service):
+    name = "gui"
+    tick_period = 0.05
+
+    def __init__(self, settings: SessionSettings | None = None, web: WebSettings | None = None) -> None:
+        super().__init__(settings)
+        self.web_settings = web or WebSettings()
+        self.web_settings.check()
+        self.state = core.GuiState()
+        self.inbox: queue.Queue[Inbound] = queue.Queue(1000)
+        self.web: WebServer | None = None
+        self._dirty = True
+        self._teacher_done: queue.Queue[tuple[dict[str, Any] | None, str | None]] = queue.Queue()
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        d = WebSettings
+        parser.add_argument("--host", default=d.host,
+                            help="address to serve the page on (default %(default)s; others need --token)")
+        parser.add_argument("--port", type=int, default=d.port, help="TCP port (default %(default)s)")
+        parser.add_argument("--token", default=None,
+                            help="operator token the page must present (or INTAP_GUI_TOKEN); "
+                                 "open the page as http://HOST:PORT/?token=TOKEN")
+        parser.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                            help="another origin (scheme://host[:port]) whose pages may connect, repeatable")
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> GuiService:
+        token = args.token if args.token is not None else os.environ.get("INTAP_GUI_TOKEN") or None
+        web = WebSettings(args.host, args.port, token, parse_origins(args.allow_origin))
+        return cls(settings_from_args(args), web)
+
+    # ---- lifecycle -----------------------------------------------------------------------------
+    def setup(self) -> None:
+        self.watch_services(core.SERVICE_NAMES)
+        self.subscribe(keys.GRAPH_CURRENT, self._on(self.state.on_current))
+        self.subscribe(keys.GRAPH_PRELIMINARY, self._on(self.state.on_preliminary))
+        self.subscribe(keys.GRAPH_FINAL, self._on(self.state.on_final))
+        self.subscribe(keys.TEACH_STATE, self._on(self.state.on_teach_state))
+        self.subscribe(keys.EXECUTOR_STATUS, self._on(self.state.on_executor))
+        self.web = WebServer(self.web_settings, self.inbox, core.page_config())
+        self.web.start()
+        self.log.info("the tablet page is at %s", self.web.url)
+
+    def teardown(self) -> None:
+        if self.web is not None:
+            self.web.stop()
+
+    def health_details(self) -> dict[str, Any]:
+        return {"url": self.web.url if self.web else None, "pages": self.web.clients if self.web else 0,
+                "rev": self.state.rev, "recording": self.state.recording,
+                "executor": self.state.executor["state"]}
+
+    def _on(self, handler: Any) -> Any:
+        def on(msg: dict[str, Any]) -> None:
+            msg.pop("_key", None)
+            if handler(msg):
+                self._dirty = True
+        return on
+
+    # ---- the tick: services, commands, broadcast -------------------------------------------------
+    def on_tick(self) -> None:
+        services = {n: self.is_alive(n) for n in core.SERVICE_NAMES}
+        if services != self.state.services:
+            self.state.services = services
+            self._dirty = True
+        if services["sim"] and not self.state.scenarios:
+            self.state.scenarios = scenario_list()
+        if self.state.rev is None and services["graph-store"]:
+            self._fetch()
+        while not self._teacher_done.empty():
+            self._teacher_finished(*self._teacher_done.get_nowait())
+        for _ in range(100):
+            try:
+                item = self.inbox.get_nowait()
+            except queue.Empty:
+                break
+            self._handle(item)
+        if self._dirty and self.web is not None:
+            self._dirty = False
+            self.web.broadcast(self.state.snapshot())
+
+    def _fetch(self) -> None:
+        try:
+            if self.state.on_current(call(self.session, keys.GRAPH_CURRENT, timeout=CALL_TIMEOUT_S)):
+                self._dirty = True
+        except RemoteError as e:
+            self.log.warning("cannot load the task graph: %s", e)
+
+    def _handle(self, item: Inbound) -> None:
+        if item.command is None:
+            self.counters["rejected.ws"] += 1
+            self.log.warning("refused a message from page %d: %s", item.client, item.error)
+            self.web.send(item.client, {"type": "error",
+                                        "message": f"The page sent a bad request: {item.error}"})
+            return
+        cmd = item.command
+        try:
+            core.check_command(self.state, cmd)
+            reply = getattr(self, f"_do_{cmd.op}")(cmd.args)
+        except core.CommandError as e:
+            self.counters[f"refused.{cmd.op}"] += 1
+            self.web.send(item.client, {"type": "error", "req": cmd.req, "op": cmd.op, "message": str(e)})
+            return
+        self.counters[f"commands.{cmd.op}"] += 1
+        self.web.send(item.client, {"type": "reply", "req": cmd.req, "op": cmd.op, **reply})
+
+    def _call(self, key: str, args: dict[str, Any], service: str) -> dict[str, Any]:
+        """A query whose failure becomes a CommandError in words; an edit with an `id` is retried once."""
+        for attempt in (1, 2):
+            try:
+                return call(self.session, key, args, timeout=CALL_TIMEOUT_S)
+            except RemoteError as e:
+                if attempt == 1 and "id" in args and e.code in ("no_reply", "timeout"):
+                    continue  # the same idempotency key: the store applies it at most once
+                raise core.CommandError(core.say(e.code, e.message, service)) from None
+        raise AssertionError("unreachable")
+
+    def _edit(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
+        if not self.state.services["graph-store"]:
+            raise core.CommandError("The task store is not running: changes cannot be saved now.")
+        reply = self._call(keys.edit(op), args, "graph-store")
+        self._fetch()  # show the result now, not only when graph/current comes
+        return {"rev": reply.get("rev"), "changed": reply.get("changed", True)}
+
+    # ---- commands ------------------------------------------------------------------------------
+    def _do_relabel(self, a: dict[str, Any]) -> dict[str, Any]:
+        return self._edit("relabel", {"index": a["index"], "label": a["label"], "id": a["id"]})
+
+    def _do_delete_from(self, a: dict[str, Any]) -> dict[str, Any]:
+        return self._edit("delete_from", {"index": a["index"], "id": a["id"]})
+
+    def _do_remove(self, a: dict[str, Any]) -> dict[str, Any]:
+        return self._edit("remove", {"index": a["index"], "id": a["id"]})
+
+    def _do_insert(self, a: dict[str, Any]) -> dict[str, Any]:
+        return self._edit("insert", {"index": a["index"], "skill": {"label": a["label"]}, "id": a["id"]})
+
+    def _do_clear(self, a: dict[str, Any]) -> dict[str, Any]:
+        return self._edit("clear", {"id": a["id"]})
+
+    def _do_undo(self, a: dict[str, Any]) -> dict[str, Any]:
+        return self._edit("undo", {"id": a["id"]})
+
+    def _do_redo(self, a: dict[str, Any]) -> dict[str, Any]:
+        return self._edit("redo", {"id": a["id"]})
+
+    def _do_reload(self, a: dict[str, Any]) -> dict[str, Any]:
+        """RELOAD (thesis section 4.4): the graph again from the store, consecutive equal skills merged."""
+        before = len(self.state.stored)
+        reply = self._edit("merge", {"id": a["id"]})
+        return {**reply, "merged": before - len(self.state.stored)}
+
+    def _do_play(self, a: dict[str, Any]) -> dict[str, Any]:
+        if not self.state.services["executor"]:
+            raise core.CommandError("The robot program runner is not running, so the robot cannot execute "
+                                    "the task. Start it (intap executor) and try again.")
+        start = a.get("from_index") or 0
+        self._call(keys.EXECUTOR_RUN, {"from_index": start}, "executor")
+        return {"from_index": start}
+
+    def _do_stop(self, a: dict[str, Any]) -> dict[str, Any]:
+        self._call(keys.EXECUTOR_STOP, {}, "executor")
+        return {}
+
+    def _do_pedal(self, a: dict[str, Any]) -> dict[str, Any]:
+        if self.state.teaching is not None:
+            raise core.CommandError("The simulated person is demonstrating; wait until they are done.")
+        self.publish(keys.TEACH_PEDAL, {"t": time.time(), "pedal": "teach"})
+        return {"recording": not self.state.recording}
+
+    def _do_demonstrate(self, a: dict[str, Any]) -> dict[str, Any]:
+        if self.state.teaching is not None:
+            raise core.CommandError("The simulated person is already demonstrating.")
+        if self.state.recording:
+            raise core.CommandError("A recording is running. Stop it first.")
+        if a["scenario"] not in {s["name"] for s in self.state.scenarios}:
+            raise core.CommandError(f"Unknown demonstration {a['scenario']!r}.")
+        request = {"scenario": a["scenario"], "seed": a.get("seed", 0)}
+        self.state.teaching = request
+        self._dirty = True
+        threading.Thread(target=self._ask_teacher, args=(request,), name="gui-teacher", daemon=True).start()
+        return {"scenario": a["scenario"]}
+
+    def _ask_teacher(self, request: dict[str, Any]) -> None:  # own thread: may wait for minutes
+        try:
+            reply = call(self.session, keys.SIM_TEACHER, request, timeout=TEACHER_TIMEOUT_S)
+            self._teacher_done.put((reply, None))
+        except RemoteError as e:
+            self._teacher_done.put((None, core.say(e.code, e.message, "sim")))
+        except Exception as e:  # the session closed under us at shutdown
+            self._teacher_done.put((None, f"The demonstration was interrupted ({type(e).__name__})."))
+
+    def _teacher_finished(self, reply: dict[str, Any] | None, error: str | None) -> None:
+        self.state.teaching = None
+        self._dirty = True
+        if error is not None:
+            self.web.broadcast({"type": "error", "message": error})
+        else:
+            self.web.broadcast({"type": "info", "message": "The simulated person finished the demonstration "
+                                                           f"({reply.get('duration_s', 0):.0f} s)."})
+
+    def _do_exit(self, a: dict[str, Any]) -> dict[str, Any]:
+        """EXIT (thesis section 4.6): stop what moves, check that the task is saved, say so."""
+        if self.state.executor["state"] == "running" and self.state.services["executor"]:
+            self._call(keys.EXECUTOR_STOP, {}, "executor")
+        if self.state.recording and self.state.teaching is None:
+            self.publish(keys.TEACH_PEDAL, {"t": time.time(), "pedal": "teach"})
+        if not self.state.services["graph-store"]:
+            raise core.CommandError("The task store is not running: the task may not be saved.")
+        self._fetch()
+        return {"saved": len(self.state.stored), "rev": self.state.rev}

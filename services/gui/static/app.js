@@ -1,0 +1,421 @@
+// The InTAP tablet page: draws the state the gui service sends over the websocket and sends the person's
+// commands back. Modes (thesis chapter 4): menu, teach, execute, edit. Nothing is fetched from elsewhere.
+"use strict";
+
+const $ = (id) => document.getElementById(id);
+const MODE_NAMES = { menu: "MENU", teach: "TEACHING", execute: "RUNNING", edit: "EDITING" };
+const STAGE_WORDS = {
+  predicting: "being recognised…", preliminary: "may still change", final: "final", executing: "robot is doing this",
+};
+
+let cfg = null; // /config.json: skills, names, colours
+let st = null; // the latest state from the service
+let mode = "menu";
+let selected = null; // position of the selected node (stored skills only)
+let doomedFrom = null; // while a delete is confirmed: the stored skills from here on are marked
+let ws = null;
+let reqNo = 0;
+const pending = new Map(); // req -> callback on a reply
+let token = null;
+let wasRecording = false;
+let recorded = false; // a recording ended in teach mode: offer what to do next
+let exited = false;
+let panelKey = "";
+let retryMs = 500;
+const sim = { scenario: null, seed: 0 };
+
+// ---- small helpers ------------------------------------------------------------------------------------
+function el(tag, props = {}, children = []) {
+  const e = document.createElement(tag);
+  for (const [k, v] of Object.entries(props)) {
+    if (k === "text") e.textContent = v;
+    else if (k === "onclick") e.addEventListener("click", v);
+    else if (k === "className") e.className = v;
+    else e.setAttribute(k, v);
+  }
+  for (const c of children) e.append(c);
+  return e;
+}
+function makeId() {
+  const b = new Uint8Array(16);
+  crypto.getRandomValues(b);
+  return Array.from(b, (x) => x.toString(16).padStart(2, "0")).join("");
+}
+function skillName(label) { return cfg.names[label] || label; }
+function nodeName(i) { return st && st.nodes[i] ? st.nodes[i].name : "?"; }
+function busy() { return st && (st.recording || st.teaching || st.executor.state === "running"); }
+function plural(n, word) { return `${n} ${word}${n === 1 ? "" : "s"}`; }
+
+function toast(message, opts = {}) {
+  const t = el("div", { className: "toast" + (opts.error ? " error" : ""), role: opts.error ? "alert" : "status" },
+    [el("span", { text: message })]);
+  t.addEventListener("click", () => t.remove()); // a tap dismisses it
+  if (opts.action) {
+    t.append(el("button", { text: opts.action.label, onclick: (ev) => { ev.stopPropagation(); t.remove(); opts.action.run(); } }));
+  }
+  $("toasts").append(t);
+  while ($("toasts").children.length > 3) $("toasts").firstChild.remove();
+  setTimeout(() => t.remove(), opts.error ? 10000 : 6000);
+}
+const undoAction = { label: "UNDO", run: () => send("undo", { id: makeId() }, () => toast("Undone.")) };
+
+// ---- the connection -------------------------------------------------------------------------------------
+function send(op, fields = {}, onReply = null) {
+  if (!ws || ws.readyState !== WebSocket.OPEN) {
+    toast("Not connected to the robot cell. Wait a moment and try again.", { error: true });
+    return;
+  }
+  const req = ++reqNo;
+  if (onReply) pending.set(req, onReply);
+  ws.send(JSON.stringify({ op, req, ...fields }));
+}
+
+function connect() {
+  const q = token ? `?token=${encodeURIComponent(token)}` : "";
+  const sock = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws${q}`);
+  let opened = false;
+  sock.onopen = () => { opened = true; retryMs = 500; $("offline").hidden = true; };
+  sock.onmessage = (ev) => onMessage(JSON.parse(ev.data));
+  sock.onclose = async () => {
+    ws = null;
+    if (exited) return;
+    $("offline").hidden = false;
+    if (!opened) {
+      const r = await fetch(`/auth${q}`, { cache: "no-store" }).catch(() => null);
+      if (r && r.status === 401) { askToken(); return; }
+    }
+    setTimeout(connect, retryMs);
+    retryMs = Math.min(retryMs * 2, 5000);
+  };
+  ws = sock;
+}
+
+function onMessage(msg) {
+  if (msg.type === "state") { onState(msg); return; }
+  const cb = msg.req != null ? pending.get(msg.req) : null;
+  if (msg.req != null) pending.delete(msg.req);
+  if (msg.type === "reply") { if (cb) cb(msg); return; }
+  if (msg.type === "error") toast(msg.message, { error: true });
+  else if (msg.type === "info") toast(msg.message);
+}
+
+function onState(s) {
+  st = s;
+  if (s.recording && !wasRecording) { mode = "teach"; recorded = false; }
+  if (!s.recording && wasRecording && mode === "teach") recorded = true;
+  wasRecording = s.recording;
+  if (s.teaching) mode = "teach";
+  if (s.executor.state === "running") mode = "execute";
+  if (selected !== null && selected >= s.stored) selected = null;
+  render();
+}
+
+function askToken() {
+  dialog("Operator token needed", [
+    el("div", { text: "This page controls the robot. Enter the operator token to go on." }),
+    el("input", { id: "token-input", className: "token-input", type: "password", autocomplete: "off" }),
+  ], [el("button", {
+    className: "act primary", text: "CONNECT", onclick: () => {
+      token = $("token-input").value.trim();
+      sessionStorage.setItem("intap-token", token);
+      closeDialog();
+      connect();
+    },
+  })]);
+}
+
+// ---- dialogs ---------------------------------------------------------------------------------------------
+function dialog(title, body, actions, low = false) {
+  $("overlay").classList.toggle("low", low); // low: the task graph stays visible above the dialog
+  $("toasts").replaceChildren(); // the dialog is what matters now
+  $("dialog-title").textContent = title;
+  $("dialog-body").replaceChildren(...body);
+  $("dialog-actions").replaceChildren(...actions);
+  $("overlay").hidden = false;
+}
+function closeDialog() {
+  $("overlay").hidden = true;
+  doomedFrom = null;
+  renderGraph();
+}
+const cancelButton = () => el("button", { className: "act", text: "CANCEL", onclick: closeDialog });
+
+function confirmDialog(title, text, okText, onOk, from = 0) {
+  // the skills that would go are marked in the graph while the person decides
+  doomedFrom = from;
+  renderGraph();
+  dialog(title, [el("div", { text })], [cancelButton(),
+    el("button", { className: "act danger", id: "confirm-ok", text: okText, onclick: () => { closeDialog(); onOk(); } })],
+  true);
+}
+
+function skillDialog(title, current, onPick) {
+  const grid = el("div", { className: "skill-grid" });
+  for (const s of cfg.skills) {
+    const b = el("button", { className: "skill-choice" + (s === current ? " current" : ""), "data-skill": s,
+      onclick: () => { closeDialog(); onPick(s); } }, [el("span", { className: "kind" }), skillName(s)]);
+    b.firstChild.style.background = cfg.colours[s];
+    grid.append(b);
+  }
+  dialog(title, [grid], [cancelButton()]);
+}
+
+// ---- the main menu ---------------------------------------------------------------------------------------
+function onPlay() {
+  if (!st) return;
+  if (mode === "teach") { send("pedal"); return; }
+  if (st.executor.state === "running") { send("stop", {}, () => toast("Stopping the robot.")); return; }
+  if (st.nodes.length === 0) { mode = "teach"; recorded = false; render(); return; }
+  play(selected);
+}
+function play(from) {
+  if (st.stored === 0) { toast("The demonstration is still being stored. Wait a moment.", { error: true }); return; }
+  send("play", { rev: st.rev, from_index: from }, () => { mode = "execute"; selected = null; render(); });
+}
+function onReload() {
+  send("reload", { id: makeId() }, (r) => {
+    if (r.merged > 0) toast(`Reloaded. ${plural(r.merged, "repeated skill")} merged.`, { action: undoAction });
+    else toast("Reloaded. Nothing to merge.");
+  });
+}
+function onEdit() { mode = mode === "edit" ? "menu" : "edit"; render(); }
+function onDelete() {
+  confirmDialog("Delete the whole task?", `All ${plural(st.stored, "skill")} will be deleted. You can undo this.`,
+    "DELETE ALL", () => send("clear", { rev: st.rev, id: makeId() }, () => {
+      selected = null;
+      toast("The task was deleted.", { action: undoAction });
+    }));
+}
+function onExit() {
+  send("exit", {}, (r) => {
+    exited = true;
+    if (ws) ws.close();
+    dialog("Saved", [el("div", { text: `The task (${plural(r.saved, "skill")}) is saved and will be here next time. ` +
+      "You can close this page now." })],
+    [el("button", { className: "act primary", text: "OPEN AGAIN", onclick: () => location.reload() })]);
+  });
+}
+
+// ---- the edit bar ----------------------------------------------------------------------------------------
+function editArgs(index) { return { index, rev: st.rev, id: makeId() }; }
+function onRelabel() {
+  const i = selected;
+  skillDialog(`Change skill ${i + 1} “${nodeName(i)}” to:`, st.nodes[i].label,
+    (label) => send("relabel", { ...editArgs(i), label }, () => toast(`Skill ${i + 1} is now ${skillName(label)}.`)));
+}
+function onInsert(after) {
+  const i = selected === null ? st.stored : selected + (after ? 1 : 0);
+  const where = selected === null ? "at the end" : `${after ? "after" : "before"} skill ${selected + 1}`;
+  skillDialog(`Insert a skill ${where}:`, null, (label) => send("insert", { ...editArgs(i), label }, () => {
+    selected = i;
+    toast(`${skillName(label)} inserted as skill ${i + 1}.`, { action: undoAction });
+  }));
+}
+function onRemove() {
+  const i = selected;
+  send("remove", editArgs(i), () => { selected = null; toast(`Skill ${i + 1} removed.`, { action: undoAction }); });
+}
+function onDeleteFrom() {
+  const i = selected;
+  const after = st.stored - i - 1;
+  confirmDialog(`Delete from skill ${i + 1} to the end?`,
+    `Skill ${i + 1} “${nodeName(i)}”${after ? ` and the ${plural(after, "skill")} after it` : ""} will be deleted. ` +
+    "You can undo this.", "DELETE", () => send("delete_from", editArgs(i), () => {
+      selected = null;
+      toast(`Deleted from skill ${i + 1} on.`, { action: undoAction });
+    }), i);
+}
+
+// ---- drawing ---------------------------------------------------------------------------------------------
+function render() {
+  document.body.dataset.mode = mode;
+  $("mode-badge").textContent = MODE_NAMES[mode];
+  $("rec-badge").hidden = !(st && st.recording);
+  renderMenu();
+  renderWarnings();
+  renderPanel();
+  renderEditbar();
+  renderGraph();
+}
+
+function renderMenu() {
+  const play = $("btn-play");
+  let text = "PLAY", icon = "M7 4l13 8-13 8z", cls = "";
+  if (mode === "teach") {
+    cls = "record";
+    if (st && st.recording) { text = "STOP REC"; icon = "M6 6h12v12H6z"; } else { text = "RECORD"; icon = "M12 4a8 8 0 1 0 0 16a8 8 0 1 0 0-16z"; }
+  } else if (st && st.executor.state === "running") { text = "STOP"; icon = "M6 6h12v12H6z"; cls = "stop"; }
+  $("play-text").textContent = text;
+  $("play-icon").setAttribute("d", icon);
+  play.className = "tool " + cls;
+  play.setAttribute("aria-label", text.toLowerCase());
+  play.disabled = !st || Boolean(st.teaching);
+  $("btn-edit").classList.toggle("on", mode === "edit");
+  $("btn-edit").disabled = !st || busy() || st.rev === null;
+  $("btn-reload").disabled = !st || busy();
+  $("btn-delete").disabled = !st || busy() || st.stored === 0;
+  $("btn-exit").disabled = !st;
+}
+
+function renderWarnings() {
+  const w = [];
+  if (st) {
+    const sv = st.services;
+    if (!sv["graph-store"]) w.push("The task store is not running: the task cannot be loaded, changed or saved.");
+    if (mode === "teach" && !sv.segmenter) w.push("Skill recognition is not running: a demonstration will not show up as skills.");
+    if ((mode === "execute" || (mode === "menu" && st.stored > 0)) && !sv.executor) w.push("The robot program runner is not running: the robot cannot execute the task.");
+  }
+  $("warnings").replaceChildren(...w.map((t) => el("div", { text: "⚠ " + t })));
+}
+
+function panelParts() {
+  // -> [headline, explanation, [buttons]] for the current mode
+  if (!st) return ["Connecting to the robot cell…", "", []];
+  const ex = st.executor;
+  const n = st.stored;
+  if (mode === "teach") {
+    if (st.teaching) return [`The simulated person is demonstrating “${st.teaching.scenario}”…`, "Watch the skills appear below.", []];
+    if (st.recording) return ["Recording: guide the robot by hand.", "Press the teach pedal again, or tap STOP RECORDING, when you are done.",
+      [el("button", { className: "act record", id: "stop-rec", text: "■ STOP RECORDING", onclick: () => send("pedal") })]];
+    if (recorded) {
+      return ["Demonstration recorded.", ex.state === "learning" ? "The robot is learning the task…" : `The task has ${plural(n, "skill")}. What next?`, [
+        el("button", { className: "act primary", text: "▶ WATCH THE ROBOT", onclick: () => play(null) }),
+        el("button", { className: "act", text: "✎ EDIT THE TASK", onclick: () => { mode = "edit"; render(); } }),
+        el("button", { className: "act", text: "● TEACH MORE", onclick: () => { recorded = false; render(); } }),
+        el("button", { className: "act", text: "MENU", onclick: () => { mode = "menu"; render(); } })]];
+    }
+    const buttons = [el("button", { className: "act record", id: "start-rec", text: "● RECORD", onclick: () => send("pedal") })];
+    if (st.scenarios.length) buttons.push(simBox());
+    buttons.push(el("button", { className: "act", text: "MENU", onclick: () => { mode = "menu"; render(); } }));
+    return [n ? "Teach more: the new skills are added at the end." : "Teach the robot a task.",
+      "Press the teach pedal by the robot, or tap RECORD, then guide the robot by hand.", buttons];
+  }
+  if (mode === "execute") {
+    const menu = el("button", { className: "act", text: "MENU", onclick: () => { mode = "menu"; render(); } });
+    if (ex.state === "running") {
+      return [`The robot is doing skill ${ex.skill_index + 1} of ${n}: ${nodeName(ex.skill_index)}.`, "Tap STOP to stop the robot.",
+        [el("button", { className: "act danger", id: "stop-run", text: "■ STOP", onclick: () => send("stop") })]];
+    }
+    if (ex.state === "done") {
+      return ["Finished.", "The robot stays where the last skill ended. You can teach more from here.", [
+        el("button", { className: "act record", text: "● TEACH MORE", onclick: () => { mode = "teach"; recorded = false; render(); } }), menu]];
+    }
+    if (ex.state === "error") return ["The robot stopped.", ex.message || "Something went wrong while executing.", [menu]];
+    if (ex.state === "learning") return ["The robot is learning the task…", "It starts when it has learned every skill.", [menu]];
+    return ["Starting the robot…", "", [menu]];
+  }
+  if (mode === "edit") {
+    if (n === 0) return ["Edit: the task is empty.", "Tap INSERT AFTER to add a skill by hand.", []];
+    if (selected === null) return ["Edit: tap a skill to select it.", "Then change it, insert next to it, remove it, or delete from it to the end.", []];
+    return [`Skill ${selected + 1} “${nodeName(selected)}” selected.`, "Choose what to do with it below, or tap another skill.", []];
+  }
+  if (st.rev === null) return ["The task is not loaded.", "The task store is not answering.", []];
+  if (st.nodes.length === 0) return ["No task yet.", "Tap PLAY to teach the robot a task.", []];
+  if (n === 0) return ["The demonstration is being stored…", "", []];
+  const learning = ex.state === "learning" ? " The robot is still learning the task." : "";
+  if (selected !== null) {
+    return [`Start from skill ${selected + 1}: ${nodeName(selected)}.`, "Tap PLAY to run the task from this skill." + learning,
+      [el("button", { className: "act", text: "UNSELECT", onclick: () => { selected = null; render(); } })]];
+  }
+  return [`Task of ${plural(n, "skill")}.`, "Tap PLAY to run it, or tap a skill first to start from there. EDIT changes the task." + learning, []];
+}
+
+function simBox() {
+  if (!sim.scenario || !st.scenarios.some((s) => s.name === sim.scenario)) sim.scenario = st.scenarios[0].name;
+  const select = el("select", { id: "sim-scenario", "aria-label": "demonstration" });
+  for (const s of st.scenarios) {
+    const o = el("option", { value: s.name, text: s.name, title: s.description });
+    if (s.name === sim.scenario) o.selected = true;
+    select.append(o);
+  }
+  select.addEventListener("change", () => { sim.scenario = select.value; });
+  const seed = el("input", { id: "sim-seed", type: "number", min: "0", value: String(sim.seed), "aria-label": "seed" });
+  seed.addEventListener("change", () => { sim.seed = Math.max(0, parseInt(seed.value, 10) || 0); });
+  return el("div", { className: "sim" }, [el("label", { text: "Simulated person:" }), select, el("label", { text: "seed" }), seed,
+    el("button", { className: "act primary", id: "sim-go", text: "DEMONSTRATE",
+      onclick: () => send("demonstrate", { scenario: sim.scenario, seed: sim.seed }) })]);
+}
+
+function renderPanel() {
+  const [headline, text] = panelParts();
+  const key = JSON.stringify([mode, headline, text, recorded, st && st.scenarios.length, selected]);
+  if (key === panelKey) return; // keep the person's open menus and inputs as they are
+  panelKey = key;
+  const [, , buttons] = panelParts();
+  $("panel-text").replaceChildren(el("span", { className: "big", text: headline }), text);
+  $("panel-actions").replaceChildren(...buttons);
+}
+
+function renderEditbar() {
+  $("editbar").hidden = mode !== "edit";
+  const has = selected !== null;
+  for (const id of ["ed-relabel", "ed-insert-before", "ed-remove", "ed-delete-from"]) $(id).disabled = !has;
+  $("ed-insert-after").textContent = has ? "INSERT AFTER" : "ADD AT END";
+}
+
+function renderGraph() {
+  const g = $("graph");
+  if (!st || st.nodes.length === 0) {
+    g.replaceChildren(el("div", { className: "empty", text: st ? "The task graph is empty." : "" }));
+    return;
+  }
+  const items = [];
+  for (const node of st.nodes) {
+    if (items.length) items.push(el("div", { className: "arrow", text: "→", "aria-hidden": "true" }));
+    const b = el("button", {
+      className: "node" + (node.index === selected ? " selected" : "") +
+        (doomedFrom !== null && node.stored && node.index >= doomedFrom ? " doomed" : ""), "data-status": node.status,
+      "data-label": node.label, "data-index": String(node.index), "aria-pressed": String(node.index === selected),
+      onclick: () => onNode(node),
+    }, [el("span", { className: "kind" }), el("span", { className: "num", text: String(node.index + 1) }),
+      el("span", { className: "name", text: node.name }), el("span", { className: "stage", text: STAGE_WORDS[node.status] })]);
+    b.firstChild.style.background = cfg.colours[node.label];
+    items.push(b);
+  }
+  g.replaceChildren(...items);
+}
+
+function onNode(node) {
+  if (!node.stored) { toast("This skill is still being taught. Wait until the demonstration ends."); return; }
+  if (mode === "teach" || (mode === "execute" && st.executor.state === "running")) return;
+  if (mode === "execute") mode = "menu";
+  selected = selected === node.index ? null : node.index;
+  render();
+}
+
+// ---- start -------------------------------------------------------------------------------------------------
+async function start() {
+  const params = new URLSearchParams(location.search);
+  if (params.has("token")) {
+    sessionStorage.setItem("intap-token", params.get("token"));
+    history.replaceState(null, "", location.pathname); // keep the token out of the address bar
+  }
+  token = sessionStorage.getItem("intap-token");
+  cfg = await (await fetch("/config.json", { cache: "no-store" })).json();
+  for (const [status, colour] of Object.entries(cfg.status_colours)) {
+    document.documentElement.style.setProperty(`--${status}`, colour);
+  }
+  $("btn-play").onclick = onPlay;
+  $("btn-reload").onclick = onReload;
+  $("btn-edit").onclick = onEdit;
+  $("btn-delete").onclick = onDelete;
+  $("btn-exit").onclick = onExit;
+  $("ed-relabel").onclick = onRelabel;
+  $("ed-insert-before").onclick = () => onInsert(false);
+  $("ed-insert-after").onclick = () => onInsert(true);
+  $("ed-remove").onclick = onRemove;
+  $("ed-delete-from").onclick = onDeleteFrom;
+  $("ed-undo").onclick = () => send("undo", { id: makeId() }, () => toast("Undone."));
+  $("ed-redo").onclick = () => send("redo", { id: makeId() }, () => toast("Redone."));
+  $("ed-done").onclick = () => { mode = "menu"; render(); };
+  render();
+  connect();
+}
+
+// for a person at the browser's console (and the tests): the state, the mode, and the raw socket
+window.intap = {
+  get state() { return st; },
+  get mode() { return mode; },
+  sendRaw(text) { ws.send(text); },
+};
+start();
