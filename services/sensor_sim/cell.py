@@ -141,6 +141,7 @@ class Cell(Robot):
         m = mdl.build_model(self.layout, self.tool_spec)
         d = mujoco.MjData(m)
         self.m, self.d = m, d
+        self._ctrl_view, self._sensor_view = d.ctrl, d.sensordata  # views into mjData, made once
         self._flange_qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in ("x", "y", "z", "rz", "ry", "rx")])
         dof0 = int(m.jnt_dofadr[m.joint("x").id])
         if dof0 != 0 or m.jnt_dofadr[m.joint("rx").id] != N_FLANGE_DOF - 1:
@@ -269,10 +270,11 @@ class Cell(Robot):
             ctrl[:, 6] = ctrl[:, 7] = f0 + travel if goal > f0 else f0 - travel
         self._apply_forces()
         raw = np.empty((n, m.nsensordata))
+        ctrl_view, sensors, mj_step = self._ctrl_view, self._sensor_view, mujoco.mj_step
         for i in range(n):
-            d.ctrl[:] = ctrl[i]
-            mujoco.mj_step(m, d)
-            raw[i] = d.sensordata
+            ctrl_view[:] = ctrl[i]
+            mj_step(m, d)
+            raw[i] = sensors
         ft = -raw[:, :6]
         t = np.round(self.t0 + d.time - m.opt.timestep * np.arange(n - 1, -1, -1), 6)
         ft += self._bias + self._rng.standard_normal((n, 6)) * self._noise_std

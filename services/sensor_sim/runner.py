@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from services.sensor_sim import model as mdl
-from services.sensor_sim.cell import DEFAULT_CONFIG, Cell, CellConfig, CommandError, parse_cmd
+from services.sensor_sim.cell import DEFAULT_CONFIG, Cell, CellConfig, CommandError, Samples, parse_cmd
 from services.sensor_sim.scenarios import SCENARIOS
 from services.sensor_sim.scenarios import scenario as get_scenario
 from services.sensor_sim.teacher import PROFILES, TICK, Observation, Step, Teacher, TeacherKnobs, profile
@@ -133,11 +133,52 @@ class TruthTracker:
         return seg
 
 
+class StreamArrays:
+    """The robot streams (`robot/ft`, `robot/pose`, `robot/gripper`) as arrays, for offline generation.
+
+    A runner made with `streams_as_arrays=True` puts each sample here instead of into a message: the same
+    samples at the same rates (pose every `POSE_EVERY`, gripper every `GRIPPER_EVERY` physics steps), minus
+    the cost of one dict per sample. `shared.recording.Recording` takes them as they are.
+    """
+
+    def __init__(self) -> None:
+        self._ft_t: list[np.ndarray] = []
+        self._ft: list[np.ndarray] = []
+        self._pose_t: list[np.ndarray] = []
+        self._pose: list[np.ndarray] = []
+        self._grip_t: list[np.ndarray] = []
+        self._grip: list[np.ndarray] = []
+
+    def add(self, s: Samples, j: np.ndarray, status: int) -> None:
+        """Samples of physics steps number `j` (1-based), with the gripper status at their end."""
+        self._ft_t.append(s.t)
+        self._ft.append(s.ft)
+        k = j % POSE_EVERY == 0
+        self._pose_t.append(s.t[k])
+        self._pose.append(s.pose[k])
+        k = j % GRIPPER_EVERY == 0
+        self._grip_t.append(s.t[k])
+        self._grip.append(np.column_stack([s.width[k], np.full(int(k.sum()), float(status))]))
+
+    def arrays(self, t0: float, t1: float) -> dict[str, np.ndarray]:
+        """`{ft_t, ft, pose_t, pose, grip_t, grip}` of the samples with t0 <= t <= t1."""
+        out: dict[str, np.ndarray] = {}
+        for name, width in (("ft", 6), ("pose", 7), ("grip", 2)):
+            times = getattr(self, f"_{name}_t")
+            t = np.concatenate(times) if times else np.empty(0)
+            v = np.concatenate(getattr(self, f"_{name}")) if times else np.empty((0, width))
+            keep = (t >= t0) & (t <= t1)
+            out[f"{name}_t"], out[name] = t[keep], v[keep]
+        return out
+
+
 class CellRunner:
     """The simulator's loop: a cell, optionally a teacher demonstrating, and the messages they produce."""
 
-    def __init__(self, config: CellConfig = DEFAULT_CONFIG, seed: int = 0) -> None:
+    def __init__(self, config: CellConfig = DEFAULT_CONFIG, seed: int = 0, streams_as_arrays: bool = False) -> None:
         self.config = config
+        #: with `streams_as_arrays`, the robot streams go here instead of into `step`'s messages
+        self.streams: StreamArrays | None = StreamArrays() if streams_as_arrays else None
         self.cell = Cell(mdl.Layout(), mdl.TOOLS[0], seed=seed, config=config)
         self.cell.connect()
         self.teacher: Teacher | None = None
@@ -236,29 +277,36 @@ class CellRunner:
         return out
 
     # ----- internals -----------------------------------------------------------------------------------------
-    def _emit_samples(self, s: Any, out: list[Message]) -> None:
-        t = s.t.tolist()
-        ft = s.ft.tolist()
-        pose = s.pose.tolist()
-        width = s.width.tolist()
+    def _emit_samples(self, s: Samples, out: list[Message]) -> None:
+        n = len(s.t)
+        j = np.arange(self._steps + 1, self._steps + n + 1)
         status = self.cell.status
-        base = self._steps
-        for i, ti in enumerate(t):
-            j = base + i + 1
-            w = ft[i]
-            out.append((keys.ROBOT_FT, {"t": ti, "f": w[:3], "tau": w[3:]}))
-            if j % POSE_EVERY == 0:
-                x = pose[i]
-                out.append((keys.ROBOT_POSE, {"t": ti, "p": x[:3], "q": x[3:]}))
-            if j % GRIPPER_EVERY == 0:
-                out.append((keys.ROBOT_GRIPPER, {"t": ti, "width": width[i], "status": status}))
-            if j % STATE_EVERY == 0 and self.demo_id:
-                out.append((keys.TEACH_STATE, {"t": ti, "recording": self.recording, "demo_id": self.demo_id}))
-        self._steps += len(t)
+        if self.streams is not None:
+            self.streams.add(s, j, status)
+            if self.demo_id:
+                for i in np.flatnonzero(j % STATE_EVERY == 0).tolist():
+                    out.append((keys.TEACH_STATE, {"t": float(s.t[i]), "recording": self.recording,
+                                                   "demo_id": self.demo_id}))
+        else:
+            t = s.t.tolist()
+            f, tau = s.ft[:, :3].tolist(), s.ft[:, 3:].tolist()
+            p, q = s.pose[:, :3].tolist(), s.pose[:, 3:].tolist()
+            width = s.width.tolist()
+            ft_key, pose_key, grip_key = keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER
+            for i, ji in enumerate(j.tolist()):
+                ti = t[i]
+                out.append((ft_key, {"t": ti, "f": f[i], "tau": tau[i]}))
+                if ji % POSE_EVERY == 0:
+                    out.append((pose_key, {"t": ti, "p": p[i], "q": q[i]}))
+                if ji % GRIPPER_EVERY == 0:
+                    out.append((grip_key, {"t": ti, "width": width[i], "status": status}))
+                if ji % STATE_EVERY == 0 and self.demo_id:
+                    out.append((keys.TEACH_STATE, {"t": ti, "recording": self.recording, "demo_id": self.demo_id}))
+        self._steps += n
         tool = self.cell.tool
-        if tool != self._last_tool:
+        if tool is not self._last_tool and tool != self._last_tool:
             self._last_tool = tool
-            out.append((keys.ROBOT_TOOL, {**tool, "t": t[-1]}))
+            out.append((keys.ROBOT_TOOL, {**tool, "t": float(s.t[-1])}))
 
     def _tick(self, out: list[Message]) -> None:
         cell = self.cell
