@@ -5,7 +5,7 @@
 const $ = (id) => document.getElementById(id);
 const MODE_NAMES = { menu: "MENU", teach: "TEACHING", execute: "RUNNING", edit: "EDITING" };
 const STAGE_WORDS = {
-  predicting: "being recognised…", preliminary: "may still change", final: "final", executing: "robot is doing this",
+  predicting: "recognising…", preliminary: "may still change", final: "final", executing: "robot is doing this",
 };
 
 let cfg = null; // /config.json: skills, names, colours
