@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from services.executor.learning import contact_force
-from services.executor.plan import SkillPlan
+from services.executor.plan import RATE_HZ, SkillPlan
 from services.executor.safety import Limits, SafetyError, check_force, check_step
 from shared import keys
 
@@ -119,7 +119,7 @@ class Execution:
         return self.plans[self._i] if self._i < len(self.plans) else None
 
     def update(self, obs: Observation) -> dict[str, Any] | None:
-        """The command for this control period (None when finished)."""
+        """The command for this control period (None once finished; the last one ends the execution)."""
         if self.finished:
             return None
         try:
@@ -181,12 +181,19 @@ class Execution:
                 self.state = "done"
                 last = self.plans[-1]
                 self._event("done", last, f"executed {len({p.skill_index for p in self.plans})} skills")
-                return None  # the robot stays where the last skill ended (its last target stands)
+                # the robot stays where the last skill ended, without pushing on
+                end = last.pose[-1]
+                cmd = {"t": obs.t, "p": end[:3].tolist(), "q": end[3:].tolist()}
+                if self._gripper is not None:
+                    cmd["gripper"] = self._gripper
+                return cmd
             return self._update(obs)
         pose, wrench = plan.at(tau)
         clock = self._clock + min(tau, plan.duration)
         if self._last is not None:
-            check_step(self._last[0][:3], self._last[0][3:], pose[:3], pose[3:], clock - self._last[1], self.limits)
+            # a command follows the previous one by a control period at least (plans meet within NEAR)
+            dt = max(clock - self._last[1], 1.0 / RATE_HZ)
+            check_step(self._last[0][:3], self._last[0][3:], pose[:3], pose[3:], dt, self.limits)
         self._last = (pose, clock)
         cmd: dict[str, Any] = {"t": obs.t, "p": pose[:3].tolist(), "q": pose[3:].tolist()}
         if wrench is not None:

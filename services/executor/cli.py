@@ -1,0 +1,83 @@
+"""`intap run [--from N]`: execute the stored task graph, printing the progress per skill."""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import time
+from typing import Any
+
+from shared import keys, schema
+from shared.cli import CliError
+from shared.service import RemoteError, call
+from shared.session import add_zenoh_args, open_session
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="execute the stored task graph (from skill N)")
+    p.add_argument("--from", dest="from_index", type=int, default=0, metavar="N",
+                   help="start at skill N (default 0); the robot must not need to hold an object there")
+    p.add_argument("--timeout", type=float, default=600.0, help="seconds to wait for the end (default 600)")
+    add_zenoh_args(p)
+    p.set_defaults(func=_run)
+
+
+def _describe(msg: dict[str, Any]) -> str:
+    where = f"skill {msg.get('skill_index', -1)} ({msg.get('label', '')})" if msg.get("skill_index", -1) >= 0 else ""
+    text = f"{msg['state']:<8} {where}"
+    return f"{text}: {msg['message']}" if msg.get("message") else text
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.from_index < 0:
+        raise CliError(f"run: --from must be >= 0, got {args.from_index}")
+    got: queue.Queue[dict[str, Any]] = queue.Queue()
+
+    def on_status(sample: Any) -> None:
+        try:
+            got.put(schema.decode(keys.EXECUTOR_STATUS, sample.payload.to_bytes()))
+        except schema.SchemaError:
+            pass
+
+    with open_session(args) as s:
+        sub = s.declare_subscriber(keys.EXECUTOR_STATUS, on_status)
+        try:
+            try:
+                reply = call(s, keys.EXECUTOR_RUN, {"from_index": args.from_index}, timeout=15.0)
+            except RemoteError as e:
+                raise CliError(f"run: {e.message}", code=1) from None
+            print(f"intap: executing {reply['skills']} skills from skill {reply['from_index']} "
+                  f"(graph rev {reply['rev']})", flush=True)
+            return _follow(s, got, args.timeout)
+        except KeyboardInterrupt:
+            call(s, keys.EXECUTOR_STOP, timeout=2.0)
+            print("intap: stopped", flush=True)
+            return 130
+        finally:
+            sub.undeclare()
+
+
+def _follow(session: Any, got: queue.Queue[dict[str, Any]], timeout: float) -> int:
+    end = time.monotonic() + timeout
+    last = None
+    started = False
+    while time.monotonic() < end:
+        try:
+            msg = got.get(timeout=0.2)
+        except queue.Empty:
+            continue
+        started |= msg["state"] in ("learning", "running")
+        line = _describe(msg)
+        if line != last:
+            print(f"  {line}", flush=True)
+            last = line
+        if not started:
+            continue
+        if msg["state"] == "done":
+            return 0
+        if msg["state"] == "error":
+            return 1
+        if msg["state"] == "idle":
+            return 1  # stopped by someone else
+    call(session, keys.EXECUTOR_STOP, timeout=2.0)
+    raise CliError(f"run: not done within {timeout:g} s; the execution was stopped", code=1)

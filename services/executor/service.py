@@ -1,0 +1,250 @@
+"""`intap executor`: learns the skills of the stored task graph and executes them on the robot (thin wiring).
+
+`executor/run {from_index}` checks the request (services present, graph not empty, index in range, robot
+streaming), replies at once and learns the skills from `from_index` on in a background thread (fetching
+`skills/<i>` at the graph's revision; a learned skill is kept while its id, label and span are unchanged);
+then the command loop (`execution.Execution`) runs on the service's 100 Hz tick, on the robot's clock, and
+publishes `robot/cmd` with congestion control BLOCK. `executor/status` says what happens. The robot is
+stopped (told to hold where it is) when `executor/stop` comes, when no `robot/ft` came for the watchdog
+time, when a needed service is missing for more than 3 s, or when the task graph changes while running.
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from services.executor.execution import Execution, RobotState, hold_command
+from services.executor.learning import LearnedSkill, LearningError, learn_from_samples
+from services.executor.plan import plan_graph, plan_skill
+from services.executor.safety import Limits, SafetyError
+from shared import keys
+from shared.recording import Recording
+from shared.service import QueryError, RemoteError, Service, call
+from shared.session import SessionSettings, settings_from_args
+
+GRAPH_STORE = "graph-store"
+#: how long a query to the graph store may take (s)
+QUERY_TIMEOUT_S = 5.0
+
+
+def samples_from_reply(reply: dict[str, Any]) -> Recording:
+    """The `skills/<index>` reply's samples as a Recording (its tool announced at the start)."""
+    def arr(name: str, cols: int) -> np.ndarray:
+        a = np.asarray(reply.get(name) or [], float)
+        return a.reshape(-1, cols) if cols > 1 else a.reshape(-1)
+
+    tool = reply.get("tool")
+    return Recording(arr("ft_t", 1), arr("ft", 6), arr("pose_t", 1), arr("pose", 7), arr("grip_t", 1),
+                     arr("grip", 2), tools=[(0.0, tool)] if tool else [])
+
+
+def _skill_key(skill: dict[str, Any]) -> tuple[Any, ...]:
+    return skill["id"], skill["label"], skill["t_start"], skill["t_end"]
+
+
+class ExecutorService(Service):
+    name = "executor"
+    tick_period = 0.01
+
+    def __init__(self, settings: SessionSettings | None = None, limits: Limits | None = None,
+                 robot: str = "sim") -> None:
+        super().__init__(settings)
+        self.limits = limits or Limits()
+        self.robot_name = robot
+        self.robot = RobotState()
+        self.state = "idle"
+        self.skill_index = -1
+        self.label = ""
+        self.rev: int | None = None
+        self.execution: Execution | None = None
+        self._last_ft_wall = 0.0
+        self._learned: dict[tuple[Any, ...], LearnedSkill] = {}
+        self._results: queue.Queue[tuple[int, list[tuple[int, tuple[Any, ...], LearnedSkill]] | str]] = queue.Queue()
+        self._job = 0  # number of the current learning job (a stopped one's result is ignored)
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--reduced", action="store_true",
+                            help=f"reduced mode: tool speed at most {Limits.reduced_speed:g} m/s")
+        parser.add_argument("--robot", default="sim",
+                            help="the service name of the robot (driver or simulator) to watch (default sim)")
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> ExecutorService:
+        return cls(settings_from_args(args), Limits(reduced=args.reduced), robot=args.robot)
+
+    def setup(self) -> None:
+        for key in (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.ROBOT_TOOL):
+            self.subscribe(key, self._on_robot)
+        self.subscribe(keys.GRAPH_CURRENT, self._on_graph)
+        self.queryable(keys.EXECUTOR_RUN, self._on_run)
+        self.queryable(keys.EXECUTOR_STOP, self._on_stop)
+        self.watch_services([self.robot_name, GRAPH_STORE])
+        self._status("idle")
+
+    def health_details(self) -> dict[str, Any]:
+        return {"state": self.state, "skill_index": self.skill_index, "label": self.label, "rev": self.rev,
+                "learned_skills": len(self._learned), "reduced": self.limits.reduced}
+
+    # ---- status ----------------------------------------------------------------------------------
+    def _status(self, state: str, skill_index: int | None = None, label: str | None = None,
+                message: str = "") -> None:
+        self.state = state
+        if skill_index is not None:
+            self.skill_index = skill_index
+        if label is not None:
+            self.label = label
+        msg: dict[str, Any] = {"t": max(0.0, self.robot.t or 0.0), "state": state,
+                               "skill_index": self.skill_index, "label": self.label}
+        if message:
+            msg["message"] = message[:1024]
+        self.publish(keys.EXECUTOR_STATUS, msg)
+
+    def _send(self, cmd: dict[str, Any] | None) -> None:
+        if cmd is not None:
+            self.publish(keys.ROBOT_CMD, cmd)  # BLOCK: commands are never dropped silently
+
+    def _flush_events(self) -> None:
+        ex = self.execution
+        for ev in ex.events:
+            state = "idle" if ev["state"] == "stopped" else ev["state"]
+            self._status(state, ev["skill_index"], ev["label"], ev.get("message", ""))
+        ex.events.clear()
+
+    def _fail(self, message: str) -> None:
+        """Stop whatever is going on with an error status; the robot holds where it is."""
+        self._job += 1
+        if self.execution is not None and not self.execution.finished:
+            obs = self.robot.observation() if self.robot.ready else None
+            self._send(self.execution.fail(message, obs))
+            self._flush_events()
+        else:
+            self._status("error", message=message)
+        self.log.warning("%s", message)
+
+    # ---- inputs ----------------------------------------------------------------------------------
+    def _on_robot(self, msg: dict[str, Any]) -> None:
+        key = msg["_key"]
+        self.robot.offer(key, msg)
+        if key == keys.ROBOT_FT:
+            self._last_ft_wall = time.monotonic()
+
+    def _on_graph(self, msg: dict[str, Any]) -> None:
+        if self.state in ("learning", "running") and self.rev is not None and msg["rev"] != self.rev:
+            self._fail(f"the task graph changed while {self.state} (rev {self.rev} -> {msg['rev']}); stopped")
+
+    def _on_run(self, args: dict[str, Any], key: str) -> dict[str, Any]:
+        raw = args.get("from_index", 0)
+        try:
+            from_index = int(raw)
+            if isinstance(raw, bool) or (isinstance(raw, float) and raw != from_index):
+                raise ValueError
+        except (TypeError, ValueError):
+            raise QueryError("bad_request", f"from_index must be an integer, got {raw!r}") from None
+        if self.state in ("learning", "running"):
+            raise QueryError("busy", f"the executor is {self.state} (skill {self.skill_index}); stop it first")
+        missing = self.missing()
+        if missing:
+            raise QueryError("service_missing", f"refusing to move: {', '.join(missing)} missing for more than 3 s")
+        if not self.robot.ready or time.monotonic() - self._last_ft_wall > self.limits.watchdog_s:
+            raise QueryError("no_robot", f"refusing to move: no robot/ft from the robot ({self.robot_name})")
+        try:
+            graph = call(self.session, keys.GRAPH_CURRENT, timeout=QUERY_TIMEOUT_S)
+        except RemoteError as e:
+            raise QueryError("graph_store", f"cannot read the task graph: {e.message}") from None
+        skills = graph.get("skills", [])
+        if not skills:
+            raise QueryError("empty_graph", "the task graph is empty: teach a task first")
+        if not 0 <= from_index < len(skills):
+            raise QueryError("bad_index", f"from_index {from_index} is outside the graph (valid: 0..{len(skills) - 1})")
+        self.rev = int(graph["rev"])
+        self._job += 1
+        job = self._job
+        self._status("learning", from_index, skills[from_index]["label"],
+                     f"learning {len(skills) - from_index} skills")
+        threading.Thread(target=self._learn, args=(job, self.rev, skills[from_index:]), daemon=True,
+                         name="executor-learning").start()
+        return {"ok": True, "rev": self.rev, "from_index": from_index, "skills": len(skills) - from_index}
+
+    def _on_stop(self, args: dict[str, Any], key: str) -> dict[str, Any]:
+        was = self.state
+        self._job += 1  # a learning job in flight is dropped
+        if self.execution is not None and not self.execution.finished:
+            obs = self.robot.observation() if self.robot.ready else None
+            self._send(self.execution.stop(obs))
+            self._flush_events()
+        elif was == "learning":
+            self._status("idle", message="stopped on request")
+        return {"ok": True, "was": was}
+
+    # ---- learning (background thread: only Zenoh queries and numpy, results through a queue) ----
+    def _learn(self, job: int, rev: int, skills: list[dict[str, Any]]) -> None:
+        out: list[tuple[int, tuple[Any, ...], LearnedSkill]] = []
+        try:
+            for s in skills:
+                key = _skill_key(s)
+                learned = self._learned.get(key)
+                if learned is None:
+                    reply = call(self.session, keys.skill(s["index"]), {"rev": rev}, timeout=QUERY_TIMEOUT_S)
+                    if not reply.get("has_data"):
+                        raise LearningError(f"skill {s['index']} ({s['label']}) has no samples to learn from")
+                    try:
+                        learned = learn_from_samples(s["label"], [samples_from_reply(reply)])
+                    except LearningError as e:
+                        raise LearningError(f"skill {s['index']} ({s['label']}): {e}") from None
+                out.append((s["index"], key, learned))
+                if job != self._job:
+                    return
+            self._results.put((job, out))
+        except (RemoteError, LearningError) as e:
+            self._results.put((job, f"learning failed: {e}"))
+        except Exception as e:  # never lose the job silently
+            self.log.exception("learning failed")
+            self._results.put((job, f"learning failed: {type(e).__name__}: {e}"))
+
+    def _start(self, learned: list[tuple[int, tuple[Any, ...], LearnedSkill]]) -> None:
+        for _, key, skill in learned:
+            self._learned[key] = skill
+        obs = self.robot.observation()
+        try:
+            plans = plan_graph([(i, s.label, plan_skill(i, s, self.limits)) for i, _, s in learned], obs.pose,
+                               self.limits)
+        except SafetyError as e:
+            self._status("error", message=f"refused: {e}")
+            return
+        self.execution = Execution(plans, self.limits)
+
+    # ---- the command loop ------------------------------------------------------------------------
+    def on_tick(self) -> None:
+        self.drain()
+        try:
+            job, result = self._results.get_nowait()
+        except queue.Empty:
+            job, result = -1, None
+        if result is not None and job == self._job and self.state == "learning":
+            if isinstance(result, str):
+                self._status("error", message=result)
+            else:
+                self._start(result)
+        ex = self.execution
+        if ex is None or ex.finished:
+            return
+        missing = self.missing()
+        if missing:
+            self._fail(f"{', '.join(missing)} missing for more than 3 s; stopped")
+            return
+        if time.monotonic() - self._last_ft_wall > self.limits.watchdog_s:
+            self._fail("the robot stopped answering")
+            return
+        self._send(ex.update(self.robot.observation()))
+        self._flush_events()
+
+    def teardown(self) -> None:
+        if self.execution is not None and not self.execution.finished and self.robot.ready:
+            self._send(hold_command(self.robot.observation()))
