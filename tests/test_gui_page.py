@@ -311,3 +311,13 @@ def test_the_page_asks_for_the_token_and_keeps_it_out_of_the_address_bar(guarded
     wait_state(page2, "s.type === 'state'")
     assert "token" not in page2.url
     assert page.errors == [] and page2.errors == []
+
+
+def test_missing_services_are_said_in_words(guarded_gui, browser):
+    page = open_page(browser, f"{guarded_gui.web.url}?token={TOKEN}")
+    wait_state(page, "s.type === 'state' && !s.services['graph-store']")
+    assert "The task store is not running" in page.inner_text("#warnings")
+    assert "The task is not loaded." in page.inner_text("#panel")
+    assert page.is_disabled("#btn-edit") and page.is_disabled("#btn-delete")
+    page.click("#btn-reload")
+    page.wait_for_selector(".toast.error:has-text('The task store is not running')")

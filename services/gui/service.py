@@ -24,6 +24,8 @@ from shared.session import SessionSettings, settings_from_args
 
 #: how long the worker waits for a reply of the store or the executor
 CALL_TIMEOUT_S = 3.0
+#: seconds between tries to load the graph while the store is up but has not answered
+FETCH_RETRY_S = 2.0
 #: longest demonstration of the simulated person waited for
 TEACHER_TIMEOUT_S = 900.0
 
@@ -47,6 +49,7 @@ class GuiService(Service):
         self.inbox: queue.Queue[Inbound] = queue.Queue(1000)
         self.web: WebServer | None = None
         self._dirty = True
+        self._next_fetch = 0.0  # monotonic time of the next try to load the graph while it is unknown
         self._teacher_done: queue.Queue[tuple[dict[str, Any] | None, str | None]] = queue.Queue()
 
     @classmethod
@@ -69,14 +72,14 @@ class GuiService(Service):
 
     # ---- lifecycle -----------------------------------------------------------------------------
     def setup(self) -> None:
+        self.web = WebServer(self.web_settings, self.inbox, core.page_config())
+        self.web.start()  # first: a port in use ends the service before it declares anything
         self.watch_services(core.SERVICE_NAMES)
         self.subscribe(keys.GRAPH_CURRENT, self._on(self.state.on_current))
         self.subscribe(keys.GRAPH_PRELIMINARY, self._on(self.state.on_preliminary))
         self.subscribe(keys.GRAPH_FINAL, self._on(self.state.on_final))
         self.subscribe(keys.TEACH_STATE, self._on(self.state.on_teach_state))
         self.subscribe(keys.EXECUTOR_STATUS, self._on(self.state.on_executor))
-        self.web = WebServer(self.web_settings, self.inbox, core.page_config())
-        self.web.start()
         self.log.info("the tablet page is at %s", self.web.url)
 
     def teardown(self) -> None:
@@ -103,7 +106,8 @@ class GuiService(Service):
             self._dirty = True
         if services["sim"] and not self.state.scenarios:
             self.state.scenarios = scenario_list()
-        if self.state.rev is None and services["graph-store"]:
+        if self.state.rev is None and services["graph-store"] and time.monotonic() >= self._next_fetch:
+            self._next_fetch = time.monotonic() + FETCH_RETRY_S
             self._fetch()
         while not self._teacher_done.empty():
             self._teacher_finished(*self._teacher_done.get_nowait())

@@ -129,7 +129,7 @@ class WebServer:
                           f"{self._error}") from None
 
     def stop(self) -> None:
-        if self._loop is not None and self._closing is not None:
+        if self._loop is not None and self._closing is not None and not self._loop.is_closed():
             self._loop.call_soon_threadsafe(self._closing.set)
         if self._thread is not None:
             self._thread.join(10)
