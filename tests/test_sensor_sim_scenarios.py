@@ -98,3 +98,38 @@ def test_an_unknown_scenario_is_a_clear_error() -> None:
 def test_knobs_out_of_range_are_refused() -> None:
     with pytest.raises(ValueError, match="speed"):
         TeacherKnobs(speed=10.0)
+
+
+@pytest.fixture(scope="module")
+def demos() -> list:
+    return [simulate(name, seed) for name in ("thesis-sequence", "random") for seed in (0, 1)]
+
+
+def test_the_array_path_of_simulate_equals_the_live_messages() -> None:
+    from shared.recording import Recording
+
+    a = simulate("thesis-sequence", 2)
+    b = Recording.from_messages(*demo_messages("thesis-sequence", 2))
+    for name in ("ft_t", "ft", "pose_t", "pose", "grip_t", "grip"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert (a.truth, a.tools, a.pedals, a.states, a.meta) == (b.truth, b.tools, b.pedals, b.states, b.meta)
+
+
+def test_a_peg_is_pushed_into_its_snug_hole_above_the_contact_threshold(demos: list) -> None:
+    from services.sensor_sim.quality import span_levels
+
+    pegs = [s for rec in demos for s in span_levels(rec) if s.label == sk.PEG_IN_HOLE]
+    assert len(pegs) == 4
+    for s in pegs:
+        assert s.median_force >= 8.0 and s.above >= 0.85, s
+
+
+def test_contact_skills_are_above_and_moves_below_the_contact_threshold(demos: list) -> None:
+    from services.sensor_sim.quality import span_levels
+
+    levels = [s for rec in demos for s in span_levels(rec)]
+    for label in sk.CONTACT_SKILLS:
+        above = [s.above for s in levels if s.label == label]
+        assert above and np.mean(above) >= 0.88 and min(above) >= 0.75, (label, above)
+    moves = [s for s in levels if s.label == sk.MOVE]
+    assert np.median([s.p99_force for s in moves]) < 2.0

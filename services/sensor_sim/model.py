@@ -82,7 +82,14 @@ OBJECTS: dict[str, ObjectSpec] = {
 #: fixed fixtures: ink pad, marked areas, the block with a chamfered hole, the disc whose outline is followed
 INK_PAD_HALF = (0.045, 0.035, 0.006)
 AREA_HALF = (0.07, 0.05, 0.0005)
-HOLE_HALF = 0.0115  # square hole, half side (peg half side 0.01)
+HOLE_HALF = 0.014  # square hole in the rigid block, half side (peg half side 0.01)
+#: the hole's sprung liner: per side a slider with two horizontal capsule ribs that the peg pushes outward
+#: (a snug fit: the ribs' preload gives the friction a person feels along the insertion)
+LINER_RIB_RADIUS = 0.002
+LINER_REST = 0.0098  # rib surface at rest, from the hole axis: 0.2 mm interference with the peg
+LINER_STIFFNESS = 2500.0  # N/m per side
+LINER_PRELOAD = 0.0011  # m of spring compression at rest (against the stop): 2.75 N per side
+LINER_FRICTION = 0.7
 HOLE_OUTER = 0.05
 HOLE_HEIGHT = 0.04
 HOLE_DEPTH = 0.03
@@ -181,7 +188,36 @@ def _hole_block(x: float, y: float, yaw: float) -> str:
         else:
             geoms.append(_box(f"hole_rim_{side}", (h + c, rim_half_w, c / 2), (0, sx * rim_c, rim_z), rgba))
     return (f'<body name="hole_block" pos="{x:.6g} {y:.6g} 0" quat="{_fmt(_yaw_quat(yaw))}">'
-            + "".join(geoms) + "</body>")
+            + "".join(geoms) + _hole_liner(bottom, top - c) + "</body>")
+
+
+def _hole_liner(bottom: float, top: float) -> str:
+    """Four sprung sliders inside the hole, each with two ribs (capsules along its wall).
+
+    At rest each slider sits on its stop LINER_REST from the axis, pushed inward by its preloaded spring;
+    the peg deflects it outward, so the peg is pressed by the springs and slides against the ribs'
+    friction. The ribs collide with the peg (free or held) but not with each other or the gripper.
+    """
+    r, half_len = LINER_RIB_RADIUS, 0.008
+    axis_off = LINER_REST + r
+    ribs_z = (top - 0.004, bottom + 0.008)
+    out = []
+    for side, (ax, sx) in {"px": (0, 1), "nx": (0, -1), "py": (1, 1), "ny": (1, -1)}.items():
+        normal = (sx, 0, 0) if ax == 0 else (0, sx, 0)
+        pos = (sx * axis_off, 0, 0) if ax == 0 else (0, sx * axis_off, 0)
+        along = "0 1 0" if ax == 0 else "1 0 0"
+        ribs = "".join(
+            f'<geom name="liner_{side}_{i}" type="capsule" size="{r:.6g} {half_len:.6g}" pos="0 0 {z:.6g}" '
+            f'zaxis="{along}" mass="0.01" friction="{LINER_FRICTION:.4g} 0.005 0.0001" rgba="0.3 0.3 0.35 1" '
+            f'contype="8" conaffinity="3"/>'
+            for i, z in enumerate(ribs_z))
+        out.append(
+            f'<body name="liner_{side}" pos="{_fmt(pos)}">'
+            f'<joint name="liner_{side}" type="slide" axis="{_fmt(normal)}" range="0 {2 * r:.6g}" '
+            f'stiffness="{LINER_STIFFNESS:.6g}" springref="{-LINER_PRELOAD:.6g}" damping="8" armature="0.05" '
+            f'solreflimit="0.004 1"/>'
+            f'{ribs}</body>')
+    return "".join(out)
 
 
 def _fixture(name: str, x: float, y: float, yaw: float) -> str:

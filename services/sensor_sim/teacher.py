@@ -225,7 +225,11 @@ class Teacher:
         dist = float(np.linalg.norm(p - p0))
         ang = 2 * math.acos(min(1.0, abs(float(np.dot(q0, q1)))))
         v = speed or self._peak_speed()
-        duration = max(0.25, 1.875 * dist / v, ang / 1.2)
+        # a minimum-jerk move of length D in T peaks at 5.77 D / T^2: short moves are slower, as people's
+        # are, so the tool's inertia stays well below the contact threshold on the sensor
+        a_max, alpha_max = min(1.5, 1.1 * math.sqrt(self.k.speed)), 8.0
+        duration = max(0.25, 1.875 * dist / v, ang / 1.2, math.sqrt(5.77 * dist / a_max),
+                       math.sqrt(5.77 * ang / alpha_max))
         stop_at = None
         if hesitate and dist > 0.08 and self.rng.random() < self.k.hesitation:
             stop_at = self._u(0.35, 0.7)
@@ -283,7 +287,7 @@ class Teacher:
 
     def _hold_force(self, normal: np.ndarray, profile: Callable[[float], float], duration: float,
                     path: Callable[[float], np.ndarray] | None = None,
-                    normal_of: Callable[[np.ndarray], np.ndarray] | None = None) -> Script:
+                    normal_of: Callable[[np.ndarray], np.ndarray] | None = None, keep: bool = False) -> Script:
         """Push with force profile(tau) along -normal for `duration`, the hand following `path(tau)`.
 
         The person feels the contact force and corrects (a PI loop on the felt force along the normal).
@@ -297,36 +301,51 @@ class Teacher:
             if normal_of is not None:
                 normal = normal_of(self.obs.pose[:3])
             want = max(0.0, profile(tau) * (1 + self._force_tremor(self.obs.t)))
-            err = want - self._felt(normal) if self.obs.in_contact else 0.0
-            integral = float(np.clip(integral + 2.5 * TICK * err, -0.5 * want - 2, 0.5 * want + 2))
-            cmd = max(0.0, want + 0.3 * err + integral)
+            if self.obs.in_contact:
+                err = want - self._felt(normal)
+                integral = float(np.clip(integral + 2.5 * TICK * err, -0.5 * want - 2, 0.5 * want + 2))
+                cmd = max(0.0, want + 0.3 * err + integral)
+            else:  # the surface gave way (slipped off an edge): a person stops pushing into nothing
+                integral, cmd = 0.0, 0.0
+                base = self.obs.pose[:3].copy()
+                self.p = base
             self.wrench = np.concatenate([-normal * cmd, np.zeros(3)])
             if path is not None:
                 p = path(tau)
                 # along the normal the hand stays where the contact is: the spring does not push
                 self.p = p - normal * float(np.dot(p - base, normal))
             yield
-        self.wrench = np.zeros(6)
+        if not keep:
+            self.wrench = np.zeros(6)
 
-    def _ramp_profile(self, level: float, hold: float, energetic: bool) -> tuple[Callable[[float], float], float]:
-        rise, fall = self._u(0.2, 0.5), self._u(0.15, 0.35)
+    def _ramp_profile(self, level: float, hold: float, energetic: bool,
+                      fall: bool = True) -> tuple[Callable[[float], float], float]:
+        """A person's force over time: a rise, a hold (maybe with a hesitant dip), a release.
+
+        The rise is a critically damped response (10-90 % in 0.1-0.35 s): it starts gently, not as a
+        step, and passes the low forces quickly. An energetic start rises in 0.05-0.12 s and overshoots
+        by 30-70 %. The release takes 0.1-0.25 s; with `fall=False` the force stays at the end."""
+        tau_r = self._u(0.03, 0.1)
+        rise = 5 * tau_r
+        release = self._u(0.1, 0.25) if fall else 0.0
         over, over_t = (self._u(1.3, 1.7), self._u(0.15, 0.35)) if energetic else (1.0, 0.0)
         if energetic:
             rise = self._u(0.05, 0.12)
         dip_t = self._u(0.3, 0.7) * hold if self.rng.random() < self.k.hesitation else -1.0
-        total = rise + hold + fall
+        total = rise + hold + release
 
         def f(tau: float) -> float:
             if energetic and tau < over_t:  # a burst on top of a fast rise
                 return level * ((over - 1) * math.sin(math.pi * tau / over_t) + min_jerk(tau / rise))
             if tau < rise:
-                v = level * min_jerk(tau / rise)
-            elif tau < rise + hold:
+                x = tau / tau_r if not energetic else 5 * tau / rise
+                v = level * (1 - (1 + x) * math.exp(-x))
+            elif tau < rise + hold or not fall:
                 v = level
                 if dip_t > 0 and abs(tau - rise - dip_t) < 0.25:
                     v *= 1 - 0.3 * math.cos(math.pi * (tau - rise - dip_t) / 0.5)
             else:
-                v = level * (1 - min_jerk((tau - rise - hold) / fall))
+                v = level * (1 - min_jerk((tau - rise - hold) / release))
             return v
 
         return f, total
@@ -352,7 +371,7 @@ class Teacher:
         speed = self._u(0.08, 0.15) if energetic else self._u(0.015, 0.04)
         yield from self._approach(np.array([0, 0, -1.0]), speed, 0.12)
         level = self.k.force * self._u(10, 20) if force is None else force
-        hold = self.k.duration * self._u(0.8, 2.0)
+        hold = self.k.duration * self._u(1.0, 2.2)
         prof, total = self._ramp_profile(level, hold, energetic)
         up = np.array([0, 0, 1.0])
         if not then_slide:
@@ -394,7 +413,7 @@ class Teacher:
                 return start if strokes % 2 == 0 else end
             return a + frac * (b - a)
 
-        fall = self._u(0.2, 0.35)
+        fall = self._u(0.1, 0.25)
 
         def prof(tau: float) -> float:
             return level if tau < duration else level * (1 - min_jerk((tau - duration) / fall))
@@ -422,7 +441,7 @@ class Teacher:
         yield from self._approach(-radial, self._u(0.06, 0.1) if energetic else self._u(0.015, 0.035), 0.08)
         level = self.k.force * self._u(6, 12)
         duration = max(1.0, abs(sweep) * r_c / (self.k.speed * self._u(0.03, 0.07))) * min(1.5, self.k.duration)
-        rise, fall = self._u(0.25, 0.5), self._u(0.2, 0.35)
+        rise, fall = self._u(0.25, 0.5), self._u(0.1, 0.25)
         prof0, _ = self._ramp_profile(level, duration, energetic)
 
         def prof(tau: float) -> float:
@@ -443,34 +462,41 @@ class Teacher:
         self.intent = None
 
     def _peg_in_hole(self, hole: tuple[float, float, float]) -> Script:
+        """Push the peg down into the hole's snug, sprung liner, seat it, and keep pushing until the release.
+
+        The contact forces are MuJoCo's: the lead-in of the ribs (and the chamfer, when the aim is off)
+        pushes the compliant hand sideways, the preloaded ribs' friction resists the insertion, the hole's
+        bottom takes the seating push."""
         hx, hy, yaw = hole
         grasp = mdl.OBJECTS["peg"].grasp_height
-        z_top = mdl.HOLE_HEIGHT + grasp
-        e = self._u(0.001, 0.0035)
+        z_top = mdl.HOLE_HEIGHT + grasp  # tcp height with the peg's bottom at the top of the hole
+        seated = z_top - mdl.HOLE_DEPTH
+        e = self._u(0.001, 0.005)  # the person's aim is a few millimetres off
         ang = self._u(-math.pi, math.pi)
-        xy = np.array([hx + e * math.cos(ang), hy + e * math.sin(ang)])
+        aim = np.array([hx + e * math.cos(ang), hy + e * math.sin(ang)])
         q = tool_quat(self._nearest_yaw(yaw), *(self.rng.normal(0, math.radians(1.0), 2)))
-        yield from self._transit(np.array([xy[0], xy[1], z_top + self._u(0.01, 0.025)]), q)
+        yield from self._transit(np.array([aim[0], aim[1], z_top + self._u(0.01, 0.025)]), q)
         self._begin(skills.PEG_IN_HOLE)
         k_lat = self._u(150, 300)
         self.stiffness = np.array([k_lat, k_lat, 800.0, 6.0, 6.0, 6.0])
-        push = self.k.force * self._u(3, 6)
-        self.wrench = np.array([0, 0, -push, 0, 0, 0])
-        speed = self._u(0.01, 0.025)
-        depth = mdl.HOLE_DEPTH + 0.004
-        # go down over the hole; the chamfer and the walls push the compliant hand sideways
-        for _ in range(int((depth + 0.03) / (speed * TICK))):
-            self.p = np.array([self.p[0] + 0.3 * (hx - self.p[0]), self.p[1] + 0.3 * (hy - self.p[1]),
-                               self.p[2] - speed * TICK])
+        self.wrench = np.array([0, 0, -self.k.force * self._u(6, 10), 0, 0, 0])
+        speed = self._u(0.012, 0.025)
+        for _ in range(int((mdl.HOLE_DEPTH + 0.05) / (speed * TICK))):
+            self.p = np.array([aim[0], aim[1], self.p[2] - speed * TICK])
             yield
-            if self.obs.pose[2] < z_top - depth + 0.002 or self.p[2] < z_top - depth - 0.01:
+            if self.obs.pose[2] < seated + 0.0015 or self.p[2] < seated - 0.012:
                 break
         self.p[2] = self.obs.pose[2]
-        level = self.k.force * self._u(8, 15)
-        prof, total = self._ramp_profile(level, self.k.duration * self._u(0.2, 0.5), False)
-        yield from self._hold_force(np.array([0, 0, 1.0]), prof, total)
+        level = self.k.force * self._u(10, 16)
+        prof, total = self._ramp_profile(level, self.k.duration * self._u(0.4, 1.0), False, fall=False)
+        yield from self._hold_force(np.array([0, 0, 1.0]), prof, total, keep=True)
+        # still pushing while the other hand works the gripper pedal (`_let_go` ends it)
+        self.wrench = np.array([0, 0, -level * self._u(0.7, 0.9), 0, 0, 0])
+
+    def _let_go(self) -> None:
+        """Stop pushing and holding stiffly: the hand relaxes as the gripper lets go."""
         self.wrench = np.zeros(6)
-        yield from self._wait(self._u(0.1, 0.3))
+        self.stiffness = None
         self.intent = None
 
     def _user(self) -> Script:
@@ -480,19 +506,22 @@ class Teacher:
         pushes = int(self.rng.integers(1, 3))
         self._begin(skills.USER)
         self.stiffness = np.array([700, 700, 700, 15, 15, 15.0])
-        for _ in range(pushes):
-            d = self.rng.normal(0, 1, 3) * np.array([1, 1, 0.4])
-            d /= np.linalg.norm(d)
-            level = min(25.0, self.k.force * self._u(8, 18))
-            twist = self.rng.normal(0, 0.4, 3)
-            prof, total = self._ramp_profile(level, self.k.duration * self._u(0.4, 1.2), self._energetic())
-            for i in range(round(total / TICK)):
-                f = max(0.05, prof(i * TICK) * (1 + self._force_tremor(self.obs.t)))
-                self.push = np.concatenate([d * f, twist * f / 20])
-                yield
-            self.push = None
-            if pushes > 1:
-                yield from self._wait(self._u(0.05, 0.15))
+        energetic = self._energetic()
+        level = min(25.0, self.k.force * self._u(8, 18))
+        hold = self.k.duration * self._u(0.4, 1.2) * pushes
+        prof, total = self._ramp_profile(level, hold, energetic)
+        # one push, or two in different directions: the hand turns its push without letting go
+        dirs = [self.rng.normal(0, 1, 3) * np.array([1, 1, 0.4]) for _ in range(pushes)]
+        twists = [self.rng.normal(0, 0.4, 3) for _ in range(pushes)]
+        turn_at, turn = self._u(0.4, 0.6) * total, self._u(0.15, 0.3)
+        for i in range(round(total / TICK)):
+            tau = i * TICK
+            w = 0.0 if pushes == 1 else min_jerk((tau - turn_at) / turn + 0.5)
+            d = (1 - w) * dirs[0] + w * dirs[-1]
+            d /= max(1e-9, float(np.linalg.norm(d)))
+            f = max(0.05, prof(tau) * (1 + self._force_tremor(self.obs.t)))
+            self.push = np.concatenate([d * f, ((1 - w) * twists[0] + w * twists[-1]) * f / 20])
+            yield
         self.push = None
         self.intent = None
         self.stiffness = None
@@ -601,6 +630,7 @@ class Teacher:
         elif s == skills.PLACE:
             if step.at is None:  # release where the object is (e.g. the peg in its hole)
                 yield from self._wait(self._u(0.2, 0.5))
+                self._let_go()
                 yield from self._open_or_close()
                 self._holding = None
                 yield from self._move(self.p + np.array([0, 0, self._u(0.05, 0.08)]), speed=self._u(0.06, 0.15),
