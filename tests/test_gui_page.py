@@ -51,15 +51,20 @@ class StandInExecutor(Service):
     def setup(self) -> None:
         self.runs: list[int] = []
         self.queryable(keys.EXECUTOR_RUN, self.run_query)
-        self.queryable(keys.EXECUTOR_STOP, lambda args, key: self.status("idle", -1) or {"ok": True})
+        self.queryable(keys.EXECUTOR_STOP, self.stop_query)
 
     def run_query(self, args: dict[str, Any], key: str) -> dict[str, Any]:
         self.runs.append(int(args.get("from_index", 0)))
         self.status("running", self.runs[-1])
         return {"ok": True}
 
-    def status(self, state: str, index: int) -> None:
-        self.publish(keys.EXECUTOR_STATUS, {"t": time.time(), "state": state, "skill_index": index})
+    def stop_query(self, args: dict[str, Any], key: str) -> dict[str, Any]:
+        self.status("idle", -1, "stopped on request")  # what the executor service says
+        return {"ok": True}
+
+    def status(self, state: str, index: int, message: str = "") -> None:
+        self.publish(keys.EXECUTOR_STATUS, {"t": time.time(), "state": state, "skill_index": index,
+                                            "message": message})
 
 
 def start(svc: Service) -> threading.Thread:
@@ -203,6 +208,14 @@ def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsett
         executor.status("done", 5)
         page.wait_for_selector("#panel:has-text('Finished')")
         assert page.locator(".node[data-status='executing']").count() == 0
+        page.click("#panel-actions >> text=MENU")
+        page.click(".node[data-index='2']")
+        page.click("#btn-play")
+        page.wait_for_selector(".node[data-index='2'][data-status='executing']")
+        page.click("#stop-run")  # STOP: the executor says why it stands still
+        page.wait_for_selector("#panel:has-text('stopped on request')")
+        assert executor.runs == [1, 2] and page.locator(".node[data-status='executing']").count() == 0
+        page.click("#panel-actions >> text=MENU")
 
         # delete from a skill (with the confirmation dialog), then undo
         page.click("#btn-edit")

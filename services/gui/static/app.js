@@ -302,6 +302,7 @@ function panelParts() {
     }
     if (ex.state === "error") return ["The robot stopped.", ex.message || "Something went wrong while executing.", [menu]];
     if (ex.state === "learning") return ["The robot is learning the task…", "It starts when it has learned every skill.", [menu]];
+    if (ex.message) return ["The robot stopped.", ex.message, [menu]];
     return ["Starting the robot…", "", [menu]];
   }
   if (mode === "edit") {
