@@ -5,8 +5,8 @@ The samples a stored skill carries (`skills/<index>`: raw ft, pose, gripper and 
 demonstrations at time gaps (a merged skill holds several), each resampled to 50 Hz, its time normalised to
 s in [0, 1], the tool weight removed from the wrench and the force turned into the base frame. One
 `sklearn.mixture.GaussianMixture` is fitted to all of them together (demonstrations and the robot's replays
-alike) in standardised coordinates, its number of components chosen by BIC. GMR conditions the mixture
-on s and gives the reference pose (and, for contact skills, the force the environment exerts on the tool).
+alike) in standardised coordinates, its number of components chosen by BIC (one mixture per group of dimensions: position,
+orientation, force). GMR conditions the mixtures on s and gives the reference pose (and, for contact skills, the force the environment exerts on the tool).
 """
 
 from __future__ import annotations
@@ -30,11 +30,11 @@ RATE_HZ = 50.0
 #: samples further apart than this belong to different demonstrations (a merged skill)
 DEMO_GAP_S = 0.1
 #: the largest number of mixture components BIC chooses from
-MAX_COMPONENTS = 12
+MAX_COMPONENTS = 10
 #: fewest samples per component (BIC tries no more components than the samples allow)
 SAMPLES_PER_COMPONENT = 8
 #: BIC search stops after this many components in a row without a lower BIC
-BIC_PATIENCE = 2
+BIC_PATIENCE = 4
 #: regularisation of the covariances, in standardised units
 REG_COVAR = 1e-4
 #: smallest spread used to standardise a dimension: position m, quaternion, force N
@@ -186,17 +186,42 @@ def skill_kind(label: str) -> str:
 
 
 @dataclass
+class TimeModel:
+    """One group of dimensions (position, orientation or force) against normalised time s: the mixture
+    over [s, y...] in standardised coordinates, how to unscale it, and the BICs of the search."""
+
+    mixture: Mixture
+    centre: np.ndarray  # (1 + d,) mean per dimension
+    scale: np.ndarray  # (1 + d,) spread per dimension
+    bics: list[float]
+
+    @property
+    def n_components(self) -> int:
+        return len(self.mixture.weights)
+
+    @classmethod
+    def fit(cls, s: np.ndarray, y: np.ndarray, floor: float, max_components: int, seed: int) -> TimeModel:
+        x = np.column_stack([s, y])
+        centre = x.mean(0)
+        scale = np.maximum(x.std(0), np.r_[1e-3, np.full(y.shape[1], floor)])
+        gmm, bics = fit_bic((x - centre) / scale, max_components, seed)
+        return cls(Mixture.from_sklearn(gmm), centre, scale, bics)
+
+    def predict(self, s: np.ndarray) -> np.ndarray:
+        """GMR: E[y | s] (m, d)."""
+        mean, _ = gmr(self.mixture, (s - self.centre[0]) / self.scale[0])
+        return mean * self.scale[1:] + self.centre[1:]
+
+
+@dataclass
 class LearnedSkill:
-    """What the executor knows of one skill: the mixture in standardised coordinates and how to unscale."""
+    """What the executor knows of one skill: a GMM per group of dimensions (a group's own BIC decides its
+    components, so a still orientation costs no parameters that a curved path needs)."""
 
     label: str
     kind: str  # gripper / contact / motion
     duration: float  # s, mean of the demonstrations'
-    mixture: Mixture  # over [s, x, y, z, qw, qx, qy, qz(, fx, fy, fz)], standardised
-    centre: np.ndarray  # (d,) mean per dimension
-    scale: np.ndarray  # (d,) spread per dimension
-    quat_ref: np.ndarray  # (4,) hemisphere of the orientations
-    bics: list[float]
+    models: dict[str, TimeModel]  # "pos" (x, y, z), "quat" (qw, qx, qy, qz), "force" (contact skills)
     n_demos: int
     force_mean: float  # N, demonstrated mean contact force where in contact (0 when never in contact)
     force_peak: float  # N, demonstrated largest contact force
@@ -205,55 +230,49 @@ class LearnedSkill:
 
     @property
     def n_components(self) -> int:
-        return len(self.mixture.weights)
+        """Components of the path's mixture."""
+        return self.models["pos"].n_components
 
     @property
     def has_force(self) -> bool:
-        return self.mixture.means.shape[1] > 8
+        return "force" in self.models
 
     def reference(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """GMR at normalised times s (m,): pose (m, 7) with unit quaternions, contact force (m, 3)."""
         s = np.clip(np.asarray(s, float), 0.0, 1.0)
-        z = (s - self.centre[0]) / self.scale[0]
-        mean, _ = gmr(self.mixture, z)
-        y = mean * self.scale[1:] + self.centre[1:]
-        pose = y[:, :7].copy()
-        pose[:, 3:] /= np.linalg.norm(pose[:, 3:], axis=1, keepdims=True)
-        force = y[:, 7:10] if self.has_force else np.zeros((len(s), 3))
+        quat = self.models["quat"].predict(s)
+        pose = np.column_stack([self.models["pos"].predict(s), quat / np.linalg.norm(quat, axis=1, keepdims=True)])
+        force = self.models["force"].predict(s) if self.has_force else np.zeros((len(s), 3))
         return pose, force
-
-
-def _scale_floor(with_force: bool) -> np.ndarray:
-    f = SCALE_FLOOR
-    return np.array([1e-3] + [f["pos"]] * 3 + [f["quat"]] * 4 + ([f["force"]] * 3 if with_force else []))
 
 
 def learn_skill(label: str, demos: Sequence[Demo], seed: int = 0,
                 max_components: int = MAX_COMPONENTS) -> LearnedSkill:
-    """Fit the skill's GMM (components by BIC) to all its demonstrations, time-normalised."""
+    """Fit the skill's GMMs (components by BIC) to all its demonstrations together, time-normalised."""
     sk.check_label(label)
     demos = [d for d in demos if len(d.t) >= 3]
     if not demos:
         raise LearningError(f"{label}: no demonstration with at least 3 samples")
     kind = skill_kind(label)
-    with_force = kind == "contact"
     quat_ref = demos[0].pose[0, 3:]
-    rows = []
-    for d in demos:
-        s = d.t / max(d.t[-1], 1e-9)
-        cols = [s[:, None], d.pose[:, :3], align_quats(d.pose[:, 3:], quat_ref)]
-        if with_force:
-            cols.append(d.force)
-        rows.append(np.concatenate(cols, 1))
-    x = np.concatenate(rows)
-    centre = x.mean(0)
-    scale = np.maximum(x.std(0), _scale_floor(with_force))
-    gmm, bics = fit_bic((x - centre) / scale, max_components, seed)
+    duration = float(np.mean([d.duration for d in demos]))
+    # time-normalised: every demonstration resampled to the same number of samples, so each counts alike
+    grid = np.linspace(0.0, 1.0, max(3, int(round(duration * RATE_HZ)) + 1))
+    s = np.tile(grid, len(demos))
+
+    def stack(values: list[np.ndarray]) -> np.ndarray:
+        return np.concatenate([np.column_stack([np.interp(grid, d.t / max(d.t[-1], 1e-9), v[:, i])
+                                                for i in range(v.shape[1])]) for d, v in zip(demos, values, strict=True)])
+
+    groups = {"pos": stack([d.pose[:, :3] for d in demos]),
+              "quat": stack([align_quats(d.pose[:, 3:], quat_ref) for d in demos])}
+    if kind == "contact":
+        groups["force"] = stack([d.force for d in demos])
+    models = {g: TimeModel.fit(s, y, SCALE_FLOOR[g], max_components, seed) for g, y in groups.items()}
     force = np.concatenate([np.linalg.norm(d.force, axis=1) for d in demos])
     touching = force[force > CONTACT_FORCE_N]
     return LearnedSkill(
-        label=label, kind=kind, duration=float(np.mean([d.duration for d in demos])),
-        mixture=Mixture.from_sklearn(gmm), centre=centre, scale=scale, quat_ref=quat_ref, bics=bics,
+        label=label, kind=kind, duration=duration, models=models,
         n_demos=len(demos), force_mean=float(touching.mean()) if len(touching) else 0.0,
         force_peak=float(force.max()), gripper=GRIPPER_COMMAND.get(label))
 

@@ -1,0 +1,145 @@
+"""Executor core: GMR against a direct numerical check and a known function, BIC, safety refusals, plans,
+and a learned Press executed on the real MuJoCo cell reproducing the demonstrated force."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import multivariate_normal
+
+from services.executor.execution import Execution, Observation
+from services.executor.learning import Demo, Mixture, fit_bic, gmr, learn_skill
+from services.executor.offline import TaughtSkill, execute_plans, learn_skills, learned_plans
+from services.executor.plan import plan_graph, plan_skill, transition
+from services.executor.safety import Limits, SafetyError, check_speeds, check_step, check_workspace
+from services.graph_store.samples import slice_samples
+from services.sensor_sim.runner import CellRunner
+from shared.recording import Recording
+
+
+def _mixture(rng: np.random.Generator, k: int, d: int) -> Mixture:
+    a = rng.normal(size=(k, d, d))
+    cov = a @ a.transpose(0, 2, 1) + 0.3 * np.eye(d)
+    w = rng.uniform(0.2, 1.0, k)
+    return Mixture(w / w.sum(), rng.normal(size=(k, d)) * 2, cov)
+
+
+def test_gmr_equals_numerical_conditional_expectation():
+    """E[y | x] by integrating the joint density over a fine y grid, for a 2-D and a 3-D mixture."""
+    rng = np.random.default_rng(1)
+    for d in (2, 3):
+        mix = _mixture(rng, 3, d)
+        xs = np.array([-1.5, 0.0, 0.7, 2.0])
+        mean, cov = gmr(mix, xs)
+        axis = np.linspace(-25, 25, 401 if d == 3 else 20001)
+        grid = np.stack(np.meshgrid(*[axis] * (d - 1), indexing="ij"), -1).reshape(-1, d - 1)
+        for x, m, c in zip(xs, mean, cov, strict=True):
+            pts = np.column_stack([np.full(len(grid), x), grid])
+            dens = sum(w * multivariate_normal(mu, s).pdf(pts)
+                       for w, mu, s in zip(mix.weights, mix.means, mix.covariances, strict=True))
+            e = (grid * dens[:, None]).sum(0) / dens.sum()
+            dev = grid - e
+            var = (dev[:, :, None] * dev[:, None, :] * dens[:, None, None]).sum(0) / dens.sum()
+            assert np.allclose(m, e, atol=1e-3 if d == 3 else 1e-6)
+            assert np.allclose(c, var, atol=5e-3 if d == 3 else 1e-5)
+
+
+def test_gmr_recovers_a_known_function():
+    rng = np.random.default_rng(0)
+    t = rng.uniform(0, 1, 2000)
+    y = np.sin(2 * np.pi * t) + rng.normal(0, 0.03, len(t))
+    gmm, _ = fit_bic(np.column_stack([t, y]), max_components=12)
+    grid = np.linspace(0.05, 0.95, 50)
+    mean, _ = gmr(Mixture.from_sklearn(gmm), grid)
+    assert np.max(np.abs(mean[:, 0] - np.sin(2 * np.pi * grid))) < 0.08
+
+
+def _demo(xy: np.ndarray, duration: float) -> Demo:
+    n = len(xy)
+    pose = np.column_stack([xy, np.full(n, 0.2), np.tile([0.0, 1.0, 0.0, 0.0], (n, 1))])
+    return Demo(np.linspace(0, duration, n), pose, np.zeros((n, 3)), np.full(n, -1))
+
+
+def test_bic_picks_more_components_for_a_more_complex_motion():
+    s = np.linspace(0, 1, 300)
+    line = np.column_stack([0.3 + 0.2 * s, 0.1 * s])
+    wiggle = np.column_stack([0.3 + 0.2 * s, 0.05 * np.sin(6 * np.pi * s)])
+    simple, complex_ = learn_skill("move", [_demo(line, 6.0)]), learn_skill("move", [_demo(wiggle, 6.0)])
+    assert simple.n_components < complex_.n_components
+    assert complex_.n_components >= 4
+    pose, _ = complex_.reference(s)
+    err = pose[:, 1] - wiggle[:, 1]
+    assert np.sqrt(np.mean(err ** 2)) < 0.012, "the reference follows the demonstration (amplitude 0.05 m)"
+
+
+def test_several_demonstrations_are_time_normalised_and_averaged():
+    s = np.linspace(0, 1, 150)
+    a = _demo(np.column_stack([0.3 + 0.2 * s, 0.00 + 0 * s]), 2.0)
+    b = _demo(np.column_stack([0.3 + 0.2 * s[::2], 0.02 + 0 * s[::2]]), 1.0)  # twice as fast
+    skill = learn_skill("move", [a, b])
+    assert skill.n_demos == 2 and skill.duration == pytest.approx(1.5)
+    pose, _ = skill.reference(np.array([0.5]))
+    assert pose[0, 0] == pytest.approx(0.4, abs=2e-3) and pose[0, 1] == pytest.approx(0.01, abs=3e-3)
+
+
+def test_safety_refuses_outside_workspace_and_too_fast():
+    lim = Limits()
+    q = np.array([0.0, 1.0, 0.0, 0.0])
+    check_workspace(np.array([0.4, 0.0, 0.2]), lim)
+    with pytest.raises(SafetyError, match="outside the workspace"):
+        check_workspace(np.array([0.4, 0.0, 0.9]), lim)
+    with pytest.raises(SafetyError, match="1.7 m/s"):
+        check_step(np.array([0.4, 0, 0.2]), q, np.array([0.43, 0, 0.2]), q, 0.01, lim)  # 3 m/s
+    check_step(np.array([0.4, 0, 0.2]), q, np.array([0.41, 0, 0.2]), q, 0.01, lim)  # 1 m/s
+    reduced = Limits(reduced=True)
+    with pytest.raises(SafetyError, match="reduced-mode limit is 0.25"):
+        check_speeds(np.array([0.0, 0.01]), np.array([[0.4, 0, 0.2, *q], [0.405, 0, 0.2, *q]]), reduced)
+    assert lim.allowed_force(False) == 20.0 and lim.allowed_force(True, 30.0) == 45.0
+
+
+def test_plans_respect_the_speed_limit_and_transitions_lift():
+    s = np.linspace(0, 1, 100)
+    fast = learn_skill("move", [_demo(np.column_stack([0.2 + 0.4 * s, 0 * s]), 0.5)])  # ~1.5 m/s peak
+    reduced = Limits(reduced=True)
+    plan = plan_skill(0, fast, reduced)
+    assert plan.slowed > 3
+    check_speeds(plan.t, plan.pose, reduced)
+    start = np.array([0.4, 0.2, 0.05, 0.0, 1.0, 0.0, 0.0])
+    move = transition(0, "move", start, plan.pose[0], reduced)
+    assert move.pose[:, 2].max() > 0.05 + 0.04, "a far transition goes over, not through, the table"
+    with pytest.raises(SafetyError, match="skill 0 .*outside the workspace"):
+        plan_graph([(0, "move", plan)], np.array([0.4, 0.2, 0.7, 0, 1, 0, 0]), reduced)
+
+
+def test_execution_stops_on_force_outside_contact_skills():
+    s = np.linspace(0, 1, 100)
+    skill = learn_skill("move", [_demo(np.column_stack([0.3 + 0.1 * s, 0 * s]), 2.0)])
+    plan = plan_skill(0, skill, Limits())
+    ex = Execution([plan], Limits())
+    pose = plan.pose[0]
+    assert ex.update(Observation(0.0, pose, np.zeros(3), -1, 1.0)) is not None
+    cmd = ex.update(Observation(0.01, pose, np.array([0.0, 0.0, 25.0]), -1, 1.0))
+    assert ex.state == "error" and "25.0 N" in ex.message
+    assert cmd is not None and "wrench" not in cmd, "the robot is told to hold without force"
+    assert ex.events[-1]["state"] == "error"
+
+
+def test_learned_press_reproduces_the_demonstrated_force_on_the_cell():
+    """A stamping demonstration on the real MuJoCo cell; its first skills are learned and executed."""
+    runner = CellRunner(seed=5)
+    runner.start_demo("stamping", 5)
+    rec = Recording.from_messages(runner.run_demo())
+    truth = rec.truth[:4]
+    assert [t["label"] for t in truth] == ["move", "pick", "move", "press"]
+    skills = [TaughtSkill(i, t["label"], [slice_samples(rec, t["t_start"], t["t_end"])]) for i, t in enumerate(truth)]
+    runner.reset_objects()
+    learned = learn_skills(skills)
+    ex, messages = execute_plans(runner, learned_plans(learned, Limits()), Limits())
+    assert ex.state == "done", ex.message
+    assert runner.cell.held == "stamp"
+    out = Recording.from_messages(messages)
+    press = next(s for s in ex.spans if s.label == "press" and s.kind == "contact")
+    from services.executor.learning import demos_from_samples
+    f = np.linalg.norm(demos_from_samples(slice_samples(out, press.t_start, press.t_end))[0].force, axis=1)
+    executed = f[f > 2.0].mean()
+    assert executed == pytest.approx(learned[3].force_mean, rel=0.2)
