@@ -301,11 +301,11 @@ class Teacher:
             if normal_of is not None:
                 normal = normal_of(self.obs.pose[:3])
             want = max(0.0, profile(tau) * (1 + self._force_tremor(self.obs.t)))
-            if self.obs.in_contact:
-                err = want - self._felt(normal)
-                integral = float(np.clip(integral + 2.5 * TICK * err, -0.5 * want - 2, 0.5 * want + 2))
-                cmd = max(0.0, want + 0.3 * err + integral)
-            else:  # the surface gave way (slipped off an edge): a person stops pushing into nothing
+            err = want - self._felt(normal) if self.obs.in_contact else 0.0
+            integral = float(np.clip(integral + 2.5 * TICK * err, -0.5 * want - 2, 0.5 * want + 2))
+            cmd = max(0.0, want + 0.3 * err + integral)
+            if not self.obs.in_contact and float(np.dot(base - self.obs.pose[:3], normal)) > 0.005:
+                # the surface gave way (slipped off an edge, not a bounce): a person stops pushing into nothing
                 integral, cmd = 0.0, 0.0
                 base = self.obs.pose[:3].copy()
                 self.p = base
