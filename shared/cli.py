@@ -17,6 +17,7 @@ from collections.abc import Sequence
 COMMAND_MODULES: tuple[str, ...] = (
     "shared.cli_main",
     "shared.bench",
+    "shared.demo",
     "services.sensor_sim.cli",
     "shared.recording_cli",
     "services.segmenter.cli",
