@@ -259,3 +259,50 @@ def test_other_rate_and_no_gripper_are_handled(demos, model) -> None:
     assert [s.label for s in a.combined] == [s.label for s in b.combined]
     blind = segment_recording(_with(rec, grip_t=np.empty(0), grip=np.empty((0, 2))), model)
     assert not {s.label for s in blind.combined} & {PICK, PLACE, OPEN_GRIPPER, CLOSE_GRIPPER}
+
+
+@pytest.fixture(scope="module")
+def data_dir(demos, tmp_path_factory):
+    from shared.recording_files import write_recording
+    folder = tmp_path_factory.mktemp("data")
+    for i, rec in enumerate(demos[:4]):
+        write_recording(rec, folder / f"demo{i}.mcap")
+    return folder
+
+
+def test_cli_train_segment_eval(data_dir, tmp_path, capsys) -> None:
+    import json
+
+    from shared.cli import main
+    model_path = tmp_path / "model.npz"
+    assert main(["train", "--data", str(data_dir), "--out", str(model_path), "--jobs", "1"]) == 0
+    assert "trained on 4 demonstrations" in capsys.readouterr().out
+    target = str(data_dir / "demo3.mcap")
+    assert main(["segment", target, "--model", str(model_path), "--json"]) == 0
+    offline = json.loads(capsys.readouterr().out)["skills"]
+    assert offline and set(offline[0]) == {"label", "start", "end"}
+    assert main(["segment", target, "--model", str(model_path), "--json", "--online"]) == 0
+    online = json.loads(capsys.readouterr().out)
+    assert online["skills"] == offline and online["online"]["updates"] > 0
+    plots = tmp_path / "plots"
+    assert main(["eval", "--data", str(data_dir), "--model", str(model_path), "--json", "--plots", str(plots)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert set(report["methods"]) == {"semantic", "data_driven", "combined"}
+    assert report["methods"]["combined"]["f1_strict"] > report["methods"]["data_driven"]["f1_strict"]
+    assert len(report["methods"]["combined"]["confusion"]["matrix"]) == 10
+    pngs = sorted(p.name for p in plots.glob("*.png"))
+    assert "confusion_combined.png" in pngs and any(p.startswith("lanes_") for p in pngs)
+    assert all((plots / p).stat().st_size > 10_000 for p in pngs)
+
+
+def test_cli_refuses_bad_model_and_input(data_dir, tmp_path, capsys) -> None:
+    from shared.cli import main
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"PK\x03\x04 not really")
+    assert main(["segment", str(data_dir / "demo0.mcap"), "--model", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "not a segmentation model file" in err and err.count("\n") == 1
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["train", "--data", str(empty), "--out", str(tmp_path / "m.npz")]) == 2
+    assert "no .mcap or .csv recordings" in capsys.readouterr().err

@@ -16,6 +16,7 @@ import numpy as np
 from services.segmenter.semantic import Segment
 from shared.skills import CONTACT, GRIPPER_SKILLS, MOVE, is_contact
 
+GATES = ("none", "contact", "both")
 #: scores (n_segments, n_classes) of [start, end) index pairs
 Scorer = Callable[[list[tuple[int, int]]], np.ndarray]
 
@@ -148,26 +149,31 @@ def fill_uncovered(taken: Sequence[Segment], a: int, b: int, score: Scorer,
 
 
 def combine_interval(sem: Sequence[Segment], dd: Sequence[Segment], a: int, b: int, score: Scorer,
-                     classes: Sequence[str], min_len: int,
-                     contact: np.ndarray | None = None) -> list[Segment]:
+                     classes: Sequence[str], min_len: int, contact: np.ndarray | None = None,
+                     gate: str = "none") -> list[Segment]:
     """Move/contact skills of the interval [a, b) between gripper skills, from the semantic and the
     data-driven segments that cover it.
 
-    `contact` (per-sample semantic Contact flag, whole recording) enables the semantic gate: a segment
-    may take a contact label only if most of its samples are in contact and Move only if most are not.
-    Without it (the thesis) any label may win.
+    `gate` uses the per-sample semantic Contact flag `contact` (whole recording): "none" (the thesis) lets
+    any label win; "contact" forbids Move for a segment that is mostly in contact (a wrench above the
+    thresholds is never free motion, while the SVMs may see a light contact the flag misses); "both"
+    also forbids contact labels for a segment that is mostly not in contact.
     """
     pool = segment_pool(keyframes(clip(sem, a, b)), keyframes(clip(dd, a, b)), b)
     spans = [(s.start, s.end) for s in pool]
     scores = score(spans)
     allowed = None
-    if contact is not None:
+    if gate not in GATES:
+        raise ValueError(f"unknown gate {gate!r}; expected one of {', '.join(GATES)}")
+    if gate != "none" and contact is not None:
         contact_cls = np.array([is_contact(c) for c in classes])
         csum = np.concatenate([[0], np.cumsum(contact)])
 
         def allowed(s: int, e: int) -> np.ndarray:
             in_contact = (csum[e] - csum[s]) * 2 > (e - s)
-            return contact_cls == in_contact
+            if in_contact:
+                return contact_cls
+            return ~contact_cls if gate == "both" else np.ones(len(classes), bool)
 
         mask = np.stack([allowed(s, e) for s, e in spans])
         scores = np.where(mask, scores, -np.inf)

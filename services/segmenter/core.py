@@ -33,12 +33,12 @@ class SegmenterConfig:
 
     contact: ContactRule = ContactRule()  # semantic: hysteresis and onset look-ahead of the Contact flag
     contact_ends_on_gripper: bool = True  # semantic: a contact skill ends when the gripper starts moving
-    semantic_gate: bool = False  # combined: contact labels only where the semantic Contact flag says so
+    semantic_gate: str = "contact"  # combined: Move not where the semantic Contact flag holds (combined.GATES)
     min_segment: int = MIN_SEGMENT
 
     @classmethod
     def thesis(cls) -> SegmenterConfig:
-        return cls(contact=ContactRule.thesis(), contact_ends_on_gripper=False, semantic_gate=False)
+        return cls(contact=ContactRule.thesis(), contact_ends_on_gripper=False, semantic_gate="none")
 
 
 @dataclass
@@ -79,7 +79,7 @@ def combine_range(model: SegmentationModel, config: SegmenterConfig, channels: n
                   b: int) -> list[Segment]:
     """The combined segmentation of [a, b), an interval between semantic gripper skills."""
     return cb.combine_interval(sem, dd, a, b, segment_scorer(model, channels), model.segment.classes,
-                               config.min_segment, contact if config.semantic_gate else None)
+                               config.min_segment, contact, config.semantic_gate)
 
 
 def assemble(sem: list[Segment], parts: list[list[Segment]]) -> list[Segment]:

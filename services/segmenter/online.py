@@ -189,7 +189,7 @@ class OnlineSegmenter:
             t = self._t0 + DT * np.arange(k0, k1)
             g = grid_samples(self._raw(float(t[0])), t)
             self._grid.extend(np.column_stack([g.t, g.wrench, g.pos, g.quat, g.width, g.status]))
-        if self._bias is None and self._grid.n:
+        if self._bias is None and (k1 > k0 or final):
             bias, _, decided = estimate_bias(self._grid_view())
             if decided or final:
                 self._bias = bias

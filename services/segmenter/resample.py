@@ -264,16 +264,17 @@ def estimate_bias(grid: Grid) -> tuple[np.ndarray, float | None, bool]:
     vel, omega = derivatives(g.pos, g.quat)
     still = ((np.linalg.norm(vel, axis=1) < STILL_SPEED) & (np.linalg.norm(omega, axis=1) < STILL_OMEGA)
              & (g.status != 0))
+    # a still contact (a Press) is no free space: the bias is far below the contact thresholds
+    still &= ~contact_flag(g.wrench)
+    still[1:] &= np.diff(g.width) == 0
     still[0] = False  # a one-sided derivative
-    windows = np.lib.stride_tricks.sliding_window_view(still[:n - 1], BIAS_WINDOW)
-    for i in np.flatnonzero(windows.all(axis=1)):
-        w = g.wrench[i:i + BIAS_WINDOW]
-        # a still contact (a Press) is no free space: the bias is far below the contact thresholds
-        if np.any(contact_flag(w)):
-            continue
-        steady = np.all(w[:, :3].std(axis=0) < STILL_FORCE_STD)
-        if steady and np.all(np.diff(g.width[i:i + BIAS_WINDOW]) == 0):
-            return w.mean(axis=0), float(g.t[i]), True
+    ok = np.lib.stride_tricks.sliding_window_view(still[:n - 1], BIAS_WINDOW).all(axis=1)
+    if ok.any():
+        forces = np.lib.stride_tricks.sliding_window_view(g.wrench[:n - 1, :3], BIAS_WINDOW, axis=0)
+        ok &= np.all(forces.std(axis=2) < STILL_FORCE_STD, axis=1)
+    if ok.any():
+        i = int(np.argmax(ok))
+        return g.wrench[i:i + BIAS_WINDOW].mean(axis=0), float(g.t[i]), True
     return np.zeros(6), None, decided
 
 

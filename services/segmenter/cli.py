@@ -1,0 +1,187 @@
+"""Commands `intap train`, `intap segment` and `intap eval` (ARCHITECTURE.md section 6)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+from shared.cli import CliError
+
+log = logging.getLogger(__name__)
+
+DEFAULT_MODEL = Path(__file__).with_name("default_model.npz")
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train the segmentation model on labelled recordings")
+    p.add_argument("--data", required=True, type=Path, help="folder of .mcap/.csv recordings with ground truth")
+    p.add_argument("--out", required=True, type=Path, help="the model file to write (.npz)")
+    _variant_args(p)
+    p.add_argument("--jobs", type=int, default=2, help="parallel grid-search jobs (default 2)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the example sampling (default 0)")
+    p.set_defaults(func=_train)
+
+    p = sub.add_parser("segment", help="segment one recording into skills")
+    p.add_argument("file", type=Path, help="the .mcap or .csv recording")
+    _model_arg(p)
+    p.add_argument("--json", action="store_true", help='print {"skills": [{"label", "start", "end"}, ...]}')
+    p.add_argument("--online", action="store_true",
+                   help="feed the recording message by message through the online segmenter")
+    p.add_argument("--thesis", action="store_true", help="the thesis's own semantic/combination rules")
+    p.set_defaults(func=_segment)
+
+    p = sub.add_parser("eval", help="evaluate the segmentation (thesis section 3.2 metrics)")
+    p.add_argument("--data", required=True, type=Path, help="folder of labelled .mcap/.csv recordings")
+    p.add_argument("--model", type=Path,
+                   help="evaluate this model on the data (default: 5-fold cross-validation, trained per fold)")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    p.add_argument("--plots", type=Path, metavar="DIR", help="write figures 3.6, 3.7 and 3.9 as PNG into DIR")
+    p.add_argument("--folds", type=int, default=5, help="cross-validation folds (default 5)")
+    _variant_args(p)
+    p.add_argument("--jobs", type=int, default=2, help="parallel grid-search jobs (default 2)")
+    p.set_defaults(func=_eval)
+
+
+def _model_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", type=Path, default=None,
+                   help=f"the model file (default: the packaged {DEFAULT_MODEL.name})")
+
+
+def _variant_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--features", choices=("directional", "thesis"), default="directional",
+                   help="feature set: the thesis's, or with the direction-aware features (default)")
+    p.add_argument("--thesis", action="store_true",
+                   help="the thesis's own variant throughout: its features and its semantic/combination rules")
+
+
+def _load(path: Path | None) -> Any:
+    from services.segmenter.model import load_model
+    if path is None:
+        if not DEFAULT_MODEL.is_file():
+            raise CliError(f"no packaged model at {DEFAULT_MODEL}; train one with "
+                           "`intap train --data DIR --out MODEL` and pass --model MODEL")
+        path = DEFAULT_MODEL
+    return load_model(path)
+
+
+def _config(args: argparse.Namespace) -> Any:
+    from services.segmenter.core import SegmenterConfig
+    return SegmenterConfig.thesis() if args.thesis else SegmenterConfig()
+
+
+def _read_dir(folder: Path) -> list[Any]:
+    from tqdm import tqdm
+
+    from shared.recording_files import read_recording
+    if not folder.is_dir():
+        raise CliError(f"{folder} is not a folder")
+    files = sorted(p for p in folder.iterdir()
+                   if p.suffix.lower() in (".mcap", ".csv") and not p.name.endswith(".labels.csv"))
+    if not files:
+        raise CliError(f"{folder} holds no .mcap or .csv recordings")
+    out = []
+    for p in tqdm(files, desc="reading", unit="file", leave=False):
+        rec = read_recording(p)
+        rec.meta.setdefault("file", p.name)
+        out.append(rec)
+    return out
+
+
+def _train(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from services.segmenter.model import save_model
+    from services.segmenter.training import train_model
+    recs = _read_dir(args.data)
+    from services.segmenter.evaluate import labelled
+    labelled(recs)
+    variant = "thesis" if args.thesis else args.features
+    t = time.perf_counter()
+    with tqdm(total=len(recs), desc="features", unit="demo", leave=False) as bar:
+        model = train_model(recs, variant, seed=args.seed, n_jobs=args.jobs, progress=bar.update)
+    path = save_model(model, args.out)
+    info = model.info
+    print(f"trained on {len(recs)} demonstrations in {time.perf_counter() - t:.1f} s ({variant} features): "
+          f"window SVM {info['window']['best_params']} cv balanced accuracy "
+          f"{info['window']['cv_balanced_accuracy']:.3f}, segment SVM {info['segment']['best_params']} "
+          f"{info['segment']['cv_balanced_accuracy']:.3f}; wrote {path}")
+    return 0
+
+
+def _segment(args: argparse.Namespace) -> int:
+    from services.segmenter.core import segment_recording
+    from services.segmenter.online import OnlineSegmenter
+    from shared.recording_files import read_recording
+    from shared.skills import DISPLAY_NAMES
+    model = _load(args.model)
+    rec = read_recording(args.file)
+    config = _config(args)
+    extra: dict[str, Any] = {}
+    if args.online:
+        from services.segmenter.resample import check_recording
+        check_recording(rec)  # the same one-line refusals as offline, before any message is fed
+        online = OnlineSegmenter(model, config, has_gripper=rec.has_gripper)
+        updates = 0
+        for key, t, msg in rec.messages():
+            updates += online.push(key, msg, t) is not None
+        seg = online.finish()
+        extra = {"online": {"updates": updates}}
+    else:
+        seg = segment_recording(rec, model, config)
+    skills = seg.skills()
+    if args.json:
+        print(json.dumps({"skills": skills, **extra}))
+        return 0
+    for s in skills:
+        print(f"{s['start']:9.2f} {s['end']:9.2f}  {DISPLAY_NAMES.get(s['label'], s['label'])}")
+    if extra:
+        print(f"online: {extra['online']['updates']} graph updates while feeding the recording")
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from services.segmenter.evaluate import cross_validate, evaluate_model, write_plots
+    recs = _read_dir(args.data)
+    config = _config(args)
+    if args.model is not None:
+        model = _load(args.model)
+        with tqdm(total=len(recs), desc="segmenting", unit="demo", leave=False) as bar:
+            ev = evaluate_model(recs, model, config, progress=bar.update)
+        ev.extra = {"model": str(args.model), "variant": model.variant}
+    else:
+        variant = "thesis" if args.thesis else args.features
+        with tqdm(total=args.folds, desc="cross-validation", unit="fold", leave=False) as bar:
+            ev = cross_validate(recs, variant, config, args.folds, args.jobs, progress=bar.update)
+    report = ev.report()
+    report["config"] = "thesis" if args.thesis else "default"
+    if args.plots:
+        report["plots"] = [str(p) for p in write_plots(ev, report, args.plots)]
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    print(_summary(report))
+    return 0
+
+
+def _summary(report: dict[str, Any]) -> str:
+    from shared.skills import DISPLAY_NAMES, SKILLS
+    lines = [f"{report['n_recordings']} recordings, boundary tolerance ±{report['tolerance_s']} s"]
+    head = f"{'':12s} {'F1 strict':>9s} {'F1 thesis':>9s} {'mean diag':>9s}  " + " ".join(
+        f"{DISPLAY_NAMES[s][:7]:>7s}" for s in SKILLS)
+    lines.append(head)
+    for m, r in report["methods"].items():
+        diag = " ".join("      -" if r["diagonal"][s] is None else f"{r['diagonal'][s]:7.2f}" for s in SKILLS)
+        md = "-" if r["mean_diagonal"] is None else f"{r['mean_diagonal']:.3f}"
+        lines.append(f"{m:12s} {r['f1_strict']:9.3f} {r['f1_thesis']:9.3f} {md:>9s}  {diag}")
+    timing = report["timing"]
+    lines.append(f"segmentation speed: {timing['times_real_time']}x real time")
+    lines.append("goals: " + ", ".join(f"{k} {'yes' if v else 'NO'}" for k, v in report["goals"].items()))
+    for p in report.get("plots", []):
+        lines.append(f"plot: {p}")
+    return "\n".join(lines)
