@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import signal
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -13,10 +16,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from services.sensor_sim.simulate import SCENARIOS
 from services.sensor_sim.teacher import TeacherKnobs
-from shared import keys
+from shared import keys, schema
 from shared.cli import main
 from shared.recording import Recording
 from shared.recording_cli import DEFAULT_DEMOS, KNOB_HELP, RANDOM_SHARE, scenario_mix
@@ -240,3 +244,38 @@ def test_dataset_generate_keeps_an_existing_data_set(tmp_path: Path, capsys: pyt
     assert main(["dataset", "generate", "--out", str(tmp_path), "--demos", "1"]) == 2
     assert "already holds a data set" in capsys.readouterr().err
     assert (tmp_path / "dataset.json").read_text() == "{}"
+
+
+def _publish_ft(hub: str, n: int) -> None:
+    with open_session(SessionSettings(connect=[hub], namespace=NAMESPACE)) as s:
+        pub = s.declare_publisher(keys.ROBOT_FT, congestion_control=zenoh.CongestionControl.BLOCK)
+        deadline = time.monotonic() + 20
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.05)
+        for i in range(n):
+            pub.put(schema.encode(keys.ROBOT_FT, {"t": 1.0 + i * 0.002, "f": [float(i), 0, 0], "tau": [0, 0, 0]}))
+        pub.undeclare()
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
+def test_a_stopped_or_killed_recorder_leaves_a_readable_file(tmp_path: Path, hub: str, sig: int) -> None:
+    """Ctrl-C closes the file properly; after kill -9 the flushed chunks are still there (truncated)."""
+    out = tmp_path / "live.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "shared.cli", "record", "--out", str(out), *zenoh_flags(hub)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        _publish_ft(hub, 300)
+        time.sleep(2.5)  # longer than the recorder's flush period
+        proc.send_signal(sig)
+        proc.wait(20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    rec = read_mcap(out)
+    np.testing.assert_array_equal(rec.ft[:, 0], np.arange(300.0))
+    if sig == signal.SIGINT:
+        assert proc.returncode == 0 and rec.meta["stopped"] == "interrupted" and not rec.meta["truncated"]
+    else:
+        assert rec.meta["truncated"] and "stopped" not in rec.meta
