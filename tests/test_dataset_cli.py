@@ -6,12 +6,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -22,10 +19,11 @@ from services.sensor_sim.simulate import SCENARIOS
 from services.sensor_sim.teacher import TeacherKnobs
 from shared import keys, schema
 from shared.cli import main
+from shared.cli_main import SERVICE_CMD
 from shared.recording import Recording
 from shared.recording_cli import DEFAULT_DEMOS, KNOB_HELP, RANDOM_SHARE, scenario_mix
 from shared.recording_files import read_labels_csv, read_mcap, read_recording, write_mcap
-from shared.session import SessionSettings, open_session, router_settings
+from shared.session import SessionSettings, open_session
 
 ARRAYS = ("ft_t", "ft", "pose_t", "pose", "grip_t", "grip")
 NAMESPACE = "test/recorder"
@@ -53,21 +51,10 @@ def demo(seconds: float = 1.0) -> Recording:
     )
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
-def hub() -> Iterator[str]:
-    """A Python Zenoh session in router mode on a free loopback port: the hub every command connects to."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    session = open_session(router_settings([endpoint]))
-    try:
-        yield endpoint
-    finally:
-        session.close()
+def hub(router: str) -> str:
+    """The test's Zenoh router (conftest), the hub every command connects to."""
+    return router
 
 
 def zenoh_flags(hub: str) -> list[str]:
@@ -262,7 +249,7 @@ def _publish_ft(hub: str, n: int) -> None:
 def test_a_stopped_or_killed_recorder_leaves_a_readable_file(tmp_path: Path, hub: str, sig: int) -> None:
     """Ctrl-C closes the file properly; after kill -9 the flushed chunks are still there (truncated)."""
     out = tmp_path / "live.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "shared.cli", "record", "--out", str(out), *zenoh_flags(hub)],
+    proc = subprocess.Popen([*SERVICE_CMD, "record", "--out", str(out), *zenoh_flags(hub)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         _publish_ft(hub, 300)
