@@ -21,13 +21,13 @@ import logging
 import math
 import os
 import struct
-import zlib
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import IO, Any
 
 import msgpack
 import numpy as np
+import zstandard
 from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
 from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Metadata
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
@@ -266,8 +266,6 @@ def read_mcap_messages(path: str | os.PathLike[str]) -> McapContents:
                 for record in reader.records:
                     if isinstance(record, Header):
                         seen_header = True
-                        if record.profile != PROFILE:
-                            log.debug("%s: MCAP profile %r (not %r)", path, record.profile, PROFILE)
                     elif isinstance(record, Chunk):
                         take(breakup_chunk(record, validate_crc=True))
                     elif isinstance(record, DataEnd | Footer):
@@ -284,13 +282,11 @@ def read_mcap_messages(path: str | os.PathLike[str]) -> McapContents:
         raise RecordingError(f"{path}: cannot read: {e.strerror or e}") from None
     except CRCValidationError as e:
         raise RecordingError(f"{path}: corrupt MCAP file ({e})") from None
-    except (McapError, zlib.error, struct.error, UnicodeDecodeError, ValueError) as e:
+    except (zstandard.ZstdError, RuntimeError) as e:  # lz4 raises RuntimeError for corrupt data
+        raise RecordingError(f"{path}: corrupt MCAP chunk ({e})") from None
+    except (McapError, struct.error, ValueError) as e:
         what = str(e) or type(e).__name__
         raise RecordingError(f"{path}: not a readable MCAP file ({what})") from None
-    except Exception as e:  # zstandard/lz4 raise their own error types for corrupt chunk data
-        if type(e).__module__.split(".")[0] in ("zstandard", "lz4", "_lz4"):
-            raise RecordingError(f"{path}: corrupt MCAP chunk ({e})") from None
-        raise
 
     raw.sort()
     messages: list[tuple[str, float, dict[str, Any]]] = []
