@@ -190,12 +190,9 @@ def _replay(args: argparse.Namespace) -> int:
         start = time.monotonic()
         try:
             for key, t, msg in tqdm(messages, desc=f"replay {args.file.name}", unit="msg"):
-                if stop.is_set():
+                due = start + (t - t_first) / args.speed if args.speed > 0 else 0.0
+                if stop.wait(max(0.0, due - time.monotonic())):  # set by Ctrl-C / SIGTERM
                     break
-                if args.speed > 0:
-                    delay = start + (t - t_first) / args.speed - time.monotonic()
-                    if delay > 0:
-                        stop.wait(delay)
                 pub = publishers.get(key)
                 if pub is None:
                     pub = session.declare_publisher(key, encoding=MSGPACK,
