@@ -5,8 +5,9 @@ The samples a stored skill carries (`skills/<index>`: raw ft, pose, gripper and 
 demonstrations at time gaps (a merged skill holds several), each resampled to 50 Hz, its time normalised to
 s in [0, 1], the tool weight removed from the wrench and the force turned into the base frame. One
 `sklearn.mixture.GaussianMixture` is fitted to all of them together (demonstrations and the robot's replays
-alike) in standardised coordinates, its number of components chosen by BIC (one mixture per group of dimensions: position,
-orientation, force). GMR conditions the mixtures on s and gives the reference pose (and, for contact skills, the force the environment exerts on the tool).
+alike) in standardised coordinates, one mixture per group of dimensions (position, orientation, force), its
+number of components chosen by BIC. GMR conditions the mixtures on s and gives the reference pose (and, for
+contact skills, the force the environment exerts on the tool).
 """
 
 from __future__ import annotations
@@ -262,7 +263,8 @@ def learn_skill(label: str, demos: Sequence[Demo], seed: int = 0,
 
     def stack(values: list[np.ndarray]) -> np.ndarray:
         return np.concatenate([np.column_stack([np.interp(grid, d.t / max(d.t[-1], 1e-9), v[:, i])
-                                                for i in range(v.shape[1])]) for d, v in zip(demos, values, strict=True)])
+                                                for i in range(v.shape[1])])
+                               for d, v in zip(demos, values, strict=True)])
 
     groups = {"pos": stack([d.pose[:, :3] for d in demos]),
               "quat": stack([align_quats(d.pose[:, 3:], quat_ref) for d in demos])}

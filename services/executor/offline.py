@@ -107,5 +107,7 @@ def replay(runner: CellRunner, skills: Sequence[TaughtSkill], limits: Limits) ->
     return out, execution
 
 
-def learned_plans(learned: dict[int, LearnedSkill], limits: Limits, from_index: int = 0) -> list[tuple[int, str, SkillPlan]]:
+def learned_plans(learned: dict[int, LearnedSkill], limits: Limits,
+                  from_index: int = 0) -> list[tuple[int, str, SkillPlan]]:
+    """The plans of the learned skills from `from_index` on, in graph order."""
     return [(i, s.label, plan_skill(i, s, limits)) for i, s in sorted(learned.items()) if i >= from_index]

@@ -1,0 +1,113 @@
+"""The executor's round trip in simulation: teach, segment, replay, learn, execute, segment the execution.
+
+`roundtrip(scenario, seed, model)`: the simulated person demonstrates; the demonstration is segmented (with a
+segmentation model, else the simulator's ground truth is the graph); the robot replays each skill's
+demonstration, learns from demonstration and replay, the objects are put back and the learned graph is
+executed; that execution is segmented again. Reports whether the two skill sequences are equal, whether the
+task succeeded (`success.TaskJudge`) and the executed vs demonstrated mean contact force of Press and Slide.
+
+    python -m services.executor.roundtrip --model M --seeds 10 [--scenario stamping --scenario assembly]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from services.executor.learning import CONTACT_FORCE_N, demos_from_samples
+from services.executor.offline import TaughtSkill, execute_plans, learn_skills, learned_plans, replay
+from services.executor.safety import Limits
+from services.executor.success import TaskJudge
+from services.graph_store.samples import slice_samples
+from services.sensor_sim.runner import CellRunner
+from shared import skills as sk
+from shared.recording import Recording
+
+log = logging.getLogger(__name__)
+
+
+def _segments(rec: Recording, model: Any) -> list[dict[str, Any]]:
+    if model is None:
+        return [{"label": t["label"], "start": t["t_start"], "end": t["t_end"]} for t in rec.truth]
+    from services.segmenter.core import segment_recording
+    return segment_recording(rec, model).skills()
+
+
+def _executed_force(rec: Recording, t0: float, t1: float) -> float:
+    f = np.linalg.norm(demos_from_samples(slice_samples(rec, t0, t1))[0].force, axis=1)
+    f = f[f > CONTACT_FORCE_N]
+    return float(f.mean()) if len(f) else 0.0
+
+
+def roundtrip(scenario: str, seed: int, model: Any = None, limits: Limits | None = None) -> dict[str, Any]:
+    limits = limits or Limits()
+    runner = CellRunner(seed=seed)
+    runner.start_demo(scenario, seed)
+    messages = runner.run_demo()
+    demo = Recording.from_messages(messages)
+    graph = _segments(demo, model)
+    skills = [TaughtSkill(i, s["label"], [slice_samples(demo, s["start"], s["end"])]) for i, s in enumerate(graph)]
+    runner.reset_objects()
+    replays, rep = replay(runner, skills, limits)
+    learned = learn_skills(skills, replays if rep.state == "done" else None)
+    runner.reset_objects()
+    judge = TaskJudge(scenario, runner.cell) if scenario in ("stamping", "assembly") else None
+    ex, out = execute_plans(runner, learned_plans(learned, limits), limits,
+                            on_tick=(lambda _r: judge.observe()) if judge else None)
+    executed = Recording.from_messages(out)
+    again = _segments(executed, model)
+    forces = []
+    for span in ex.spans:
+        if span.kind == "contact" and span.label in (sk.PRESS, sk.SLIDE):
+            forces.append({"index": span.skill_index, "label": span.label,
+                           "demonstrated": round(learned[span.skill_index].force_mean, 2),
+                           "executed": round(_executed_force(executed, span.t_start, span.t_end), 2)})
+    ok, why = judge.verdict() if judge else (None, [])
+    return {"scenario": scenario, "seed": seed, "graph": [s["label"] for s in graph],
+            "executed": [s["label"] for s in again], "same_sequence": [s["label"] for s in graph] == [
+                s["label"] for s in again], "replay": rep.state, "execution": ex.state, "message": ex.message,
+            "success": ok, "why": why, "forces": forces}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--model", type=Path, help="segmentation model (default: the ground truth is the graph)")
+    p.add_argument("--scenario", action="append", help="repeatable (default stamping and assembly)")
+    p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--json", type=Path, help="write every result here")
+    args = p.parse_args(argv)
+    model = None
+    if args.model:
+        from services.segmenter.model import load_model
+        model = load_model(args.model)
+    results = []
+    for scenario in args.scenario or ["stamping", "assembly"]:
+        for seed in tqdm(range(args.first_seed, args.first_seed + args.seeds), desc=scenario):
+            results.append(roundtrip(scenario, seed, model))
+    for scenario in sorted({r["scenario"] for r in results}):
+        rs = [r for r in results if r["scenario"] == scenario]
+        forces = [f for r in rs for f in r["forces"]]
+        within = [abs(f["executed"] - f["demonstrated"]) <= 0.2 * f["demonstrated"] for f in forces]
+        print(f"{scenario}: same skill sequence {sum(r['same_sequence'] for r in rs)}/{len(rs)}, "
+              f"task success {sum(bool(r['success']) for r in rs)}/{len(rs)}, "
+              f"executions done {sum(r['execution'] == 'done' for r in rs)}/{len(rs)}, "
+              f"Press/Slide force within 20 %: {sum(within)}/{len(within)}")
+        for r in rs:
+            if not r["same_sequence"] or not r["success"]:
+                print(f"  seed {r['seed']}: graph {r['graph']} executed {r['executed']} {r['why']} {r['message']}")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.WARNING)
+    sys.exit(main())
