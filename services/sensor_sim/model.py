@@ -85,11 +85,11 @@ AREA_HALF = (0.07, 0.05, 0.0005)
 HOLE_HALF = 0.014  # square hole in the rigid block, half side (peg half side 0.01)
 #: the hole's sprung liner: per side a slider with two horizontal capsule ribs that the peg pushes outward
 #: (a snug fit: the ribs' preload gives the friction a person feels along the insertion)
-LINER_RIB_RADIUS = 0.002
-LINER_REST = 0.0098  # rib surface at rest, from the hole axis: 0.2 mm interference with the peg
+LINER_RIB_RADIUS = 0.004
+LINER_REST = 0.0099  # rib surface at rest, from the hole axis: 0.1 mm interference with the peg
 LINER_STIFFNESS = 2500.0  # N/m per side
-LINER_PRELOAD = 0.0011  # m of spring compression at rest (against the stop): 2.75 N per side
-LINER_FRICTION = 0.7
+LINER_PRELOAD = 0.0014  # m of spring compression at rest (against the stop): 3.5 N per side
+LINER_FRICTION = 0.5
 HOLE_OUTER = 0.05
 HOLE_HEIGHT = 0.04
 HOLE_DEPTH = 0.03
@@ -296,6 +296,9 @@ def build_xml(layout: Layout, tool: ToolSpec) -> str:
     fixtures = "".join(_fixture(n, *pose) for n, pose in layout.fixtures.items())
     objects = "".join(_object(OBJECTS[n], *pose) for n, pose in layout.objects.items())
     mu = layout.friction
+    # the hole's liner sliders sit against its walls (static bodies are not filtered as the block's children)
+    excludes = "".join(f'<exclude body1="hole_block" body2="liner_{side}"/>'
+                       for side in ("px", "nx", "py", "ny") if "hole_block" in layout.fixtures)
     return f"""<mujoco model="intap_cell">
   <option timestep="{TIMESTEP}" integrator="implicitfast" cone="pyramidal" iterations="20" ls_iterations="8"
           tolerance="1e-7">
@@ -318,7 +321,7 @@ def build_xml(layout: Layout, tool: ToolSpec) -> str:
     </body>
     {fixtures}{objects}
   </worldbody>
-  <contact><exclude body1="finger_l" body2="finger_r"/></contact>
+  <contact><exclude body1="finger_l" body2="finger_r"/>{excludes}</contact>
   <actuator>
     <position name="x" joint="x" kp="800" kv="60"/>
     <position name="y" joint="y" kp="800" kv="60"/>

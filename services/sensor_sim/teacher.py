@@ -462,33 +462,61 @@ class Teacher:
         self.intent = None
 
     def _peg_in_hole(self, hole: tuple[float, float, float]) -> Script:
-        """Push the peg down into the hole's snug, sprung liner, seat it, and keep pushing until the release.
+        """Find the hole by feel, push the peg down its snug sprung liner, seat it, keep pushing until the release.
 
-        The contact forces are MuJoCo's: the lead-in of the ribs (and the chamfer, when the aim is off)
-        pushes the compliant hand sideways, the preloaded ribs' friction resists the insertion, the hole's
-        bottom takes the seating push."""
+        As a person does it: the peg comes down a few millimetres off and lands on the chamfer or the liner's
+        ribs; pressing lightly, the hand slides it over to the hole (small lateral forces); then it pushes
+        the peg down against the ribs' friction, easing off when the resistance grows past what feels right,
+        and gives a short seating push on the hole's bottom. The contact forces are MuJoCo's."""
         hx, hy, yaw = hole
         grasp = mdl.OBJECTS["peg"].grasp_height
         z_top = mdl.HOLE_HEIGHT + grasp  # tcp height with the peg's bottom at the top of the hole
         seated = z_top - mdl.HOLE_DEPTH
         e = self._u(0.001, 0.005)  # the person's aim is a few millimetres off
         ang = self._u(-math.pi, math.pi)
-        aim = np.array([hx + e * math.cos(ang), hy + e * math.sin(ang)])
+        centre = np.array([hx, hy])
+        aim = centre + e * np.array([math.cos(ang), math.sin(ang)])
         q = tool_quat(self._nearest_yaw(yaw), *(self.rng.normal(0, math.radians(1.0), 2)))
         yield from self._transit(np.array([aim[0], aim[1], z_top + self._u(0.01, 0.025)]), q)
         self._begin(skills.PEG_IN_HOLE)
         k_lat = self._u(150, 300)
         self.stiffness = np.array([k_lat, k_lat, 800.0, 6.0, 6.0, 6.0])
-        self.wrench = np.array([0, 0, -self.k.force * self._u(6, 10), 0, 0, 0])
-        speed = self._u(0.012, 0.025)
-        for _ in range(int((mdl.HOLE_DEPTH + 0.05) / (speed * TICK))):
-            self.p = np.array([aim[0], aim[1], self.p[2] - speed * TICK])
+        yield from self._approach(np.array([0, 0, -1.0]), self._u(0.012, 0.025), 0.05)
+        self.stiffness = np.array([3 * k_lat, 3 * k_lat, 800.0, 6.0, 6.0, 6.0])  # firmer, to slide it over
+        # the search: a light push while the hand slides the peg over to where the hole is felt
+        light = self.k.force * self._u(6, 9)
+        search = self._u(0.3, 0.7)
+        wiggle, w_f = self._u(0.0003, 0.0008), self._u(1.5, 3.0)
+        z_c = self.p[2]
+        for i in range(1, round(search / TICK) + 1):
+            tau = i * TICK
+            s = min_jerk(tau / search)
+            xy = aim + s * (centre - aim) + wiggle * (1 - s) * np.array(
+                [math.cos(2 * math.pi * w_f * tau), math.sin(2 * math.pi * w_f * tau)])
+            self.p = np.array([xy[0], xy[1], z_c])
+            self.wrench = np.array([0, 0, -light * min(1.0, tau / 0.1), 0, 0, 0])
             yield
-            if self.obs.pose[2] < seated + 0.0015 or self.p[2] < seated - 0.012:
+        # the insertion: the hand leads the peg down at its pace, but never winds up more than a capped force
+        self.stiffness = np.array([k_lat, k_lat, 800.0, 6.0, 6.0, 6.0])
+        speed = self._u(0.008, 0.016)
+        cap = self.k.force * self._u(15, 19)
+        ff = light
+        lead_max = max(0.0, cap - ff) / 800.0
+        z = self.obs.pose[2]
+        for _ in range(round(3.0 / TICK)):
+            z = max(z - speed * TICK, self.obs.pose[2] - lead_max)
+            self.p = np.array([centre[0], centre[1], z])
+            self.wrench = np.array([0, 0, -ff, 0, 0, 0])
+            yield
+            if self.obs.pose[2] < seated + 0.0015:
                 break
         self.p[2] = self.obs.pose[2]
         level = self.k.force * self._u(10, 16)
-        prof, total = self._ramp_profile(level, self.k.duration * self._u(0.4, 1.0), False, fall=False)
+        prof0, total = self._ramp_profile(level, self.k.duration * self._u(0.4, 1.0), False, fall=False)
+
+        def prof(tau: float) -> float:  # from the insertion's push on to the seating push
+            return ff + (level - ff) * prof0(tau) / level
+
         yield from self._hold_force(np.array([0, 0, 1.0]), prof, total, keep=True)
         # still pushing while the other hand works the gripper pedal (`_let_go` ends it)
         self.wrench = np.array([0, 0, -level * self._u(0.7, 0.9), 0, 0, 0])
