@@ -79,5 +79,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # `python -m shared.cli`: run the one imported copy, so its CliError is caught
+    from shared.cli import main as _main
+
+    sys.exit(_main())
