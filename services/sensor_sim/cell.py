@@ -118,6 +118,7 @@ class Samples:
     ft: np.ndarray  # (n, 6) raw sensor reading incl. noise and bias
     pose: np.ndarray  # (n, 7) tool-centre pose
     width: np.ndarray  # (n,) gripper opening 0..1
+    ncon: np.ndarray  # (n,) number of MuJoCo contacts after each step (dates a touch to its physics step)
 
 
 class Cell(Robot):
@@ -270,11 +271,13 @@ class Cell(Robot):
             ctrl[:, 6] = ctrl[:, 7] = f0 + travel if goal > f0 else f0 - travel
         self._apply_forces()
         raw = np.empty((n, m.nsensordata))
+        ncon = np.empty(n, np.int32)
         ctrl_view, sensors, mj_step = self._ctrl_view, self._sensor_view, mujoco.mj_step
         for i in range(n):
             ctrl_view[:] = ctrl[i]
             mj_step(m, d)
             raw[i] = sensors
+            ncon[i] = d.ncon
         ft = -raw[:, :6]
         t = np.round(self.t0 + d.time - m.opt.timestep * np.arange(n - 1, -1, -1), 6)
         ft += self._bias + self._rng.standard_normal((n, 6)) * self._noise_std
@@ -283,7 +286,7 @@ class Cell(Robot):
         self._update_gripper()
         self._last = RobotSample(float(t[-1]), ft[-1], pose[-1], self.width, self._status)
         width = np.clip(raw[:, 13:15].sum(1) / (2 * mdl.FINGER_TRAVEL), 0.0, 1.0)
-        return Samples(t, ft, pose, width)
+        return Samples(t, ft, pose, width, ncon)
 
     # ----- state ---------------------------------------------------------------------------------------------
     @property

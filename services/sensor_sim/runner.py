@@ -6,10 +6,10 @@ It owns a `Cell` and, during a demonstration, a `Teacher`; `step(n)` advances th
 at 1 Hz), `sim/truth` (when a skill ends). Every payload passes `shared.schema.validate`.
 
 Ground truth (`TruthTracker`) is decided physically: a gripper skill spans the fingers' motion (status 0);
-a contact skill starts at the first contact between robot and environment (or the first touch of the
-person's hand on the gripper for User) and ends when the contact ends (gaps under `CONTACT_GAP` are
-bounces), or, when the contact stays (a peg left in its hole, an object pushed onto the table), where
-the gripper starts to open; everything else is Move.
+a contact skill starts at the first contact between robot and environment, dated to the physics step
+where MuJoCo's contact count rose (or the first touch of the person's hand on the gripper for User),
+and ends when the contact ends (gaps under `CONTACT_GAP` are bounces), or, when the contact stays (a peg
+left in its hole, an object pushed onto the table), where the gripper starts to open; everything else is Move.
 """
 
 from __future__ import annotations
@@ -67,11 +67,13 @@ class TruthTracker:
         self.done: list[dict[str, Any]] = []
 
     def update(self, t: float, status: int, in_contact: bool, intent: str | None, intent_seq: int,
-               pushing: bool, gripper_cmd: str) -> list[dict[str, Any]]:
+               pushing: bool, gripper_cmd: str, onset: float | None = None) -> list[dict[str, Any]]:
         """Feed one tick; returns the segments that ended now.
 
         `intent`/`intent_seq`: the contact skill the person is doing and its number; a skill whose contact
-        has ended is not resumed by a touch under the same number (e.g. while lifting off)."""
+        has ended is not resumed by a touch under the same number (e.g. while lifting off). `onset`: the
+        time of the physics step since the last tick at which a new contact appeared, if any; a contact
+        skill that starts now starts there (the impact's first milliseconds belong to it, not to the Move)."""
         out: list[dict[str, Any]] = []
         if intent_seq == self._ended_seq:
             intent = None
@@ -112,6 +114,9 @@ class TruthTracker:
             self._ended_seq = self._seq
             return out + self._switch(end, sk.MOVE)
         self._gap_since = None
+        if (onset is not None and want in sk.CONTACT_SKILLS and want != sk.USER and self.label == sk.MOVE
+                and self.start < onset < t):
+            t = onset
         return out + self._switch(t, want)
 
     def _switch(self, t: float, label: str) -> list[dict[str, Any]]:
@@ -191,6 +196,8 @@ class CellRunner:
         self._last_tool: dict[str, Any] | None = None
         self._pending: list[Message] = []
         self._demos = 0
+        self._ncon_t: list[tuple[np.ndarray, np.ndarray]] = []  # (t, ncon) of the physics steps since the last tick
+        self._ncon_before = 0
 
     # ----- control -----------------------------------------------------------------------------------------
     @property
@@ -224,6 +231,7 @@ class CellRunner:
             self._pending += self._set_recording(False)
         self.cell = Cell(layout, tool, seed=int(rng.integers(2**31)), config=self.config, t0=self.t)
         self.cell.connect()
+        self._ncon_t, self._ncon_before = [], int(self.cell.d.ncon)
         self._last_tool = None
         self.teacher = Teacher(plan, layout, k, rng, self.cell.tcp_pose())
         self._demos += 1
@@ -260,7 +268,9 @@ class CellRunner:
         remaining = n
         while remaining > 0:
             k = min(remaining, STEPS_PER_TICK - self._steps % STEPS_PER_TICK)
-            self._emit_samples(self.cell.step(k), out)
+            samples = self.cell.step(k)
+            self._ncon_t.append((samples.t, samples.ncon))
+            self._emit_samples(samples, out)
             remaining -= k
             if self._steps % STEPS_PER_TICK == 0:
                 self._tick(out)
@@ -308,9 +318,23 @@ class CellRunner:
             self._last_tool = tool
             out.append((keys.ROBOT_TOOL, {**tool, "t": float(s.t[-1])}))
 
+    def _contact_onset(self) -> float | None:
+        """The first physics step since the last tick with more contacts than before it (None: none)."""
+        chunks, self._ncon_t = self._ncon_t, []
+        before = self._ncon_before
+        if not chunks:
+            return None
+        self._ncon_before = int(chunks[-1][1][-1])
+        for t, ncon in chunks:
+            rose = np.flatnonzero(ncon > before)
+            if rose.size:
+                return float(t[rose[0]])
+        return None
+
     def _tick(self, out: list[Message]) -> None:
         cell = self.cell
         teacher = self.teacher
+        onset = self._contact_onset()
         if teacher is None or teacher.done:
             return
         pose = cell.tcp_pose()
@@ -324,7 +348,7 @@ class CellRunner:
         if self._truth is not None:
             out += [(keys.SIM_TRUTH, seg) for seg in self._truth.update(
                 cell.t, cell.status, in_contact, act.intent, act.intent_seq, act.push is not None,
-                cell.gripper_command)]
+                cell.gripper_command, onset if in_contact else None)]
         for pedal in act.pedals:
             out += self._pedal(pedal)
         if teacher.done and not self.recording:
