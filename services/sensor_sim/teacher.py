@@ -312,8 +312,10 @@ class Teacher:
             self.wrench = np.concatenate([-normal * cmd, np.zeros(3)])
             if path is not None:
                 p = path(tau)
-                # along the normal the hand stays where the contact is: the spring does not push
-                self.p = p - normal * float(np.dot(p - base, normal))
+                # along the normal the hand stays where the contact is: the spring does not push (on a curved
+                # outline the contact moves, so the hand follows the tool, not the first touch)
+                at = self.obs.pose[:3] if normal_of is not None else base
+                self.p = p - normal * float(np.dot(p - at, normal))
             yield
         if not keep:
             self.wrench = np.zeros(6)
