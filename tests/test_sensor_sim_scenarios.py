@@ -118,10 +118,12 @@ def test_the_array_path_of_simulate_equals_the_live_messages() -> None:
 def test_a_peg_is_pushed_into_its_snug_hole_above_the_contact_threshold(demos: list) -> None:
     from services.sensor_sim.quality import span_levels
 
-    pegs = [s for rec in demos for s in span_levels(rec) if s.label == sk.PEG_IN_HOLE]
+    pegs = [(rec, s) for rec in demos for s in span_levels(rec) if s.label == sk.PEG_IN_HOLE]
     assert len(pegs) == 4
-    for s in pegs:
-        assert s.median_force >= 8.0 and s.above >= 0.85, s
+    for rec, s in pegs:
+        assert 8.0 <= s.median_force <= 20.0 and s.above >= 0.9 and s.max_force < 30.0, s
+        z = rec.pose[(rec.pose_t >= s.t_start) & (rec.pose_t < s.t_end), 2]
+        assert z[0] - z.min() > 0.02, (s, z[0], z.min())  # the peg goes 2-3 cm down the hole, it does not stick
 
 
 def test_contact_skills_are_above_and_moves_below_the_contact_threshold(demos: list) -> None:
@@ -130,7 +132,6 @@ def test_contact_skills_are_above_and_moves_below_the_contact_threshold(demos: l
     levels = [s for rec in demos for s in span_levels(rec)]
     for label in sk.CONTACT_SKILLS:
         above = [s.above for s in levels if s.label == label]
-        # goal: >= 0.9 for every span; reached for most, not all yet (a User push at 66 %, Presses at 81 %)
-        assert above and np.mean(above) >= 0.85 and min(above) >= 0.6, (label, above)
+        assert above and min(above) >= 0.85, (label, above)
     moves = [s for s in levels if s.label == sk.MOVE]
     assert np.median([s.p99_force for s in moves]) < 2.0
