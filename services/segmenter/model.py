@@ -33,8 +33,8 @@ PARAM_GRID: dict[str, list[float]] = {"svc__C": [1.0, 10.0, 100.0], "svc__gamma"
 _SVM_ARRAYS = ("mean", "scale", "sv", "dual_coef", "intercept", "n_support")
 
 
-def _ovr(dec: np.ndarray, n_classes: int) -> np.ndarray:
-    """One-vs-rest scores from one-vs-one decisions: votes plus scaled summed confidences (as sklearn)."""
+def _votes_and_margins(dec: np.ndarray, n_classes: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per class: the one-vs-one votes won and the summed one-vs-one margins (sklearn's confidences)."""
     votes = np.zeros((len(dec), n_classes))
     conf = np.zeros((len(dec), n_classes))
     k = 0
@@ -45,7 +45,7 @@ def _ovr(dec: np.ndarray, n_classes: int) -> np.ndarray:
             votes[:, i] += dec[:, k] >= 0
             votes[:, j] += dec[:, k] < 0
             k += 1
-    return votes + conf / (3 * (np.abs(conf) + 1))
+    return votes, conf
 
 
 @dataclass
@@ -100,14 +100,16 @@ class SvmArrays:
         np.exp(arg, out=arg)
         return arg @ self._pair_coef + self.intercept
 
-    def decision(self, x: np.ndarray) -> np.ndarray:
-        """(n, n_classes) one-vs-rest scores (sklearn's `decision_function` with shape "ovr")."""
+    def decision(self, x: np.ndarray, margins: bool = False) -> np.ndarray:
+        """(n, n_classes) one-vs-rest scores (sklearn's `decision_function` with shape "ovr": votes plus
+        squashed margins), or with `margins` the summed one-vs-one margins alone."""
         if len(x) == 0:
             return np.zeros((0, len(self.classes)))
         dec = self.ovo(x)
         if len(self.classes) == 2:
             return np.stack([-dec[:, 0], dec[:, 0]], axis=1)
-        return _ovr(dec, len(self.classes))
+        votes, conf = _votes_and_margins(dec, len(self.classes))
+        return conf if margins else votes + conf / (3 * (np.abs(conf) + 1))
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         """(n,) indices into `classes`."""

@@ -302,6 +302,8 @@ class OnlineSegmenter:
             raise ValueError("no robot/ft and robot/pose samples were received")
         self._advance(final=True)
         n = self._grid.n
+        if n < 2:
+            raise ValueError("robot/ft and robot/pose do not overlap in time for at least two 50 Hz samples")
         last = self._machine.finish(n)
         if last is not None:
             self._sem.append(last)
