@@ -196,7 +196,8 @@ def _hole_liner(bottom: float, top: float) -> str:
 
     At rest each slider sits on its stop LINER_REST from the axis, pushed inward by its preloaded spring;
     the peg deflects it outward, so the peg is pressed by the springs and slides against the ribs'
-    friction. The ribs collide with the peg (free or held) but not with each other or the gripper.
+    friction. The ribs collide with the peg (free or held) but not with each other or the gripper; their
+    contacts keep the default stiffness (`solmix`), not the softer `TOOL_SOLREF` of a held object.
     """
     r, half_len = LINER_RIB_RADIUS, 0.008
     axis_off = LINER_REST + r
@@ -208,7 +209,8 @@ def _hole_liner(bottom: float, top: float) -> str:
         along = "0 1 0" if ax == 0 else "1 0 0"
         ribs = "".join(
             f'<geom name="liner_{side}_{i}" type="capsule" size="{r:.6g} {half_len:.6g}" pos="0 0 {z:.6g}" '
-            f'zaxis="{along}" mass="0.01" friction="{LINER_FRICTION:.4g} 0.005 0.0001" rgba="0.3 0.3 0.35 1" '
+            f'zaxis="{along}" mass="0.01" friction="{LINER_FRICTION:.4g} 0.005 0.0001" solmix="100" '
+            f'rgba="0.3 0.3 0.35 1" '
             f'contype="8" conaffinity="3"/>'
             for i, z in enumerate(ribs_z))
         out.append(
@@ -242,6 +244,9 @@ def _fixture(name: str, x: float, y: float, yaw: float) -> str:
 ENV_BITS = 'contype="1" conaffinity="1"'
 GRIPPER_BITS = 'contype="4" conaffinity="1"'
 HELD_CONTYPE, HELD_CONAFFINITY = 2, 1
+#: contact softness of what the robot drags over surfaces (fingertips, held objects): a stiff tilted corner
+#: bounces at 50-100 Hz when dragged (chalk squeal); a softer, more damped contact slides smoothly
+TOOL_SOLREF = "0.05 1.5"
 
 
 def _object(spec: ObjectSpec, x: float, y: float, yaw: float, z: float = 0.0) -> str:
@@ -260,7 +265,8 @@ def _held_standin(spec: ObjectSpec) -> str:
     FT sensor weighs the held object and feels its contacts exactly as MuJoCo computes them (its force
     sensors leave out equality-constraint forces, so a weld would not be measured)."""
     geoms = "".join(
-        _box(f"held_{spec.name}_{i}", p.half, p.pos, "0 0 0 0", 'mass="0" contype="0" conaffinity="0"')
+        _box(f"held_{spec.name}_{i}", p.half, p.pos, "0 0 0 0",
+             f'mass="0" contype="0" conaffinity="0" solref="{TOOL_SOLREF}"')
         for i, p in enumerate(spec.parts)
     )
     return f'<body name="held_{spec.name}" gravcomp="1">{geoms}</body>'
@@ -278,7 +284,7 @@ def _gripper(tool: ToolSpec, objects: list[str]) -> str:
         f'armature="0.01"/>'
         f'<geom name="finger_{s}" type="box" size="{FINGER_HALF_X} 0.011 0.03" '
         f'pos="{sign * FINGER_HALF_X:.6g} 0 {fz:.6g}" '
-        f'mass="0.05" friction="0.3 0.005 0.0001" rgba="0.3 0.3 0.3 1" {GRIPPER_BITS}/></body>'
+        f'mass="0.05" friction="0.3 0.005 0.0001" solref="{TOOL_SOLREF}" rgba="0.3 0.3 0.3 1" {GRIPPER_BITS}/></body>'
         for s, sign in (("l", -1), ("r", 1))
     )
     return (

@@ -425,6 +425,8 @@ class Teacher:
 
     def _lift(self) -> Script:
         self.wrench = np.zeros(6)
+        # the hand comes off as the push ends (it does not rest on the surface before it starts to lift)
+        self.p = self.p + np.array([0, 0, self._u(0.0015, 0.003)])
         yield from self._move(self.p + np.array([0, 0, self._u(0.03, 0.06)]), speed=self._u(0.05, 0.15),
                               hesitate=False)
         self.intent = None
