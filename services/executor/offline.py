@@ -44,11 +44,12 @@ def run_on_runner(runner: CellRunner, execution: Execution,
     """Drive the cell with `execution` until it finishes; every message of the run (robot streams,
     robot/cmd, executor/status) in time order. `on_tick(runner)` is called after each control period."""
     state = RobotState()
-    out: list[Message] = []
+    # the tool in use is announced first, as a live cell does for late joiners (a recording needs it)
+    out: list[Message] = [(keys.ROBOT_TOOL, {**runner.cell.tool, "t": runner.t})]
+    state.offer(*out[0])
     for key, msg in runner.step(CONTROL_STEPS):
         state.offer(key, msg)
         out.append((key, msg))
-    state.offer(keys.ROBOT_TOOL, runner.cell.tool)
     limit = runner.t + sum(p.duration for p in execution.plans) + OVERTIME_S
     while True:
         obs = state.observation()
