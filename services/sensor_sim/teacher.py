@@ -25,6 +25,8 @@ from services.sensor_sim import model as mdl
 from shared import skills
 
 TICK = 0.02  # s, the teacher's control period
+#: m, how far the hand's target runs ahead of a tool that friction holds back while pushing along a surface
+MAX_LEAD = 0.01
 Script = Generator[None, None, None]
 
 
@@ -315,7 +317,15 @@ class Teacher:
                 # along the normal the hand stays where the contact is: the spring does not push (on a curved
                 # outline the contact moves, so the hand follows the tool, not the first touch)
                 at = self.obs.pose[:3] if normal_of is not None else base
-                self.p = p - normal * float(np.dot(p - at, normal))
+                p = p - normal * float(np.dot(p - at, normal))
+                # the hand leads the tool by a little, at the pace friction lets it follow: never so far
+                # ahead that the tool would snap after it once the push (and the friction) ends
+                lead = p - self.obs.pose[:3]
+                lead -= normal * float(np.dot(lead, normal))
+                n_lead = float(np.linalg.norm(lead))
+                if n_lead > MAX_LEAD:
+                    p = p - lead * (1 - MAX_LEAD / n_lead)
+                self.p = p
             yield
         if not keep:
             self.wrench = np.zeros(6)
@@ -446,7 +456,7 @@ class Teacher:
         level = self.k.force * self._u(6, 12)
         duration = max(1.0, abs(sweep) * r_c / (self.k.speed * self._u(0.03, 0.07))) * min(1.5, self.k.duration)
         rise, fall = self._u(0.25, 0.5), self._u(0.1, 0.25)
-        prof0, _ = self._ramp_profile(level, duration, energetic)
+        prof0, _ = self._ramp_profile(level, duration, energetic, fall=False)  # the fall is below
 
         def prof(tau: float) -> float:
             return prof0(tau) if tau < rise + duration else level * (1 - min_jerk((tau - rise - duration) / fall))
@@ -462,6 +472,7 @@ class Teacher:
         yield from self._hold_force(radial, prof, rise + duration + fall, path, normal_of)
         self.wrench = np.zeros(6)
         out = normal_of(self.p)
+        self.p = self.p + out * self._u(0.0015, 0.003)  # the hand comes off as the push ends
         yield from self._move(self.p + out * self._u(0.03, 0.05), speed=self._u(0.05, 0.12), hesitate=False)
         self.intent = None
 
@@ -593,15 +604,19 @@ class Teacher:
             yield from self._approach(np.array([0, 0, -1.0]), self._u(0.08, 0.15), 0.08)
             level = self.k.force * self._u(8, 18)
             prof, total = self._ramp_profile(level, self._u(0.15, 0.5), True)
-            yield from self._hold_force(np.array([0, 0, 1.0]), prof, total)
-            self.wrench = np.zeros(6)
-            self.p[2] = self.obs.pose[2] + 0.0005
-            yield from self._wait(self._u(0.05, 0.15))
-            self.intent = None
+            # the burst eases to a holding push that keeps the object down until the gripper lets go
+            hold = max(6.5, 0.5 * level)
+
+            def held_down(tau: float) -> float:
+                return max(prof(tau), hold * min_jerk(tau / 0.1))
+
+            yield from self._hold_force(np.array([0, 0, 1.0]), held_down, total, keep=True)
         else:
             yield from self._approach(np.array([0, 0, -1.0]), self._u(0.008, 0.018), 0.08)
             self.p[2] = self.obs.pose[2] + 0.0005
         yield from self._wait(self._u(0.2, 0.5) * self.k.pause + 0.1)
+        self.wrench = np.zeros(6)
+        self.intent = None
         yield from self._open_or_close()
         self._holding = None
         yield from self._move(self.p + np.array([0, 0, self._u(0.04, 0.08)]), speed=self._u(0.06, 0.15),
