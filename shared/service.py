@@ -94,7 +94,7 @@ class Service:
     tick_period: float | None = None  # seconds between `on_tick()` calls, None for no ticks
 
     def __init__(self, settings: SessionSettings | None = None) -> None:
-        self.settings = settings or SessionSettings.from_env()
+        self.settings = (settings or SessionSettings.from_env()).resolved()
         self.counters: Counter[str] = Counter()
         self.log = logging.getLogger(f"intap.{self.name}")
         self.session: zenoh.Session | None = None

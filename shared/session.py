@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import zenoh
 
@@ -23,26 +23,58 @@ LEASE_MS = 2000
 
 @dataclass
 class SessionSettings:
-    """How to reach the Zenoh network; each field may come from a flag or an `INTAP_*` variable."""
+    """How to reach the Zenoh network; each field may come from a flag, an `INTAP_*` variable or the file.
+
+    None means "not given here": `resolved()` fills it from the config file, else from the defaults.
+    """
 
     config_file: str | None = None  # JSON5 Zenoh config (--config, ZENOH_CONFIG)
-    mode: str = "client"  # client (through a router), peer or router (--mode, INTAP_MODE)
-    connect: list[str] = field(default_factory=lambda: [keys.DEFAULT_ROUTER])  # --connect, INTAP_CONNECT
-    listen: list[str] = field(default_factory=list)  # --listen, INTAP_LISTEN
-    namespace: str = keys.DEFAULT_NAMESPACE  # the cell (--namespace, INTAP_NAMESPACE); "" for none
+    mode: str | None = None  # client (through a router, default), peer or router (--mode, INTAP_MODE)
+    connect: list[str] | None = None  # endpoints to connect to (--connect, INTAP_CONNECT)
+    listen: list[str] | None = None  # endpoints to listen on (--listen, INTAP_LISTEN)
+    namespace: str | None = None  # the cell, default intap/cell0 (--namespace, INTAP_NAMESPACE); "" for none
 
     @classmethod
     def from_env(cls, env: dict[str, str] | None = None) -> SessionSettings:
         env = dict(os.environ if env is None else env)
-        s = cls()
-        s.config_file = env.get("ZENOH_CONFIG") or None
-        s.mode = env.get("INTAP_MODE", s.mode)
-        if env.get("INTAP_CONNECT"):
-            s.connect = _endpoints(env["INTAP_CONNECT"])
-        if env.get("INTAP_LISTEN"):
-            s.listen = _endpoints(env["INTAP_LISTEN"])
-        s.namespace = env.get("INTAP_NAMESPACE", s.namespace)
-        return s
+        return cls(
+            config_file=env.get("ZENOH_CONFIG") or None,
+            mode=env.get("INTAP_MODE") or None,
+            connect=_endpoints(env["INTAP_CONNECT"]) if env.get("INTAP_CONNECT") else None,
+            listen=_endpoints(env["INTAP_LISTEN"]) if env.get("INTAP_LISTEN") else None,
+            namespace=env.get("INTAP_NAMESPACE"),
+        )
+
+    def resolved(self) -> SessionSettings:
+        """Every field decided: given here, else from the config file, else the defaults."""
+        file: dict[str, object] = {}
+        if self.config_file:
+            conf = _load(self.config_file)
+            file = {name: json.loads(conf.get_json(path)) for name, path in (
+                ("mode", "mode"), ("connect", "connect/endpoints"), ("listen", "listen/endpoints"),
+                ("namespace", "namespace"))}
+        mode = str(self.mode or file.get("mode") or "client")
+        connect = self.connect if self.connect is not None else _per_mode(file.get("connect"), mode)
+        if not connect and mode != "router" and not self.config_file:
+            connect = [keys.DEFAULT_ROUTER]
+        listen = self.listen if self.listen is not None else _per_mode(file.get("listen"), mode)
+        namespace = self.namespace if self.namespace is not None else (file.get("namespace")
+                                                                      or keys.DEFAULT_NAMESPACE)
+        return SessionSettings(self.config_file, str(mode), connect, listen, str(namespace).strip("/"))
+
+
+def _per_mode(value: object, mode: str) -> list[str]:
+    """Endpoints from a config value: a list, or Zenoh's per-mode map {router: [...], peer: [...], ...}."""
+    if isinstance(value, dict):
+        value = value.get(mode)
+    return [str(e) for e in value] if isinstance(value, list) else []
+
+
+def _load(path: str) -> zenoh.Config:
+    try:
+        return zenoh.Config.from_file(path)
+    except Exception as e:  # zenoh raises ZError with the parser's text
+        raise ValueError(f"cannot load Zenoh config {path}: {e}") from None
 
 
 def _endpoints(text: str) -> list[str]:
@@ -79,22 +111,20 @@ def settings_from_args(args: argparse.Namespace | None) -> SessionSettings:
     return s
 
 
-def build_config(s: SessionSettings) -> zenoh.Config:
+def build_config(settings: SessionSettings) -> zenoh.Config:
     """A `zenoh.Config` from settings; raises ValueError with the reason if the file or a value is bad."""
-    try:
-        conf = zenoh.Config.from_file(s.config_file) if s.config_file else zenoh.Config()
-    except Exception as e:  # zenoh raises ZError with the parser's text
-        raise ValueError(f"cannot load Zenoh config {s.config_file}: {e}") from None
+    s = settings.resolved()
+    conf = _load(s.config_file) if s.config_file else zenoh.Config()
     _insert(conf, "mode", s.mode)
     _insert(conf, "scouting/multicast/enabled", False)
     _insert(conf, "transport/link/tx/lease", LEASE_MS)
     _insert(conf, "timestamping/enabled", {"router": True, "peer": True, "client": True})
-    if s.connect and s.mode != "router" or (s.connect and s.listen):
+    if s.connect:
         _insert(conf, "connect/endpoints", s.connect)
     if s.listen:
         _insert(conf, "listen/endpoints", s.listen)
     if s.namespace:
-        _insert(conf, "namespace", s.namespace.strip("/"))
+        _insert(conf, "namespace", s.namespace)
     return conf
 
 
@@ -107,12 +137,12 @@ def _insert(conf: zenoh.Config, path: str, value: object) -> None:
 
 def open_session(settings: SessionSettings | argparse.Namespace | None = None) -> zenoh.Session:
     """Open a session; fails with ConnectionError in words when no router answers."""
-    s = settings if isinstance(settings, SessionSettings) else settings_from_args(settings)
+    s = (settings if isinstance(settings, SessionSettings) else settings_from_args(settings)).resolved()
     conf = build_config(s)
     try:
         return zenoh.open(conf)
     except Exception as e:
-        where = ", ".join(s.listen if s.mode == "router" else s.connect) or "(no endpoints)"
+        where = ", ".join((s.listen if s.mode == "router" else s.connect) or []) or "(no endpoints)"
         hint = " — is the router running? start one with `intap up`" if s.mode == "client" else ""
         reason = str(e).split(" at /")[0].strip()
         raise ConnectionError(f"cannot open a Zenoh {s.mode} session at {where}{hint} ({reason})") from None
@@ -120,9 +150,4 @@ def open_session(settings: SessionSettings | argparse.Namespace | None = None) -
 
 def router_settings(listen: list[str] | None = None) -> SessionSettings:
     """Settings of the hub: a Python session in router mode (no zenohd needed) listening on `listen`."""
-    s = SessionSettings.from_env()
-    s.mode = "router"
-    s.listen = listen or [keys.DEFAULT_ROUTER]
-    s.connect = []
-    s.namespace = ""
-    return s
+    return SessionSettings(mode="router", connect=[], listen=listen or [keys.DEFAULT_ROUTER], namespace="")
