@@ -135,3 +135,4 @@ def test_contact_skills_are_above_and_moves_below_the_contact_threshold(demos: l
         assert above and min(above) >= 0.85, (label, above)
     moves = [s for s in levels if s.label == sk.MOVE]
     assert np.median([s.p99_force for s in moves]) < 2.0
+    assert max(s.p99_force for s in moves) < 2.5, max(moves, key=lambda s: s.p99_force)  # nothing drags in a Move

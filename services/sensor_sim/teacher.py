@@ -229,7 +229,7 @@ class Teacher:
         v = speed or self._peak_speed()
         # a minimum-jerk move of length D in T peaks at 5.77 D / T^2: short moves are slower, as people's
         # are, so the tool's inertia stays well below the contact threshold on the sensor
-        a_max, alpha_max = min(1.5, 1.1 * math.sqrt(self.k.speed)), 8.0
+        a_max, alpha_max = min(1.2, 0.95 * math.sqrt(self.k.speed)), 8.0
         duration = max(0.25, 1.875 * dist / v, ang / 1.2, math.sqrt(5.77 * dist / a_max),
                        math.sqrt(5.77 * ang / alpha_max))
         stop_at = None
