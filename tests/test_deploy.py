@@ -1,0 +1,52 @@
+"""The deployment files: compose.yaml parses, every service command exists, the Zenoh configs load.
+
+Docker itself cannot run on the development machines; this checks everything short of that.
+"""
+
+from __future__ import annotations
+
+import shlex
+
+import yaml
+import zenoh
+
+from shared.cli import build_parser
+from shared.session import SessionSettings, build_config
+from tests.conftest import REPO
+
+
+def compose() -> dict:
+    return yaml.safe_load((REPO / "compose.yaml").read_text())
+
+
+def test_compose_has_a_router_with_health_check_and_every_service():
+    c = compose()
+    services = c["services"]
+    assert "healthcheck" in services["zenohd"]
+    assert {"sim", "segmenter", "graph-store", "executor", "viewer", "gui"} <= set(services)
+    assert "graph-data" in c["volumes"] and any("graph-data:" in v for v in services["graph-store"]["volumes"])
+    for name, svc in services.items():
+        if name != "zenohd":
+            assert svc["depends_on"]["zenohd"]["condition"] == "service_healthy"
+
+
+def test_every_service_command_parses_with_the_intap_cli():
+    parser = build_parser()
+    for name, svc in compose()["services"].items():
+        if name == "zenohd":
+            continue
+        args = parser.parse_args(svc["command"])
+        assert callable(args.func), f"{name}: {shlex.join(svc['command'])}"
+
+
+def test_zenoh_configs_load_and_the_session_config_is_a_client_of_the_router():
+    router = zenoh.Config.from_file(str(REPO / "deploy/zenoh/router.json5"))
+    assert router.get_json("mode") == '"router"'
+    s = SessionSettings(config_file=str(REPO / "deploy/zenoh/session.json5")).resolved()
+    assert (s.mode, s.connect, s.namespace) == ("client", ["tcp/zenohd:7447"], "intap/cell0")
+    build_config(s)
+
+
+def test_image_installs_the_locked_versions():
+    text = (REPO / "Dockerfile").read_text()
+    assert "requirements.lock" in text and 'ENTRYPOINT ["intap"]' in text
