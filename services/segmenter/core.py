@@ -35,7 +35,6 @@ class SegmenterConfig:
     contact_ends_on_gripper: bool = True  # semantic: a contact skill ends when the gripper starts moving
     semantic_gate: str = "contact"  # combined: Move not where the semantic Contact flag holds (combined.GATES)
     min_segment: int = MIN_SEGMENT
-    segment_score: str = "ovr"  # combined: "ovr" (the thesis: votes + squashed margins) or "margins"
 
     @classmethod
     def thesis(cls) -> SegmenterConfig:
@@ -69,9 +68,9 @@ def data_driven_labels(model: SegmentationModel, channels: np.ndarray, lo: int =
     return [model.window.classes[i] for i in model.window.predict(x)]
 
 
-def segment_scorer(model: SegmentationModel, channels: np.ndarray, margins: bool = False) -> cb.Scorer:
+def segment_scorer(model: SegmentationModel, channels: np.ndarray) -> cb.Scorer:
     def score(spans: list[tuple[int, int]]) -> np.ndarray:
-        return model.segment.decision(segment_features(channels, spans, model.variant), margins)
+        return model.segment.decision(segment_features(channels, spans, model.variant))
     return score
 
 
@@ -79,8 +78,7 @@ def combine_range(model: SegmentationModel, config: SegmenterConfig, channels: n
                   sem: list[Segment], dd: list[Segment], contact: np.ndarray, a: int,
                   b: int) -> list[Segment]:
     """The combined segmentation of [a, b), an interval between semantic gripper skills."""
-    scorer = segment_scorer(model, channels, config.segment_score == "margins")
-    return cb.combine_interval(sem, dd, a, b, scorer, model.segment.classes,
+    return cb.combine_interval(sem, dd, a, b, segment_scorer(model, channels), model.segment.classes,
                                config.min_segment, contact, config.semantic_gate)
 
 

@@ -100,16 +100,16 @@ class SvmArrays:
         np.exp(arg, out=arg)
         return arg @ self._pair_coef + self.intercept
 
-    def decision(self, x: np.ndarray, margins: bool = False) -> np.ndarray:
+    def decision(self, x: np.ndarray) -> np.ndarray:
         """(n, n_classes) one-vs-rest scores (sklearn's `decision_function` with shape "ovr": votes plus
-        squashed margins), or with `margins` the summed one-vs-one margins alone."""
+        squashed summed margins)."""
         if len(x) == 0:
             return np.zeros((0, len(self.classes)))
         dec = self.ovo(x)
         if len(self.classes) == 2:
             return np.stack([-dec[:, 0], dec[:, 0]], axis=1)
         votes, conf = _votes_and_margins(dec, len(self.classes))
-        return conf if margins else votes + conf / (3 * (np.abs(conf) + 1))
+        return votes + conf / (3 * (np.abs(conf) + 1))
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         """(n,) indices into `classes`."""
