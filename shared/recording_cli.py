@@ -264,6 +264,10 @@ def _add_dataset_command(sub: argparse._SubParsersAction) -> None:
     for name, text in KNOB_HELP.items():
         knobs.add_argument(f"--{name.replace('_', '-')}", dest=f"knob_{name}", type=float, metavar="X",
                            help=text)
+    g.add_argument("--tool", help="one tool for all demonstrations (default: drawn per demonstration among "
+                   "the training tools); also the unseen 'gripper+tool-changer'")
+    g.add_argument("--noise", type=float, default=1.0,
+                   help="scale of the sensor's noise and bias, 0..5 (default %(default)s: a good 6-axis sensor)")
     g.add_argument("--workers", type=int, default=2, help="worker processes (default %(default)s)")
     g.add_argument("--overwrite", action="store_true", help="replace an existing data set in --out")
     g.set_defaults(func=_dataset_generate)
@@ -284,6 +288,8 @@ class DemoJob:
     teacher: str
     knobs: dict[str, float] | None  # None: the teacher's own
     path: str
+    tool: str | None = None  # None: drawn per demonstration
+    noise: float = 1.0  # sensor noise and bias scale
 
 
 def scenario_mix(demos: int, scenarios: list[str] | None) -> dict[str, int]:
@@ -306,7 +312,8 @@ def scenario_mix(demos: int, scenarios: list[str] | None) -> dict[str, int]:
 
 
 def plan_dataset(out: Path, demos: int, seed: int, scenarios: list[str] | None = None,
-                 teacher: str | None = None, knob_overrides: dict[str, float] | None = None) -> list[DemoJob]:
+                 teacher: str | None = None, knob_overrides: dict[str, float] | None = None,
+                 tool: str | None = None, noise: float = 1.0) -> list[DemoJob]:
     """The jobs of a data set: scenario order, teachers and per-demo seeds, all from `seed`."""
     from services.sensor_sim.teacher import PROFILES, TeacherKnobs, profile
 
@@ -314,6 +321,12 @@ def plan_dataset(out: Path, demos: int, seed: int, scenarios: list[str] | None =
         raise ValueError(f"--demos must be at least 1, got {demos}")
     if not 0 <= seed < 2**32:
         raise ValueError(f"--seed must be in [0, 2**32), got {seed}")
+    from services.sensor_sim.model import tool_spec
+    from services.sensor_sim.simulate import cell_config
+
+    if tool is not None:
+        tool_spec(tool)  # a clear error for an unknown name
+    cell_config(noise)
     teachers = [profile(teacher)] if teacher else list(PROFILES)
     overrides = dict(knob_overrides or {})
     knobs = {p.name: TeacherKnobs(**{**p.knobs.as_dict(), **overrides}).as_dict() for p in teachers}
@@ -325,7 +338,7 @@ def plan_dataset(out: Path, demos: int, seed: int, scenarios: list[str] | None =
     for i, (name, seq) in enumerate(zip(order, demo_seqs, strict=True)):
         who = teachers[i % len(teachers)].name
         jobs.append(DemoJob(i, name, int(seq.generate_state(1)[0]), who, knobs[who] if overrides else None,
-                            str(out / f"demo_{i:04d}.mcap")))
+                            str(out / f"demo_{i:04d}.mcap"), tool, noise))
     return jobs
 
 
@@ -335,7 +348,7 @@ def simulate_demo(job: DemoJob) -> dict[str, Any]:
     from services.sensor_sim.teacher import TeacherKnobs
 
     knobs = TeacherKnobs(**job.knobs) if job.knobs is not None else None
-    rec = simulate(job.scenario, job.seed, knobs, job.teacher)
+    rec = simulate(job.scenario, job.seed, knobs, job.teacher, job.tool, job.noise)
     rec.meta["dataset_index"] = job.index
     write_mcap(rec, job.path)
     return {
@@ -394,7 +407,7 @@ def _dataset_generate(args: argparse.Namespace) -> int:
         raise CliError(f"dataset: --workers must be at least 1, got {args.workers}")
     overrides = {name: getattr(args, f"knob_{name}") for name in KNOB_HELP
                  if getattr(args, f"knob_{name}") is not None}
-    jobs = plan_dataset(out, args.demos, args.seed, args.scenario, args.teacher, overrides)
+    jobs = plan_dataset(out, args.demos, args.seed, args.scenario, args.teacher, overrides, args.tool, args.noise)
     out.mkdir(parents=True, exist_ok=True)
     for old in existing:
         old.unlink()
@@ -410,6 +423,8 @@ def _dataset_generate(args: argparse.Namespace) -> int:
         "scenario_mix": dict(Counter(j.scenario for j in jobs)),
         "teacher": args.teacher,
         "knob_overrides": overrides,
+        "tool": args.tool,
+        "noise": args.noise,
         "skill_counts": {label: totals[label] for label in SKILLS},
         "duration_s": round(sum(d["duration_s"] for d in demos), 3),
         "files": demos,

@@ -266,3 +266,17 @@ def test_a_stopped_or_killed_recorder_leaves_a_readable_file(tmp_path: Path, hub
         assert proc.returncode == 0 and rec.meta["stopped"] == "interrupted" and not rec.meta["truncated"]
     else:
         assert rec.meta["truncated"] and "stopped" not in rec.meta
+
+
+def test_tool_and_noise_knobs_reach_the_simulation(tmp_path):
+    from shared.recording_cli import plan_dataset, simulate_demo
+
+    (job,) = plan_dataset(tmp_path, 1, 5, ["stamping"], tool="gripper+tool-changer", noise=0.0)
+    summary = simulate_demo(job)
+    assert summary["tool"] == "gripper+tool-changer"
+    rec = read_recording(tmp_path / summary["file"])
+    assert rec.tools[0][1]["name"] == "gripper+tool-changer" and rec.meta["noise"] == 0.0
+    with pytest.raises(ValueError, match="unknown tool"):
+        plan_dataset(tmp_path, 1, 5, tool="hammer")
+    with pytest.raises(ValueError, match="noise must be in"):
+        plan_dataset(tmp_path, 1, 5, noise=9.0)

@@ -117,6 +117,18 @@ TOOLS: tuple[ToolSpec, ...] = (
     ToolSpec("light-gripper", housing_mass=0.52),
     ToolSpec("gripper+adapter", addon_mass=0.35, addon_pos=(0.0, 0.01, 0.005)),
 )
+#: tools only used when asked for by name: never in a default data set, for tests of generalisation
+UNSEEN_TOOLS: tuple[ToolSpec, ...] = (
+    ToolSpec("gripper+tool-changer", housing_mass=0.9, addon_mass=0.55, addon_pos=(0.03, -0.025, 0.045)),
+)
+
+
+def tool_spec(name: str) -> ToolSpec:
+    """The tool called `name`, from `TOOLS` or `UNSEEN_TOOLS`; ValueError listing the names otherwise."""
+    for t in TOOLS + UNSEEN_TOOLS:
+        if t.name == name:
+            return t
+    raise ValueError(f"unknown tool {name!r}; expected one of: {', '.join(t.name for t in TOOLS + UNSEEN_TOOLS)}")
 
 
 @dataclass

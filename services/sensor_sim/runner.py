@@ -205,31 +205,33 @@ class CellRunner:
         return self.cell.t
 
     def start_demo(self, scenario: str, seed: int = 0, knobs: TeacherKnobs | None = None,
-                   teacher: str | None = None) -> DemoInfo:
+                   teacher: str | None = None, tool: str | None = None) -> DemoInfo:
         """Build a randomised cell for `scenario` and let a simulated person demonstrate it.
 
         The person is `teacher` (a profile name), else drawn from the profiles; `knobs` override the
-        profile's. Layout, tool and friction are drawn from `seed`; the clock continues.
+        profile's. Layout, tool and friction are drawn from `seed` (`tool`, a name of `model.TOOLS` or
+        `model.UNSEEN_TOOLS`, overrides the draw); the clock continues.
         """
         sc = get_scenario(scenario)
         if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**32:
             raise ValueError(f"seed must be an integer in [0, 2**32), got {seed!r}")
         rng = np.random.default_rng([seed, list(SCENARIOS).index(scenario)])
         layout, plan = sc.build(rng)
-        return self.start_plan(plan, layout, seed, knobs, teacher, scenario, rng)
+        return self.start_plan(plan, layout, seed, knobs, teacher, scenario, rng, tool)
 
     def start_plan(self, plan: list[Step], layout: mdl.Layout, seed: int = 0, knobs: TeacherKnobs | None = None,
                    teacher: str | None = None, name: str = "custom",
-                   rng: np.random.Generator | None = None) -> DemoInfo:
+                   rng: np.random.Generator | None = None, tool: str | None = None) -> DemoInfo:
         """Like `start_demo`, for a plan and layout of your own (e.g. one skill under test)."""
         rng = np.random.default_rng(seed) if rng is None else rng
-        tool = mdl.TOOLS[int(rng.integers(len(mdl.TOOLS)))]
+        drawn = mdl.TOOLS[int(rng.integers(len(mdl.TOOLS)))]  # drawn always: the rest of the draw stays put
+        tool_spec = drawn if tool is None else mdl.tool_spec(tool)
         who = PROFILES[int(rng.integers(len(PROFILES)))] if teacher is None else profile(teacher)
         k = knobs if knobs is not None else who.knobs
         scenario = name
         if self.recording:
             self._pending += self._set_recording(False)
-        self.cell = Cell(layout, tool, seed=int(rng.integers(2**31)), config=self.config, t0=self.t)
+        self.cell = Cell(layout, tool_spec, seed=int(rng.integers(2**31)), config=self.config, t0=self.t)
         self.cell.connect()
         self._ncon_t, self._ncon_before = [], int(self.cell.d.ncon)
         self._last_tool = None
@@ -238,8 +240,8 @@ class CellRunner:
         self.demo_id = f"sim-{scenario}-{seed}-{self._demos}"
         self.demo_done = False
         self.info = DemoInfo(self.demo_id, scenario, seed, who.name if knobs is None else f"{who.name}+knobs",
-                             k.as_dict(), tool.name, layout.as_dict())
-        log.info("demonstration %s: %s by %s with %s", self.demo_id, scenario, self.info.teacher, tool.name)
+                             k.as_dict(), tool_spec.name, layout.as_dict())
+        log.info("demonstration %s: %s by %s with %s", self.demo_id, scenario, self.info.teacher, tool_spec.name)
         return self.info
 
     def apply_cmd(self, msg: Mapping[str, Any]) -> None:
