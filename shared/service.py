@@ -243,7 +243,7 @@ class Service:
             except queue.Empty:
                 item = None
             if item is not None:
-                self._dispatch(item)
+                self._guard("dispatch", self._dispatch, item)
             if self.tick_period is not None and time.monotonic() >= next_tick:
                 next_tick += self.tick_period
                 if next_tick < time.monotonic() - 1.0:  # fell far behind: don't try to catch up
@@ -258,13 +258,13 @@ class Service:
                 item = self._queue.get_nowait()
             except queue.Empty:
                 break
-            self._dispatch(item)
+            self._guard("dispatch", self._dispatch, item)
             n += 1
         return n
 
-    def _guard(self, what: str, fn: Callable[[], Any]) -> Any:
+    def _guard(self, what: str, fn: Callable[..., Any], *args: Any) -> Any:
         try:
-            return fn()
+            return fn(*args)
         except Exception:
             self.counters[f"errors.{what}"] += 1
             self.log.exception("%s failed", what)
@@ -273,9 +273,9 @@ class Service:
     def _dispatch(self, item: tuple[str, Any, Any]) -> None:
         kind, key, data = item
         if kind == "sample":
-            self._on_sample(self._subs[key], *data)
+            self._deliver_sample(self._subs[key], *data)
         elif kind == "query":
-            self._on_query(key, data)
+            self._answer_query(key, data)
         elif kind == "alive":
             name = key.removeprefix(f"{keys.SERVICE}/")
             if name in self._alive:
@@ -286,7 +286,7 @@ class Service:
                 self._alive[name] = up
                 self._missing_since[name] = time.monotonic()
 
-    def _on_sample(self, sub: _Sub, key: str, payload: bytes) -> None:
+    def _deliver_sample(self, sub: _Sub, key: str, payload: bytes) -> None:
         rel = _relative(key, self.settings.namespace)
         try:
             msg = schema.decode(rel, payload) if sub.decode else schema.unpack(payload, schema.LARGE)
@@ -299,9 +299,9 @@ class Service:
             return
         self.counters[f"received.{rel}"] += 1
         msg["_key"] = rel
-        self._guard(f"handler.{sub.key}", lambda: sub.handler(msg))
+        self._guard(f"handler.{sub.key}", sub.handler, msg)
 
-    def _on_query(self, key: str, query: zenoh.Query) -> None:
+    def _answer_query(self, key: str, query: zenoh.Query) -> None:
         rel = _relative(str(query.key_expr), self.settings.namespace)
         keep = False
         try:

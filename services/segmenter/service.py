@@ -17,9 +17,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from services.segmenter.core import segment_recording
 from services.segmenter.model import SegmentationModel, load_model
 from services.segmenter.online import OnlineSegmenter
 from shared import keys
+from shared.recording import Recording
 from shared.service import Service
 from shared.session import SessionSettings, settings_from_args
 
@@ -47,6 +49,8 @@ class _Demo:
         self.ended_at = 0.0  # monotonic time the end was heard of
         self.online = OnlineSegmenter(model)
         self.last_t: dict[str, float] = {}
+        #: what was pushed, for the rare end where samples past the end came before the end was heard of
+        self.pushed: list[tuple[str, dict[str, Any]]] = []
 
 
 class SegmenterService(Service):
@@ -126,6 +130,7 @@ class SegmenterService(Service):
             self.counters[f"rejected.{key}.segmenter"] += 1
             self.log.warning("sample refused by the segmenter: %s", e)
             return
+        d.pushed.append((key, msg if "t" in msg else {**msg, "t": t}))
         if "t" in msg:
             d.last_t[key] = msg["t"]
         if update is not None:
@@ -145,7 +150,14 @@ class SegmenterService(Service):
         self.demo = None
         self._finished.add(d.demo_id)
         try:
-            seg = d.online.finish()
+            if any(t > d.t1 for t in d.last_t.values()):
+                # samples past the end arrived before teach/state said so (Zenoh keeps no order across keys):
+                # the demonstration is what lies inside its span, segmented by the same core
+                span = [(k, m) for k, m in d.pushed if m["t"] <= d.t1]
+                seg = segment_recording(Recording.from_messages(span), self.model)
+                self.counters["demos_trimmed"] += 1
+            else:
+                seg = d.online.finish()
         except ValueError as e:
             self.counters["demos_failed"] += 1
             self.log.error("demonstration %s could not be segmented: %s", d.demo_id, e)

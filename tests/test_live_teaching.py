@@ -1,0 +1,114 @@
+"""Live teaching end to end over a real Zenoh router: cell -> online segmenter -> task-graph store.
+
+The simulated person demonstrates on the live cell; the segmenter publishes the growing graph and the final
+one; the store appends it with its samples. The final online graph equals the offline segmentation of the
+same messages, recorded here as they arrived.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import pytest
+
+from services.graph_store.service import GraphStoreService, StoreSettings
+from services.segmenter.core import segment_recording
+from services.segmenter.service import DEFAULT_MODEL, SegmenterService
+from services.sensor_sim.service import SimService
+from shared import keys, schema
+from shared.recording import Recording
+from shared.service import call
+from shared.session import open_session
+
+pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")
+
+
+class Running:
+    """Services in threads of this process, each with its own Zenoh session, stopped at the end."""
+
+    def __init__(self) -> None:
+        self.items: list[tuple[Any, threading.Thread]] = []
+
+    def start(self, svc: Any) -> Any:
+        th = threading.Thread(target=svc.run, kwargs={"install_signals": False}, daemon=True)
+        th.start()
+        assert svc.wait_ready(20), f"{svc.name} did not start"
+        self.items.append((svc, th))
+        return svc
+
+    def stop(self) -> None:
+        for svc, _ in self.items:
+            svc.stop()
+        for svc, th in self.items:
+            th.join(15)
+            assert not th.is_alive(), f"{svc.name} did not stop"
+
+
+@pytest.fixture
+def system(zsettings, tmp_path):
+    running = Running()
+    try:
+        running.start(GraphStoreService(zsettings, StoreSettings(db=tmp_path / "graph.db")))
+        seg = running.start(SegmenterService(zsettings))
+        running.start(SimService(zsettings, speed=8.0))
+        yield seg
+    finally:
+        running.stop()
+
+
+def test_teaching_the_stamping_scenario_fills_the_store_and_online_equals_offline(system, zsettings):
+    recorded: list[tuple[str, dict[str, Any]]] = []
+    preliminary: list[dict[str, Any]] = []
+    finals: list[dict[str, Any]] = []
+    streams = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.ROBOT_TOOL, keys.TEACH_STATE)
+
+    def keep(key: str):
+        return lambda s: recorded.append((key, schema.decode(key, s.payload.to_bytes())))
+
+    with open_session(zsettings) as s:
+        subs = [s.declare_subscriber(k, keep(k)) for k in streams]
+        subs.append(s.declare_subscriber(keys.GRAPH_PRELIMINARY, lambda x: preliminary.append(
+            schema.decode(keys.GRAPH_PRELIMINARY, x.payload.to_bytes()))))
+        subs.append(s.declare_subscriber(keys.GRAPH_FINAL, lambda x: finals.append(
+            schema.decode(keys.GRAPH_FINAL, x.payload.to_bytes()))))
+        time.sleep(0.5)
+        reply = call(s, keys.SIM_TEACHER, {"scenario": "stamping", "seed": 4}, timeout=180)
+        end = time.monotonic() + 20
+        while not finals and time.monotonic() < end:
+            time.sleep(0.1)
+        assert finals, "no graph/final"
+        graph = call(s, keys.GRAPH_CURRENT)
+        end = time.monotonic() + 10
+        while not graph["skills"] and time.monotonic() < end:
+            time.sleep(0.2)
+            graph = call(s, keys.GRAPH_CURRENT)
+        health = call(s, keys.service_health("segmenter"))
+        for sub in subs:
+            sub.undeclare()
+
+    final = finals[-1]
+    assert final["demo_id"] == reply["demo_id"]
+    labels = [x["label"] for x in final["skills"]]
+    truth = [x["label"] for x in reply["truth"]]
+    # the task's skills, in order (a surplus Press from a forceful set-down may stand before the Place)
+    core = [x for x in labels if x != "move"]
+    assert core[0] == "pick" and core[-1] == "place" and core.count("press") >= 2, labels
+    assert [x for x in truth if x != "move"][:2] == ["pick", "press"]
+    # the graph grew live, with every stage of the thesis's colour code
+    statuses = {sk["status"] for msg in preliminary for sk in msg["skills"]}
+    assert {"predicting", "preliminary", "final"} <= statuses, statuses
+    assert [p["rev"] for p in preliminary] == sorted(p["rev"] for p in preliminary)
+    # the store appended the demonstration, with samples for each skill
+    assert [x["label"] for x in graph["skills"]] == labels
+    assert not any(k.startswith(("errors", "rejected")) for k in health["counters"]), health["counters"]
+
+    # offline: the same messages, segmented by `intap segment`'s code
+    t0 = next(m["t"] for k, m in recorded if k == keys.TEACH_STATE and m["recording"])
+    t1 = next(m["t"] for k, m in recorded if k == keys.TEACH_STATE and not m["recording"] and m["t"] > t0)
+    kept = [(k, m) for k, m in recorded if k != keys.TEACH_STATE and t0 <= m["t"] <= t1]
+    rec = Recording.from_messages(kept)
+    offline = segment_recording(rec, system.model).skills("combined")
+    assert [(x["label"], x["t_start"], x["t_end"]) for x in final["skills"]] == [
+        (x["label"], x["start"], x["end"]) for x in offline]
