@@ -35,10 +35,12 @@ class SegmenterConfig:
     contact_ends_on_gripper: bool = True  # semantic: a contact skill ends when the gripper starts moving
     semantic_gate: str = "contact"  # combined: Move not where the semantic Contact flag holds (combined.GATES)
     min_segment: int = MIN_SEGMENT
+    window_evidence: bool = True  # combined: a pool segment's score adds the window SVM's mean over it
 
     @classmethod
     def thesis(cls) -> SegmenterConfig:
-        return cls(contact=ContactRule.thesis(), contact_ends_on_gripper=False, semantic_gate="none")
+        return cls(contact=ContactRule.thesis(), contact_ends_on_gripper=False, semantic_gate="none",
+                   window_evidence=False)
 
 
 @dataclass
@@ -61,25 +63,39 @@ class Segmentation:
                 for s in getattr(self, which)]
 
 
-def data_driven_labels(model: SegmentationModel, channels: np.ndarray, lo: int = 0, hi: int | None = None,
-                       first: bool = True, last: bool = True) -> list[str]:
-    """The window SVM's label of each sample [lo, hi) (see `sliding_features` for the margins)."""
-    x = sliding_features(channels, model.variant, lo, hi, first, last)
-    return [model.window.classes[i] for i in model.window.predict(x)]
+def data_driven(model: SegmentationModel, channels: np.ndarray, lo: int = 0, hi: int | None = None,
+                first: bool = True, last: bool = True) -> tuple[list[str], np.ndarray]:
+    """The window SVM's label and scores (n, classes) of each sample [lo, hi) (see `sliding_features` for
+    the margins)."""
+    scores = model.window.decision(sliding_features(channels, model.variant, lo, hi, first, last))
+    return [model.window.classes[i] for i in np.argmax(scores, axis=1)], scores
 
 
-def segment_scorer(model: SegmentationModel, channels: np.ndarray) -> cb.Scorer:
+def segment_scorer(model: SegmentationModel, channels: np.ndarray, window_scores: np.ndarray | None = None,
+                   offset: int = 0) -> cb.Scorer:
+    """Scores of [start, end) spans from the segment SVM; with `window_scores` (the window SVM's scores
+    of the samples from `offset` on) their mean over the span is added."""
+    cols = [model.window.classes.index(c) for c in model.segment.classes]
+    csum = None if window_scores is None else np.concatenate(
+        [np.zeros((1, len(cols))), np.cumsum(window_scores[:, cols], axis=0)])
+
     def score(spans: list[tuple[int, int]]) -> np.ndarray:
-        return model.segment.decision(segment_features(channels, spans, model.variant))
+        out = model.segment.decision(segment_features(channels, spans, model.variant))
+        if csum is not None:
+            s, e = (np.array([x[k] for x in spans]) - offset for k in (0, 1))
+            out = out + (csum[e] - csum[s]) / (e - s)[:, None]
+        return out
     return score
 
 
 def combine_range(model: SegmentationModel, config: SegmenterConfig, channels: np.ndarray,
-                  sem: list[Segment], dd: list[Segment], contact: np.ndarray, a: int,
-                  b: int) -> list[Segment]:
-    """The combined segmentation of [a, b), an interval between semantic gripper skills."""
-    return cb.combine_interval(sem, dd, a, b, segment_scorer(model, channels), model.segment.classes,
-                               config.min_segment, contact, config.semantic_gate)
+                  sem: list[Segment], dd: list[Segment], window_scores: np.ndarray, contact: np.ndarray,
+                  a: int, b: int) -> list[Segment]:
+    """The combined segmentation of [a, b), an interval between semantic gripper skills
+    (`window_scores`: the window SVM's scores of its samples)."""
+    scorer = segment_scorer(model, channels, window_scores if config.window_evidence else None, a)
+    return cb.combine_interval(sem, dd, a, b, scorer, model.segment.classes, config.min_segment, contact,
+                               config.semantic_gate)
 
 
 def assemble(sem: list[Segment], parts: list[list[Segment]]) -> list[Segment]:
@@ -98,8 +114,9 @@ def segment_signals(sig: Signals, model: SegmentationModel,
     flags: Flags = compute_flags(sig.width, sig.status, contact)
     sem = fill_gaps(semantic_segments(flags, config.contact_ends_on_gripper), n)
     channels = sample_channels(sig)
-    dd = cb.runs(data_driven_labels(model, channels))
-    parts = [combine_range(model, config, channels, sem, dd, flags.contact, a, b)
+    labels, window_scores = data_driven(model, channels)
+    dd = cb.runs(labels)
+    parts = [combine_range(model, config, channels, sem, dd, window_scores[a:b], flags.contact, a, b)
              for a, b in cb.gripper_intervals(sem, n)]
     return Segmentation(float(sig.t[0]), n, sem, dd, assemble(sem, parts),
                         {"bias": sig.bias.tolist()})

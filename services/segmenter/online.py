@@ -29,7 +29,7 @@ from services.segmenter.core import (
     SegmenterConfig,
     assemble,
     combine_range,
-    data_driven_labels,
+    data_driven,
 )
 from services.segmenter.features import HALF, sample_channels, segment_features
 from services.segmenter.model import SegmentationModel
@@ -244,11 +244,12 @@ class OnlineSegmenter:
     def _solve(self, a: int, b: int, upto: int, final: bool) -> list[Segment]:
         channels, _ = self._signals_to(upto)
         lo = max(a - HALF, 0)
-        labels = data_driven_labels(self.model, channels[lo:], a - lo, b - lo, first=lo == 0,
-                                    last=final and upto >= self._grid.n)
+        labels, scores = data_driven(self.model, channels[lo:], a - lo, b - lo, first=lo == 0,
+                                     last=final and upto >= self._grid.n)
         sem = fill_gaps(self._sem, b)
         contact = np.asarray(self._contact[:upto], bool)
-        return combine_range(self.model, self.config, channels, sem, cb.runs(labels, offset=a), contact, a, b)
+        return combine_range(self.model, self.config, channels, sem, cb.runs(labels, offset=a), scores, contact,
+                             a, b)
 
     # -------------------------------------------------------------------------------------- output
     def _guess(self, start: int) -> str:
@@ -312,7 +313,7 @@ class OnlineSegmenter:
         self._solve_ready(final=True)
         sem = fill_gaps(self._sem, n)
         channels, sig = self._signals_to(n)
-        dd = cb.runs(data_driven_labels(self.model, channels))
+        dd = cb.runs(data_driven(self.model, channels)[0])
         assert self._t0 is not None
         return Segmentation(float(self._t0), n, sem, dd, assemble(sem, self._final),
                             {"bias": sig.bias.tolist()})
