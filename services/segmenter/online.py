@@ -54,6 +54,9 @@ from shared.skills import CONTACT, GRIPPER_SKILLS, is_contact
 
 #: the contact guess looks at most this far back (samples)
 GUESS_SPAN = 150
+#: the guess is renewed every this many samples (10 Hz is enough for a label on the page)
+GUESS_EVERY = 5
+BIAS_CHECK_EVERY = 10
 
 
 class _Rows:
@@ -108,7 +111,7 @@ class OnlineSegmenter:
         self._levels = _Rows(2)  # per grid sample: above the contact thresholds, above the release levels
         self._contact: list[bool] = []
         self._sem: list[Segment] = []
-        self._guesses: dict[int, str] = {}  # contact segment start -> guessed label
+        self._guesses: dict[int, tuple[int, str]] = {}  # contact start -> (sample of the guess, label)
         self._final: list[list[Segment]] = []
         self._solved_to = 0  # end of the last gripper skill: the next interval starts there
         self._final_to = 0  # the combined result is final up to here
@@ -189,7 +192,8 @@ class OnlineSegmenter:
             t = self._t0 + DT * np.arange(k0, k1)
             g = grid_samples(self._raw(float(t[0])), t)
             self._grid.extend(np.column_stack([g.t, g.wrench, g.pos, g.quat, g.width, g.status]))
-        if self._bias is None and (k1 > k0 or final):
+        # the bias search is exact whenever it is asked (see `estimate_bias`), so ask every 10 samples
+        if self._bias is None and (final or (k1 > k0 and k1 // BIAS_CHECK_EVERY > k0 // BIAS_CHECK_EVERY)):
             bias, _, decided = estimate_bias(self._grid_view())
             if decided or final:
                 self._bias = bias
@@ -277,13 +281,16 @@ class OnlineSegmenter:
         out = [self._skill(s, "final") for s in done]
         for s in self._sem:
             if s.start >= self._final_to:
-                label = self._guesses.get(s.start, s.label) if s.label == CONTACT else s.label
+                label = self._guesses.get(s.start, (0, s.label))[1] if s.label == CONTACT else s.label
                 out.append(self._skill(Segment(s.start, s.end, label), "preliminary"))
         active = self._machine.finish(self._flagged)
         if active is not None:
             label = active.label
             if label == CONTACT:
-                label = self._guesses[active.start] = self._guess(active.start)
+                at, label = self._guesses.get(active.start, (-GUESS_EVERY, CONTACT))
+                if self._flagged - at >= GUESS_EVERY:
+                    label = self._guess(active.start)
+                    self._guesses[active.start] = (self._flagged, label)
             out.append(self._skill(active, "predicting"))
             out[-1]["label"] = label
         return out

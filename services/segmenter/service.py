@@ -135,7 +135,8 @@ class SegmenterService(Service):
             d.last_t[key] = msg["t"]
         if update is not None:
             self.publish(keys.GRAPH_PRELIMINARY, {"demo_id": d.demo_id, "rev": update.rev,
-                                                  "skills": wire_skills(update.skills, d.demo_id)})
+                                                  "skills": wire_skills(update.skills, d.demo_id),
+                                                  "t_data": max(d.last_t.values(), default=d.t0)})
 
     # ---- the end of a demonstration ----------------------------------------------------------------------
     def on_tick(self) -> None:
