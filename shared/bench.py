@@ -22,6 +22,7 @@ BENCH_MODULES: tuple[str, ...] = (
     "services.graph_store.bench",
     "services.executor.bench",
     "services.viewer.bench",
+    "shared.bench_system",
 )
 
 

@@ -56,10 +56,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """Parse a command line; a command that sets `takes_rest` gets what follows it in `args.rest`.
+
+    (The service commands parse their own flags once their module is imported, so `intap --help` and
+    every other command never import what they do not run.)
+    """
+    args, rest = parser.parse_known_args(argv)
+    if rest and not getattr(args, "takes_rest", False):
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
+    args.rest = rest
+    return args
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     try:
         parser = build_parser()
-        args = parser.parse_args(argv)
+        args = parse(parser, argv)
         logging.basicConfig(
             level=(logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)],
             format="%(asctime)s %(name)s %(levelname)s: %(message)s",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import json
 import logging
 import os
@@ -45,16 +46,18 @@ def service_class(command: str) -> type[Service] | None:
         raise
 
 
+def service_available(command: str) -> bool:
+    """Whether the service's module is part of this build (without importing it)."""
+    return importlib.util.find_spec(SERVICES[command].split(":")[0]) is not None
+
+
 def add_commands(sub: argparse._SubParsersAction) -> None:
     for command in SERVICES:
-        cls = service_class(command)
-        if cls is None:
-            continue
-        p = sub.add_parser(command, help=f"run the {cls.name} service until Ctrl-C")
-        add_zenoh_args(p)
-        if hasattr(cls, "add_arguments"):
-            cls.add_arguments(p)
-        p.set_defaults(func=_run_service, service_cls=cls)
+        if service_available(command):
+            # its flags are parsed by `_run_service`, after importing only this service
+            p = sub.add_parser(command, help=f"run the {command} service until Ctrl-C (--help: its flags)",
+                               add_help=False)
+            p.set_defaults(func=_run_service, service_command=command, takes_rest=True)
 
     p = sub.add_parser("up", help="one local Zenoh router and all services, until Ctrl-C")
     p.add_argument("--listen", default=keys.DEFAULT_ROUTER, help="router endpoint (default %(default)s)")
@@ -82,9 +85,24 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_teach)
 
 
+def service_parser(command: str) -> tuple[type[Service], argparse.ArgumentParser]:
+    """The service class of `command` and the parser of its flags."""
+    from shared.cli import _Parser
+
+    cls = service_class(command)
+    if cls is None:
+        raise CliError(f"the {command} service is not part of this build")
+    p = _Parser(prog=f"intap {command}", description=(cls.__doc__ or f"the {command} service").strip())
+    add_zenoh_args(p)
+    if hasattr(cls, "add_arguments"):
+        cls.add_arguments(p)
+    return cls, p
+
+
 def _run_service(args: argparse.Namespace) -> int:
-    cls: type[Service] = args.service_cls
-    svc = cls.from_args(args) if hasattr(cls, "from_args") else cls(settings_from_args(args))
+    cls, parser = service_parser(args.service_command)
+    sargs = parser.parse_args(args.rest)
+    svc = cls.from_args(sargs) if hasattr(cls, "from_args") else cls(settings_from_args(sargs))
     svc.run()
     return 0
 
@@ -106,7 +124,7 @@ def _stop_on_signals() -> list[int]:
 
 
 def _up(args: argparse.Namespace) -> int:
-    names = [n for n in (args.only or SERVICES) if n not in args.without and service_class(n) is not None]
+    names = [n for n in (args.only or SERVICES) if n not in args.without and service_available(n)]
     stop = _stop_on_signals()
     env = {**os.environ, "INTAP_CONNECT": args.listen, "INTAP_MODE": "client"}
     procs: dict[str, subprocess.Popen[bytes]] = {}
@@ -144,7 +162,7 @@ def _status(args: argparse.Namespace) -> int:
                 report[n] = call(s, keys.service_health(n), timeout=2.0)
             except RemoteError as e:
                 report[n] = {"error": str(e)}
-    expected = [service_class(n).name for n in SERVICES if service_class(n) is not None]
+    expected = [n for n in SERVICES if service_available(n)]
     if args.json:
         print(json.dumps({"alive": names, "missing": [n for n in expected if n not in names],
                           "health": report}, indent=2))

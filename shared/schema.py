@@ -164,8 +164,9 @@ SCHEMAS: dict[str, Schema] = {
     ),
     keys.TEACH_PEDAL: Schema({"t": TIME, "pedal": one_of("teach", "gripper")}),
     keys.TEACH_STATE: Schema({"t": TIME, "recording": boolean, "demo_id": text()}),
+    # t_data: the robot time of the newest sample the segmenter had taken in (for latency measurements)
     keys.GRAPH_PRELIMINARY: Schema({"demo_id": text(), "rev": integer(0), "skills": SKILL_LIST},
-                                   max_bytes=LARGE),
+                                   optional={"t_data": TIME}, max_bytes=LARGE),
     keys.GRAPH_FINAL: Schema({"demo_id": text(), "skills": SKILL_LIST}, max_bytes=LARGE),
     keys.GRAPH_CURRENT: Schema({"rev": integer(0), "skills": SKILL_LIST}, max_bytes=LARGE),
     keys.EXECUTOR_STATUS: Schema(

@@ -10,7 +10,8 @@ import shlex
 import yaml
 import zenoh
 
-from shared.cli import build_parser
+from shared.cli import build_parser, parse
+from shared.cli_main import service_parser
 from shared.session import SessionSettings, build_config
 from tests.conftest import REPO
 
@@ -35,8 +36,10 @@ def test_every_service_command_parses_with_the_intap_cli():
     for name, svc in compose()["services"].items():
         if name == "zenohd":
             continue
-        args = parser.parse_args(svc["command"])
+        args = parse(parser, svc["command"])
         assert callable(args.func), f"{name}: {shlex.join(svc['command'])}"
+        if getattr(args, "service_command", None):  # the service's own flags parse too
+            service_parser(args.service_command)[1].parse_args(args.rest)
 
 
 def test_zenoh_configs_load_and_the_session_config_is_a_client_of_the_router():
