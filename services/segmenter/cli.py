@@ -153,7 +153,7 @@ def _eval(args: argparse.Namespace) -> int:
         model = _load(args.model)
         with tqdm(total=len(recs), desc="segmenting", unit="demo", leave=False) as bar:
             ev = evaluate_model(recs, model, config, progress=bar.update)
-        ev.extra = {"model": str(args.model), "variant": model.variant}
+        ev.extra.update({"model": str(args.model), "variant": model.variant})
     else:
         variant = "thesis" if args.thesis else args.features
         with tqdm(total=args.folds, desc="cross-validation", unit="fold", leave=False) as bar:
@@ -181,7 +181,11 @@ def _summary(report: dict[str, Any]) -> str:
         lines.append(f"{m:12s} {r['f1_strict']:9.3f} {r['f1_thesis']:9.3f} {md:>9s}  {diag}")
     timing = report["timing"]
     lines.append(f"segmentation speed: {timing['times_real_time']}x real time")
-    lines.append("goals: " + ", ".join(f"{k} {'yes' if v else 'NO'}" for k, v in report["goals"].items()))
+    lines.append("goals: " + ", ".join(f"{k} {'n/a' if v is None else 'yes' if v else 'NO'}"
+                                       for k, v in report["goals"].items()))
+    if report.get("boundaries_only"):
+        lines.append(f"{len(report['boundaries_only'])} recording(s) labelled with other names than skills: "
+                     "boundaries only, no confusion matrix")
     for p in report.get("plots", []):
         lines.append(f"plot: {p}")
     return "\n".join(lines)

@@ -18,7 +18,7 @@ from services.segmenter.core import Segmentation, SegmenterConfig, segment_recor
 from services.segmenter.model import SegmentationModel
 from services.segmenter.training import train_model
 from shared.recording import Recording
-from shared.skills import CONTOUR, SKILLS, SLIDE
+from shared.skills import CONTACT_SKILLS, CONTOUR, SKILLS, SLIDE
 
 log = logging.getLogger(__name__)
 
@@ -35,11 +35,13 @@ class MethodTotals:
     strict: mx.BoundaryCounts = field(default_factory=mx.BoundaryCounts)
     confusion: np.ndarray = field(default_factory=lambda: np.zeros((len(SKILLS), len(mx.COLUMNS)), np.int64))
 
-    def add(self, truth_lines: list[float], found_lines: list[float], truth: np.ndarray,
+    def add(self, truth_lines: list[float], found_lines: list[float], truth: np.ndarray | None,
             found: np.ndarray) -> None:
+        """Add one recording; `truth` None: its labels are not skills, so boundaries only."""
         self.thesis += mx.boundary_counts_thesis(truth_lines, found_lines)
         self.strict += mx.boundary_counts_strict(truth_lines, found_lines)
-        self.confusion += mx.confusion_counts(truth, found)
+        if truth is not None:
+            self.confusion += mx.confusion_counts(truth, found)
 
     def report(self) -> dict[str, Any]:
         norm = mx.normalise_rows(self.confusion)
@@ -67,7 +69,12 @@ class Evaluation:
     def add(self, rec: Recording, seg: Segmentation) -> None:
         truth = truth_segments(rec, seg.t0, seg.n)
         truth_lines = [seg.time(i) for i in mx.boundaries(truth)]
-        truth_labels = mx.label_array(truth, seg.n)
+        foreign = sorted({s.label for s in truth} - set(SKILLS))
+        truth_labels = None if foreign else mx.label_array(truth, seg.n)
+        if foreign:  # e.g. real data labelled with its own phase names: compare boundaries, not names
+            self.extra.setdefault("boundaries_only", []).append(
+                {"recording": str(rec.meta.get("file", rec.meta.get("demo_id", len(self.segmentations)))),
+                 "labels": foreign})
         for m in METHODS:
             found = getattr(seg, m)
             self.totals[m].add(truth_lines, [seg.time(i) for i in mx.boundaries(found)], truth_labels,
@@ -78,15 +85,16 @@ class Evaluation:
         methods = {m: t.report() for m, t in self.totals.items()}
         c = methods["combined"]
         diag = {k: v for k, v in c["diagonal"].items() if v is not None}
+        labelled = any(s in diag for s in CONTACT_SKILLS)  # else the per-sample goals say nothing
         others = [methods[m] for m in ("semantic", "data_driven")]
-        goals = {
+        slide_contour = [diag[s] for s in (SLIDE, CONTOUR) if s in diag]
+        goals: dict[str, bool | None] = {
             "f1_strict>=0.95": c["f1_strict"] >= GOAL_F1,
-            "every_diagonal>=0.90": bool(diag) and min(diag.values()) >= GOAL_DIAGONAL,
-            "slide_contour>=0.85": all(diag.get(s, 0.0) >= GOAL_SLIDE_CONTOUR for s in (SLIDE, CONTOUR)
-                                       if s in diag),
+            "every_diagonal>=0.90": min(diag.values()) >= GOAL_DIAGONAL if labelled else None,
+            "slide_contour>=0.85": min(slide_contour) >= GOAL_SLIDE_CONTOUR if slide_contour else None,
             "combined_beats_both_f1": all(c["f1_strict"] > o["f1_strict"] for o in others),
             "combined_beats_both_mean_diagonal": all(
-                (c["mean_diagonal"] or 0) > (o["mean_diagonal"] or 0) for o in others),
+                (c["mean_diagonal"] or 0) > (o["mean_diagonal"] or 0) for o in others) if labelled else None,
         }
         speed = self.seconds_recorded / self.seconds_segmenting if self.seconds_segmenting else None
         return {"n_recordings": len(self.segmentations), "tolerance_s": mx.TOLERANCE_S, "methods": methods,
@@ -140,9 +148,9 @@ def cross_validate(recordings: Sequence[Recording], variant: str = "directional"
         evaluate_model([recordings[i] for i in te], model, config, ev)
         if progress:
             progress(1)
-    ev.extra = {"cross_validation": {"folds": folds, "grouped_by": "demonstration",
-                                     "train_s_per_fold": [round(s, 1) for s in train_s]},
-                "variant": variant}
+    ev.extra.update({"cross_validation": {"folds": folds, "grouped_by": "demonstration",
+                                          "train_s_per_fold": [round(s, 1) for s in train_s]},
+                     "variant": variant})
     return ev
 
 

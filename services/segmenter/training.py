@@ -50,6 +50,7 @@ def collect_examples(recordings: Sequence[Recording], variant: str, seed: int = 
     seg_rows: list[np.ndarray] = []
     seg_y: list[str] = []
     seg_g: list[int] = []
+    seg_whole: list[bool] = []  # an original skill, not a shifted copy
     for g, rec in enumerate(recordings):
         sig = prepare(rec)
         channels = sample_channels(sig)
@@ -61,11 +62,13 @@ def collect_examples(recordings: Sequence[Recording], variant: str, seed: int = 
             win_rows[s.label].append((g, windows[s.start:s.end]))
             spans.append((s.start, s.end))
             labels.append(s.label)
+            seg_whole.append(True)
             for _ in range(JITTER_COPIES):
                 a = int(np.clip(s.start + rng.integers(-JITTER, JITTER + 1), 0, len(sig) - 1))
                 b = int(np.clip(s.end + rng.integers(-JITTER, JITTER + 1), a + 1, len(sig)))
                 spans.append((a, b))
                 labels.append(s.label)
+                seg_whole.append(False)
         if spans:
             seg_rows.append(segment_features(channels, spans, variant))
             seg_y += labels
@@ -84,8 +87,10 @@ def collect_examples(recordings: Sequence[Recording], variant: str, seed: int = 
         gs += grp[keep].tolist()
     segments = _stack(seg_rows, seg_y, seg_g, n_feat)
     windows_ex = _stack(rows, ys, gs, n_feat)
-    # the window SVM also sees the whole skills (thesis 3.1.2)
-    windows_ex = Examples(*(np.concatenate([getattr(windows_ex, k), getattr(segments, k)])
+    # the window SVM also sees the whole skills (thesis 3.1.2), not their shifted copies (fewer support
+    # vectors: the window SVM runs on every sample)
+    whole = np.asarray(seg_whole, bool)
+    windows_ex = Examples(*(np.concatenate([getattr(windows_ex, k), getattr(segments, k)[whole]])
                             for k in ("x", "y", "groups")))
     return windows_ex, segments
 
