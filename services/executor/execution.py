@@ -3,7 +3,10 @@
 `RobotState` folds the contract messages `robot/ft|pose|gripper|tool` into the latest observation (pose,
 contact force in the base frame with the tool's weight removed, gripper status). `Execution.update(obs)`
 is called once per control period with that observation and returns the `robot/cmd` payload to send;
-plan time follows the robot's clock, so a faster or slower simulation is followed exactly. It checks every
+plan time follows the robot's clock, so a faster or slower simulation is followed exactly, but advances at
+most `MAX_PLAN_STEP_S` per update: after a stall of the command loop (a loaded machine, a burst of late
+messages) the plan goes on from where it stopped instead of skipping ahead, so the impedance target never
+jumps (a jump of 6 cm after a 0.22 s stall shook the tool hard enough to read 28 N). It checks every
 command and the measured force (`safety`), waits for the gripper to settle in gripper skills, and queues
 `executor/status` events whenever the skill (or the state) changes. The live service and the offline
 `run_on_runner` both use it.
@@ -29,6 +32,9 @@ log = logging.getLogger(__name__)
 GRIPPER_TIMEOUT_S = 3.0
 #: the gripper status may take this long to show the fingers moving after a command (s)
 GRIPPER_START_S = 0.3
+#: plan time advances at most this much per update (s of robot time; normal: one control period of the
+#: robot's clock, 10-20 ms): longer gaps between updates delay the plan instead of making the target jump
+MAX_PLAN_STEP_S = 0.05
 
 
 @dataclass
@@ -98,8 +104,11 @@ class Execution:
     message: str = ""
     events: list[dict[str, Any]] = field(default_factory=list)  # executor/status payloads without t
     spans: list[Span] = field(default_factory=list)
+    stalls: int = 0  # updates that came more than MAX_PLAN_STEP_S of robot time after the previous one
     _i: int = 0
-    _t0: float | None = None
+    _t0: float | None = None  # robot time the current plan started at
+    _tau: float = 0.0  # plan time of the current plan
+    _obs_t: float | None = None  # robot time of the previous update
     _last: tuple[np.ndarray, float] | None = None  # last commanded pose and its plan clock
     _clock: float = 0.0  # plan time sent so far, over all plans
     _gripper: str | None = None
@@ -122,8 +131,14 @@ class Execution:
         """The command for this control period (None once finished; the last one ends the execution)."""
         if self.finished:
             return None
+        gap = 0.0 if self._obs_t is None else max(0.0, obs.t - self._obs_t)
+        self._obs_t = obs.t
+        if gap > MAX_PLAN_STEP_S:
+            self.stalls += 1
+            log.warning("%.3f s of robot time since the previous command (a stalled command loop); the plan "
+                        "goes on from where it was, %.3f s late", gap, gap - MAX_PLAN_STEP_S)
         try:
-            return self._update(obs)
+            return self._update(obs, min(gap, MAX_PLAN_STEP_S))
         except SafetyError as e:
             return self.fail(str(e), obs)
 
@@ -157,17 +172,20 @@ class Execution:
             p = self.current
             self.spans.append(Span(p.skill_index, p.label, p.kind, self._t0, t))
 
-    def _update(self, obs: Observation) -> dict[str, Any] | None:
+    def _update(self, obs: Observation, step: float) -> dict[str, Any] | None:
         plan = self.current
         if self._t0 is None:
             self._t0 = obs.t
+            self._tau = 0.0
             self._seen_moving = False
             if plan.gripper is not None:
                 self._gripper = plan.gripper
             if plan.skill_index != self._reported:
                 self._reported = plan.skill_index
                 self._event("running", plan)
-        tau = obs.t - self._t0
+        else:
+            self._tau += step
+        tau = self._tau
         check_force(obs.force, plan.allowed_force,
                     f"skill {plan.skill_index} ({plan.label}{', transition' if plan.kind == 'transition' else ''})")
         if plan.kind == "gripper" and obs.status == 0:
@@ -187,7 +205,7 @@ class Execution:
                 if self._gripper is not None:
                     cmd["gripper"] = self._gripper
                 return cmd
-            return self._update(obs)
+            return self._update(obs, 0.0)
         pose, wrench = plan.at(tau)
         clock = self._clock + min(tau, plan.duration)
         if self._last is not None:

@@ -90,7 +90,8 @@ class ExecutorService(Service):
 
     def health_details(self) -> dict[str, Any]:
         return {"state": self.state, "skill_index": self.skill_index, "label": self.label, "rev": self.rev,
-                "learned_skills": len(self._learned), "reduced": self.limits.reduced}
+                "learned_skills": len(self._learned), "reduced": self.limits.reduced,
+                "stalls": self.execution.stalls if self.execution is not None else 0}
 
     # ---- status ----------------------------------------------------------------------------------
     def _status(self, state: str, skill_index: int | None = None, label: str | None = None,
