@@ -20,7 +20,8 @@ from shared.skills import CONTACT, SKILLS, STATUSES
 SCHEMA_VERSION = 1
 #: payload size caps: sensor samples are tiny, whole graphs and skill data are not
 SMALL = 64 * 1024
-LARGE = 64 * 1024 * 1024
+GRAPH = 8 * 1024 * 1024  # a graph of ~40 000 skills
+LARGE = 64 * 1024 * 1024  # query replies with a skill's samples
 
 
 class SchemaError(ValueError):
@@ -166,9 +167,9 @@ SCHEMAS: dict[str, Schema] = {
     keys.TEACH_STATE: Schema({"t": TIME, "recording": boolean, "demo_id": text()}),
     # t_data: the robot time of the newest sample the segmenter had taken in (for latency measurements)
     keys.GRAPH_PRELIMINARY: Schema({"demo_id": text(), "rev": integer(0), "skills": SKILL_LIST},
-                                   optional={"t_data": TIME}, max_bytes=LARGE),
-    keys.GRAPH_FINAL: Schema({"demo_id": text(), "skills": SKILL_LIST}, max_bytes=LARGE),
-    keys.GRAPH_CURRENT: Schema({"rev": integer(0), "skills": SKILL_LIST}, max_bytes=LARGE),
+                                   optional={"t_data": TIME}, max_bytes=GRAPH),
+    keys.GRAPH_FINAL: Schema({"demo_id": text(), "skills": SKILL_LIST}, max_bytes=GRAPH),
+    keys.GRAPH_CURRENT: Schema({"rev": integer(0), "skills": SKILL_LIST}, max_bytes=GRAPH),
     keys.EXECUTOR_STATUS: Schema(
         {"t": TIME, "state": one_of("idle", "learning", "running", "done", "error")},
         optional={"skill_index": integer(-1), "label": text(), "message": text(1024)},

@@ -139,6 +139,10 @@ class Service:
             key, lambda s, k=key: put(("sample", k, (str(s.key_expr), s.payload.to_bytes()))),
             allowed_origin=zenoh.Locality.REMOTE if remote_only else None))
 
+    def subscribed_keys(self) -> list[str]:
+        """The key expressions this service subscribes to (validated ones first)."""
+        return sorted(self._subs, key=lambda k: (not self._subs[k].decode, k))
+
     def reset_time_guard(self) -> None:
         """Forget the last times seen (e.g. when a robot's clock restarts with a new demonstration)."""
         self._time_guard.reset()
