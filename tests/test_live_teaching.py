@@ -112,3 +112,37 @@ def test_teaching_the_stamping_scenario_fills_the_store_and_online_equals_offlin
     offline = segment_recording(rec, system.model).skills("combined")
     assert [(x["label"], x["t_start"], x["t_end"]) for x in final["skills"]] == [
         (x["label"], x["start"], x["end"]) for x in offline]
+
+
+def test_a_restarted_segmenter_goes_on_with_the_next_demonstration(zsettings, tmp_path):
+    running = Running()
+    finals: list[dict[str, Any]] = []
+    try:
+        running.start(GraphStoreService(zsettings, StoreSettings(db=tmp_path / "graph.db")))
+        running.start(SimService(zsettings, speed=10.0))
+        first = running.start(SegmenterService(zsettings))
+        with open_session(zsettings) as s:
+            sub = s.declare_subscriber(keys.GRAPH_FINAL, lambda x: finals.append(
+                schema.decode(keys.GRAPH_FINAL, x.payload.to_bytes())))
+            call(s, keys.SIM_TEACHER, {"scenario": "stamping-incorrect", "seed": 1}, timeout=180)
+            _wait(lambda: len(finals) == 1)
+            first.stop()  # as if it crashed between demonstrations, then came back
+            running.start(SegmenterService(zsettings))
+            reply = call(s, keys.SIM_TEACHER, {"scenario": "stamping-incorrect", "seed": 2}, timeout=180)
+            _wait(lambda: len(finals) == 2)
+            _wait(lambda: len({x["demo_id"] for x in call(s, keys.GRAPH_CURRENT)["skills"]}) == 2)
+            graph = call(s, keys.GRAPH_CURRENT)
+            sub.undeclare()
+    finally:
+        running.stop()
+    assert finals[1]["demo_id"] == reply["demo_id"] != finals[0]["demo_id"]
+    # the store appended the second demonstration after the first (teaching continues from the end)
+    assert [x["demo_id"] for x in graph["skills"]] == (
+        [finals[0]["demo_id"]] * len(finals[0]["skills"]) + [finals[1]["demo_id"]] * len(finals[1]["skills"]))
+
+
+def _wait(cond: Any, timeout: float = 20.0) -> None:
+    end = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < end, "timed out"
+        time.sleep(0.1)

@@ -122,3 +122,14 @@ def test_service_process_exits_cleanly_on_signal(router, sig):
         if p.poll() is None:
             p.kill()
             p.wait()
+
+
+def test_every_pedal_recording_gets_its_own_demo_id(sim, zsettings):
+    with open_session(zsettings) as s:
+        c = Collector(s, [keys.TEACH_STATE])
+        time.sleep(0.3)
+        for i in range(4):
+            s.put(keys.TEACH_PEDAL, schema.encode(keys.TEACH_PEDAL, {"t": 1.0 + i, "pedal": "teach"}))
+            time.sleep(0.3)
+        ids = [m["demo_id"] for m in c.got[keys.TEACH_STATE] if m["recording"]]
+        assert len(set(ids)) == 2, ids

@@ -196,6 +196,7 @@ class CellRunner:
         self._last_tool: dict[str, Any] | None = None
         self._pending: list[Message] = []
         self._demos = 0
+        self._demo_id_spent = False  # the current demo_id's recording has ended
         self._ncon_t: list[tuple[np.ndarray, np.ndarray]] = []  # (t, ncon) of the physics steps since the last tick
         self._ncon_before = 0
 
@@ -238,6 +239,7 @@ class CellRunner:
         self.teacher = Teacher(plan, layout, k, rng, self.cell.tcp_pose())
         self._demos += 1
         self.demo_id = f"sim-{scenario}-{seed}-{self._demos}"
+        self._demo_id_spent = False
         self.demo_done = False
         self.info = DemoInfo(self.demo_id, scenario, seed, who.name if knobs is None else f"{who.name}+knobs",
                              k.as_dict(), tool_spec.name, layout.as_dict())
@@ -369,14 +371,16 @@ class CellRunner:
         t = self.cell.t
         msgs: list[Message] = []
         if on:
-            if not self.demo_id:
+            if not self.demo_id or self._demo_id_spent:  # every recording is a demonstration of its own
                 self._demos += 1
                 self.demo_id = f"live-{self._demos}"
+            self._demo_id_spent = False
             self._truth = TruthTracker(t, self.cell.status) if self.teacher is not None else None
         elif self._truth is not None:
             msgs += [(keys.SIM_TRUTH, seg) for seg in self._truth.close(t)]
             self._truth = None
         self.recording = on
+        self._demo_id_spent = self._demo_id_spent or not on
         msgs.append((keys.TEACH_STATE, {"t": t, "recording": on, "demo_id": self.demo_id}))
         if on and self._last_tool is not None:
             msgs.append((keys.ROBOT_TOOL, {**self._last_tool, "t": t}))
