@@ -63,7 +63,12 @@ STILL_WINDOW = 10
 
 
 class NotIdentifiable(ValueError):
-    """The still moments do not determine the unknowns (too few, or orientations too similar)."""
+    """The still moments do not determine the unknowns (too few, or orientations too similar); `span` is
+    the span at fault when one is."""
+
+    def __init__(self, message: str, span: int | None = None) -> None:
+        super().__init__(message)
+        self.span = span
 
 
 @dataclass(frozen=True)
@@ -193,13 +198,17 @@ def _tilt_spread_deg(gravity: np.ndarray) -> float:
 
 
 def _weight_consensus(windows: StillWindows) -> np.ndarray:
-    """Windows whose apparent mass |f| / |g| is within `CONSENSUS_KG` of their span's median: a contact
-    (a Press is still too) changes the force by newtons, far more than bias or tilt do."""
+    """Windows in free space by their apparent mass |f| / |g|: a contact (a Press is still too) changes the
+    force by newtons, far more than bias or tilt do. Per span, the windows within `CONSENSUS_KG` of the
+    first window's apparent mass (the person lifts after a Pick and moves away after a Place before any
+    contact) if at least two are, else of the most common apparent mass."""
     apparent = np.linalg.norm(windows.wrench[:, :3], axis=1) / np.linalg.norm(windows.gravity, axis=1)
     keep = np.zeros(len(windows), bool)
     for k in np.unique(windows.span):
-        sel = windows.span == k
-        keep[sel] = np.abs(apparent[sel] - np.median(apparent[sel])) < CONSENSUS_KG
+        idx = np.flatnonzero(windows.span == k)
+        close = np.abs(apparent[idx][:, None] - apparent[idx][None, :]) < CONSENSUS_KG
+        ref = 0 if close[0].sum() >= 2 else int(np.argmax(close.sum(axis=1)))
+        keep[idx[close[ref]]] = True
     return keep
 
 
@@ -226,7 +235,8 @@ def fit_static(windows: StillWindows, bias_prior: BiasPrior | None = None,
         counts = np.bincount(w.span, minlength=n_spans)
         if len(w) < (MIN_WINDOWS if bias_prior is None else 1) or np.any(counts == 0):
             raise NotIdentifiable(f"{len(w)} usable still windows ({counts.tolist()} per span): too few, "
-                                  f"need at least {MIN_WINDOWS} and one per span")
+                                  f"need at least {MIN_WINDOWS} and one per span",
+                                  int(np.argmin(counts)) if np.any(counts == 0) else None)
         a_f, a_t = _design(w.gravity, w.span, n_spans)
         cond = (_cond(a_f), _cond(a_t))
         if bias_prior is None:
@@ -264,7 +274,7 @@ def fit_static(windows: StillWindows, bias_prior: BiasPrior | None = None,
         h = x_t[3 + 3 * k:6 + 3 * k]
         cov_h = cov_t[3 + 3 * k:6 + 3 * k, 3 + 3 * k:6 + 3 * k]
         if m <= 0:
-            raise NotIdentifiable(f"span {k}: estimated mass {m:.3g} kg is not positive")
+            raise NotIdentifiable(f"span {k}: estimated mass {m:.3g} kg is not positive", k)
         com = h / m
         cov_com = cov_h / m**2 + np.outer(h, h) * var_m / m**4  # first order; force and torque independent
         loads.append(LoadEstimate(m, com, float(np.sqrt(var_m)), np.sqrt(np.diag(cov_com)),
@@ -326,55 +336,77 @@ def still_windows(grid: Grid, spans: Sequence[tuple[int, int]], window: int = ST
                         np.asarray(ws, float).reshape(-1, 6), np.asarray(ks, int))
 
 
-def _merge_same_payload(fit: StaticFit, group: np.ndarray) -> np.ndarray | None:
-    """New group labels with the most similar adjacent pair of loads merged, or None if all differ."""
-    best, best_z = None, SAME_MASS_SIGMA
-    for k in range(len(fit.loads) - 1):
-        a, b = fit.loads[k], fit.loads[k + 1]
-        dm = abs(a.mass - b.mass)
-        z = dm / max(float(np.hypot(a.mass_std, b.mass_std)), 1e-12)
-        if dm < SAME_MASS_MIN or z < SAME_MASS_SIGMA:
-            z = min(z, dm / SAME_MASS_MIN)
-            if best is None or z < best_z:
-                best, best_z = k, z
-    if best is None:
-        return None
-    return np.where(group > best, group - 1, group)
+def _same_payload_pair(fit: StaticFit) -> tuple[int, int] | None:
+    """The two loads most alike in mass among those whose masses do not differ significantly, or None."""
+    best, best_z = None, np.inf
+    for i in range(len(fit.loads)):
+        for j in range(i + 1, len(fit.loads)):
+            a, b = fit.loads[i], fit.loads[j]
+            dm = abs(a.mass - b.mass)
+            z = dm / max(float(np.hypot(a.mass_std, b.mass_std)), 1e-12)
+            if (dm < SAME_MASS_MIN or z < SAME_MASS_SIGMA) and z < best_z:
+                best, best_z = (i, j), z
+    return best
+
+
+def _inherit(payload: np.ndarray) -> np.ndarray:
+    """Spans without a payload (-1) take the one before them (leading ones: the first after)."""
+    out = payload.copy()
+    known = np.flatnonzero(out >= 0)
+    if len(known) == 0:
+        raise NotIdentifiable("no still moment in free space in the recording")
+    for k in range(len(out)):
+        if out[k] < 0:
+            before = known[known < k]
+            out[k] = out[before[-1]] if len(before) else out[known[0]]
+    return out
 
 
 def estimate_tool_spans(rec: Recording, bias_prior: BiasPrior | None = TARED,
                         window: int = STILL_WINDOW) -> tuple[StaticFit, list[ToolSpan]]:
     """The sensor bias and the payload of each stretch between payload changes of a recording.
 
-    Spans between gripper events are fitted jointly (one bias); a span without a still moment keeps the
-    payload of the span before it (the first one: of the next); adjacent spans with the same mass are
-    merged and the fit repeated. Raises `NotIdentifiable` if the recording does not determine them.
+    Spans between gripper events get one payload each and are fitted jointly (one bias); payloads whose
+    masses do not differ significantly are merged (the same tool again, or a Close Gripper on nothing) and
+    the fit repeated; a span without a usable still moment keeps the payload of the span before it.
+    Returns the fit (its loads indexed by payload) and the stretches of constant payload in time order.
+    Raises `NotIdentifiable` if the recording does not determine them.
     """
     grid = _raw_grid(rec)
     spans = gripper_spans(grid)
     if not spans:
         raise NotIdentifiable("the gripper moves during the whole recording: no span to estimate")
     win = still_windows(grid, spans, window)
-    if len(win) == 0:
-        raise NotIdentifiable("no still moment in the recording")
-    has = np.zeros(len(spans), bool)
-    has[win.span] = True
-    # span -> group: a new group starts at each span with still windows (the first group also covers
-    # the spans before its first window)
-    group = np.maximum(np.cumsum(has) - 1, 0)
-    for k in np.flatnonzero(~has):
-        log.info("no still moment between gripper events at %.2f..%.2f s: payload taken from the neighbour",
-                 grid.t[spans[k][0]], grid.t[spans[k][1] - 1])
+    payload = np.full(len(spans), -1)
+    payload[np.unique(win.span)] = np.arange(len(np.unique(win.span)))
+    usable = payload >= 0  # spans whose windows take part
     while True:
-        fit = fit_static(dataclasses.replace(win, span=group[win.span]), bias_prior)
-        merged = _merge_same_payload(fit, group)
-        if merged is None:
+        full = _inherit(np.where(usable, payload, -1))
+        ids, full = np.unique(full, return_inverse=True)
+        w = win.select(usable[win.span])
+        try:
+            fit = fit_static(dataclasses.replace(w, span=full[w.span]), bias_prior)
+        except NotIdentifiable as e:
+            if e.span is None:
+                raise
+            bad = (full == e.span) & usable
+            log.info("spans at %s s give no payload (%s): payload taken from the neighbour",
+                     [round(float(grid.t[spans[k][0]]), 2) for k in np.flatnonzero(bad)], e)
+            usable &= ~bad
+            continue
+        pair = _same_payload_pair(fit)
+        if pair is None:
             break
-        group = merged
-    out = []
-    for g, load in enumerate(fit.loads):
-        members = np.flatnonzero(group == g)
-        t0 = float(grid.t[0]) if g == 0 else float(grid.t[spans[members[0]][0]])
-        t1 = float(grid.t[-1]) if g == len(fit.loads) - 1 else float(grid.t[spans[members[-1]][1] - 1])
-        out.append(ToolSpan(t0, t1, load))
+        payload = np.where(full == pair[1], pair[0], full)
+        usable = usable.copy()
+    full_payload = full
+    out: list[ToolSpan] = []
+    for k, (a, b) in enumerate(spans):
+        p = int(full_payload[k])
+        t0 = float(grid.t[0]) if k == 0 else float(grid.t[a])
+        t1 = float(grid.t[-1]) if k == len(spans) - 1 else float(grid.t[b - 1])
+        if out and out[-1].load is fit.loads[p]:
+            out[-1] = ToolSpan(out[-1].t_start, t1, fit.loads[p])
+        else:
+            out.append(ToolSpan(t0, t1, fit.loads[p]))
     return fit, out
