@@ -21,6 +21,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "services.sensor_sim.cli",
     "shared.recording_cli",
     "services.segmenter.cli",
+    "services.segmenter.tool_cli",
     "services.graph_store.cli",
     "services.executor.cli",
     "services.viewer.cli",
