@@ -57,11 +57,14 @@ class Demo:
     def say(self, text: str) -> None:
         print(f"[{time.monotonic() - self.t_start:5.1f} s] {text}", flush=True)
 
-    def start(self, name: str, *extra: str) -> None:
+    def start(self, name: str, *extra: str, background: bool = False) -> None:
+        """Start `intap EXTRA...` as a process; `background` ones (viewer, recorders) yield the CPU first,
+        so that on a small machine the robot's loop (sim, executor) keeps its time."""
         log = (self.out / "logs" / f"{name}.log").open("wb")
         self.logs.append(log)
         self.procs[name] = subprocess.Popen([*SERVICE_CMD, *extra], env=self.env, stdout=log,
-                                            stderr=subprocess.STDOUT)
+                                            stderr=subprocess.STDOUT,
+                                            preexec_fn=(lambda: os.nice(10)) if background else None)
 
     def stop_all(self) -> None:
         for p in self.procs.values():
@@ -117,7 +120,8 @@ def run_demo(args: argparse.Namespace) -> int:
             demo.start("segmenter", "segmenter")
             demo.start("graph-store", "graph-store", "--db", str(args.out / "graph.db"))
             demo.start("executor", "executor")
-            demo.start("viewer", "viewer", "--viewer", args.viewer, "--save", str(args.out / "demo.rrd"))
+            demo.start("viewer", "viewer", "--viewer", args.viewer, "--save", str(args.out / "demo.rrd"),
+                       background=True)
             services = ["sim", "segmenter", "graph-store", "executor", "viewer"]
             if args.gui:
                 demo.start("gui", "gui")
@@ -139,7 +143,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
 def _teach(demo: Demo, s: Any, args: argparse.Namespace) -> dict[str, Any]:
     demo.start("record-demo", "record", "--out", str(args.out / "demonstration.mcap"), "--connect", demo.endpoint,
-               "--namespace", NAMESPACE)
+               "--namespace", NAMESPACE, background=True)
     time.sleep(1.0)
     shown: list[str] = []
 
@@ -207,7 +211,7 @@ def _execute(demo: Demo, s: Any) -> dict[str, Any]:
             pass
 
     demo.start("record-exec", "record", "--out", str(demo.out / "execution.mcap"), "--connect", demo.endpoint,
-               "--namespace", NAMESPACE)
+               "--namespace", NAMESPACE, background=True)
     sub = s.declare_subscriber(keys.EXECUTOR_STATUS, on_status)
     time.sleep(1.0)
     try:
