@@ -161,8 +161,6 @@ class BiasPrior:
 TARED = BiasPrior(np.zeros(6), np.array([0.1, 0.1, 0.1, 0.005, 0.005, 0.005]))
 #: the centre of mass is within this distance of the sensor (m): a weak prior where tilts do not tell
 COM_PRIOR_STD = 0.1
-#: a com component is identified when its posterior std is below this (m)
-COM_IDENTIFIED_STD = 0.005
 #: the noise of a window mean assumed before the residuals say better (N, Nm)
 WINDOW_NOISE = (0.02, 0.002)
 
@@ -399,14 +397,14 @@ def estimate_tool_spans(rec: Recording, bias_prior: BiasPrior | None = TARED,
             break
         payload = np.where(full == pair[1], pair[0], full)
         usable = usable.copy()
-    full_payload = full
     out: list[ToolSpan] = []
-    for k, (a, b) in enumerate(spans):
-        p = int(full_payload[k])
-        t0 = float(grid.t[0]) if k == 0 else float(grid.t[a])
-        t1 = float(grid.t[-1]) if k == len(spans) - 1 else float(grid.t[b - 1])
-        if out and out[-1].load is fit.loads[p]:
-            out[-1] = ToolSpan(out[-1].t_start, t1, fit.loads[p])
-        else:
-            out.append(ToolSpan(t0, t1, fit.loads[p]))
+    for k, (a, _) in enumerate(spans):
+        load = fit.loads[int(full[k])]
+        if not out:
+            out.append(ToolSpan(float(grid.t[0]), float(grid.t[-1]), load))
+        elif load is not out[-1].load:
+            # a grasp adds its object when the fingers have closed; a release drops it as they open
+            t = float(grid.t[a]) if load.mass > out[-1].load.mass else float(grid.t[spans[k - 1][1]])
+            out[-1] = ToolSpan(out[-1].t_start, t, out[-1].load)
+            out.append(ToolSpan(t, float(grid.t[-1]), load))
     return fit, out

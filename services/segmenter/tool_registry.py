@@ -26,10 +26,11 @@ log = logging.getLogger(__name__)
 
 #: model error added to the estimate's own uncertainty in the distance (kg, m): a tool "is" a registry
 #: entry when it matches within a few of these
-MASS_TOLERANCE = 0.015
-COM_TOLERANCE = 0.004
-#: recognised when the Mahalanobis-like distance is below this; "unknown" otherwise
-MAX_DISTANCE = 3.0
+MASS_TOLERANCE = 0.01
+COM_TOLERANCE = 0.003
+#: recognised when the Mahalanobis-like distance is below this (chi-square, 4 degrees of freedom,
+#: p = 0.001: sqrt(18.47)); "unknown" otherwise
+MAX_DISTANCE = 4.3
 UNKNOWN = "unknown"
 
 
@@ -108,12 +109,12 @@ def save_registry(tools: Sequence[RegisteredTool], path: Path | None = None) -> 
 
 
 def distance(load: LoadEstimate, tool: RegisteredTool) -> float:
-    """Mahalanobis-like distance: mass and com differences over the estimate's std plus a tolerance,
-    root mean square over the four components."""
+    """Mahalanobis-like distance: the norm of the mass and com differences, each over the estimate's
+    std combined with a tolerance (diagonal covariance)."""
     s_m = np.hypot(load.mass_std, MASS_TOLERANCE)
     s_c = np.hypot(load.com_std, COM_TOLERANCE)
     z = np.concatenate([[(load.mass - tool.mass) / s_m], (load.com - np.asarray(tool.com)) / s_c])
-    return float(np.sqrt(np.mean(z**2)))
+    return float(np.sqrt(np.sum(z**2)))
 
 
 def recognise(load: LoadEstimate, registry: Sequence[RegisteredTool]) -> Recognition:
