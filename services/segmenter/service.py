@@ -26,6 +26,7 @@ from shared.service import Service
 from shared.session import SessionSettings, settings_from_args
 
 ROBOT_STREAMS = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER)
+SENSOR_STREAMS = (keys.ROBOT_FT, keys.ROBOT_POSE)
 #: the packaged default model (trained by the documented `intap train` command)
 DEFAULT_MODEL = Path(__file__).with_name("default_model.npz")
 
@@ -37,17 +38,18 @@ class SegmenterSettings:
     model: Path = DEFAULT_MODEL  # the trained segmentation model (--model)
     preroll_s: float = 2.0  # robot samples kept before the start of a demonstration is heard of
     end_grace_s: float = 1.0  # longest wait for the streams to pass the end of a demonstration
+    gripper: bool = True  # the robot publishes robot/gripper (--no-gripper: taken as closed and holding)
 
 
 class _Demo:
     """One demonstration being segmented."""
 
-    def __init__(self, demo_id: str, t0: float, model: SegmentationModel) -> None:
+    def __init__(self, demo_id: str, t0: float, model: SegmentationModel, gripper: bool) -> None:
         self.demo_id = demo_id
         self.t0 = t0
         self.t1: float | None = None
         self.ended_at = 0.0  # monotonic time the end was heard of
-        self.online = OnlineSegmenter(model)
+        self.online = OnlineSegmenter(model, has_gripper=gripper)
         self.last_t: dict[str, float] = {}
         #: what was pushed, for the rare end where samples past the end came before the end was heard of
         self.pushed: list[tuple[str, dict[str, Any]]] = []
@@ -62,6 +64,8 @@ class SegmenterService(Service):
         super().__init__(settings)
         self.config = config or SegmenterSettings()
         self.model = model or load_model_or_explain(self.config.model)
+        if not self.config.gripper:
+            self.log.info("no gripper stream: the gripper is taken as closed and holding")
         self.demo: _Demo | None = None
         self._preroll: deque[tuple[str, dict[str, Any]]] = deque()
         self._tool: dict[str, Any] | None = None
@@ -70,10 +74,12 @@ class SegmenterService(Service):
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="segmentation model (.npz)")
+        parser.add_argument("--no-gripper", action="store_true",
+                            help="the robot has no gripper stream: taken as closed and holding (as CSV data)")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> SegmenterService:
-        return cls(settings_from_args(args), SegmenterSettings(model=args.model))
+        return cls(settings_from_args(args), SegmenterSettings(model=args.model, gripper=not args.no_gripper))
 
     def setup(self) -> None:
         for key in ROBOT_STREAMS:
@@ -115,7 +121,7 @@ class SegmenterService(Service):
             d.ended_at = time.monotonic()
 
     def _start(self, demo_id: str, t0: float) -> None:
-        d = self.demo = _Demo(demo_id, t0, self.model)
+        d = self.demo = _Demo(demo_id, t0, self.model, self.config.gripper)
         self.log.info("demonstration %s started at t=%.3f", demo_id, t0)
         if self._tool is not None:
             self._push(d, keys.ROBOT_TOOL, self._tool, t0)
@@ -143,7 +149,8 @@ class SegmenterService(Service):
         d = self.demo
         if d is None or d.t1 is None:
             return
-        passed = all(d.last_t.get(k, -1.0) >= d.t1 - 0.011 for k in ROBOT_STREAMS)
+        streams = ROBOT_STREAMS if self.config.gripper else SENSOR_STREAMS
+        passed = all(d.last_t.get(k, -1.0) >= d.t1 - 0.011 for k in streams)
         if passed or time.monotonic() - d.ended_at > self.config.end_grace_s:
             self._finish(d)
 
