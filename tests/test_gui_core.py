@@ -88,6 +88,8 @@ def test_every_status_of_a_node_has_a_colour():
     ('{"op": "stop", "force": 1}', "unknown field(s) force"),
     ('{"op": "stop", "req": "7"}', "req"),
     ('{"op": "demonstrate", "scenario": "stamping", "seed": -3}', "integer"),
+    ('{"op": "demonstrate", "scenario": "stamping", "forceful_setdown": 1.5}', "number 0..1"),
+    ('{"op": "demonstrate", "scenario": "stamping", "forceful_setdown": "yes"}', "number 0..1"),
     ('{"op": "play"}', "missing field(s) rev"),
     ("{" * 100_000, "longer than"),
 ])
@@ -100,6 +102,8 @@ def test_good_commands_parse():
     c = core.parse_command('{"op": "insert", "index": 2, "label": "press", "rev": 4, "id": "ab", "req": 9}')
     assert (c.op, c.args, c.req) == ("insert", {"index": 2, "label": "press", "rev": 4, "id": "ab"}, 9)
     assert core.parse_command('{"op": "play", "rev": 1, "from_index": null}').args == {"rev": 1, "from_index": None}
+    assert core.parse_command('{"op": "demonstrate", "scenario": "stamping", "seed": 2, "forceful_setdown": 1}'
+                              ).args == {"scenario": "stamping", "seed": 2, "forceful_setdown": 1.0}
 
 
 def test_commands_must_fit_what_is_shown():

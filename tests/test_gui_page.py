@@ -1,9 +1,8 @@
 """The tablet page in a real headless browser (Debian's chromium, Playwright) against the running services.
 
-Real parts: a Zenoh router, the simulated cell (`SimService`), the graph store (`GraphStoreService`, SQLite in
-a temporary folder) and the gui service. Not there yet, so stood in for by the test: the segmenter service
-(the test publishes `graph/preliminary` and `graph/final` over Zenoh itself) and the executor (a small
-service below answers `executor/run`/`executor/stop` and publishes `executor/status`).
+The full session runs every service of the cell in threads over a Zenoh router: the simulated cell
+(`SimService`), the online segmenter (`SegmenterService`, the packaged model), the graph store
+(`GraphStoreService`, SQLite in a temporary folder), the executor (`ExecutorService`) and the gui service.
 Set INTAP_GUI_SCREENSHOTS=DIR to write the mode screenshots (docs/gui-*.png) there.
 """
 
@@ -19,14 +18,17 @@ from typing import Any
 
 import pytest
 
+from services.executor.safety import Limits
+from services.executor.service import ExecutorService
 from services.graph_store.service import GraphStoreService, StoreSettings
 from services.gui.service import GuiService
 from services.gui.web import WebSettings
+from services.segmenter.service import DEFAULT_MODEL, SegmenterService
 from services.sensor_sim.service import SimService
 from shared import keys, schema
 from shared.service import Service, call
 from shared.session import open_session
-from shared.skills import STATUS_COLOURS
+from shared.skills import DISPLAY_NAMES, STATUS_COLOURS
 
 CHROMIUM = "/usr/bin/chromium"
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed "
@@ -36,53 +38,42 @@ BROWSER_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networkin
                 "--disable-sync", "--no-first-run"]
 SHOTS = os.environ.get("INTAP_GUI_SCREENSHOTS")
 TOKEN = "operator-token-123"
+#: the simulated person's demonstration taught from the page (every set-down forceful: a surplus Press)
+SEED = 0
+#: six services and a browser share a busy 2-core machine: the executor watches for 0.5 s of robot silence
+#: instead of its 100 ms default (as in test_executor_service.py)
+WATCHDOG_S = 0.5
+#: records each node's (status, colour) as the page draws it, so the test sees colours change
+WATCH_NODES = """() => {
+  window.seenNodes = {};
+  const record = () => {
+    for (const n of document.querySelectorAll('#graph .node')) {
+      const seen = (window.seenNodes[n.dataset.index] ||= []);
+      const now = [n.dataset.status, getComputedStyle(n).backgroundColor];
+      const last = seen[seen.length - 1];
+      if (!last || last[0] !== now[0]) seen.push(now);
+    }
+  };
+  new MutationObserver(record).observe(document.getElementById('graph'), { childList: true });
+}"""
 
 
 def rgb(status: str) -> str:
     return "rgb({}, {}, {})".format(*STATUS_COLOURS[status])
 
 
-class StandInExecutor(Service):
-    """Stands in for the executor (not written yet): `executor/run` starts a pretend run, published as
-    `executor/status` running at `from_index`; the test moves it on with `status()`."""
-
-    name = "executor"
-
-    def setup(self) -> None:
-        self.runs: list[int] = []
-        self.queryable(keys.EXECUTOR_RUN, self.run_query)
-        self.queryable(keys.EXECUTOR_STOP, self.stop_query)
-
-    def run_query(self, args: dict[str, Any], key: str) -> dict[str, Any]:
-        self.runs.append(int(args.get("from_index", 0)))
-        self.status("running", self.runs[-1])
-        return {"ok": True}
-
-    def stop_query(self, args: dict[str, Any], key: str) -> dict[str, Any]:
-        self.status("idle", -1, "stopped on request")  # what the executor service says
-        return {"ok": True}
-
-    def status(self, state: str, index: int, message: str = "") -> None:
-        self.publish(keys.EXECUTOR_STATUS, {"t": time.time(), "state": state, "skill_index": index,
-                                            "message": message})
-
-
 def start(svc: Service) -> threading.Thread:
     th = threading.Thread(target=svc.run, kwargs={"install_signals": False})
     th.start()
-    assert svc.wait_ready(20)
+    assert svc.wait_ready(20), f"{svc.name} did not start"
     return th
 
 
-@pytest.fixture
-def cell(zsettings, tmp_path) -> Iterator[dict[str, Any]]:
-    """The running services; yields them by name."""
-    svcs = {"sim": SimService(zsettings, speed=8.0),
-            "store": GraphStoreService(zsettings, StoreSettings(db=tmp_path / "graph.db")),
-            "executor": StandInExecutor(zsettings),
-            "gui": GuiService(zsettings, WebSettings(port=0))}
-    threads = [start(s) for s in svcs.values()]
+def running(svcs: dict[str, Service]) -> Iterator[dict[str, Service]]:
+    threads = []
     try:
+        for s in svcs.values():
+            threads.append(start(s))
         yield svcs
     finally:
         for s in svcs.values():
@@ -90,6 +81,25 @@ def cell(zsettings, tmp_path) -> Iterator[dict[str, Any]]:
         for th in threads:
             th.join(15)
         assert not any(th.is_alive() for th in threads)
+
+
+@pytest.fixture
+def cell(zsettings, tmp_path) -> Iterator[dict[str, Service]]:
+    """Every service of the cell, real; yields them by name."""
+    if not DEFAULT_MODEL.is_file():
+        pytest.skip("no packaged segmentation model")
+    yield from running({"sim": SimService(zsettings, speed=8.0),
+                        "segmenter": SegmenterService(zsettings),
+                        "store": GraphStoreService(zsettings, StoreSettings(db=tmp_path / "graph.db")),
+                        "executor": ExecutorService(zsettings, Limits(watchdog_s=WATCHDOG_S)),
+                        "gui": GuiService(zsettings, WebSettings(port=0))})
+
+
+@pytest.fixture
+def store_and_gui(zsettings, tmp_path) -> Iterator[dict[str, Service]]:
+    """Only the graph store and the gui: for tests of the page's own checks."""
+    yield from running({"store": GraphStoreService(zsettings, StoreSettings(db=tmp_path / "graph.db")),
+                        "gui": GuiService(zsettings, WebSettings(port=0))})
 
 
 @pytest.fixture
@@ -126,95 +136,96 @@ def shot(page: Any, name: str) -> None:
         page.screenshot(path=str(Path(SHOTS) / f"gui-{name}.png"))
 
 
-def skills_msg(demo: str, t0: float, t1: float, plan: list[tuple[str, str]]) -> list[dict[str, Any]]:
-    step = (t1 - t0) / len(plan)
-    return [{"index": i, "id": f"{demo}-{i}", "label": label, "t_start": t0 + i * step, "t_end": t0 + (i + 1) * step,
-             "status": status, "demo_id": demo} for i, (label, status) in enumerate(plan)]
-
-
 def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsettings):
     gui: GuiService = cell["gui"]
-    executor: StandInExecutor = cell["executor"]
     with open_session(zsettings) as s:
-        states: list[dict[str, Any]] = []
-        s.declare_subscriber(keys.TEACH_STATE, lambda smp: states.append(
-            schema.decode(keys.TEACH_STATE, smp.payload.to_bytes())))
+        status: list[dict[str, Any]] = []
+        s.declare_subscriber(keys.EXECUTOR_STATUS, lambda smp: status.append(
+            schema.decode(keys.EXECUTOR_STATUS, smp.payload.to_bytes())))
         page = open_page(browser, gui.web.url)
-        wait_state(page, "s.rev === 0 && s.services.sim && s.services.executor")
+        wait_state(page, "s.rev === 0 && s.scenarios.length > 0 && Object.values(s.services).every(Boolean)")
         assert "No task yet" in page.inner_text("#panel")
+        page.evaluate(WATCH_NODES)
 
-        # PLAY on an empty graph: teach mode; there PLAY presses the teach pedal
+        # PLAY on an empty graph: teach mode; the simulated person demonstrates from the scenario picker
         page.click("#btn-play")
         assert page.inner_text("#mode-badge") == "TEACHING"
-        assert page.is_visible("#sim-scenario"), "in simulation the scenario picker is offered"
-        page.click("#btn-play")
+        page.select_option("#sim-scenario", "stamping")
+        page.fill("#sim-seed", str(SEED))
+        page.dispatch_event("#sim-seed", "change")
+        page.check("#sim-forceful")
+        page.click("#sim-go")
+        wait_state(page, f"s.teaching && s.teaching.scenario === 'stamping' && s.teaching.seed === {SEED} "
+                         "&& s.teaching.forceful_setdown === 1")
+        assert "simulated person is demonstrating" in page.inner_text("#panel")
         wait_state(page, "s.recording")
         assert page.is_visible("#rec-badge")
-        demo = page.evaluate("window.intap.state.demo_id")
-        t0 = next(m["t"] for m in states if m["recording"])
 
-        # the graph grows live, coloured by stage (the segmenter's messages, published by the test)
-        def preliminary(rev: int, plan: list[tuple[str, str]], t1: float) -> None:
-            s.put(keys.GRAPH_PRELIMINARY, schema.encode(keys.GRAPH_PRELIMINARY, {
-                "demo_id": demo, "rev": rev, "skills": skills_msg(demo, t0, t1, plan)}))
-
-        preliminary(1, [("move", "final"), ("press", "predicting")], t0 + 0.5)
-        page.wait_for_selector(".node[data-index='1'][data-status='predicting']")
-        assert node_colour(page, 1) == rgb("predicting")
-        preliminary(2, [("move", "final"), ("pick", "final"), ("move", "final"), ("press", "preliminary")], t0 + 1.0)
-        page.wait_for_selector(".node[data-index='3'][data-status='preliminary']")
-        assert node_colour(page, 3) == rgb("preliminary") and node_colour(page, 0) == rgb("final")
-        preliminary(3, [("move", "final"), ("pick", "final"), ("move", "final"), ("press", "final"),
-                        ("press", "preliminary"), ("place", "predicting")], t0 + 1.5)
-        page.wait_for_selector(".node[data-index='5'][data-status='predicting']")
-        assert page.inner_text(".node[data-index='5'] .name") == "Place"
+        # the graph grows live (the segmenter's graph/preliminary), coloured by stage
+        page.wait_for_selector(".node[data-status='predicting']", timeout=30_000)
+        wait_state(page, "s.nodes.length >= 5 && s.nodes.some(n => n.status === 'preliminary' "
+                         "|| n.status === 'predicting')", timeout=30_000)
         shot(page, "teach")
+        page.wait_for_selector(".toast:has-text('finished the demonstration')", timeout=60_000)
+        wait_state(page, "!s.recording && s.teaching === null && s.demo === null && s.stored > 0 "
+                         f"&& s.demo_id.startsWith('sim-stamping-{SEED}')", timeout=20_000)
+        labels = [n["label"] for n in call(s, keys.GRAPH_CURRENT)["skills"]]
+        n = len(labels)
+        assert page.evaluate("window.intap.state.stored") == n
+        assert [node_colour(page, i) for i in range(n)] == [rgb("final")] * n
+        seen = page.evaluate("window.seenNodes")
+        first = seen["0"]  # the first skill went through the stages, each in its colour
+        assert first[0][0] in ("predicting", "preliminary") and first[-1][0] == "final", first
+        assert all(colour == rgb(st) for st, colour in first), first
+        assert {st for hist in seen.values() for st, _ in hist} >= {"predicting", "preliminary", "final"}
+        # the stamping task: Pick the stamp, Press on the ink pad and the paper, Place it; the forceful
+        # set-down is a surplus Press just before the Place
+        core = [x for x in labels if x != "move"]
+        assert core[0] == "pick" and core[-1] == "place" and core.count("press") >= 3, labels
+        surplus = labels.index("place") - 1
+        assert labels[surplus] == "press", labels
 
-        page.click("#btn-play")  # STOP REC: the pedal again
-        wait_state(page, "!s.recording")
-        t1 = next(m["t"] for m in reversed(states) if not m["recording"])
-        plan = ["move", "pick", "move", "press", "press", "place", "move"]
-        s.put(keys.GRAPH_FINAL, schema.encode(keys.GRAPH_FINAL, {
-            "demo_id": demo, "skills": skills_msg(demo, t0, t1, [(p, "final") for p in plan])}))
-        wait_state(page, "s.stored === 7 && s.demo === null")
-        assert "Demonstration recorded" in page.inner_text("#panel")
-        assert [node_colour(page, i) for i in range(7)] == [rgb("final")] * 7
-
-        # relabel the surplus Press (before Place) as Place, then RELOAD merges the two Places
+        # relabel the surplus Press as Place, then RELOAD merges the two Places
         page.click("#btn-edit")
         assert page.inner_text("#mode-badge") == "EDITING"
-        page.click(".node[data-index='4']")
+        page.click(f".node[data-index='{surplus}']")
         shot(page, "edit")
         page.click("#ed-relabel")
         page.click(".skill-choice[data-skill='place']")
-        wait_state(page, "s.nodes[4].label === 'place'")
+        wait_state(page, f"s.nodes[{surplus}].label === 'place'")
         page.click("#ed-done")
         page.click("#btn-reload")
-        wait_state(page, "s.stored === 6")
+        wait_state(page, f"s.stored === {n - 1}")
         page.wait_for_selector(".toast:has-text('1 repeated skill merged')")
-        assert [n["label"] for n in call(s, keys.GRAPH_CURRENT)["skills"]] == \
-            ["move", "pick", "move", "press", "place", "move"]
+        merged = labels[:surplus] + labels[surplus + 1:]
+        assert [x["label"] for x in call(s, keys.GRAPH_CURRENT)["skills"]] == merged
+        n -= 1
 
-        # play from the second skill: it is marked red while executed
+        # play from the second skill: the executor learns the skills from there, then runs; the one it
+        # executes is red
         page.click(".node[data-index='1']")
         page.click("#btn-play")
-        page.wait_for_selector(".node[data-index='1'][data-status='executing']")
-        assert executor.runs == [1]
+        page.wait_for_selector(".node[data-index='1'][data-status='executing']", timeout=30_000)
         assert node_colour(page, 1) == rgb("executing") and node_colour(page, 0) == rgb("final")
-        assert page.inner_text("#mode-badge") == "RUNNING" and "skill 2 of 6: Pick" in page.inner_text("#panel")
-        executor.status("running", 2)
-        page.wait_for_selector(".node[data-index='2'][data-status='executing']")
+        assert page.inner_text("#mode-badge") == "RUNNING"
+        assert f"skill 2 of {n}: {DISPLAY_NAMES[merged[1]]}" in page.inner_text("#panel")
         shot(page, "execute")
-        executor.status("done", 5)
-        page.wait_for_selector("#panel:has-text('Finished')")
+        page.wait_for_selector(".node[data-index='2'][data-status='executing']", timeout=30_000)
+        assert node_colour(page, 1) == rgb("final"), "done with the second skill, on to the third"
+        page.wait_for_selector("#panel:has-text('Finished')", timeout=60_000)
         assert page.locator(".node[data-status='executing']").count() == 0
+        ran = [m["skill_index"] for m in status if m["state"] == "running"]
+        assert ran == list(range(1, n)), "each skill from the second on was executed, in order"
+        assert call(s, keys.service_health("executor"))["learned_skills"] == n - 1
+
+        # again from the third skill (already learned), stopped: the executor says why it stands still
         page.click("#panel-actions >> text=MENU")
         page.click(".node[data-index='2']")
         page.click("#btn-play")
-        page.wait_for_selector(".node[data-index='2'][data-status='executing']")
-        page.click("#stop-run")  # STOP: the executor says why it stands still
+        page.wait_for_selector(".node[data-index='2'][data-status='executing']", timeout=15_000)
+        page.click("#stop-run")
         page.wait_for_selector("#panel:has-text('stopped on request')")
-        assert executor.runs == [1, 2] and page.locator(".node[data-status='executing']").count() == 0
+        assert page.locator(".node[data-status='executing']").count() == 0
         page.click("#panel-actions >> text=MENU")
 
         # delete from a skill (with the confirmation dialog), then undo
@@ -226,18 +237,25 @@ def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsett
         page.click("#confirm-ok")
         wait_state(page, "s.stored === 3")
         page.click("#ed-undo")
-        wait_state(page, "s.stored === 6")
-        assert len(call(s, keys.GRAPH_CURRENT)["skills"]) == 6
+        wait_state(page, f"s.stored === {n}")
+        assert [x["label"] for x in call(s, keys.GRAPH_CURRENT)["skills"]] == merged
 
         # EXIT saves: the task is there, and the page says so
         page.click("#btn-exit")
-        page.wait_for_selector("#dialog:has-text('6 skills')")
+        page.wait_for_selector(f"#dialog:has-text('{n} skills')")
         assert page.errors == []
 
 
-def test_bad_messages_from_the_page_are_shown_counted_and_change_nothing(cell, browser, zsettings):
-    gui: GuiService = cell["gui"]
+def skills_msg(demo: str, t0: float, t1: float, plan: list[tuple[str, str]]) -> list[dict[str, Any]]:
+    step = (t1 - t0) / len(plan)
+    return [{"index": i, "id": f"{demo}-{i}", "label": label, "t_start": t0 + i * step, "t_end": t0 + (i + 1) * step,
+             "status": status, "demo_id": demo} for i, (label, status) in enumerate(plan)]
+
+
+def test_bad_messages_from_the_page_are_shown_counted_and_change_nothing(store_and_gui, browser, zsettings):
+    gui: GuiService = store_and_gui["gui"]
     with open_session(zsettings) as s:
+        # a stand-in for the segmenter (this test is about the page's bad messages): a two-skill graph/final
         s.put(keys.GRAPH_FINAL, schema.encode(keys.GRAPH_FINAL, {
             "demo_id": "d1", "skills": skills_msg("d1", 0.0, 3.0, [("move", "final"), ("press", "final")])}))
         page = open_page(browser, gui.web.url)
@@ -245,31 +263,17 @@ def test_bad_messages_from_the_page_are_shown_counted_and_change_nothing(cell, b
         rev = call(s, keys.GRAPH_CURRENT)["rev"]
         bad = ["not json", '{"op": "relabel", "index": 0, "label": "dance", "rev": 1, "id": "x"}',
                '{"op": "delete_from", "index": -1, "rev": 1, "id": "x"}', '{"op": "clear"}',
+               '{"op": "demonstrate", "scenario": "stamping", "forceful_setdown": 2}',
                '{"op": "relabel", "index": 0, "label": "press", "rev": 999, "id": "x"}']
         for text in bad:
             page.evaluate("t => window.intap.sendRaw(t)", text)
         page.wait_for_selector(".toast.error:has-text('bad request')")
         page.wait_for_selector(".toast.error:has-text('changed meanwhile')")
         health = call(s, keys.service_health("gui"))
-        assert health["counters"]["rejected.ws"] == 4
+        assert health["counters"]["rejected.ws"] == 5
         assert health["counters"]["refused.relabel"] == 1
         after = call(s, keys.GRAPH_CURRENT)
         assert after["rev"] == rev and [k["label"] for k in after["skills"]] == ["move", "press"]
-
-
-def test_the_simulated_person_demonstrates_a_scenario_from_the_picker(cell, browser):
-    page = open_page(browser, cell["gui"].web.url)
-    wait_state(page, "s.services.sim && s.scenarios.length > 0")
-    page.click("#btn-play")
-    page.select_option("#sim-scenario", "stamping-incorrect")
-    page.fill("#sim-seed", "3")
-    page.dispatch_event("#sim-seed", "change")
-    page.click("#sim-go")
-    wait_state(page, "s.teaching && s.teaching.scenario === 'stamping-incorrect' && s.teaching.seed === 3")
-    assert "simulated person is demonstrating" in page.inner_text("#panel")
-    wait_state(page, "s.recording")
-    page.wait_for_selector(".toast:has-text('finished the demonstration')", timeout=60_000)
-    wait_state(page, "!s.recording && s.teaching === null && s.demo_id.startsWith('sim-stamping-incorrect-3')")
 
 
 @pytest.fixture

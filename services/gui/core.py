@@ -63,7 +63,8 @@ class GuiState:
     recording: bool = False
     demo_id: str = ""
     executor: dict[str, Any] = field(default_factory=lambda: {"state": "idle", "skill_index": -1})
-    teaching: dict[str, Any] | None = None  # {scenario, seed} while the simulated person demonstrates
+    #: {scenario, seed[, forceful_setdown]} while the simulated person demonstrates
+    teaching: dict[str, Any] | None = None
     services: dict[str, bool] = field(default_factory=lambda: dict.fromkeys(SERVICE_NAMES, False))
     scenarios: list[dict[str, str]] = field(default_factory=list)  # [{name, description}] in simulation
 
@@ -200,8 +201,14 @@ def _scenario(v: Any, where: str) -> str:
     return v
 
 
+def _share(v: Any, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v <= 1.0:
+        raise CommandError(f"{where} must be a number 0..1, got {v!r}")
+    return float(v)
+
+
 _FIELD_CHECKS = {"index": _index, "from_index": _optional_index, "label": _label, "rev": _index, "id": _key,
-                 "seed": _seed, "scenario": _scenario}
+                 "seed": _seed, "scenario": _scenario, "forceful_setdown": _share}
 #: op -> (required fields, optional fields); every op may carry `req`
 COMMANDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "relabel": (("index", "label", "rev", "id"), ()),
@@ -215,7 +222,9 @@ COMMANDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "play": (("rev",), ("from_index",)),  # execute the stored graph
     "stop": ((), ()),  # stop the execution
     "pedal": ((), ()),  # press the teach pedal (start/stop recording)
-    "demonstrate": (("scenario",), ("seed",)),  # simulation: the simulated person demonstrates
+    #: simulation: the simulated person demonstrates; `forceful_setdown` (0..1, the teacher knob) is how often
+    #: they push a set-down into the table (a surplus Press before the Place)
+    "demonstrate": (("scenario",), ("seed", "forceful_setdown")),
     "exit": ((), ()),
 }
 #: commands that change the stored graph at a position of the page's view, which must be current

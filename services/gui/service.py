@@ -218,6 +218,8 @@ class GuiService(Service):
         if a["scenario"] not in {s["name"] for s in self.state.scenarios}:
             raise core.CommandError(f"Unknown demonstration {a['scenario']!r}.")
         request = {"scenario": a["scenario"], "seed": a.get("seed", 0)}
+        if "forceful_setdown" in a:  # a teacher knob (the sim then takes the default of the others)
+            request["forceful_setdown"] = a["forceful_setdown"]
         self.state.teaching = request
         self._dirty = True
         threading.Thread(target=self._ask_teacher, args=(request,), name="gui-teacher", daemon=True).start()

@@ -22,7 +22,7 @@ let recorded = false; // a recording ended in teach mode: offer what to do next
 let exited = false;
 let panelKey = "";
 let retryMs = 500;
-const sim = { scenario: null, seed: 0 };
+const sim = { scenario: null, seed: 0, forceful: false };
 
 // ---- small helpers ------------------------------------------------------------------------------------
 function el(tag, props = {}, children = []) {
@@ -332,9 +332,15 @@ function simBox() {
   select.addEventListener("change", () => { sim.scenario = select.value; });
   const seed = el("input", { id: "sim-seed", type: "number", min: "0", value: String(sim.seed), "aria-label": "seed" });
   seed.addEventListener("change", () => { sim.seed = Math.max(0, parseInt(seed.value, 10) || 0); });
+  // the teacher knob forceful_setdown: every set-down pushed into the table (a surplus Press before the Place)
+  const forceful = el("input", { id: "sim-forceful", type: "checkbox", title: "pushes every set-down into the table" });
+  forceful.checked = sim.forceful;
+  forceful.addEventListener("change", () => { sim.forceful = forceful.checked; });
+  const go = () => send("demonstrate", sim.forceful ? { scenario: sim.scenario, seed: sim.seed, forceful_setdown: 1.0 }
+    : { scenario: sim.scenario, seed: sim.seed });
   return el("div", { className: "sim" }, [el("label", { text: "Simulated person:" }), select, el("label", { text: "seed" }), seed,
-    el("button", { className: "act primary", id: "sim-go", text: "DEMONSTRATE",
-      onclick: () => send("demonstrate", { scenario: sim.scenario, seed: sim.seed }) })]);
+    el("label", { className: "check" }, [forceful, document.createTextNode("forceful set-downs")]),
+    el("button", { className: "act primary", id: "sim-go", text: "DEMONSTRATE", onclick: go })]);
 }
 
 function renderPanel() {
