@@ -44,6 +44,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 class SpanError:
     """One announced tool span against the estimate at its middle."""
 
+    demo_id: str
     truth_name: str
     mass_rel_error: float  # (estimate - truth) / truth
     com_error_m: float  # |estimate - truth|
@@ -59,7 +60,7 @@ def truth_errors(rec: Recording, announced: Sequence[tuple[float, dict[str, Any]
         t1 = truth[i + 1][0] if i + 1 < len(truth) else rec.ft_t[-1]
         k = max(0, int(np.searchsorted(est_t, 0.5 * (t0 + t1), side="right")) - 1)
         e = announced[k][1]
-        out.append(SpanError(tool["name"], e["mass"] / tool["mass"] - 1,
+        out.append(SpanError(str(rec.meta.get("demo_id", "")), tool["name"], e["mass"] / tool["mass"] - 1,
                              float(np.linalg.norm(np.subtract(e["com"], tool["com"]))), e["name"]))
     return out
 
@@ -146,6 +147,10 @@ def _eval(args: argparse.Namespace) -> int:
                                                zip(errors, base_name, strict=True) if b])),
         "held_object_spans_unknown": float(np.mean([e.recognised == "unknown" for e, b in
                                                     zip(errors, base_name, strict=True) if not b])),
+        "worst": [{"demo": e.demo_id, "tool": e.truth_name, "mass_rel_error": round(e.mass_rel_error, 4),
+                   "com_error_mm": round(e.com_error_m * 1000, 1), "recognised": e.recognised}
+                  for e in sorted(errors, key=lambda e: -max(abs(e.mass_rel_error) / 0.03,
+                                                             e.com_error_m / 0.005))[:8]],
         "segmentation": {
             "announced": {"f1_strict": rep_a["f1_strict"], "mean_diagonal": rep_a["mean_diagonal"]},
             "estimated": {"f1_strict": rep_b["f1_strict"], "mean_diagonal": rep_b["mean_diagonal"]}},

@@ -53,9 +53,11 @@ OUTLIER_SIGMA = 4.0
 OUTLIER_FLOOR = (0.15, 0.01)  # N, Nm: residuals below these are never outliers (noise, small dynamics)
 #: a still window whose apparent mass differs more from its span's median is a contact, not a rest
 CONSENSUS_KG = 0.05
-#: adjacent spans are the same payload when their masses differ by less than this many std (and 10 g)
-SAME_MASS_SIGMA = 5.0
+#: two spans carry the same payload when their masses differ by less than 10 g plus 3 std, and never
+#: when by more than 30 g (a poorly determined span must not swallow a held object)
+SAME_MASS_SIGMA = 3.0
 SAME_MASS_MIN = 0.01  # kg
+SAME_MASS_MAX = 0.03  # kg
 #: the gripper's width changing faster than this (1/s of the full stroke) is a gripper motion
 WIDTH_RATE_MAX = 0.25
 #: samples of a still window on the 50 Hz grid (0.2 s: ordinary demonstrations rest only briefly)
@@ -196,11 +198,12 @@ def _tilt_spread_deg(gravity: np.ndarray) -> float:
 
 
 def _weight_consensus(windows: StillWindows) -> np.ndarray:
-    """Windows in free space by their apparent mass |f| / |g|: a contact (a Press is still too) changes the
-    force by newtons, far more than bias or tilt do. Per span, the windows within `CONSENSUS_KG` of the
-    first window's apparent mass (the person lifts after a Pick and moves away after a Place before any
-    contact) if at least two are, else of the most common apparent mass."""
-    apparent = np.linalg.norm(windows.wrench[:, :3], axis=1) / np.linalg.norm(windows.gravity, axis=1)
+    """Windows in free space by their apparent mass f.g / |g|^2 (signed: a hard press can reverse the
+    force): a contact (a Press is still too) changes the force by newtons, far more than bias or tilt do.
+    Per span, the windows within `CONSENSUS_KG` of the first window's apparent mass (the person lifts
+    after a Pick and moves away after a Place before any contact) if at least two are, else of the most
+    common apparent mass."""
+    apparent = np.sum(windows.wrench[:, :3] * windows.gravity, axis=1) / np.sum(windows.gravity**2, axis=1)
     keep = np.zeros(len(windows), bool)
     for k in np.unique(windows.span):
         idx = np.flatnonzero(windows.span == k)
@@ -342,7 +345,8 @@ def _same_payload_pair(fit: StaticFit) -> tuple[int, int] | None:
             a, b = fit.loads[i], fit.loads[j]
             dm = abs(a.mass - b.mass)
             z = dm / max(float(np.hypot(a.mass_std, b.mass_std)), 1e-12)
-            if (dm < SAME_MASS_MIN or z < SAME_MASS_SIGMA) and z < best_z:
+            sigma = float(np.hypot(a.mass_std, b.mass_std))
+            if dm < min(SAME_MASS_MIN + SAME_MASS_SIGMA * sigma, SAME_MASS_MAX) and z < best_z:
                 best, best_z = (i, j), z
     return best
 
