@@ -11,11 +11,19 @@ if [ ! -f "$_stamp" ]; then
         echo "intap: needs Python 3.11 (python3.11 on PATH); found: ${_py:-none}" >&2
         exit 1
     fi
-    echo "intap: setting up the environment in $INTAP_VENV (first run, about a minute)..." >&2
-    "$_py" -m venv "$INTAP_VENV"
-    "$INTAP_VENV/bin/python" -m pip install --quiet --disable-pip-version-check --upgrade pip >&2
-    "$INTAP_VENV/bin/python" -m pip install --quiet --disable-pip-version-check -r "$INTAP_ROOT/requirements.lock" >&2
-    "$INTAP_VENV/bin/python" -m pip install --quiet --disable-pip-version-check --no-deps -e "$INTAP_ROOT" >&2
+    echo "intap: setting up the environment in $INTAP_VENV (first run, a minute or two)..." >&2
+    _log="$INTAP_ROOT/.venv-setup.log"
+    _pip() { "$INTAP_VENV/bin/python" -m pip --disable-pip-version-check "$@" >>"$_log" 2>&1; }
+    : >"$_log"
+    if ! { "$_py" -m venv "$INTAP_VENV" >>"$_log" 2>&1 \
+           && _pip install --upgrade pip \
+           && _pip install -r "$INTAP_ROOT/requirements.lock" \
+           && _pip install --no-deps -e "$INTAP_ROOT"; }; then
+        tail -n 30 "$_log" >&2
+        echo "intap: setting up the environment failed; the whole log is in $_log" >&2
+        exit 1
+    fi
     rm -f "$INTAP_VENV"/.installed-*
     touch "$_stamp"
+    echo "intap: environment ready" >&2
 fi
