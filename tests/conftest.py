@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import socket
+import threading
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -36,3 +39,22 @@ def router() -> Iterator[str]:
 def zsettings(router: str) -> SessionSettings:
     """Client settings for the test router, in a namespace of the test's own."""
     return SessionSettings(mode="client", connect=[router], namespace="intap/test")
+
+
+@contextlib.contextmanager
+def serving(*services: Any) -> Iterator[tuple[Any, ...]]:
+    """Run services in threads of this process (each with its own Zenoh session); stop and join them after."""
+    started: list[tuple[Any, threading.Thread]] = []
+    try:
+        for svc in services:
+            th = threading.Thread(target=svc.run, kwargs={"install_signals": False}, daemon=True)
+            th.start()
+            started.append((svc, th))
+            assert svc.wait_ready(20), f"{svc.name} did not start"
+        yield services
+    finally:
+        for svc, _ in started:
+            svc.stop()
+        for svc, th in started:
+            th.join(15)
+            assert not th.is_alive(), f"{svc.name} did not stop"

@@ -9,7 +9,6 @@ payload on each of its keys, and the stored graph must be untouched.
 from __future__ import annotations
 
 import math
-import threading
 import time
 from typing import Any
 
@@ -23,6 +22,7 @@ from services.sensor_sim.service import SimService
 from shared import keys, schema
 from shared.service import call
 from shared.session import open_session
+from tests.conftest import serving
 
 SKILL = {"index": 0, "id": "a", "label": "move", "t_start": 0.0, "t_end": 1.0, "status": "final", "demo_id": "d"}
 #: one valid payload per key: the bad variants are made from it
@@ -84,16 +84,8 @@ def services(zsettings, tmp_path):
             ExecutorService(zsettings)]
     if DEFAULT_MODEL.is_file():
         svcs.append(SegmenterService(zsettings))
-    threads = [threading.Thread(target=s.run, kwargs={"install_signals": False}, daemon=True) for s in svcs]
-    for s, th in zip(svcs, threads, strict=True):
-        th.start()
-        assert s.wait_ready(20), s.name
-    yield svcs
-    for s in svcs:
-        s.stop()
-    for th in threads:
-        th.join(15)
-        assert not th.is_alive()
+    with serving(*svcs):
+        yield svcs
 
 
 def test_bad_payloads_on_every_subscribed_key_are_counted_and_harmless(services, zsettings):

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import contextlib
 import socket
-import threading
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -19,6 +18,7 @@ from services.sensor_sim.service import SimService
 from shared import keys, schema
 from shared.service import RemoteError, Service, call
 from shared.session import SessionSettings, open_session, router_settings
+from tests.conftest import serving
 
 SPEED = 4.0  # sim time per wall time
 #: four services share one process (and the GIL) on a busy 2-core machine: a stall of 100 ms (the default
@@ -30,15 +30,8 @@ KEEP = 4
 
 @contextlib.contextmanager
 def running(svc: Service) -> Iterator[Service]:
-    th = threading.Thread(target=svc.run, kwargs={"install_signals": False})
-    th.start()
-    assert svc.wait_ready()
-    try:
+    with serving(svc):
         yield svc
-    finally:
-        svc.stop()
-        th.join(10)
-        assert not th.is_alive()
 
 
 class StatusLog:

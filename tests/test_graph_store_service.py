@@ -20,20 +20,13 @@ from shared import keys, schema
 from shared.cli import main as intap
 from shared.service import RemoteError, call
 from shared.session import open_session
+from tests.conftest import serving
 
 
 @contextlib.contextmanager
 def running(zsettings, db) -> Iterator[GraphStoreService]:
-    svc = GraphStoreService(zsettings, StoreSettings(db=db, final_grace_s=0.5))
-    th = threading.Thread(target=svc.run, kwargs={"install_signals": False})
-    th.start()
-    assert svc.wait_ready()
-    try:
+    with serving(GraphStoreService(zsettings, StoreSettings(db=db, final_grace_s=0.5))) as (svc,):
         yield svc
-    finally:
-        svc.stop()
-        th.join(5)
-        assert not th.is_alive()
 
 
 @pytest.fixture

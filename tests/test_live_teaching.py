@@ -7,7 +7,6 @@ same messages, recorded here as they arrived.
 
 from __future__ import annotations
 
-import threading
 import time
 from typing import Any
 
@@ -21,41 +20,16 @@ from shared import keys, schema
 from shared.recording import Recording
 from shared.service import call
 from shared.session import open_session
+from tests.conftest import serving
 
 pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")
 
 
-class Running:
-    """Services in threads of this process, each with its own Zenoh session, stopped at the end."""
-
-    def __init__(self) -> None:
-        self.items: list[tuple[Any, threading.Thread]] = []
-
-    def start(self, svc: Any) -> Any:
-        th = threading.Thread(target=svc.run, kwargs={"install_signals": False}, daemon=True)
-        th.start()
-        assert svc.wait_ready(20), f"{svc.name} did not start"
-        self.items.append((svc, th))
-        return svc
-
-    def stop(self) -> None:
-        for svc, _ in self.items:
-            svc.stop()
-        for svc, th in self.items:
-            th.join(15)
-            assert not th.is_alive(), f"{svc.name} did not stop"
-
-
 @pytest.fixture
 def system(zsettings, tmp_path):
-    running = Running()
-    try:
-        running.start(GraphStoreService(zsettings, StoreSettings(db=tmp_path / "graph.db")))
-        seg = running.start(SegmenterService(zsettings))
-        running.start(SimService(zsettings, speed=8.0))
+    with serving(GraphStoreService(zsettings, StoreSettings(db=tmp_path / "graph.db")), SegmenterService(zsettings),
+                 SimService(zsettings, speed=8.0)) as (_, seg, _):
         yield seg
-    finally:
-        running.stop()
 
 
 def test_teaching_the_stamping_scenario_fills_the_store_and_online_equals_offline(system, zsettings):
@@ -115,26 +89,21 @@ def test_teaching_the_stamping_scenario_fills_the_store_and_online_equals_offlin
 
 
 def test_a_restarted_segmenter_goes_on_with_the_next_demonstration(zsettings, tmp_path):
-    running = Running()
     finals: list[dict[str, Any]] = []
-    try:
-        running.start(GraphStoreService(zsettings, StoreSettings(db=tmp_path / "graph.db")))
-        running.start(SimService(zsettings, speed=10.0))
-        first = running.start(SegmenterService(zsettings))
-        with open_session(zsettings) as s:
-            sub = s.declare_subscriber(keys.GRAPH_FINAL, lambda x: finals.append(
-                schema.decode(keys.GRAPH_FINAL, x.payload.to_bytes())))
-            call(s, keys.SIM_TEACHER, {"scenario": "stamping-incorrect", "seed": 1}, timeout=180)
-            _wait(lambda: len(finals) == 1)
-            first.stop()  # as if it crashed between demonstrations, then came back
-            running.start(SegmenterService(zsettings))
+    first = SegmenterService(zsettings)
+    with serving(GraphStoreService(zsettings, StoreSettings(db=tmp_path / "graph.db")),
+                 SimService(zsettings, speed=10.0), first), open_session(zsettings) as s:
+        sub = s.declare_subscriber(keys.GRAPH_FINAL, lambda x: finals.append(
+            schema.decode(keys.GRAPH_FINAL, x.payload.to_bytes())))
+        call(s, keys.SIM_TEACHER, {"scenario": "stamping-incorrect", "seed": 1}, timeout=180)
+        _wait(lambda: len(finals) == 1)
+        first.stop()  # as if it crashed between demonstrations, then came back
+        with serving(SegmenterService(zsettings)):
             reply = call(s, keys.SIM_TEACHER, {"scenario": "stamping-incorrect", "seed": 2}, timeout=180)
             _wait(lambda: len(finals) == 2)
             _wait(lambda: len({x["demo_id"] for x in call(s, keys.GRAPH_CURRENT)["skills"]}) == 2)
             graph = call(s, keys.GRAPH_CURRENT)
-            sub.undeclare()
-    finally:
-        running.stop()
+        sub.undeclare()
     assert finals[1]["demo_id"] == reply["demo_id"] != finals[0]["demo_id"]
     # the store appended the second demonstration after the first (teaching continues from the end)
     assert [x["demo_id"] for x in graph["skills"]] == (
