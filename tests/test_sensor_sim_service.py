@@ -15,20 +15,15 @@ from services.sensor_sim.service import SimService
 from shared import keys, schema
 from shared.service import RemoteError, alive_services, call
 from shared.session import open_session
+from tests.conftest import serving
 
 SERVICE_CMD = [sys.executable, "-c", "import sys; from shared.cli import main; sys.exit(main())"]
 
 
 @pytest.fixture
 def sim(zsettings):
-    svc = SimService(zsettings, speed=4.0)
-    th = threading.Thread(target=svc.run, kwargs={"install_signals": False})
-    th.start()
-    assert svc.wait_ready()
-    yield svc
-    svc.stop()
-    th.join(10)
-    assert not th.is_alive()
+    with serving(SimService(zsettings, speed=4.0)) as (svc,):
+        yield svc
 
 
 class Collector:

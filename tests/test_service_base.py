@@ -11,6 +11,7 @@ import pytest
 from shared import keys, schema
 from shared.service import QueryError, RemoteError, Service, alive_services, call
 from shared.session import open_session
+from tests.conftest import serving
 
 
 class Echo(Service):
@@ -29,14 +30,8 @@ class Echo(Service):
 
 @pytest.fixture
 def echo(zsettings):
-    svc = Echo(zsettings)
-    th = threading.Thread(target=svc.run, kwargs={"install_signals": False})
-    th.start()
-    assert svc.wait_ready()
-    yield svc
-    svc.stop()
-    th.join(5)
-    assert not th.is_alive()
+    with serving(Echo(zsettings)) as (svc,):
+        yield svc
 
 
 def wait_for(cond, timeout=3.0):
