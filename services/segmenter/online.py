@@ -49,7 +49,7 @@ from services.segmenter.semantic import (
     fill_gaps,
 )
 from shared import keys
-from shared.recording import NO_GRIPPER_STATUS, NO_GRIPPER_WIDTH
+from shared.recording import NO_GRIPPER_STATUS, NO_GRIPPER_WIDTH, Recording
 from shared.skills import CONTACT, GRIPPER_SKILLS, is_contact
 
 #: the contact guess looks at most this far back (samples)
@@ -303,6 +303,19 @@ class OnlineSegmenter:
         self._skills = skills
         self.rev += 1
         return OnlineUpdate(self.rev, skills)
+
+    def recording(self, t_end: float | None = None) -> Recording:
+        """The raw samples taken in so far (up to `t_end`), as the Recording the offline segmenter reads."""
+        end = np.inf if t_end is None else t_end
+
+        def upto(rows: _Rows) -> np.ndarray:
+            v = rows.view
+            return v[v[:, 0] <= end] if len(v) else v
+
+        ft, pose = upto(self._ft), upto(self._pose)
+        grip = upto(self._grip) if self.has_gripper else np.empty((0, 3))
+        tools = [(t, {"mass": m, "com": c.tolist()}) for t, m, c in self._tools if t <= end]
+        return Recording(ft[:, 0], ft[:, 1:], pose[:, 0], pose[:, 1:], grip[:, 0], grip[:, 1:], tools=tools)
 
     def finish(self) -> Segmentation:
         """The end of the demonstration: the whole combined result, equal to the offline one."""

@@ -21,7 +21,6 @@ from services.segmenter.core import segment_recording
 from services.segmenter.model import SegmentationModel, load_model
 from services.segmenter.online import OnlineSegmenter
 from shared import keys
-from shared.recording import Recording
 from shared.service import Service
 from shared.session import SessionSettings, settings_from_args
 
@@ -51,8 +50,6 @@ class _Demo:
         self.ended_at = 0.0  # monotonic time the end was heard of
         self.online = OnlineSegmenter(model, has_gripper=gripper)
         self.last_t: dict[str, float] = {}
-        #: what was pushed, for the rare end where samples past the end came before the end was heard of
-        self.pushed: list[tuple[str, dict[str, Any]]] = []
 
 
 class SegmenterService(Service):
@@ -136,7 +133,6 @@ class SegmenterService(Service):
             self.counters[f"rejected.{key}.segmenter"] += 1
             self.log.warning("sample refused by the segmenter: %s", e)
             return
-        d.pushed.append((key, msg if "t" in msg else {**msg, "t": t}))
         if "t" in msg:
             d.last_t[key] = msg["t"]
         if update is not None:
@@ -161,8 +157,7 @@ class SegmenterService(Service):
             if any(t > d.t1 for t in d.last_t.values()):
                 # samples past the end arrived before teach/state said so (Zenoh keeps no order across keys):
                 # the demonstration is what lies inside its span, segmented by the same core
-                span = [(k, m) for k, m in d.pushed if m["t"] <= d.t1]
-                seg = segment_recording(Recording.from_messages(span), self.model)
+                seg = segment_recording(d.online.recording(d.t1), self.model)
                 self.counters["demos_trimmed"] += 1
             else:
                 seg = d.online.finish()
