@@ -16,7 +16,7 @@ from typing import Any
 
 from shared import keys, schema
 from shared.cli import CliError
-from shared.service import RemoteError, Service, alive_services, call
+from shared.service import RemoteError, Service, alive_services, call, subscribe_valid
 from shared.session import add_zenoh_args, open_session, router_settings, settings_from_args
 
 log = logging.getLogger("intap")
@@ -218,14 +218,7 @@ def _teach(args: argparse.Namespace) -> int:
 
 def _latest_teach_state(session: Any, wait: float = 1.5) -> dict[str, Any] | None:
     got: list[dict[str, Any]] = []
-
-    def on(sample: Any) -> None:
-        try:
-            got.append(schema.decode(keys.TEACH_STATE, sample.payload.to_bytes()))
-        except schema.SchemaError:
-            pass
-
-    sub = session.declare_subscriber(keys.TEACH_STATE, on)
+    sub = subscribe_valid(session, keys.TEACH_STATE, got.append)
     end = time.monotonic() + wait
     while not got and time.monotonic() < end:
         time.sleep(0.05)

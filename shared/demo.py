@@ -18,10 +18,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from shared import keys, schema
+from shared import keys
 from shared.cli import CliError
 from shared.cli_main import SERVICE_CMD
-from shared.service import RemoteError, alive_services, call
+from shared.service import RemoteError, alive_services, call, subscribe_valid
 from shared.session import SessionSettings, open_session, router_settings
 from shared.skills import DISPLAY_NAMES, PLACE, PRESS
 
@@ -147,17 +147,13 @@ def _teach(demo: Demo, s: Any, args: argparse.Namespace) -> dict[str, Any]:
     time.sleep(1.0)
     shown: list[str] = []
 
-    def on_preliminary(sample: Any) -> None:
-        try:
-            msg = schema.decode(keys.GRAPH_PRELIMINARY, sample.payload.to_bytes())
-        except schema.SchemaError:
-            return
+    def on_preliminary(msg: dict[str, Any]) -> None:
         line = _line(msg["skills"])
         if not shown or line != shown[-1]:
             shown.append(line)
             demo.say(f"live graph: {line}")
 
-    sub = s.declare_subscriber(keys.GRAPH_PRELIMINARY, on_preliminary)
+    sub = subscribe_valid(s, keys.GRAPH_PRELIMINARY, on_preliminary)
     demo.say("the simulated person demonstrates the stamping task (with a forceful set-down)...")
     try:
         reply = call(s, keys.SIM_TEACHER, {"scenario": "stamping", "seed": args.seed, "forceful_setdown": 1.0},
@@ -204,15 +200,9 @@ def _correct(demo: Demo, s: Any) -> dict[str, Any]:
 def _execute(demo: Demo, s: Any) -> dict[str, Any]:
     statuses: list[dict[str, Any]] = []
 
-    def on_status(sample: Any) -> None:
-        try:
-            statuses.append(schema.decode(keys.EXECUTOR_STATUS, sample.payload.to_bytes()))
-        except schema.SchemaError:
-            pass
-
     demo.start("record-exec", "record", "--out", str(demo.out / "execution.mcap"), "--connect", demo.endpoint,
                "--namespace", NAMESPACE, background=True)
-    sub = s.declare_subscriber(keys.EXECUTOR_STATUS, on_status)
+    sub = subscribe_valid(s, keys.EXECUTOR_STATUS, statuses.append)
     time.sleep(1.0)
     try:
         call(s, keys.EXECUTOR_RUN, {"from_index": 0}, timeout=10)

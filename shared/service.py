@@ -361,6 +361,20 @@ def call(session: zenoh.Session, key: str, args: dict[str, Any] | None = None,
     raise RemoteError("no_reply", f"no reply on {key} within {timeout:g} s (is the service running?)")
 
 
+def subscribe_valid(session: zenoh.Session, key: str, on_msg: Callable[[dict[str, Any]], None]) -> Any:
+    """Client side: call `on_msg(msg)` with each payload on `key` that passes its schema (others are skipped).
+
+    Returns the subscriber (undeclare it when done). The callback runs on Zenoh's thread: keep it short.
+    """
+    def on_sample(sample: zenoh.Sample) -> None:
+        try:
+            msg = schema.decode(key, sample.payload.to_bytes())
+        except schema.SchemaError:
+            return
+        on_msg(msg)
+    return session.declare_subscriber(key, on_sample)
+
+
 def alive_services(session: zenoh.Session, timeout: float = 1.0) -> list[str]:
     """Names of the services whose liveliness token is present now."""
     names = []
