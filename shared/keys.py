@@ -18,6 +18,7 @@ GRAPH_CURRENT = "graph/current"
 GRAPH_EDIT = "graph/edit"  # graph/edit/<op>
 GRAPH_QUESTIONS = "graph/questions"
 GRAPH_ANSWER = "graph/answer"  # graph/answer/<id>
+GRAPH_LABELLED = "graph/labelled"
 SKILLS = "skills"  # skills/<index>
 EXECUTOR_RUN = "executor/run"
 EXECUTOR_STOP = "executor/stop"

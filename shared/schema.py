@@ -145,6 +145,35 @@ SKILL = Schema(
 )
 SKILL_LIST = list_of(SKILL, 100_000)
 
+
+def scores_map(max_len: int = 32) -> Check:
+    """A map of names (skill ids, answer options) to scores in [0, 1]."""
+    unit = number(0.0, 1.0)
+
+    def check(v: Any, where: str) -> dict[str, float]:
+        if not isinstance(v, Mapping) or len(v) > max_len:
+            raise SchemaError(f"{where}: expected a map of at most {max_len} names to scores")
+        return {text(64)(k, f"{where} key"): unit(x, f"{where}.{k}") for k, x in v.items()}
+    return check
+
+
+#: one active-learning question (`graph/questions`); `skill_index` is -1 once its skill left the graph
+QUESTION = Schema(
+    {
+        "id": text(128),
+        "kind": one_of("label", "merge"),
+        "skill_index": integer(-1, 100_000),
+        "skill_id": text(),
+        "demo_id": text(),
+        "options": list_of(text(64), 32),
+        "scores": scores_map(),
+        "state": one_of("open", "answered", "withdrawn"),
+        "text": text(512),
+    },
+    optional={"label": one_of(*SKILLS), "t_start": TIME, "t_end": TIME, "benefit": number(0.0, 1.0),
+              "choice": text(64)},
+)
+
 #: key -> schema of its payload (keys relative to the cell namespace)
 SCHEMAS: dict[str, Schema] = {
     keys.ROBOT_FT: Schema({"t": TIME, "f": vector(3), "tau": vector(3)}),
@@ -173,6 +202,15 @@ SCHEMAS: dict[str, Schema] = {
     keys.EXECUTOR_STATUS: Schema(
         {"t": TIME, "state": one_of("idle", "learning", "running", "done", "error")},
         optional={"skill_index": integer(-1), "label": text(), "message": text(1024)},
+    ),
+    keys.GRAPH_QUESTIONS: QUESTION,
+    # the arguments of the queryable graph/answer/<id> (`id`: the optional idempotency key)
+    keys.GRAPH_ANSWER: Schema({"choice": text(64)}, optional={"id": text(128)}),
+    # one confirmed label from an answer: the span [t_start, t_end] of skill `skill_id` is `label`
+    keys.GRAPH_LABELLED: Schema(
+        {"question_id": text(128), "demo_id": text(), "skill_id": text(), "label": one_of(*SKILLS),
+         "t_start": TIME, "t_end": TIME},
+        optional={"kind": one_of("label", "merge"), "choice": text(64)},
     ),
     keys.SIM_TRUTH: Schema({"label": one_of(*SKILLS), "t_start": TIME, "t_end": TIME}),
     keys.SIM_TEACHER: Schema({"scenario": text()}, optional={"seed": integer(0, 2**32 - 1)}, extra=True),

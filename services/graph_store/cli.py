@@ -1,4 +1,5 @@
-"""`intap graph ...`: show and edit the stored task graph through the graph-store service over Zenoh."""
+"""`intap graph ...` and `intap ask`: show and edit the stored task graph, list and answer the active-learning
+questions, through the graph-store service over Zenoh."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ import time
 import uuid
 from typing import Any
 
+from services.graph_store import ask
+from services.graph_store.questions import MERGE_OPTIONS
 from shared import keys
 from shared.cli import CliError
 from shared.service import RemoteError, call
@@ -55,6 +58,18 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     for name, text in (("undo", "undo the last change"), ("redo", "redo the last undone change")):
         a = action(name, text)
         a.set_defaults(func=_edit, op=name)
+
+    a = sub.add_parser("ask", help="list the open questions of active learning, or answer one",
+                       description="Without arguments: list the open questions. With ID CHOICE: answer one "
+                                   "(ID: the id or a unique start of it; CHOICE: one of its options).")
+    add_zenoh_args(a)
+    a.add_argument("id", nargs="?", metavar="ID", help="the question to answer")
+    a.add_argument("choice", nargs="?", metavar="CHOICE", help="merge / keep, or a skill id or display name")
+    a.add_argument("--json", action="store_true", help="print {questions: [...]} or the answer's reply")
+    a.add_argument("--wait", type=float, nargs="?", const=30.0, metavar="S",
+                   help="list once a question is open, waiting up to S seconds (default 30)")
+    a.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the store")
+    a.set_defaults(func=_ask)
 
 
 def skill_id(text: str) -> str:
@@ -113,4 +128,65 @@ def _show(args: argparse.Namespace) -> int:
         except RemoteError as e:
             raise CliError(f"graph show: {e.message}") from None
     print(json.dumps(graph, indent=2) if args.json else format_table(graph))
+    return 0
+
+
+def format_questions(questions: list[dict[str, Any]]) -> str:
+    """The open questions as a table: short id, kind, skill index and label, options, the question."""
+    if not questions:
+        return "no open questions"
+    rows = [f"{'id':<8}  {'kind':<5} {'skill':>5}  {'label':<12} {'options':<28} question"]
+    for q in questions:
+        options = " | ".join(f"{o} {q['scores'][o]:.2f}" if o in q["scores"] else o for o in q["options"])
+        rows.append(f"{q['id'][:8]:<8}  {q['kind']:<5} {q['skill_index']:>5}  "
+                    f"{DISPLAY_NAMES.get(q.get('label', ''), q.get('label', '')):<12} {options:<28} {q['text']}")
+    rows.append(f"{len(questions)} open; answer with: intap ask ID CHOICE")
+    return "\n".join(rows)
+
+
+def _resolve(questions: list[dict[str, Any]], given: str) -> dict[str, Any] | None:
+    """The open question whose id is `given` or starts with it (CliError if that is ambiguous)."""
+    found = [q for q in questions if q["id"] == given] or [q for q in questions if q["id"].startswith(given)]
+    if len(found) > 1:
+        raise CliError(f"ask: {given!r} fits {len(found)} questions; give more of the id")
+    return found[0] if found else None
+
+
+def _choice(question: dict[str, Any] | None, text: str) -> str:
+    """The option meant by `text`: merge/keep as given, a label question's skill by id or display name."""
+    if question is None or tuple(question["options"]) == MERGE_OPTIONS or text in question["options"]:
+        return text
+    try:
+        return skill_id(text)
+    except CliError:
+        raise CliError(f"ask: {text!r} is not an option; options: {', '.join(question['options'])}") from None
+
+
+def _ask(args: argparse.Namespace) -> int:
+    if args.id is not None and args.choice is None:
+        raise CliError("ask: give the CHOICE too (intap ask ID CHOICE), or no ID to list the questions")
+    if args.id is not None and args.wait is not None:
+        raise CliError("ask: --wait lists questions; it does not go with ID CHOICE")
+    with open_session(args) as s:
+        try:
+            if args.id is None:
+                if args.wait is not None:
+                    try:
+                        ask.wait_question(s, timeout=args.wait)
+                    except TimeoutError as e:
+                        raise CliError(f"ask: {e}") from None
+                questions = ask.open_questions(s, timeout=args.timeout)
+                print(json.dumps({"questions": questions}, indent=2) if args.json else format_questions(questions))
+                return 0
+            question = _resolve(ask.open_questions(s, timeout=args.timeout), args.id)
+            reply = ask.answer(s, question["id"] if question else args.id, _choice(question, args.choice),
+                               timeout=args.timeout)
+        except RemoteError as e:
+            raise CliError(f"ask: {e.message}") from None
+    if args.json:
+        print(json.dumps(reply, indent=2))
+    else:
+        q = reply["question"]
+        print(f"question {q['id'][:8]} answered {q.get('choice')!r}; graph rev {reply['rev']}"
+              + ("" if reply.get("changed") else " (graph unchanged)"))
     return 0

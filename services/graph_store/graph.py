@@ -179,6 +179,26 @@ def merge(graph: Graph) -> Edit:
     return _change(graph, Splice(first, graph[first:last_new + tail], tuple(merged[first:last_new])))
 
 
+def merge_into(graph: Graph, index: int, into: int) -> Edit:
+    """Absorb skill `index` into its neighbour `into` (index +- 1): relabel it as the neighbour and merge the
+    run of consecutive skills that then share that label, as one change (the surplus-Press correction of
+    thesis section 4.4: relabel, then RELOAD, here only around this skill). The merged skill keeps the
+    neighbour's id (the press is absorbed into it), spans the run and holds its data blocks in order."""
+    _check_index(graph, index)
+    _check_index(graph, into)
+    if abs(index - into) != 1:
+        raise EditError("bad_index", f"skill {into} is not next to skill {index}")
+    label = graph[into].label
+    relabelled = graph[:index] + (replace(graph[index], label=label),) + graph[index + 1:]
+    lo, hi = min(index, into), max(index, into) + 1
+    while lo > 0 and relabelled[lo - 1].label == label:
+        lo -= 1
+    while hi < len(relabelled) and relabelled[hi].label == label:
+        hi += 1
+    merged = replace(merge_run(relabelled[lo:hi]), id=graph[into].id, label=label)
+    return _change(graph, Splice(lo, graph[lo:hi], (merged,)))
+
+
 # ---- wire arguments (a msgpack map merged with selector parameters, whose values are strings) ---------
 def parse_index(value: Any, name: str = "index") -> int:
     """A non-negative integer, or its decimal text from a selector ("3"); refuses "abc", -1, 2.5, True."""

@@ -1,7 +1,11 @@
 """The graph-store service: Zenoh wiring of the stored task graph (ARCHITECTURE.md section 3).
 
 Queryables `graph/current`, `graph/edit/<op>` and `skills/<index>`; `graph/current` is also published
-after every change (and once at start). The robot streams of a demonstration (by time: from its
+after every change (and once at start). Active learning (issue 8, `questions.py`): when a demonstration is
+appended, the questions about it are stored with it and published on `graph/questions`, one message per
+state change (open, answered, withdrawn); `graph/questions` is also a queryable giving the open ones;
+`graph/answer/<id>` answers one (its edit is one undoable change) and publishes the confirmed label on
+`graph/labelled`. The robot streams of a demonstration (by time: from its
 `teach/state` recording=true to recording=false, since Zenoh keeps the order per key only) are buffered;
 when `graph/final` for that demo arrives and the streams have passed its end, its skills are appended
 with their slices of the samples. All logic is in `graph.py`, `store.py` and `samples.py`.
@@ -18,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from services.graph_store import graph as g
+from services.graph_store import questions as qs
 from services.graph_store import samples as smp
 from services.graph_store.store import GraphStore
 from shared import keys
@@ -44,6 +49,8 @@ class StoreSettings:
     keep_unfinished_s: float = 300.0  # a recorded demo whose graph/final never comes is dropped after this
     max_samples: int = 1_000_000  # per stream and demonstration, 33 min at 500 Hz (--max-samples)
     preroll: int = 3000  # latest robot samples kept outside recordings (a teach/state may come late)
+    ask_margin: float = qs.ASK_MARGIN  # label questions when the top two scores are closer than this
+    max_questions: int = qs.MAX_PER_DEMO  # questions per demonstration, 0: ask none (--max-questions)
 
 
 class GraphStoreService(Service):
@@ -69,12 +76,17 @@ class GraphStoreService(Service):
                             help="undo steps kept (default %(default)s)")
         parser.add_argument("--max-samples", type=int, default=d.max_samples,
                             help="samples buffered per stream and demonstration (default %(default)s)")
+        parser.add_argument("--max-questions", type=int, default=d.max_questions,
+                            help="active-learning questions per demonstration, 0: none (default %(default)s)")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> GraphStoreService:
         if args.history_limit < 1 or args.max_samples < 1:
             raise ValueError("--history-limit and --max-samples must be at least 1")
-        store = StoreSettings(history_limit=args.history_limit, max_samples=args.max_samples)
+        if args.max_questions < 0:
+            raise ValueError("--max-questions must be 0 or more")
+        store = StoreSettings(history_limit=args.history_limit, max_samples=args.max_samples,
+                              max_questions=args.max_questions)
         if args.db is not None:
             store.db = args.db
         return cls(settings_from_args(args), store)
@@ -91,6 +103,8 @@ class GraphStoreService(Service):
         self.queryable(keys.GRAPH_CURRENT, self.query_current)
         self.queryable(keys.edit("*"), self.query_edit)
         self.queryable(keys.skill("*"), self.query_skill)
+        self.queryable(keys.GRAPH_QUESTIONS, self.query_questions)
+        self.queryable(keys.answer("*"), self.query_answer)
         self.publish(keys.GRAPH_CURRENT, self.store.current())
 
     def teardown(self) -> None:
@@ -109,6 +123,7 @@ class GraphStoreService(Service):
             "buffered_samples": sum(map(len, self.buffers.values())),
             "awaiting_final": sorted(self.ended),
             "pending_final": sorted(self.pending),
+            "open_questions": len(st.open) if st else None,
         }
 
     # ---- samples of demonstrations ---------------------------------------------------------------
@@ -182,12 +197,19 @@ class GraphStoreService(Service):
         else:
             rec = buf.recording()
             parts = [smp.slice_samples(rec, s["t_start"], s["t_end"]) for s in skills]
-        reply = self.store.append_demo(demo, skills, parts)
-        self.log.info("demonstration %s: %d skills appended (rev %d)", demo, len(skills), reply["rev"])
+        cfg = self.store_settings
+        reply = self.store.append_demo(demo, skills, parts,
+                                       lambda new: qs.ask(new, demo, cfg.ask_margin, cfg.max_questions))
+        self.log.info("demonstration %s: %d skills appended (rev %d), %d questions", demo, len(skills),
+                      reply["rev"], len(self.store.changes))
         self._published()
 
-    def _published(self) -> None:
-        self.publish(keys.GRAPH_CURRENT, self.store.current())
+    def _published(self, graph: bool = True) -> None:
+        """Publish the graph (after a change) and the question state changes."""
+        if graph:
+            self.publish(keys.GRAPH_CURRENT, self.store.current())
+        for q in self.store.take_changes():
+            self.publish(keys.GRAPH_QUESTIONS, q)
 
     # ---- queries ---------------------------------------------------------------------------------
     def _refuse(self, e: g.EditError) -> QueryError:
@@ -208,6 +230,26 @@ class GraphStoreService(Service):
             raise self._refuse(e) from None
         if reply["changed"]:
             self._published()
+        return reply
+
+    def query_questions(self, args: dict[str, Any], key: str) -> dict[str, Any]:
+        """`{questions: [the open questions]}` for late joiners (the page, `intap ask`)."""
+        if args:
+            raise self._refuse(g.EditError("bad_request", f"graph/questions takes no parameters, got "
+                                                          f"{', '.join(map(str, args))}"))
+        return {"questions": self.store.open_questions()}
+
+    def query_answer(self, args: dict[str, Any], key: str) -> dict[str, Any]:
+        """Answer question `graph/answer/<id>` with `{choice[, id]}`: `{ok, rev, changed, question}`."""
+        try:
+            reply, labelled = self.store.answer(key.rsplit("/", 1)[-1], args)
+        except g.EditError as e:
+            raise self._refuse(e) from None
+        if labelled is not None:
+            self.log.info("question %s answered %r: %s is %s", reply["question"]["id"], labelled["choice"],
+                          labelled["skill_id"], labelled["label"])
+            self.publish(keys.GRAPH_LABELLED, labelled)
+        self._published(graph=reply["changed"])
         return reply
 
     def query_skill(self, args: dict[str, Any], key: str) -> dict[str, Any]:

@@ -8,7 +8,12 @@ integrity_check` runs at open.
 Tables: `skills` (the graph, by position), `skill_data` (sample blocks as raw float64 blobs, see
 `samples.py`; a skill refers to the blocks whose concatenation is its data), `history` (each change as a
 forward `Splice`; `meta.head` is the last applied one: undo applies its inverse, redo the next one; a new
-change drops the redo branch), `replies` (first reply per idempotency key), `meta` (rev, head).
+change drops the redo branch), `replies` (first reply per idempotency key), `meta` (rev, head),
+`questions` (the active-learning questions, see `questions.py`, with their state) and `answers` (each answer
+as a labelled example: the confirmed label of a span, and the sample blocks of its whole demonstration,
+which stay stored while an answer refers to them; read by `answers.load_examples`). An answer, its edit and
+the question's new state are one transaction; an edit withdraws, in its transaction, the open questions it
+made void.
 """
 
 from __future__ import annotations
@@ -19,18 +24,20 @@ import logging
 import os
 import sqlite3
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from services.graph_store import graph as g
+from services.graph_store import questions as qs
 from services.graph_store import samples as smp
 from shared.recording import Recording
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: questions and answers (a version-1 file gains the two tables)
 _TABLES = """
 CREATE TABLE IF NOT EXISTS meta (name TEXT PRIMARY KEY, value INTEGER NOT NULL);
 CREATE TABLE IF NOT EXISTS skills (
@@ -42,7 +49,17 @@ CREATE TABLE IF NOT EXISTS skill_data (
 CREATE TABLE IF NOT EXISTS history (seq INTEGER PRIMARY KEY, op TEXT NOT NULL, splice TEXT NOT NULL,
     at REAL NOT NULL);
 CREATE TABLE IF NOT EXISTS replies (key TEXT PRIMARY KEY, request TEXT NOT NULL, reply TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS questions (id TEXT PRIMARY KEY, state TEXT NOT NULL, body TEXT NOT NULL,
+    at REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS answers (question_id TEXT PRIMARY KEY, demo_id TEXT NOT NULL, skill_id TEXT NOT NULL,
+    label TEXT NOT NULL, t_start REAL NOT NULL, t_end REAL NOT NULL, kind TEXT NOT NULL, choice TEXT NOT NULL,
+    blocks TEXT NOT NULL, at REAL NOT NULL);
 """
+#: an answer's arguments besides the optional idempotency key `id`
+ANSWER_FIELDS = ("choice",)
+#: (skills of a new demonstration with their stored ids) -> the questions to ask about them
+Asker = Callable[[list[dict[str, Any]]], list[qs.Question]]
+
 
 
 class StoreError(ValueError):
@@ -67,6 +84,8 @@ class GraphStore:
         try:
             self._db = self._open()
             self.graph, self.rev, self.head = self._load()
+            self.open = self._load_open()  # id -> open question, in the order asked
+            self.changes: list[qs.Question] = []  # question state changes not yet taken (`take_changes`)
         except BaseException:
             self._lock.close()
             raise
@@ -101,6 +120,10 @@ class GraphStore:
         meta = dict(self._db.execute("SELECT name, value FROM meta").fetchall())
         return graph, meta.get("rev", 0), meta.get("head", 0)
 
+    def _load_open(self) -> dict[str, qs.Question]:
+        rows = self._db.execute("SELECT body FROM questions WHERE state='open' ORDER BY rowid").fetchall()
+        return {q.id: q for q in (qs.Question.from_row(json.loads(r[0])) for r in rows)}
+
     def close(self) -> None:
         self._db.close()
         self._lock.close()
@@ -115,16 +138,23 @@ class GraphStore:
         blocks = self.graph[index].data
         if not blocks:
             return None
-        parts = []
-        for block in blocks:
-            row = self._db.execute(
-                "SELECT ft_t, ft, pose_t, pose, grip_t, grip, tool FROM skill_data WHERE block=?",
-                (block,)).fetchone()
-            if row is None:
-                raise StoreError(f"{self.path}: sample block {block} of skill {index} is missing")
-            parts.append(smp.from_blobs(dict(zip(smp.COLUMNS, row[:6], strict=True)),
-                                        json.loads(row[6]) if row[6] else None))
-        return smp.join_samples(parts)
+        return smp.join_samples(read_blocks(self._db, blocks, f"{self.path}: skill {index}"))
+
+    def open_questions(self) -> list[dict[str, Any]]:
+        """The open questions as `graph/questions` payloads, in the order asked."""
+        return [q.to_msg(self.graph) for q in self.open.values()]
+
+    def question(self, question_id: str) -> qs.Question | None:
+        """A question in any state, None if there never was one with this id."""
+        if question_id in self.open:
+            return self.open[question_id]
+        row = self._db.execute("SELECT body FROM questions WHERE id=?", (question_id,)).fetchone()
+        return qs.Question.from_row(json.loads(row[0])) if row else None
+
+    def take_changes(self) -> list[dict[str, Any]]:
+        """The question state changes (asked, answered, withdrawn) since the last call, as payloads."""
+        changes, self.changes = self.changes, []
+        return [q.to_msg(self.graph) for q in changes]
 
     def can_undo(self) -> bool:
         return self._entry(self.head) is not None
@@ -158,6 +188,8 @@ class GraphStore:
             else:
                 new, inverse = g.apply_edit(self.graph, op, args)
                 reply = self._record(op, new, inverse.inverted())
+            if reply["changed"]:
+                self._withdraw_void()
             if key is not None:
                 self._db.execute("INSERT INTO replies (key, request, reply) VALUES (?, ?, ?)",
                                  (key, request, json.dumps(reply)))
@@ -171,9 +203,10 @@ class GraphStore:
         return row is not None
 
     def append_demo(self, demo_id: str, skills: Sequence[Mapping[str, Any]],
-                    samples: Sequence[Recording | None]) -> dict[str, Any]:
+                    samples: Sequence[Recording | None], ask: Asker | None = None) -> dict[str, Any]:
         """Append a final demonstration's skills (label, t_start, t_end) with their samples, once per
-        demo_id (a repeat returns the first reply)."""
+        demo_id (a repeat returns the first reply); `ask` gets the skills (their fields and the stored `id`)
+        and returns the questions to store with them, in the same transaction."""
         key = f"final:{demo_id}"
         request = json.dumps({"op": "append", "demo_id": demo_id})
         with self._transaction():
@@ -191,21 +224,105 @@ class GraphStore:
             reply = self._record("append", new, inverse.inverted())
             self._db.execute("INSERT INTO replies (key, request, reply) VALUES (?, ?, ?)",
                              (key, request, json.dumps(reply)))
+            if ask is not None:
+                for q in ask([{**s, "id": n.id} for s, n in zip(skills, new_skills, strict=True)]):
+                    self._db.execute("INSERT INTO questions (id, state, body, at) VALUES (?, ?, ?, ?)",
+                                     (q.id, q.state, json.dumps(q.to_row()), time.time()))
+                    self.open[q.id] = q
+                    self.changes.append(q)
         return reply
+
+    def answer(self, question_id: str, args: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any] | None]:
+        """Answer a question with `{choice[, id]}`: apply its edit (relabel, merge, or none for "keep"),
+        mark it answered and store the labelled example, in one transaction. Returns the reply `{ok, rev,
+        changed, question}` and the `graph/labelled` payload (None for a repeat). Raises `graph.EditError`
+        (unknown_question, bad_choice, already_answered, withdrawn, bad_request) and changes nothing."""
+        unknown = sorted(set(args) - {*ANSWER_FIELDS, "id"})
+        if unknown:
+            raise g.EditError("bad_request", f"answer: unknown field(s) {', '.join(map(str, unknown))}")
+        if "choice" not in args:
+            raise g.EditError("bad_request", "answer: missing field 'choice'")
+        choice, key = args["choice"], g.parse_key(args.get("id"))
+        if not isinstance(choice, str):
+            raise g.EditError("bad_request", f"answer: 'choice' must be a string, got {type(choice).__name__}")
+        request = json.dumps({"op": "answer", "question": question_id, "choice": choice})
+        key = None if key is None else f"answer:{key}"
+        with self._transaction():
+            if key is not None:
+                first = self._first_reply(key, request)
+                if first is not None:
+                    return first, None
+            q = self.open.get(question_id)
+            if q is None:
+                return self._answered_before(question_id, choice), None
+            if choice not in q.options:
+                raise g.EditError("bad_choice", f"{choice!r} is not an option of question {question_id}; "
+                                                f"options: {', '.join(q.options)}")
+            index = qs.index_of(self.graph, q.skill_id)
+            if q.kind == "label":
+                new, inverse = g.relabel(self.graph, index, choice)
+                confirmed_id = q.skill_id
+            elif choice == "merge":
+                new, inverse = g.merge_into(self.graph, index, qs.index_of(self.graph, q.into or ""))
+                confirmed_id = q.into or ""
+            else:
+                new, inverse, confirmed_id = self.graph, g.Splice(index), q.skill_id
+            reply = self._record(f"answer_{q.kind}", new, inverse.inverted())
+            answered = replace(q, state="answered", choice=choice)
+            del self.open[q.id]
+            self._set_state(answered)
+            confirmed = self.graph[qs.index_of(self.graph, confirmed_id)]
+            labelled = {"question_id": q.id, "demo_id": q.demo_id, "skill_id": confirmed.id,
+                        "label": confirmed.label, "t_start": confirmed.t_start, "t_end": confirmed.t_end,
+                        "kind": q.kind, "choice": choice}
+            blocks = [b for s in self.graph if s.demo_id == q.demo_id for b in s.data]
+            self._db.execute(
+                "INSERT INTO answers (question_id, demo_id, skill_id, label, t_start, t_end, kind, choice, "
+                "blocks, at) VALUES (?,?,?,?,?,?,?,?,?,?)",
+                (q.id, q.demo_id, confirmed.id, confirmed.label, confirmed.t_start, confirmed.t_end, q.kind,
+                 choice, json.dumps(blocks), time.time()))
+            if reply["changed"]:
+                self._withdraw_void()
+            reply["question"] = answered.to_msg(self.graph)
+            if key is not None:
+                self._db.execute("INSERT INTO replies (key, request, reply) VALUES (?, ?, ?)",
+                                 (key, request, json.dumps(reply)))
+        return reply, labelled
 
     # ---- internals -------------------------------------------------------------------------------
     @contextmanager
     def _transaction(self) -> Iterator[None]:
         """One durable transaction; the in-memory state is restored if it fails."""
-        saved = (self.graph, self.rev, self.head)
+        saved = (self.graph, self.rev, self.head, dict(self.open), list(self.changes))
         self._db.execute("BEGIN IMMEDIATE")
         try:
             yield
             self._db.execute("COMMIT")
         except BaseException:
             self._db.execute("ROLLBACK")
-            self.graph, self.rev, self.head = saved
+            self.graph, self.rev, self.head, self.open, self.changes = saved
             raise
+
+    def _answered_before(self, question_id: str, choice: str) -> dict[str, Any]:
+        """The reply to an answer for a question that is not open: the same choice again is a repeat."""
+        q = self.question(question_id)
+        if q is None:
+            raise g.EditError("unknown_question", f"there is no question {question_id!r}")
+        if q.state == "withdrawn":
+            raise g.EditError("withdrawn", f"question {question_id} was withdrawn: its skill was edited")
+        if q.choice != choice:
+            raise g.EditError("already_answered", f"question {question_id} was answered {q.choice!r} before")
+        return {"ok": True, "rev": self.rev, "changed": False, "question": q.to_msg(self.graph)}
+
+    def _set_state(self, q: qs.Question) -> None:
+        self._db.execute("UPDATE questions SET state=?, body=? WHERE id=?", (q.state, json.dumps(q.to_row()), q.id))
+        self.changes.append(q)
+
+    def _withdraw_void(self) -> None:
+        """Withdraw the open questions the graph no longer fits (their skill edited away or relabelled)."""
+        for q in [q for q in self.open.values() if not qs.stands(q, self.graph)]:
+            del self.open[q.id]
+            self._set_state(replace(q, state="withdrawn"))
 
     def _first_reply(self, key: str, request: str) -> dict[str, Any] | None:
         row = self._db.execute("SELECT request, reply FROM replies WHERE key=?", (key,)).fetchone()
@@ -271,6 +388,8 @@ class GraphStore:
     def _collect_blocks(self) -> None:
         """Delete sample blocks no skill of the graph or the history refers to any more."""
         used = {b for s in self.graph for b in s.data}
+        for (text,) in self._db.execute("SELECT blocks FROM answers"):
+            used.update(json.loads(text))
         for (text,) in self._db.execute("SELECT splice FROM history"):
             row = json.loads(text)
             used.update(b for side in ("removed", "inserted") for s in row[side] for b in s["data"])
@@ -279,3 +398,16 @@ class GraphStore:
         self._db.executemany("DELETE FROM skill_data WHERE block=?", gone)
         if gone:
             log.info("dropped %d sample blocks no longer referenced", len(gone))
+
+
+def read_blocks(db: sqlite3.Connection, blocks: Sequence[str], what: str) -> list[Recording]:
+    """The stored sample blocks, in the order given; StoreError naming `what` if one is missing."""
+    parts = []
+    for block in blocks:
+        row = db.execute("SELECT ft_t, ft, pose_t, pose, grip_t, grip, tool FROM skill_data WHERE block=?",
+                         (block,)).fetchone()
+        if row is None:
+            raise StoreError(f"{what}: sample block {block} is missing")
+        parts.append(smp.from_blobs(dict(zip(smp.COLUMNS, row[:6], strict=True)),
+                                    json.loads(row[6]) if row[6] else None))
+    return parts
