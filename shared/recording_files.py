@@ -210,12 +210,19 @@ def decode_sample(key: str, data: bytes) -> dict[str, Any]:
 
 
 class _StrictFile:
-    """A read-only file whose short reads raise EndOfFile, so a record cut by truncation is never parsed."""
+    """A read-only file whose short reads raise EndOfFile, so a record cut by truncation is never parsed.
 
-    def __init__(self, f: IO[bytes]) -> None:
+    A read longer than what is left of the file fails before reading: a corrupt length field inside a
+    record (which `record_size_limit` does not see) never makes Python allocate it.
+    """
+
+    def __init__(self, f: IO[bytes], size: int) -> None:
         self._f = f
+        self._size = size
 
     def read(self, n: int = -1) -> bytes:
+        if n > self._size - self._f.tell():
+            raise EndOfFile()
         data = self._f.read(n)
         if n > 0 and len(data) < n:
             raise EndOfFile()
@@ -260,7 +267,7 @@ def read_mcap_messages(path: str | os.PathLike[str]) -> McapContents:
     try:
         with open(path, "rb") as f:
             size = os.fstat(f.fileno()).st_size
-            reader = StreamReader(_StrictFile(f), emit_chunks=True, validate_crcs=True,
+            reader = StreamReader(_StrictFile(f, size), emit_chunks=True, validate_crcs=True,
                                   record_size_limit=size)
             try:
                 for record in reader.records:
