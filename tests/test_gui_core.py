@@ -167,3 +167,90 @@ def test_web_settings_refuse_an_open_endpoint_without_a_token():
     assert parse_origins(["http://hmi.lan:8080/"]) == frozenset({"http://hmi.lan:8080"})
     with pytest.raises(ValueError, match="scheme://host"):
         parse_origins(["hmi.lan"])
+
+
+def question(qid: str, kind: str, index: int, options: list[str], state: str = "open", demo: str = "d1",
+             **extra) -> dict:
+    return {"id": qid, "kind": kind, "skill_index": index, "skill_id": f"{demo}-{index}", "demo_id": demo,
+            "options": options, "scores": extra.pop("scores", {}), "state": state, "text": extra.pop("text", ""),
+            **extra}
+
+
+def test_a_question_is_shown_beside_its_skill_with_named_scored_choices():
+    st = core.GuiState()
+    st.on_current({"rev": 1, "skills": [skill(0, "move"), skill(1, "slide"), skill(2, "press"), skill(3, "place")]})
+    assert st.on_question(question("q1", "label", 1, ["slide", "contour"], scores={"slide": 0.52, "contour": 0.45},
+                                   text="Was this Slide or Contour? Slide 0.52, Contour 0.45"))
+    assert st.on_question(question("q2", "merge", 2, ["merge", "keep"], text="A short Press before Place: meant?"))
+    assert not st.on_question(question("q1", "label", 1, ["slide", "contour"], scores={"slide": 0.52, "contour": 0.45},
+                                       text="Was this Slide or Contour? Slide 0.52, Contour 0.45"))
+    views = {q["id"]: q for q in st.snapshot()["questions"]}
+    assert views["q1"] == {"id": "q1", "kind": "label", "node": 1, "text": "Is this Slide or Contour?", "choices": [
+        {"choice": "slide", "name": "Slide", "score": 0.52}, {"choice": "contour", "name": "Contour", "score": 0.45}]}
+    assert views["q2"]["node"] == 2 and views["q2"]["text"] == "A short Press before Place: meant?"
+    assert [c["name"] for c in views["q2"]["choices"]] == ["Merge", "Keep"]
+    assert all(c["score"] is None for c in views["q2"]["choices"])
+    json.dumps(st.snapshot())
+
+
+def test_a_question_finds_its_skill_by_id_first_then_by_index_within_its_demonstration():
+    st = core.GuiState()
+    st.on_current({"rev": 1, "skills": [skill(0, "move"), skill(1, "press")]})
+    st.on_preliminary({"demo_id": "d2", "rev": 1, "skills": [skill(0, "slide", "final", "d2")]})
+    # the id d2-0 is the running demonstration's first skill, shown third
+    assert st.question_node(question("a", "label", 0, ["slide"], demo="d2")) == 2
+    moved = {**question("b", "label", 1, ["press"]), "skill_id": "gone"}
+    assert st.question_node(moved) == 1, "by index: a stored skill of the same demonstration"
+    assert st.question_node({**moved, "demo_id": "other"}) is None
+    assert st.question_node({**moved, "skill_index": 7}) is None
+    st.on_question({**moved, "demo_id": "other"})
+    assert st.snapshot()["questions"][0]["node"] is None  # drawn apart from the row: its skill is not shown
+
+
+def test_answered_and_withdrawn_questions_disappear_and_do_not_come_back():
+    st = core.GuiState()
+    q = question("q1", "label", 0, ["slide", "contour"])
+    st.on_question(q)
+    assert st.on_question({**q, "state": "answered"}) and st.questions == {}
+    assert not st.on_question(q), "a late copy of the open question stays closed"
+    st.on_question(question("q2", "merge", 0, ["merge", "keep"]))
+    assert st.on_question(question("q2", "merge", 0, ["merge", "keep"], state="withdrawn"))
+    assert not st.on_question(question("q3", "merge", 0, ["merge", "keep"], state="withdrawn"))
+    # the store's list of open questions replaces those shown (a page that starts late); bad items are skipped
+    assert st.on_questions({"questions": [question("q4", "label", 0, ["press", "place"]), q, {"id": 3}]})
+    assert list(st.questions) == ["q4"]
+    assert st.on_questions({"questions": []}) and st.questions == {}
+    with pytest.raises(ValueError, match="list 'questions'"):
+        st.on_questions({"open": []})
+
+
+@pytest.mark.parametrize("change, why", [
+    ({"kind": "guess"}, "kind 'guess'"),
+    ({"state": "maybe"}, "state 'maybe'"),
+    ({"options": ["slide", "dance"]}, "options"),
+    ({"options": []}, "options"),
+    ({"skill_index": "1"}, "'skill_index' must be a int"),
+    ({"id": ""}, "1..128"),
+    ({"scores": None}, "'scores' must be a dict"),
+])
+def test_bad_questions_are_refused_with_the_reason(change, why):
+    with pytest.raises(ValueError, match=why):
+        core.GuiState().on_question({**question("q1", "label", 0, ["slide", "contour"]), **change})
+
+
+def test_an_answer_must_be_one_of_the_choices_of_an_open_question():
+    c = core.parse_command('{"op": "answer", "question": "q1", "choice": "contour", "id": "k1", "req": 3}')
+    assert (c.op, c.args, c.req) == ("answer", {"question": "q1", "choice": "contour", "id": "k1"}, 3)
+    with pytest.raises(core.CommandError, match="missing field"):
+        core.parse_command('{"op": "answer", "question": "q1", "id": "k1"}')
+    with pytest.raises(core.CommandError, match="answer.choice must be a string"):
+        core.parse_command('{"op": "answer", "question": "q1", "choice": 2, "id": "k1"}')
+    st = core.GuiState()
+    with pytest.raises(core.CommandError, match="not asked any more"):
+        core.check_command(st, c)
+    st.on_question(question("q1", "label", 0, ["slide", "contour"]))
+    core.check_command(st, c)
+    with pytest.raises(core.CommandError, match="not one of the answers offered"):
+        core.check_command(st, core.Command("answer", {"question": "q1", "choice": "press", "id": "k2"}))
+    assert core.say("already_answered", "q1 was answered", "graph-store") == "This question was already answered."
+    assert core.say("bad_choice", "press is not offered", "graph-store").endswith("press is not offered")

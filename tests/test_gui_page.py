@@ -18,13 +18,9 @@ from typing import Any
 
 import pytest
 
-from services.executor.safety import Limits
-from services.executor.service import ExecutorService
 from services.graph_store.service import GraphStoreService, StoreSettings
 from services.gui.service import GuiService
 from services.gui.web import WebSettings
-from services.segmenter.service import DEFAULT_MODEL, SegmenterService
-from services.sensor_sim.service import SimService
 from shared import keys, schema
 from shared.service import Service, call
 from shared.session import open_session
@@ -85,7 +81,12 @@ def running(svcs: dict[str, Service]) -> Iterator[dict[str, Service]]:
 
 @pytest.fixture
 def cell(zsettings, tmp_path) -> Iterator[dict[str, Service]]:
-    """Every service of the cell, real; yields them by name."""
+    """Every service of the cell, real; yields them by name (imported here: the page-only tests need none)."""
+    from services.executor.safety import Limits
+    from services.executor.service import ExecutorService
+    from services.segmenter.service import DEFAULT_MODEL, SegmenterService
+    from services.sensor_sim.service import SimService
+
     if not DEFAULT_MODEL.is_file():
         pytest.skip("no packaged segmentation model")
     yield from running({"sim": SimService(zsettings, speed=8.0),

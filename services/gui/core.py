@@ -3,9 +3,11 @@
 Nothing here touches Zenoh, sockets or threads, so the tests run it directly:
 
 - `GuiState` folds the stored graph (`graph/current`), the running demonstration (`graph/preliminary`,
-  `graph/final`), `teach/state` and `executor/status` into the one snapshot the page draws: a row of nodes
-  with names a person understands, each with its stage colour (thesis section 4.1, fig. 4.3; red while
-  executed, section 4.2).
+  `graph/final`), `teach/state`, `executor/status` and the open questions (`graph/questions`, active
+  learning) into the one snapshot the page draws: a row of nodes with names a person understands, each with
+  its stage colour (thesis section 4.1, fig. 4.3; red while executed, section 4.2), and each question with
+  the node it concerns and its choices.
+- `read_question` checks one question message (`graph/questions`) for what the page needs of it.
 - `parse_command` checks one websocket message from the page and returns a `Command` or raises
   `CommandError` with what is wrong.
 - `say` turns an error code of another service into a sentence for a shop-floor worker.
@@ -34,6 +36,14 @@ SERVICE_NAMES: dict[str, str] = {
     "sim": "simulated cell",
 }
 EXECUTOR_STATES = ("idle", "learning", "running", "done", "error")
+QUESTION_KINDS = ("label", "merge")
+QUESTION_STATES = ("open", "answered", "withdrawn")
+#: the choices of a merge question, as the page words them
+MERGE_CHOICES: dict[str, str] = {"merge": "Merge", "keep": "Keep"}
+#: longest answer choice (a skill id, "merge" or "keep")
+MAX_CHOICE_LEN = 64
+#: ids of closed questions remembered, so a late copy of an open one does not bring it back
+CLOSED_MEMORY = 1000
 
 
 def _hex(rgb: tuple[int, int, int]) -> str:
@@ -52,6 +62,49 @@ def page_config() -> dict[str, Any]:
     }
 
 
+# ---- questions (active learning) ----------------------------------------------------------------------------
+def read_question(msg: Any) -> dict[str, Any]:
+    """The fields of a `graph/questions` message the page uses, checked; ValueError says what is wrong."""
+    if not isinstance(msg, dict):
+        raise ValueError(f"a question must be a map, got {type(msg).__name__}")
+    q = {}
+    for name, kind in (("id", str), ("kind", str), ("skill_index", int), ("skill_id", str), ("demo_id", str),
+                       ("options", list), ("scores", dict), ("state", str), ("text", str)):
+        v = msg.get(name, "" if name == "text" else None)
+        if not isinstance(v, kind) or isinstance(v, bool):
+            raise ValueError(f"question {msg.get('id')!r}: '{name}' must be a {kind.__name__}, got {v!r}")
+        q[name] = v
+    if not 0 < len(q["id"]) <= MAX_ID_LEN:
+        raise ValueError(f"question id must have 1..{MAX_ID_LEN} characters, got {q['id']!r}")
+    if q["kind"] not in QUESTION_KINDS or q["state"] not in QUESTION_STATES:
+        raise ValueError(f"question {q['id']!r}: kind {q['kind']!r} / state {q['state']!r} unknown")
+    allowed = sk.SKILLS if q["kind"] == "label" else tuple(MERGE_CHOICES)
+    if not q["options"] or any(o not in allowed for o in q["options"]):
+        raise ValueError(f"question {q['id']!r}: options {q['options']!r} must be some of {', '.join(allowed)}")
+    q["scores"] = {o: float(v) for o, v in q["scores"].items()
+                   if o in q["options"] and isinstance(v, int | float) and not isinstance(v, bool)}
+    return q
+
+
+def _question_text(q: dict[str, Any], node: dict[str, Any] | None) -> str:
+    """A label question in the page's own short words (its buttons carry the scores); a merge question in the
+    asker's words, which say what it would be merged into."""
+    if q["kind"] == "label":
+        return "Is this " + " or ".join(sk.DISPLAY_NAMES[o] for o in q["options"]) + "?"
+    if q["text"]:
+        return q["text"]
+    return f"Was this short {node['name'] if node else 'skill'} meant?"
+
+
+def choice_name(kind: str, choice: str) -> str:
+    """An answer as the page words it: a skill's display name, or Merge / Keep."""
+    return sk.DISPLAY_NAMES[choice] if kind == "label" else MERGE_CHOICES[choice]
+
+
+def _choice_view(q: dict[str, Any], choice: str) -> dict[str, Any]:
+    return {"choice": choice, "name": choice_name(q["kind"], choice), "score": q["scores"].get(choice)}
+
+
 # ---- the view --------------------------------------------------------------------------------------------
 @dataclass
 class GuiState:
@@ -67,6 +120,8 @@ class GuiState:
     teaching: dict[str, Any] | None = None
     services: dict[str, bool] = field(default_factory=lambda: dict.fromkeys(SERVICE_NAMES, False))
     scenarios: list[dict[str, str]] = field(default_factory=list)  # [{name, description}] in simulation
+    questions: dict[str, dict[str, Any]] = field(default_factory=dict)  # the open questions by id
+    _closed: dict[str, None] = field(default_factory=dict, repr=False)  # answered/withdrawn ids, oldest first
 
     def _stored_demos(self) -> set[str]:
         return {s["demo_id"] for s in self.stored}
@@ -117,6 +172,63 @@ class GuiState:
         self.executor = new
         return changed
 
+    def on_question(self, msg: dict[str, Any]) -> bool:
+        """One question's new state: open ones are shown, answered or withdrawn ones disappear for good."""
+        q = read_question(msg)
+        if q["state"] != "open":
+            return self.close_question(q["id"])
+        if q["id"] in self._closed or self.questions.get(q["id"]) == q:
+            return False
+        self.questions[q["id"]] = q
+        return True
+
+    def on_questions(self, msg: dict[str, Any]) -> bool:
+        """The open questions as the store lists them (`graph/questions` queried): they replace those shown.
+        Invalid entries are skipped; returns whether anything changed."""
+        items = msg.get("questions")
+        if not isinstance(items, list):
+            raise ValueError("the list of questions must be a map with a list 'questions'")
+        now: dict[str, dict[str, Any]] = {}
+        for item in items:
+            try:
+                q = read_question(item)
+            except ValueError:
+                continue
+            if q["state"] == "open" and q["id"] not in self._closed:
+                now[q["id"]] = q
+        changed = now != self.questions
+        self.questions = now
+        return changed
+
+    def close_question(self, question_id: str) -> bool:
+        """Forget a question (answered, withdrawn, or unknown to the store); True if it was shown."""
+        self._closed[question_id] = None
+        while len(self._closed) > CLOSED_MEMORY:
+            del self._closed[next(iter(self._closed))]
+        return self.questions.pop(question_id, None) is not None
+
+    def question_node(self, q: dict[str, Any], nodes: list[dict[str, Any]] | None = None) -> int | None:
+        """The position of the node a question concerns: the skill with its id, else the stored skill at its
+        index if it is of the same demonstration; None if the skill is not shown."""
+        nodes = self.nodes() if nodes is None else nodes
+        for n in nodes:
+            if n["id"] == q["skill_id"]:
+                return n["index"]
+        i = q["skill_index"]
+        if 0 <= i < len(self.stored) and nodes[i]["demo_id"] == q["demo_id"]:
+            return i
+        return None
+
+    def question_views(self, nodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """The open questions as the page draws them: the node each is beside, the text, the choices."""
+        out = []
+        for q in self.questions.values():
+            at = self.question_node(q, nodes)
+            out.append({"id": q["id"], "kind": q["kind"], "node": at,
+                        "text": _question_text(q, None if at is None else nodes[at]),
+                        "choices": [_choice_view(q, o) for o in q["options"]]})
+        return out
+
     def nodes(self) -> list[dict[str, Any]]:
         """The row of nodes: the stored skills, then those of the running demonstration."""
         running = self.executor["state"] == "running"
@@ -130,11 +242,13 @@ class GuiState:
 
     def snapshot(self) -> dict[str, Any]:
         """The `state` message the page draws."""
+        nodes = self.nodes()
         return {
             "type": "state",
             "rev": self.rev,
             "stored": len(self.stored),
-            "nodes": self.nodes(),
+            "nodes": nodes,
+            "questions": self.question_views(nodes),
             "demo": None if self.preliminary is None else {
                 "demo_id": self.preliminary["demo_id"], "final": self.preliminary["final"]},
             "recording": self.recording,
@@ -148,14 +262,22 @@ class GuiState:
 
 def _node(position: int, skill: dict[str, Any], status: str, *, stored: bool) -> dict[str, Any]:
     label = skill["label"]
-    return {"index": position, "label": label, "name": sk.DISPLAY_NAMES.get(label, label), "status": status,
-            "stored": stored, "demo_id": skill["demo_id"],
+    return {"index": position, "id": skill["id"], "label": label, "name": sk.DISPLAY_NAMES.get(label, label),
+            "status": status, "stored": stored, "demo_id": skill["demo_id"],
             "duration": round(max(0.0, skill["t_end"] - skill["t_start"]), 2)}
 
 
 # ---- commands from the page ------------------------------------------------------------------------------
 class CommandError(ValueError):
     """A websocket message from the page that is not a valid command; the text says why."""
+
+
+class RefusedError(CommandError):
+    """A command another service refused: the text in words for the person, `code` the service's error code."""
+
+    def __init__(self, text: str, code: str) -> None:
+        super().__init__(text)
+        self.code = code
 
 
 @dataclass(frozen=True)
@@ -207,8 +329,15 @@ def _share(v: Any, where: str) -> float:
     return float(v)
 
 
+def _choice(v: Any, where: str) -> str:
+    if not isinstance(v, str) or not 0 < len(v) <= MAX_CHOICE_LEN:
+        raise CommandError(f"{where} must be a string of 1..{MAX_CHOICE_LEN} characters")
+    return v
+
+
 _FIELD_CHECKS = {"index": _index, "from_index": _optional_index, "label": _label, "rev": _index, "id": _key,
-                 "seed": _seed, "scenario": _scenario, "forceful_setdown": _share}
+                 "seed": _seed, "scenario": _scenario, "forceful_setdown": _share, "question": _key,
+                 "choice": _choice}
 #: op -> (required fields, optional fields); every op may carry `req`
 COMMANDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "relabel": (("index", "label", "rev", "id"), ()),
@@ -225,6 +354,8 @@ COMMANDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     #: simulation: the simulated person demonstrates; `forceful_setdown` (0..1, the teacher knob) is how often
     #: they push a set-down into the table (a surplus Press before the Place)
     "demonstrate": (("scenario",), ("seed", "forceful_setdown")),
+    #: active learning: answer an open question (`graph/answer/<question>`) with one of its options
+    "answer": (("question", "choice", "id"), ()),
     "exit": ((), ()),
 }
 #: commands that change the stored graph at a position of the page's view, which must be current
@@ -282,6 +413,13 @@ def check_command(state: GuiState, cmd: Command) -> None:
             raise CommandError(f"There is no skill {a['from_index'] + 1} to start from.")
     if cmd.op == "demonstrate" and not state.services.get("sim"):
         raise CommandError("There is no simulated cell: demonstrate by hand.")
+    if cmd.op == "answer":
+        q = state.questions.get(a["question"])
+        if q is None:
+            raise CommandError("This question is not asked any more (answered or withdrawn).")
+        if a["choice"] not in q["options"]:
+            raise CommandError(f"{a['choice']!r} is not one of the answers offered "
+                               f"({', '.join(q['options'])}).")
 
 
 # ---- errors in words -------------------------------------------------------------------------------------
@@ -293,6 +431,10 @@ _SAYINGS = {
     "busy": "Busy: {message}",
     "unknown_scenario": "Unknown demonstration: {message}",
     "stopped": "The simulation stopped during the demonstration.",
+    "unknown_question": "This question is not asked any more.",
+    "already_answered": "This question was already answered.",
+    "withdrawn": "This question was withdrawn: the task changed meanwhile.",
+    "bad_choice": "That answer is not one of those offered: {message}",
 }
 
 

@@ -1,9 +1,11 @@
 """`intap gui`: the tablet page's service — Zenoh on one side, the page server (`web.py`) on the other.
 
-Subscriptions (`graph/current`, `graph/preliminary`, `graph/final`, `teach/state`, `executor/status`) feed
-a `core.GuiState` on the worker thread; on each tick the worker handles the pages' commands (edits with an
-idempotency key, RELOAD = fetch + merge, PLAY = teach pedal or `executor/run`, STOP, EXIT) and, when
-something changed, broadcasts the state. The simulated person's demonstration (`sim/teacher`, answered
+Subscriptions (`graph/current`, `graph/preliminary`, `graph/final`, `teach/state`, `executor/status`,
+`graph/questions`) feed a `core.GuiState` on the worker thread; the open questions are also queried from
+`graph/questions` whenever the store comes up (the page may start after they were asked). On each tick the
+worker handles the pages' commands (edits with an idempotency key, RELOAD = fetch + merge, PLAY = teach
+pedal or `executor/run`, STOP, EXIT, ANSWER = `graph/answer/<id>`) and, when something changed, broadcasts
+the state. The simulated person's demonstration (`sim/teacher`, answered
 only when it is over) is asked from a thread of its own, so the worker never waits for it.
 """
 
@@ -28,6 +30,8 @@ CALL_TIMEOUT_S = 3.0
 FETCH_RETRY_S = 2.0
 #: longest demonstration of the simulated person waited for
 TEACHER_TIMEOUT_S = 900.0
+#: the store's refusals of an answer that mean the question is not open there
+CLOSED_CODES = ("unknown_question", "already_answered", "withdrawn")
 
 
 def scenario_list() -> list[dict[str, str]]:
@@ -50,6 +54,8 @@ class GuiService(Service):
         self.web: WebServer | None = None
         self._dirty = True
         self._next_fetch = 0.0  # monotonic time of the next try to load the graph while it is unknown
+        self._questions_loaded = False  # the open questions were listed by the store since it came up
+        self._next_questions = 0.0  # monotonic time of the next try to list them
         self._teacher_done: queue.Queue[tuple[dict[str, Any] | None, str | None]] = queue.Queue()
 
     @classmethod
@@ -80,6 +86,7 @@ class GuiService(Service):
         self.subscribe(keys.GRAPH_FINAL, self._on(self.state.on_final))
         self.subscribe(keys.TEACH_STATE, self._on(self.state.on_teach_state))
         self.subscribe(keys.EXECUTOR_STATUS, self._on(self.state.on_executor))
+        self.subscribe(keys.GRAPH_QUESTIONS, self._on_question)
         self.log.info("the tablet page is at %s", self.web.url)
 
     def teardown(self) -> None:
@@ -89,7 +96,7 @@ class GuiService(Service):
     def health_details(self) -> dict[str, Any]:
         return {"url": self.web.url if self.web else None, "pages": self.web.clients if self.web else 0,
                 "rev": self.state.rev, "recording": self.state.recording,
-                "executor": self.state.executor["state"]}
+                "executor": self.state.executor["state"], "questions": len(self.state.questions)}
 
     def _on(self, handler: Any) -> Any:
         def on(msg: dict[str, Any]) -> None:
@@ -97,6 +104,15 @@ class GuiService(Service):
             if handler(msg):
                 self._dirty = True
         return on
+
+    def _on_question(self, msg: dict[str, Any]) -> None:
+        msg.pop("_key", None)
+        try:
+            if self.state.on_question(msg):
+                self._dirty = True
+        except ValueError as e:
+            self.counters["rejected.question"] += 1
+            self.log.warning("ignored a question: %s", e)
 
     # ---- the tick: services, commands, broadcast -------------------------------------------------
     def on_tick(self) -> None:
@@ -109,6 +125,11 @@ class GuiService(Service):
         if self.state.rev is None and services["graph-store"] and time.monotonic() >= self._next_fetch:
             self._next_fetch = time.monotonic() + FETCH_RETRY_S
             self._fetch()
+        if not services["graph-store"]:
+            self._questions_loaded = False
+        elif not self._questions_loaded and time.monotonic() >= self._next_questions:
+            self._next_questions = time.monotonic() + FETCH_RETRY_S
+            self._fetch_questions()
         while not self._teacher_done.empty():
             self._teacher_finished(*self._teacher_done.get_nowait())
         for _ in range(100):
@@ -127,6 +148,14 @@ class GuiService(Service):
                 self._dirty = True
         except RemoteError as e:
             self.log.warning("cannot load the task graph: %s", e)
+
+    def _fetch_questions(self) -> None:
+        try:
+            if self.state.on_questions(call(self.session, keys.GRAPH_QUESTIONS, timeout=CALL_TIMEOUT_S)):
+                self._dirty = True
+            self._questions_loaded = True
+        except (RemoteError, ValueError) as e:
+            self.log.warning("cannot list the open questions: %s", e)
 
     def _handle(self, item: Inbound) -> None:
         if item.command is None:
@@ -154,7 +183,7 @@ class GuiService(Service):
             except RemoteError as e:
                 if attempt == 1 and "id" in args and e.code in ("no_reply", "timeout"):
                     continue  # the same idempotency key: the store applies it at most once
-                raise core.CommandError(core.say(e.code, e.message, service)) from None
+                raise core.RefusedError(core.say(e.code, e.message, service), e.code) from None
         raise AssertionError("unreachable")
 
     def _edit(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
@@ -242,6 +271,25 @@ class GuiService(Service):
         else:
             self.web.broadcast({"type": "info", "message": "The simulated person finished the demonstration "
                                                            f"({reply.get('duration_s', 0):.0f} s)."})
+
+    def _do_answer(self, a: dict[str, Any]) -> dict[str, Any]:
+        """Active learning: the person's answer to an open question, relabelling or merging in the store."""
+        if not self.state.services["graph-store"]:
+            raise core.CommandError("The task store is not running: the answer cannot be saved now.")
+        qid, choice = a["question"], a["choice"]
+        question = self.state.questions[qid]
+        at = self.state.question_node(question)
+        try:  # with the page's idempotency key: a retry after a lost reply is applied once
+            reply = self._call(keys.answer(qid), {"choice": choice, "id": a["id"]}, "graph-store")
+        except core.RefusedError as e:
+            if e.code in CLOSED_CODES and self.state.close_question(qid):
+                self._dirty = True  # the store does not ask it (any more): the card goes
+            raise
+        self.state.close_question(qid)  # answered: gone now, not only when graph/questions says so
+        self._dirty = True
+        self._fetch()  # the relabel or merge, shown now
+        return {"rev": reply.get("rev"), "question": qid, "kind": question["kind"], "choice": choice,
+                "name": core.choice_name(question["kind"], choice), "node": at}
 
     def _do_exit(self, a: dict[str, Any]) -> dict[str, Any]:
         """EXIT (thesis section 4.6): stop what moves, check that the task is saved, say so."""

@@ -1,5 +1,6 @@
 // The InTAP tablet page: draws the state the gui service sends over the websocket and sends the person's
-// commands back. Modes (thesis chapter 4): menu, teach, execute, edit. Nothing is fetched from elsewhere.
+// commands back. Modes (thesis chapter 4): menu, teach, execute, edit. The robot's questions (active
+// learning) appear under the skill they concern, their answers as buttons. Nothing is fetched from elsewhere.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
@@ -15,7 +16,8 @@ let selected = null; // position of the selected node (stored skills only)
 let doomedFrom = null; // while a delete is confirmed: the stored skills from here on are marked
 let ws = null;
 let reqNo = 0;
-const pending = new Map(); // req -> callback on a reply
+const pending = new Map(); // req -> {onReply, onError} callbacks
+const answering = new Set(); // ids of the questions whose answer is on its way
 let token = null;
 let wasRecording = false;
 let recorded = false; // a recording ended in teach mode: offer what to do next
@@ -60,13 +62,14 @@ function toast(message, opts = {}) {
 const undoAction = { label: "UNDO", run: () => send("undo", { id: makeId() }, () => toast("Undone.")) };
 
 // ---- the connection -------------------------------------------------------------------------------------
-function send(op, fields = {}, onReply = null) {
+function send(op, fields = {}, onReply = null, onError = null) {
   if (!ws || ws.readyState !== WebSocket.OPEN) {
     toast("Not connected to the robot cell. Wait a moment and try again.", { error: true });
+    if (onError) onError(null);
     return;
   }
   const req = ++reqNo;
-  if (onReply) pending.set(req, onReply);
+  if (onReply || onError) pending.set(req, { onReply, onError });
   ws.send(JSON.stringify({ op, req, ...fields }));
 }
 
@@ -94,8 +97,8 @@ function onMessage(msg) {
   if (msg.type === "state") { onState(msg); return; }
   const cb = msg.req != null ? pending.get(msg.req) : null;
   if (msg.req != null) pending.delete(msg.req);
-  if (msg.type === "reply") { if (cb) cb(msg); return; }
-  if (msg.type === "error") toast(msg.message, { error: true });
+  if (msg.type === "reply") { if (cb && cb.onReply) cb.onReply(msg); return; }
+  if (msg.type === "error") { toast(msg.message, { error: true }); if (cb && cb.onError) cb.onError(msg); }
   else if (msg.type === "info") toast(msg.message);
 }
 
@@ -226,6 +229,48 @@ function onDeleteFrom() {
     }), i);
 }
 
+// ---- the robot's questions ---------------------------------------------------------------------------------
+function percent(score) { return `${Math.round(100 * score)} %`; }
+function answerSaid(r) {
+  const at = r.node === null ? "The skill" : `Skill ${r.node + 1}`;
+  if (r.kind === "label") return `${at} is now ${r.name}.`;
+  return r.choice === "merge" ? `${at} was merged.` : `${at} is kept as it is.`;
+}
+function onAnswer(q, choice) {
+  answering.add(q.id);
+  renderGraph();
+  const done = () => { answering.delete(q.id); renderGraph(); };
+  send("answer", { question: q.id, choice, id: makeId() }, (r) => {
+    done();
+    toast(`Thank you. ${answerSaid(r)}`, { action: undoAction });
+  }, done);
+}
+function questionCard(q) {
+  const locked = answering.has(q.id) || (st.executor.state === "running");
+  const choices = q.choices.map((c) => {
+    const b = el("button", { className: "choice", "data-choice": c.choice, onclick: () => onAnswer(q, c.choice) },
+      [el("span", { className: "choice-name", text: c.name })]);
+    if (q.kind === "label" && c.score !== null) {
+      b.append(el("span", { className: "choice-score", text: percent(c.score) }));
+      const p = Math.round(100 * Math.max(0, Math.min(1, c.score)));
+      b.style.background = `linear-gradient(90deg, var(--ask) ${p}%, #e3e7ec ${p}%) bottom / 100% 7px no-repeat, #fff`;
+    }
+    if (q.kind === "merge") b.classList.add(c.choice);
+    b.disabled = locked;
+    return b;
+  });
+  return el("div", { className: `question ${q.kind}` + (answering.has(q.id) ? " sending" : ""), "data-question": q.id,
+    role: "group", "aria-label": `question: ${q.text}` }, [
+    el("div", { className: "question-head", text: answering.has(q.id) ? "Sending your answer…" : "The robot asks" }),
+    el("div", { className: "question-text", text: q.text }), el("div", { className: "choices" }, choices)]);
+}
+function questionHint() {
+  const n = st ? st.questions.length : 0;
+  if (!n || mode === "execute" || (st && st.recording)) return "";
+  return n === 1 ? " The robot has a question: tap an answer under the skill marked ?."
+    : ` The robot has ${n} questions: tap an answer under each skill marked ?.`;
+}
+
 // ---- drawing ---------------------------------------------------------------------------------------------
 function render() {
   document.body.dataset.mode = mode;
@@ -345,11 +390,13 @@ function simBox() {
 
 function renderPanel() {
   const [headline, text] = panelParts();
-  const key = JSON.stringify([mode, headline, text, recorded, st && st.scenarios.length, selected]);
+  const hint = questionHint();
+  const key = JSON.stringify([mode, headline, text, hint, recorded, st && st.scenarios.length, selected]);
   if (key === panelKey) return; // keep the person's open menus and inputs as they are
   panelKey = key;
   const [, , buttons] = panelParts();
-  $("panel-text").replaceChildren(el("span", { className: "big", text: headline }), text);
+  $("panel-text").replaceChildren(el("span", { className: "big", text: headline }), text,
+    ...(hint ? [el("span", { className: "hint", text: hint })] : []));
   $("panel-actions").replaceChildren(...buttons);
 }
 
@@ -366,18 +413,30 @@ function renderGraph() {
     g.replaceChildren(el("div", { className: "empty", text: st ? "The task graph is empty." : "" }));
     return;
   }
+  const asked = new Map(); // node position -> its open questions
+  const elsewhere = [];
+  for (const q of st.questions) {
+    if (q.node === null) elsewhere.push(q);
+    else asked.set(q.node, [...(asked.get(q.node) || []), q]);
+  }
   const items = [];
   for (const node of st.nodes) {
     if (items.length) items.push(el("div", { className: "arrow", text: "→", "aria-hidden": "true" }));
+    const questions = asked.get(node.index) || [];
     const b = el("button", {
-      className: "node" + (node.index === selected ? " selected" : "") +
+      className: "node" + (node.index === selected ? " selected" : "") + (questions.length ? " asked" : "") +
         (doomedFrom !== null && node.stored && node.index >= doomedFrom ? " doomed" : ""), "data-status": node.status,
       "data-label": node.label, "data-index": String(node.index), "aria-pressed": String(node.index === selected),
       onclick: () => onNode(node),
     }, [el("span", { className: "kind" }), el("span", { className: "num", text: String(node.index + 1) }),
       el("span", { className: "name", text: node.name }), el("span", { className: "stage", text: STAGE_WORDS[node.status] })]);
     b.firstChild.style.background = cfg.colours[node.label];
-    items.push(b);
+    if (questions.length) b.append(el("span", { className: "badge", text: "?", "aria-label": "the robot asks about this skill" }));
+    items.push(questions.length ? el("div", { className: "stop" }, [b, ...questions.map(questionCard)]) : b);
+  }
+  if (elsewhere.length) {
+    items.push(el("div", { className: "elsewhere" }, [
+      el("div", { className: "elsewhere-title", text: "Questions about skills not shown here" }), ...elsewhere.map(questionCard)]));
   }
   g.replaceChildren(...items);
 }
