@@ -221,7 +221,8 @@ def test_live_forceful_set_down_yields_one_merge_question_and_answering_merges(z
         i = q["skill_index"]
         assert before[i:i + 2] == ["press", "place"] and graph["skills"][i]["id"] == q["skill_id"]
         assert q["t_end"] - q["t_start"] < 1.5
-        answered = ask.answer(s, q["id"], "merge")
+        (answered,) = ask.answer_open(s, "merge", "merge", reply["demo_id"])  # as the demo does
+        assert answered["question"]["id"] == q["id"]
         after = [x["label"] for x in call(s, keys.GRAPH_CURRENT)["skills"]]
         assert after == before[:i] + before[i + 1:] and answered["rev"] == graph["rev"] + 1
         assert wait_for(lambda: any(x["state"] == "answered" for x in published))

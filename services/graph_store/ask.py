@@ -58,3 +58,17 @@ def answer(session: zenoh.Session, question_id: str, choice: str, timeout: float
                 raise
         attempt += 1
         time.sleep(0.2)
+
+
+def answer_open(session: zenoh.Session, kind: str, choice: str, demo_id: str | None = None,
+                timeout: float = 5.0) -> list[dict[str, Any]]:
+    """Answer every open question of this kind (and demonstration) with `choice`, e.g. the demo merging its
+    surplus Presses: ("merge", "merge", demo_id). Lists anew after each answer (an answer may withdraw
+    another question); returns the replies in order."""
+    replies: list[dict[str, Any]] = []
+    while True:
+        todo = [q for q in open_questions(session, timeout) if q["kind"] == kind
+                and (demo_id is None or q["demo_id"] == demo_id)]
+        if not todo:
+            return replies
+        replies.append(answer(session, todo[0]["id"], choice, timeout))
