@@ -9,7 +9,7 @@ Place), so a recording is cut into spans between gripper events and fitted joint
 `(m, h)` per span. Adjacent spans whose masses do not differ significantly are merged (the payload did not
 change, e.g. a Close Gripper on nothing).
 
-Still moments: 0.4 s with speed and angular speed low, the gripper at rest and the force steady; the mean
+Still moments: 0.2 s with speed and angular speed low, the gripper at rest and the force steady; the mean
 acceleration over the window is taken into the effective gravity `g - a`. Contacts (a Press is still too)
 are removed as outliers of the fit. Too little orientation diversity is reported (`NotIdentifiable`, with
 the condition number) instead of an estimate; uncertainties come from the residual covariance.
@@ -200,13 +200,18 @@ def _tilt_spread_deg(gravity: np.ndarray) -> float:
 def _weight_consensus(windows: StillWindows) -> np.ndarray:
     """Windows in free space by their apparent mass f.g / |g|^2 (signed: a hard press can reverse the
     force): a contact (a Press is still too) changes the force by newtons, far more than bias or tilt do.
-    Per span, the windows within `CONSENSUS_KG` of the first window's apparent mass (the person lifts
-    after a Pick and moves away after a Place before any contact) if at least two are, else of the most
-    common apparent mass."""
+    Per span, the windows within `CONSENSUS_KG` of the first window's apparent mass (the person lifts after
+    a Pick and moves away after a Place before any contact) if at least two are, else of the most common
+    apparent mass; a window whose apparent mass is negative is a press, never the reference (a payload
+    weighs something)."""
     apparent = np.sum(windows.wrench[:, :3] * windows.gravity, axis=1) / np.sum(windows.gravity**2, axis=1)
     keep = np.zeros(len(windows), bool)
     for k in np.unique(windows.span):
         idx = np.flatnonzero(windows.span == k)
+        idx = idx[np.argsort(windows.t[idx], kind="stable")]
+        plausible = idx[apparent[idx] > -CONSENSUS_KG]
+        if len(plausible):
+            idx = plausible
         close = np.abs(apparent[idx][:, None] - apparent[idx][None, :]) < CONSENSUS_KG
         ref = 0 if close[0].sum() >= 2 else int(np.argmax(close.sum(axis=1)))
         keep[idx[close[ref]]] = True
@@ -287,7 +292,7 @@ def fit_static(windows: StillWindows, bias_prior: BiasPrior | None = None,
 
 # ----- still moments of a recording ---------------------------------------------------------------------
 
-def _raw_grid(rec: Recording) -> Grid:
+def raw_grid(rec: Recording) -> Grid:
     """The recording on the 50 Hz grid with the raw wrench (no tool weight removed)."""
     raw = check_recording(rec)
     raw = dataclasses.replace(raw, tool_t=np.array([-np.inf]), tool_mass=np.zeros(1), tool_com=np.zeros((1, 3)))
@@ -374,7 +379,7 @@ def estimate_tool_spans(rec: Recording, bias_prior: BiasPrior | None = TARED,
     Returns the fit (its loads indexed by payload) and the stretches of constant payload in time order.
     Raises `NotIdentifiable` if the recording does not determine them.
     """
-    grid = _raw_grid(rec)
+    grid = raw_grid(rec)
     spans = gripper_spans(grid)
     if not spans:
         raise NotIdentifiable("the gripper moves during the whole recording: no span to estimate")
@@ -402,13 +407,27 @@ def estimate_tool_spans(rec: Recording, bias_prior: BiasPrior | None = TARED,
         payload = np.where(full == pair[1], pair[0], full)
         usable = usable.copy()
     out: list[ToolSpan] = []
-    for k, (a, _) in enumerate(spans):
+    for k in range(len(spans)):
         load = fit.loads[int(full[k])]
         if not out:
             out.append(ToolSpan(float(grid.t[0]), float(grid.t[-1]), load))
         elif load is not out[-1].load:
-            # a grasp adds its object when the fingers have closed; a release drops it as they open
-            t = float(grid.t[a]) if load.mass > out[-1].load.mass else float(grid.t[spans[k - 1][1]])
+            t = _change_time(grid, spans, usable, k, load.mass > out[-1].load.mass)
             out[-1] = ToolSpan(out[-1].t_start, t, out[-1].load)
             out.append(ToolSpan(t, float(grid.t[-1]), load))
     return fit, out
+
+
+def _change_time(grid: Grid, spans: Sequence[tuple[int, int]], usable: np.ndarray, k: int, grasp: bool) -> float:
+    """When the payload changed between span k-1 and span k: a grasp adds its object when the fingers have
+    closed on it, a release drops it as they open. Spans without a still moment just before span k (the
+    fingers trembling on the object, or settling) took the old payload by inheritance: a grasp goes back
+    over those that hold already, a release over those that hold no more."""
+    j = k
+    if grasp:
+        while j - 1 > 0 and not usable[j - 1] and grid.status[spans[j - 1][0]] == 1:
+            j -= 1
+        return float(grid.t[spans[j][0]])
+    while j - 1 > 0 and not usable[j - 1] and grid.status[spans[j - 1][0]] != 1:
+        j -= 1
+    return float(grid.t[spans[j - 1][1]])
