@@ -8,6 +8,8 @@ import sqlite3
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from services.graph_store import graph as g
 from services.graph_store import questions as qs
@@ -108,6 +110,19 @@ def test_merge_into_is_one_splice_with_an_exact_inverse():
     assert inv.apply(new) == graph
     with pytest.raises(g.EditError, match="not next to"):
         g.merge_into(graph, 0, 2)
+
+
+@given(st.lists(st.sampled_from(["move", "press", "slide", "place"]), min_size=2, max_size=8), st.data())
+def test_merge_into_property_inverse_and_blocks_kept(labels, data):
+    graph = tuple(g.Skill(f"p{i}", lab, i, i + 1, "d1", (f"b{i}",)) for i, lab in enumerate(labels))
+    index = data.draw(st.integers(0, len(graph) - 1))
+    into = data.draw(st.sampled_from([j for j in (index - 1, index + 1) if 0 <= j < len(graph)]))
+    new, inv = g.merge_into(graph, index, into)
+    assert inv.apply(new) == graph and inv.inverted().apply(graph) == new
+    assert [b for s in new for b in s.data] == [b for s in graph for b in s.data]
+    assert len(new) < len(graph) and graph[index].id not in {s.id for s in new}
+    merged = new[qs.index_of(new, graph[into].id)]
+    assert merged.label == graph[into].label and merged.t_start <= graph[index].t_start < merged.t_end
 
 
 # ---- answers in the SQLite store ------------------------------------------------------------------
