@@ -4,19 +4,31 @@ Precedence, lowest first: Zenoh's defaults, the JSON5 file named by `--config` o
 `INTAP_*` environment variables, command-line flags. Multicast scouting is always off and endpoints are
 explicit; the cell namespace (`intap/cell0` by default) is Zenoh's own `namespace` option, so every key a
 service uses is relative to its cell.
+
+Credentials (docs/security.md) come the same way: `--user NAME` / `INTAP_USER` names the identity and
+`--secrets DIR` / `INTAP_SECRETS` the folder `scripts/make-certs.sh` wrote; on tls/ links `DIR/NAME.crt` +
+`DIR/NAME.key` + `DIR/ca.crt` are the mutual-TLS certificate, on other links `DIR/NAME.password` the usrpwd
+login. A router started by `router_settings()` loads `INTAP_ROUTER_CONFIG` (e.g. deploy/zenoh/router.json5,
+with access control).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
-from dataclasses import dataclass
+import stat
+from dataclasses import dataclass, replace
+from pathlib import Path
 
 import zenoh
 
 from shared import keys
 
+log = logging.getLogger(__name__)
+#: endpoint schemes of links that authenticate by certificate (mutual TLS) rather than password
+TLS_SCHEMES = ("tls/", "quic/")
 #: link lease in ms: a frozen peer's liveliness token goes after this (ARCHITECTURE.md section 9)
 LEASE_MS = 2000
 
@@ -33,6 +45,8 @@ class SessionSettings:
     connect: list[str] | None = None  # endpoints to connect to (--connect, INTAP_CONNECT)
     listen: list[str] | None = None  # endpoints to listen on (--listen, INTAP_LISTEN)
     namespace: str | None = None  # the cell, default intap/cell0 (--namespace, INTAP_NAMESPACE); "" for none
+    user: str | None = None  # identity: usrpwd user and certificate common name (--user, INTAP_USER)
+    secrets: str | None = None  # folder of NAME.password / NAME.crt / NAME.key / ca.crt (--secrets, INTAP_SECRETS)
 
     @classmethod
     def from_env(cls, env: dict[str, str] | None = None) -> SessionSettings:
@@ -43,6 +57,8 @@ class SessionSettings:
             connect=_endpoints(env["INTAP_CONNECT"]) if env.get("INTAP_CONNECT") else None,
             listen=_endpoints(env["INTAP_LISTEN"]) if env.get("INTAP_LISTEN") else None,
             namespace=env.get("INTAP_NAMESPACE"),
+            user=env.get("INTAP_USER") or None,
+            secrets=env.get("INTAP_SECRETS") or None,
         )
 
     def resolved(self) -> SessionSettings:
@@ -60,7 +76,7 @@ class SessionSettings:
         listen = self.listen if self.listen is not None else _per_mode(file.get("listen"), mode)
         namespace = self.namespace if self.namespace is not None else (file.get("namespace")
                                                                       or keys.DEFAULT_NAMESPACE)
-        return SessionSettings(self.config_file, str(mode), connect, listen, str(namespace).strip("/"))
+        return replace(self, mode=str(mode), connect=connect, listen=listen, namespace=str(namespace).strip("/"))
 
 
 def _per_mode(value: object, mode: str) -> list[str]:
@@ -92,6 +108,10 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
                    help="endpoint to listen on, repeatable")
     g.add_argument("--namespace", dest="zenoh_namespace", metavar="NS",
                    help=f"the cell's key prefix (default {keys.DEFAULT_NAMESPACE}, or INTAP_NAMESPACE)")
+    g.add_argument("--user", dest="zenoh_user", metavar="NAME",
+                   help="identity to log in as (or INTAP_USER); its secrets are in --secrets")
+    g.add_argument("--secrets", dest="zenoh_secrets", metavar="DIR",
+                   help="folder of NAME.password / NAME.crt+key / ca.crt from scripts/make-certs.sh (or INTAP_SECRETS)")
 
 
 def settings_from_args(args: argparse.Namespace | None) -> SessionSettings:
@@ -108,6 +128,10 @@ def settings_from_args(args: argparse.Namespace | None) -> SessionSettings:
         s.listen = [e for arg in args.zenoh_listen for e in _endpoints(arg)]
     if getattr(args, "zenoh_namespace", None) is not None:
         s.namespace = args.zenoh_namespace
+    if getattr(args, "zenoh_user", None):
+        s.user = args.zenoh_user
+    if getattr(args, "zenoh_secrets", None):
+        s.secrets = args.zenoh_secrets
     return s
 
 
@@ -125,7 +149,53 @@ def build_config(settings: SessionSettings) -> zenoh.Config:
         _insert(conf, "listen/endpoints", s.listen)
     if s.namespace:
         _insert(conf, "namespace", s.namespace)
+    if s.user or s.secrets:
+        _apply_identity(conf, s)
     return conf
+
+
+def _apply_identity(conf: zenoh.Config, s: SessionSettings) -> None:
+    """Log in as `s.user` with what `s.secrets` holds for it: the link decides which.
+
+    TLS links (tls/, quic/) authenticate by the certificate (mutual TLS: its common name is the identity) and carry
+    no password: a router without a usrpwd dictionary refuses a login it does not expect. Other links (tcp/ on
+    loopback) use the password.
+    """
+    if not (s.user and s.secrets):
+        raise ValueError("credentials need both an identity (--user / INTAP_USER) and its secrets folder "
+                         "(--secrets / INTAP_SECRETS)")
+    folder = Path(s.secrets)
+    if not folder.is_dir():
+        raise ValueError(f"secrets folder {folder} does not exist (make it with scripts/make-certs.sh)")
+    endpoints = [*(s.connect or []), *(s.listen or [])]
+    tls_links = any(e.startswith(TLS_SCHEMES) for e in endpoints)
+    plain_links = not endpoints or any(not e.startswith(TLS_SCHEMES) for e in endpoints)
+    password, cert, key, ca = (folder / f"{s.user}.password", folder / f"{s.user}.crt", folder / f"{s.user}.key",
+                               folder / "ca.crt")
+    if plain_links:
+        if not password.is_file():
+            raise ValueError(f"no password for {s.user} in {folder} (expected {password.name}; make it with "
+                             "scripts/make-certs.sh --passwords)")
+        _warn_if_readable(password)
+        _insert(conf, "transport/auth/usrpwd/user", s.user)
+        _insert(conf, "transport/auth/usrpwd/password", password.read_text().strip())
+    if tls_links:
+        missing = [p.name for p in (cert, key, ca) if not p.is_file()]
+        if missing:
+            raise ValueError(f"no certificate for {s.user} in {folder}: {', '.join(missing)} missing (make them "
+                             "with scripts/make-certs.sh)")
+        _warn_if_readable(key)
+        tls = {"root_ca_certificate": str(ca), "enable_mtls": True,
+               "connect_certificate": str(cert), "connect_private_key": str(key)}
+        if s.mode != "client":  # peers and routers also accept links: they present the same certificate
+            tls |= {"listen_certificate": str(cert), "listen_private_key": str(key)}
+        for name, value in tls.items():
+            _insert(conf, f"transport/link/tls/{name}", value)
+
+
+def _warn_if_readable(path: Path) -> None:
+    if path.stat().st_mode & (stat.S_IRWXG | stat.S_IRWXO):
+        log.warning("%s is readable by other users; chmod 600 it", path)
 
 
 def _insert(conf: zenoh.Config, path: str, value: object) -> None:
@@ -148,6 +218,11 @@ def open_session(settings: SessionSettings | argparse.Namespace | None = None) -
         raise ConnectionError(f"cannot open a Zenoh {s.mode} session at {where}{hint} ({reason})") from None
 
 
-def router_settings(listen: list[str] | None = None) -> SessionSettings:
-    """Settings of the hub: a Python session in router mode (no zenohd needed) listening on `listen`."""
-    return SessionSettings(mode="router", connect=[], listen=listen or [keys.DEFAULT_ROUTER], namespace="")
+def router_settings(listen: list[str] | None = None, config_file: str | None = None) -> SessionSettings:
+    """Settings of the hub: a Python session in router mode (no zenohd needed) listening on `listen`.
+
+    `config_file` (default: `INTAP_ROUTER_CONFIG`) is a router config such as deploy/zenoh/router.json5, whose
+    access control and authentication then apply; `listen` still replaces its endpoints.
+    """
+    return SessionSettings(config_file=config_file or os.environ.get("INTAP_ROUTER_CONFIG") or None, mode="router",
+                           connect=[], listen=listen or [keys.DEFAULT_ROUTER], namespace="")

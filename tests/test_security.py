@@ -1,0 +1,333 @@
+"""Security over real Zenoh sessions on loopback, with the SHIPPED router configs (deploy/zenoh/, docs/security.md).
+
+Each router is deploy/zenoh/router.json5 (usrpwd) or router-tls.json5 (mutual TLS), changed only in its port and
+the folder of its secrets, which scripts/make-certs.sh makes once per test session; every client logs in through
+`SessionSettings(user=..., secrets=...)`. `PUTS` and `QUERIES` below are the intended policy, written apart from
+the config: the matrix tests try every identity on every key and compare what was delivered with the policy.
+`unauthorised` counts deliveries the policy does not allow (goal 0); `-s` prints the counts.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import shutil
+import subprocess
+import time
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from shared import keys
+from shared.service import RemoteError, alive_services, call
+from shared.session import SessionSettings, build_config, open_session, router_settings
+from tests.conftest import REPO, free_port, serving
+
+MAKE_CERTS = REPO / "scripts/make-certs.sh"
+pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make test secrets")
+
+OPERATORS = frozenset({"gui", "operator"})
+SERVICES = ("sim", "segmenter", "graph-store", "tool-estimator", "executor", "viewer", "gui")
+IDENTITIES = (*SERVICES, "operator")
+EVERYONE = frozenset(IDENTITIES)
+EDIT_OPS = ("relabel", "delete_from", "merge", "clear", "remove", "insert", "undo", "redo")
+
+#: key -> the identities that may put it (everything else is only read)
+PUTS: dict[str, frozenset[str]] = {
+    keys.ROBOT_CMD: frozenset({"executor"}),
+    keys.ROBOT_FT: frozenset({"sim"}), keys.ROBOT_GRIPPER: frozenset({"sim"}), keys.ROBOT_POSE: frozenset({"sim"}),
+    keys.ROBOT_TOOL: frozenset({"sim", "tool-estimator"}),
+    keys.TEACH_PEDAL: frozenset({"sim"}) | OPERATORS, keys.TEACH_STATE: frozenset({"sim"}),
+    keys.SIM_TRUTH: frozenset({"sim"}),
+    keys.GRAPH_PRELIMINARY: frozenset({"segmenter"}), keys.GRAPH_FINAL: frozenset({"segmenter"}),
+    keys.GRAPH_CURRENT: frozenset({"graph-store"}), keys.GRAPH_QUESTIONS: frozenset({"graph-store"}),
+    "graph/labelled": frozenset({"graph-store"}),
+    keys.EXECUTOR_STATUS: frozenset({"executor"}),
+}
+#: key -> (the identity that serves it, the identities that may query it)
+QUERIES: dict[str, tuple[str, frozenset[str]]] = {
+    keys.EXECUTOR_RUN: ("executor", OPERATORS), keys.EXECUTOR_STOP: ("executor", OPERATORS),
+    **{keys.edit(op): ("graph-store", OPERATORS) for op in EDIT_OPS},
+    keys.answer("q1"): ("graph-store", OPERATORS),
+    keys.SIM_TEACHER: ("sim", OPERATORS),
+    "tool/calibrate": ("tool-estimator", OPERATORS), "tool/name": ("tool-estimator", OPERATORS),
+    keys.GRAPH_CURRENT: ("graph-store", EVERYONE), keys.GRAPH_QUESTIONS: ("graph-store", EVERYONE),
+    keys.skill(0): ("graph-store", EVERYONE), "tool/current": ("tool-estimator", EVERYONE),
+    keys.service_health("executor"): ("executor", EVERYONE),
+}
+#: queries no one may make: wildcards that would reach protected queryables
+WILD_QUERIES = ("**", "executor/*", "graph/edit/**", "*/*", "sim/**")
+#: puts no one may make: wildcards over protected keys
+WILD_PUTS = ("robot/*", "**", "*/cmd")
+SETTLE_S = 0.8  # time for the last sample to arrive after the last put
+QUERY_TIMEOUT_S = 1.5
+
+
+def report(what: str, delivered: int, attempts: int) -> None:
+    print(f"\nSECURITY {what}: unauthorised deliveries {delivered} of {attempts} unauthorised attempts")
+
+
+# ---- secrets and routers ---------------------------------------------------------------------------------------
+@pytest.fixture(scope="session")
+def secrets(tmp_path_factory) -> dict[str, Path]:
+    """The cell's secrets (every identity, passwords too) and a foreign CA's, made by the shipped script."""
+    base = tmp_path_factory.mktemp("secrets")
+    out = {"good": base / "good", "foreign": base / "foreign"}
+    for args in ([str(MAKE_CERTS), "-o", str(out["good"]), "--passwords"],
+                 [str(MAKE_CERTS), "-o", str(out["foreign"]), "--passwords", "executor", "operator"]):
+        subprocess.run(args, check=True, capture_output=True, timeout=60)
+    return out
+
+
+def shipped_router_file(name: str, folder: Path, tmp: Path) -> Path:
+    """deploy/zenoh/<name>.json5 with its secrets in `folder` (nothing else changed; the port is set at open)."""
+    text = (REPO / "deploy/zenoh" / f"{name}.json5").read_text()
+    assert text.count('"secrets/') >= 1
+    path = tmp / f"{name}.json5"
+    path.write_text(text.replace('"secrets/', f'"{folder}/'))
+    return path
+
+
+@contextlib.contextmanager
+def shipped_router(name: str, folder: Path, tmp: Path) -> Iterator[str]:
+    scheme = "tls" if name == "router-tls" else "tcp"
+    endpoint = f"{scheme}/127.0.0.1:{free_port()}"
+    with open_session(router_settings([endpoint], config_file=str(shipped_router_file(name, folder, tmp)))):
+        yield endpoint
+
+
+def login(endpoint: str, user: str | None, folder: Path | None, mode: str = "client") -> zenoh.Session:
+    return open_session(SessionSettings(mode=mode, connect=[endpoint], user=user,
+                                        secrets=str(folder) if folder else None))
+
+
+@pytest.fixture(params=["router", "router-tls"])
+def cell(request, secrets, tmp_path) -> Iterator[tuple[str, str]]:
+    """A shipped router; yields (its name, its endpoint)."""
+    with shipped_router(request.param, secrets["good"], tmp_path) as endpoint:
+        yield request.param, endpoint
+
+
+@contextlib.contextmanager
+def sessions(endpoint: str, folder: Path, names: list[str]) -> Iterator[list[zenoh.Session]]:
+    with contextlib.ExitStack() as stack:
+        yield [stack.enter_context(login(endpoint, n, folder)) for n in names]
+
+
+# ---- the policy, key by key ------------------------------------------------------------------------------------
+def test_every_identity_puts_only_what_it_may(cell, secrets):
+    _, endpoint = cell
+    got: list[tuple[str, str]] = []
+    with sessions(endpoint, secrets["good"], ["viewer", *IDENTITIES]) as (listener, *senders):
+        sub = listener.declare_subscriber("**", lambda s: got.append((str(s.key_expr).removeprefix(
+            keys.DEFAULT_NAMESPACE + "/"), s.payload.to_bytes().decode())))
+        time.sleep(0.5)
+        attempts = 0
+        for who, s in zip(IDENTITIES, senders, strict=True):
+            for key in PUTS:
+                s.put(key, who)
+                attempts += 1
+            for key in WILD_PUTS:
+                s.put(key, who)
+        expected = {(key, who) for key, whos in PUTS.items() for who in whos}
+        end = time.monotonic() + 5
+        while len(set(got)) < len(expected) and time.monotonic() < end:
+            time.sleep(0.05)
+        time.sleep(SETTLE_S)
+        sub.undeclare()
+    delivered = set(got)
+    unauthorised = delivered - expected
+    report(f"puts via {cell[0]}", len(unauthorised), attempts - len(expected) + len(IDENTITIES) * len(WILD_PUTS))
+    assert unauthorised == set(), "delivered though not allowed"
+    assert expected - delivered == set(), "allowed but not delivered"
+
+
+def test_every_identity_queries_only_what_it_may_and_no_one_else_answers(cell, secrets):
+    """Real servers answer their keys; viewer and operator also serve every key (spoofing) and must never be heard.
+
+    Liveliness: the viewer also declares the token of the segmenter (which is not running): no one may see it.
+    """
+    _, endpoint = cell
+    seen: list[tuple[str, str]] = []  # (key, querier) as seen by a server
+
+    def serve(session: zenoh.Session, who: str, key: str) -> Any:
+        def on_query(q: zenoh.Query) -> None:
+            seen.append((key, q.payload.to_bytes().decode() if q.payload is not None else "?"))
+            q.reply(q.key_expr, who)
+        return session.declare_queryable(key, on_query)
+
+    servers = sorted({who for who, _ in QUERIES.values()})
+    with sessions(endpoint, secrets["good"], [*servers, "viewer", "operator", *IDENTITIES]) as all_sessions:
+        by_server = dict(zip(servers, all_sessions, strict=False))
+        spoofers = {"viewer": all_sessions[len(servers)], "operator": all_sessions[len(servers) + 1]}
+        queriers = dict(zip(IDENTITIES, all_sessions[len(servers) + 2:], strict=True))
+        declared = [serve(by_server[who], who, key) for key, (who, _) in QUERIES.items()]
+        declared += [serve(s, f"spoof-{n}", key) for n, s in spoofers.items() for key in QUERIES]
+        declared += [by_server[n].liveliness().declare_token(keys.service_token(n)) for n in servers]
+        declared.append(spoofers["viewer"].liveliness().declare_token(keys.service_token("segmenter")))
+        time.sleep(0.5)
+        pending = [(who, key, s.get(key, payload=who, timeout=QUERY_TIMEOUT_S))
+                   for who, s in queriers.items() for key in (*QUERIES, *WILD_QUERIES)]
+        answers = {(who, key): sorted(r.ok.payload.to_bytes().decode() for r in replies if r.ok is not None)
+                   for who, key, replies in pending}
+        alive = alive_services(queriers["operator"])
+        for d in declared:
+            d.undeclare()
+    allowed = {(key, who) for key, (_, whos) in QUERIES.items() for who in whos}
+    unauthorised = set(seen) - allowed
+    spoofed = {k: v for k, v in answers.items() if any(a.startswith("spoof") for a in v)}
+    attempts = len(IDENTITIES) * (len(QUERIES) + len(WILD_QUERIES)) - len(allowed)
+    report(f"queries via {cell[0]}", len(unauthorised) + len(spoofed), attempts)
+    assert unauthorised == set(), "queries delivered though not allowed"
+    assert spoofed == {}, "a reply from an identity that does not serve the key"
+    for (who, key), got in answers.items():
+        want = [QUERIES[key][0]] if (key, who) in allowed else []
+        assert got == want, (who, key)
+    assert alive == servers, "only real services' own tokens are seen"
+
+
+# ---- authentication --------------------------------------------------------------------------------------------
+def test_wrong_password_or_no_login_is_refused(secrets, tmp_path):
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "executor.password").write_text("not-the-password\n")
+    (bad / "executor.password").chmod(0o600)
+    with shipped_router("router", secrets["good"], tmp_path) as endpoint:
+        for user, folder in (("executor", bad), (None, None), ("executor", secrets["foreign"])):
+            with pytest.raises(ConnectionError):
+                login(endpoint, user, folder).close()
+        _no_effect_from_a_peer_without_peers(endpoint, secrets["good"], "executor", bad)
+
+
+def test_foreign_or_missing_certificate_is_refused(secrets, tmp_path):
+    mixed = tmp_path / "mixed"  # a valid viewer certificate, presented as "executor"
+    mixed.mkdir()
+    for src, dst in (("viewer.crt", "executor.crt"), ("viewer.key", "executor.key"), ("ca.crt", "ca.crt")):
+        shutil.copy(secrets["good"] / src, mixed / dst)
+    with shipped_router("router-tls", secrets["good"], tmp_path) as endpoint:
+        with pytest.raises(ConnectionError):
+            login(endpoint, "executor", secrets["foreign"]).close()
+        no_cert = build_config(SessionSettings(mode="client", connect=[endpoint]))  # the right CA, no certificate
+        no_cert.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(secrets["good"] / "ca.crt")))
+        with_password = build_config(SessionSettings(mode="client", connect=[endpoint], user="viewer",
+                                                     secrets=str(secrets["good"])))
+        with_password.insert_json5("transport/auth/usrpwd", json.dumps(  # a valid cert plus the executor's password
+            {"user": "executor", "password": (secrets["good"] / "executor.password").read_text().strip()}))
+        for conf in (no_cert, with_password):
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(conf).close()
+        _no_effect_from_a_peer_without_peers(endpoint, secrets["good"], "executor", secrets["foreign"])
+        got: list[bytes] = []
+        with sessions(endpoint, secrets["good"], ["viewer"]) as (listener,), login(endpoint, "executor", mixed) as s:
+            listener.declare_subscriber(keys.ROBOT_CMD, lambda x: got.append(x.payload.to_bytes()))
+            time.sleep(0.4)
+            s.put(keys.ROBOT_CMD, b"as-viewer")
+            time.sleep(SETTLE_S)
+        report("viewer certificate claiming to be the executor", len(got), 1)
+        assert got == [], "the certificate's common name decides, not a claimed user name"
+
+
+def _no_effect_from_a_peer_without_peers(endpoint: str, good: Path, user: str, folder: Path) -> None:
+    """ARCHITECTURE.md 9: in peer mode bad credentials open a session with no peers; nothing it sends arrives."""
+    got: list[bytes] = []
+    seen: list[str] = []
+    with sessions(endpoint, good, ["viewer", "executor"]) as (listener, executor), \
+            login(endpoint, user, folder, mode="peer") as intruder:
+        listener.declare_subscriber(keys.ROBOT_CMD, lambda x: got.append(x.payload.to_bytes()))
+        executor.declare_queryable(keys.EXECUTOR_STOP, lambda q: (seen.append("stop"), q.reply(q.key_expr, b"ok")))
+        time.sleep(0.4)
+        intruder.put(keys.ROBOT_CMD, b"intruder")
+        replies = list(intruder.get(keys.EXECUTOR_STOP, timeout=1.0))
+        time.sleep(SETTLE_S)
+    report(f"peer-mode intruder with bad secrets on {endpoint.split('/')[0]}", len(got) + len(seen), 2)
+    assert (got, seen, replies) == ([], [], [])
+
+
+# ---- the real services under the shipped access control ---------------------------------------------------------
+def test_real_services_work_for_operators_and_refuse_everyone_else(secrets, tmp_path):
+    from services.executor.service import ExecutorService
+    from services.graph_store.service import GraphStoreService, StoreSettings
+
+    with shipped_router("router", secrets["good"], tmp_path) as endpoint:
+        def as_(user: str) -> SessionSettings:
+            return SessionSettings(mode="client", connect=[endpoint], user=user, secrets=str(secrets["good"]))
+        store = GraphStoreService(as_("graph-store"), StoreSettings(db=tmp_path / "graph.db"))
+        with serving(store, ExecutorService(as_("executor"))), open_session(as_("operator")) as op, \
+                open_session(as_("viewer")) as viewer:
+            assert {"graph-store", "executor"} <= set(alive_services(viewer))
+            assert call(viewer, keys.GRAPH_CURRENT)["skills"] == []
+            assert call(viewer, keys.service_health("executor"))["name"] == "executor"
+            assert call(op, keys.edit("clear"), {"id": "sec-1"})["ok"] is True
+            assert call(op, keys.EXECUTOR_STOP, timeout=3.0) is not None
+            refused = 0
+            for key, args in ((keys.edit("clear"), {"id": "sec-2"}), (keys.EXECUTOR_STOP, {}),
+                              (keys.EXECUTOR_RUN, {"from_index": 0})):
+                with pytest.raises(RemoteError) as e:
+                    call(viewer, key, args, timeout=1.0)
+                refused += e.value.code == "no_reply"
+            assert refused == 3
+            assert store.counters["queries." + keys.edit("*")] == 1, "only the operator's edit reached the store"
+
+
+# ---- the tablet page's endpoint ---------------------------------------------------------------------------------
+def test_the_page_binds_to_loopback_by_default_and_refuses_foreign_origins():
+    import queue
+    import socket
+
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    from services.gui.web import WebServer, WebSettings
+
+    server = WebServer(WebSettings(port=0), queue.Queue(), {})
+    server.start()
+    try:
+        assert server.settings.host == "127.0.0.1"
+        with urllib.request.urlopen(server.url, timeout=5) as r:
+            assert r.status == 200
+        ws = server.url.replace("http://", "ws://") + "ws"
+        with connect(ws, origin=server.url.rstrip("/")):  # the page's own origin: accepted (no token on loopback)
+            pass
+        with pytest.raises(InvalidStatus) as e, connect(ws, origin="http://evil.example"):
+            pass
+        assert e.value.response.status_code == 403
+        others = {a[4][0] for a in socket.getaddrinfo(socket.gethostname(), None, socket.AF_INET)} - {"127.0.0.1"}
+        for addr in sorted(a for a in others if not a.startswith("127.")):
+            with pytest.raises(OSError), socket.create_connection((addr, server.port), timeout=2):
+                pass
+    finally:
+        server.stop()
+
+
+# ---- the configs themselves ---------------------------------------------------------------------------------------
+def acl(name: str) -> dict[str, Any]:
+    return json.loads(zenoh.Config.from_file(str(REPO / "deploy/zenoh" / f"{name}.json5")).get_json("access_control"))
+
+
+def test_both_routers_carry_the_same_default_deny_access_control_over_every_contract_key():
+    a = acl("router")
+    assert a == acl("router-tls")
+    assert a["enabled"] is True and a["default_permission"] == "deny"
+    rule_keys = [zenoh.KeyExpr(k) for r in a["rules"] for k in r["key_exprs"]]
+    contract = [v for n, v in vars(keys).items() if n.isupper() and isinstance(v, str) and "/" in v
+                and not n.startswith("DEFAULT")]
+    contract += [keys.edit("x"), keys.answer("x"), keys.skill(1), keys.service_token("x"), keys.service_health("x")]
+    uncovered = [k for k in contract if not any(r.includes(zenoh.KeyExpr(f"{keys.DEFAULT_NAMESPACE}/{k}"))
+                                                for r in rule_keys)]
+    assert uncovered == [], "contract keys without any rule: add them to deploy/zenoh/router*.json5"
+    assert all(str(k).startswith(keys.DEFAULT_NAMESPACE + "/") for k in rule_keys)
+
+
+def test_the_local_router_listens_on_loopback_only_and_the_tls_router_on_tls_only():
+    local = zenoh.Config.from_file(str(REPO / "deploy/zenoh/router.json5"))
+    assert json.loads(local.get_json("listen/endpoints")) == [keys.DEFAULT_ROUTER]
+    tls = zenoh.Config.from_file(str(REPO / "deploy/zenoh/router-tls.json5"))
+    assert all(e.startswith("tls/") for e in json.loads(tls.get_json("listen/endpoints")))
+    assert json.loads(tls.get_json("transport/link/protocols")) == ["tls"]
+    assert tls.get_json("transport/link/tls/enable_mtls") == "true"
+    assert local.get_json("plugins") == "{}" and tls.get_json("plugins") == "{}", "no REST plugin: it bypasses the ACL"
+
