@@ -65,12 +65,15 @@ class Question:
     t_end: float = 0.0
 
     def to_msg(self, graph: Graph) -> dict[str, Any]:
-        """The `graph/questions` payload; `skill_index` is the skill's position now, -1 if it is gone."""
+        """The `graph/questions` payload; `skill_index` is the skill's position now, -1 if it is gone; the span
+        is the skill's now (as asked once it is gone)."""
+        index = index_of(graph, self.skill_id)
+        span = (graph[index].t_start, graph[index].t_end) if index >= 0 else (self.t_start, self.t_end)
         msg: dict[str, Any] = {
-            "id": self.id, "kind": self.kind, "skill_index": index_of(graph, self.skill_id),
-            "skill_id": self.skill_id, "demo_id": self.demo_id, "options": list(self.options),
-            "scores": dict(self.scores), "state": self.state, "text": self.text, "label": self.label,
-            "t_start": self.t_start, "t_end": self.t_end, "benefit": round(self.benefit, 6),
+            "id": self.id, "kind": self.kind, "skill_index": index, "skill_id": self.skill_id,
+            "demo_id": self.demo_id, "options": list(self.options), "scores": dict(self.scores),
+            "state": self.state, "text": self.text, "label": self.label, "t_start": span[0], "t_end": span[1],
+            "benefit": round(self.benefit, 6),
         }
         if self.choice is not None:
             msg["choice"] = self.choice
