@@ -61,7 +61,6 @@ ANSWER_FIELDS = ("choice",)
 Asker = Callable[[list[dict[str, Any]]], list[qs.Question]]
 
 
-
 class StoreError(ValueError):
     """The database cannot be used (locked by another store, corrupt, from a newer version)."""
 
