@@ -81,10 +81,11 @@ def test_label_question_when_the_top_two_scores_are_close():
 
 
 def test_one_question_per_skill_ranked_by_benefit_and_capped():
-    # a short Press before a Slide whose own scores are close: one question, the one of higher benefit
-    sk = skills(("press", 0.7, {"press": 0.4, "slide": 0.35}), ("slide", 3, None))
+    # a short Press before a Slide whose own scores are close: one question, whether it was meant
+    sk = skills(("press", 0.7, {"press": 0.4, "slide": 0.35, "contour": 0.25}), ("slide", 3, None))
     asked = qs.ask(sk, "d1")
-    assert [q.kind for q in asked] == ["label"] and asked[0].benefit == pytest.approx(0.6)
+    assert [q.kind for q in asked] == ["merge"] and asked[0].scores == {"merge": 0.6, "keep": 0.4}
+    assert [q.kind for q in qs.ask(sk[:1], "d1")] == ["label"]  # alone, its kind is asked
     spec = [("move", 2, None)]
     for top in (0.5, 0.7, 0.55, 0.6, 0.45):
         spec += [("slide", 2, {"slide": top, "contour": top - 0.1}), ("move", 2, None)]

@@ -10,8 +10,9 @@ Pure rules (no SQL, no network), thesis section 6.3 and issue 8:
   neighbour it belongs to: before a Place the skill before it, as the thesis's relabel + RELOAD; else the
   adjacent contact skill) and "keep".
 
-At most one question per skill (the one of higher expected benefit), ranked by expected benefit, at most
-`MAX_PER_DEMO` per demonstration. A question refers to its skill by id; it stands while that skill is in the
+At most one question per skill (for a short Press that qualifies for both, the merge question: if it was not
+meant, which contact skill it is does not matter), ranked by expected benefit, at most `MAX_PER_DEMO` per
+demonstration. A question refers to its skill by id; it stands while that skill is in the
 graph with the label it was asked about (and, for a merge, its neighbour is still beside it).
 """
 
@@ -154,8 +155,8 @@ def merge_text(labels: Sequence[str], i: int, into: int) -> str:
 def ask(skills: Sequence[Mapping[str, Any]], demo_id: str, margin: float = ASK_MARGIN, cap: int = MAX_PER_DEMO,
         make_id: Callable[[], str] = new_id) -> list[Question]:
     """The questions about one appended demonstration. `skills`: its Skills in order, each with the stored
-    `id`, `label`, `t_start`, `t_end` and, from the segmenter, optional `scores`. At most one per skill,
-    the `cap` of highest expected benefit, in time order."""
+    `id`, `label`, `t_start`, `t_end` and, from the segmenter, optional `scores`. At most one per skill
+    (a merge before a label question), the `cap` of highest expected benefit, in time order."""
     labels = [s["label"] for s in skills]
     durations = [float(s["t_end"]) - float(s["t_start"]) for s in skills]
     found: list[Question] = []
@@ -174,9 +175,8 @@ def ask(skills: Sequence[Mapping[str, Any]], demo_id: str, margin: float = ASK_M
                 f"{_name(k)} {v:.2f}" for k, v in scores.items())
             candidates.append(Question("", "label", demo_id, s["id"], s["label"], options, scores, benefit,
                                        text))
-        if candidates:
-            best = max(candidates, key=lambda q: q.benefit)
-            found.append(replace(best, t_start=float(s["t_start"]), t_end=float(s["t_end"])))
+        if candidates:  # the merge question first: if the Press was not meant, its kind does not matter
+            found.append(replace(candidates[0], t_start=float(s["t_start"]), t_end=float(s["t_end"])))
     kept = sorted(sorted(found, key=lambda q: -q.benefit)[:max(0, cap)], key=lambda q: q.t_start)
     return [replace(q, id=make_id()) for q in kept]
 
