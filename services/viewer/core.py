@@ -12,11 +12,14 @@ Entity paths (the blueprint in `blueprint.py` lays them out):
     robot/position                   Scalars x y z [m]
     lanes/<n>_<lane>                 StateChange per segmentation stage (LANES), in the skill colours;
                                      numbered because the state-timeline view orders lanes by path
+    lanes/5_questions                StateChange: the segment each open question (graph/questions) is about,
+                                     labelled with the question (amber: which skill, purple: merge?);
+                                     cleared when it is answered or withdrawn
     lanes/8_gripper                  StateChange no object / moving / holding
     cell/tcp                         Transform3D of the tool centre (+ axes); cell/path its path by skill
-    graph/nodes                      GraphNodes + GraphEdges of the task graph, status colours
+    graph/nodes                      GraphNodes + GraphEdges of the task graph, status colours ("?": asked about)
     graph/table                      TextDocument (markdown) of the task graph
-    events                           TextLog of teach, tool, graph and executor events
+    events                           TextLog of teach, tool, graph, question and executor events
 
 A segmentation that is revised (every `graph/preliminary` may move earlier boundaries) is logged as the
 difference to what its lane shows already: a stale change point is overwritten at its own time with the
@@ -48,6 +51,7 @@ TORQUE_RAW = "robot/torque/raw"
 TORQUE_COMP = "robot/torque/compensated"
 GRIPPER_WIDTH = "robot/gripper/width"
 GRIPPER_STATUS = "lanes/8_gripper"  # a lane too: under the skill lanes
+QUESTION_LANE = "lanes/5_questions"  # right under the final lane
 POSITION = "robot/position"
 CELL = "cell"
 TCP = "cell/tcp"
@@ -70,6 +74,7 @@ LANES: dict[str, str] = {
 GRIPPER_STATES = {-1: "no object", 0: "moving", 1: "holding"}
 GRIPPER_STATE_COLOURS = {-1: (150, 150, 150), 0: (250, 215, 50), 1: (90, 190, 90)}
 TEACHING_COLOUR = (220, 40, 40)
+QUESTION_COLOURS = {"label": (255, 170, 0), "merge": (170, 60, 200)}
 UNLABELLED = (160, 160, 160)
 #: whose colours the tool-centre path takes: the first of these lanes that has skills
 PATH_COLOUR_ORDER = ("final", "preliminary", "combined", "data-driven", "semantic", "truth")
@@ -236,8 +241,12 @@ def log_lane(rec: rr.RecordingStream, lane: str, skills: Sequence[Mapping[str, A
 
     Returns the number of state changes logged.
     """
-    path = LANES[lane]
-    shown = (state or LaneState()).points.setdefault(demo_id, {})
+    return _log_states(rec, LANES[lane], skills, (state or LaneState()).points.setdefault(demo_id, {}))
+
+
+def _log_states(rec: rr.RecordingStream, path: str, skills: Sequence[Mapping[str, Any]],
+                shown: dict[float, str]) -> int:
+    """Log the state changes that make the lane at `path`, which shows `shown` (updated), show `skills`."""
     new = lane_points(skills)
     times = np.array(sorted(set(new) | set(shown)), float)
     now = dict(zip(times.tolist(), labels_at(skills, times), strict=True))
@@ -269,29 +278,58 @@ def _check_lanes(segmentations: Mapping[str, Any]) -> None:
                          f"expected some of: {', '.join(LANES)}")
 
 
+# ---- questions (active learning) -----------------------------------------------------------------------
+def question_text(q: Mapping[str, Any]) -> str:
+    """A question in a few words: "? Slide 52 % or Contour 45 %" (a label question), or its own text."""
+    if q["kind"] == "label":
+        scores = q.get("scores") or {}
+        return "? " + " or ".join(f"{DISPLAY_NAMES.get(o, o)} {100 * scores[o]:.0f} %" if o in scores
+                                  else DISPLAY_NAMES.get(o, o) for o in q["options"])
+    return "? " + (q.get("text") or "merge or keep?")
+
+
+def log_questions(rec: rr.RecordingStream, questions: Mapping[str, Mapping[str, Any]],
+                  state: LaneState) -> int:
+    """Mark on the question lane the segment of each open question (id -> question with `t_start`, `t_end`),
+    labelled with the question in its kind's colour; the marks of questions no longer given are cleared.
+    Returns the number of state changes logged."""
+    ids = list(questions)
+    rec.log(QUESTION_LANE, rr.StateConfiguration(
+        values=ids, labels=[question_text(questions[i]) for i in ids],
+        colors=[_rgb(QUESTION_COLOURS[questions[i]["kind"]]) for i in ids]), static=True)
+    spans = [{"label": i, "t_start": q["t_start"], "t_end": q["t_end"]} for i, q in questions.items()]
+    return _log_states(rec, QUESTION_LANE, spans, state.points.setdefault("", {}))
+
+
 # ---- the task graph -----------------------------------------------------------------------------------
 GRAPH_COLUMNS = 6
 
 
-def graph_markdown(skills: Sequence[Mapping[str, Any]], executing: int | None = None, title: str = "") -> str:
-    """The task graph as a markdown table: index, status colour, skill, times."""
+def graph_markdown(skills: Sequence[Mapping[str, Any]], executing: int | None = None, title: str = "",
+                   asked: Mapping[str, str] | None = None) -> str:
+    """The task graph as a markdown table: index, status colour, skill (with the question about it, `asked`:
+    skill id -> question), times."""
+    asked = asked or {}
     lines = [f"### {title}" if title else "### Task graph", ""]
     if not skills:
         return "\n".join([*lines, "_no skills yet_"])
     lines += ["| # | | skill | status | start [s] | end [s] |", "|---|---|---|---|---|---|"]
     for i, s in enumerate(skills):
         status = "executing" if executing is not None and int(s.get("index", i)) == executing else s["status"]
+        question = f" ❓ {asked[s['id']].lstrip('? ')}" if s.get("id") in asked else ""
         lines.append(f"| {s.get('index', i)} | {STATUS_MARKS.get(status, '')} | "
-                     f"{DISPLAY_NAMES.get(s['label'], s['label'])} | {status} | "
+                     f"{DISPLAY_NAMES.get(s['label'], s['label'])}{question} | {status} | "
                      f"{float(s['t_start']):.2f} | {float(s['t_end']):.2f} |")
     return "\n".join(lines)
 
 
 def log_graph(rec: rr.RecordingStream, t: float, skills: Sequence[Mapping[str, Any]],
-              executing: int | None = None, title: str = "") -> None:
-    """The task graph at time t: a chain of nodes in status colours (red: being executed) and a table."""
+              executing: int | None = None, title: str = "", asked: Mapping[str, str] | None = None) -> None:
+    """The task graph at time t: a chain of nodes in status colours (red: being executed; "?" after the name:
+    asked about, `asked`: skill id -> question) and a table."""
+    asked = asked or {}
     rec.set_time(TIMELINE, duration=t)
-    rec.log(GRAPH_TABLE, rr.TextDocument(graph_markdown(skills, executing, title),
+    rec.log(GRAPH_TABLE, rr.TextDocument(graph_markdown(skills, executing, title, asked),
                                          media_type="text/markdown"))
     if not skills:
         rec.log(GRAPH_NODES, rr.Clear(recursive=False))
@@ -304,7 +342,7 @@ def log_graph(rec: rr.RecordingStream, t: float, skills: Sequence[Mapping[str, A
         ids.append(str(index))
         positions.append([col * 160.0 if row % 2 == 0 else (GRAPH_COLUMNS - 1 - col) * 160.0, row * 90.0])
         colours.append(_rgb(STATUS_COLOURS.get(status, UNLABELLED)))
-        labels.append(f"{index} {DISPLAY_NAMES.get(s['label'], s['label'])}")
+        labels.append(f"{index} {DISPLAY_NAMES.get(s['label'], s['label'])}" + (" ?" if s.get("id") in asked else ""))
     rec.log(GRAPH_NODES, rr.GraphNodes(node_ids=ids, positions=positions, colors=colours, labels=labels,
                                        show_labels=True, radii=22.0),
             rr.GraphEdges(edges=list(zip(ids[:-1], ids[1:], strict=True)), graph_type="directed"))
@@ -354,6 +392,9 @@ class ViewerBridge:
         self._exec_state: str | None = None
         self._recording = False
         self._demo_id = ""
+        self._questions: dict[str, dict[str, Any]] = {}  # the open questions by id
+        self._question_lane = LaneState()
+        self._stored_spans: dict[str, tuple[float, float]] = {}  # stored skill id -> (t_start, t_end)
         self._handlers: dict[str, Callable[[dict[str, Any]], None]] = {
             keys.ROBOT_FT: self._on_ft,
             keys.ROBOT_POSE: self._on_pose,
@@ -365,6 +406,7 @@ class ViewerBridge:
             keys.SIM_TRUTH: self._on_truth,
             keys.TEACH_STATE: self._on_teach_state,
             keys.EXECUTOR_STATUS: self._on_executor_status,
+            keys.GRAPH_QUESTIONS: self._on_question,
         }
         log_setup(rec)
 
@@ -483,12 +525,46 @@ class ViewerBridge:
         log_event(self.rec, self.now, f"final graph of {m['demo_id']}: {len(m['skills'])} skills")
 
     def _on_current(self, m: dict[str, Any]) -> None:
+        self._stored_spans = {s["id"]: (float(s["t_start"]), float(s["t_end"])) for s in m["skills"]}
         self._show_graph(m["skills"], f"Stored task graph (rev {m['rev']})")
 
     def _show_graph(self, skills: list[dict[str, Any]], title: str) -> None:
         self._graph, self._graph_title = list(skills), title
-        t = self.now or max((float(s["t_end"]) for s in skills), default=0.0)
-        log_graph(self.rec, t, self._graph, self._executing, title)
+        log_graph(self.rec, self._graph_time(), self._graph, self._executing, title, self._asked())
+
+    def _graph_time(self) -> float:
+        """Where graph changes land on the time line: now, or (nothing streamed yet) the end of the graph."""
+        return self.now or max((float(s["t_end"]) for s in self._graph), default=0.0)
+
+    def _asked(self) -> dict[str, str]:
+        return {q["skill_id"]: question_text(q) for q in self._questions.values()}
+
+    def _on_question(self, m: dict[str, Any]) -> None:
+        """A question's new state: its segment is marked on the question lane while it is open."""
+        qid, was = m["id"], self._questions.get(m["id"])
+        asked = self._asked()
+        if m["state"] == "open":
+            self._questions[qid] = dict(m)
+        elif was is None:
+            return  # closed before this viewer saw it open: nothing to clear
+        else:
+            del self._questions[qid]
+        what = f"skill {m['skill_index']} ({DISPLAY_NAMES.get(m.get('label', ''), m.get('label', '?'))})"
+        if was is None:
+            log_event(self.rec, self._graph_time(), f"question about {what}: {question_text(m)}", "WARN")
+        elif m["state"] != "open":
+            choice = m.get("choice")
+            said = f"answered {DISPLAY_NAMES.get(choice, choice)}" if choice else m["state"]
+            log_event(self.rec, self._graph_time(), f"question about {what} {said}")
+        marks = {}
+        for i, q in self._questions.items():
+            span = (q["t_start"], q["t_end"]) if "t_start" in q and "t_end" in q else \
+                self._stored_spans.get(q["skill_id"])
+            if span is not None:
+                marks[i] = {**q, "t_start": span[0], "t_end": span[1]}
+        log_questions(self.rec, marks, self._question_lane)
+        if self._graph and self._asked() != asked:  # the graph's "?" marks changed
+            log_graph(self.rec, self._graph_time(), self._graph, self._executing, self._graph_title, self._asked())
 
     def _on_truth(self, m: dict[str, Any]) -> None:
         self._truth.append(dict(m))
@@ -522,7 +598,7 @@ class ViewerBridge:
                       "ERROR" if state == "error" else "INFO")
             self._executing, self._exec_state = executing, state
             if self._graph:
-                log_graph(self.rec, max(t, self.now), self._graph, executing, self._graph_title)
+                log_graph(self.rec, max(t, self.now), self._graph, executing, self._graph_title, self._asked())
 
 
 def log_recording(rec: rr.RecordingStream, recording: Recording, *, compensate: Compensator | None = None,

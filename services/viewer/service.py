@@ -1,7 +1,8 @@
 """The viewer service: subscribes to the robot, graph, truth, teach and executor keys and logs them to Rerun.
 
 A thin shell around `core.ViewerBridge`: the base class's worker thread hands each validated message to
-the bridge, and the 50 ms tick flushes the batched robot streams with `send_columns`.
+the bridge, and the 50 ms tick flushes the batched robot streams with `send_columns`. The questions open
+when the viewer starts are listed once from the `graph/questions` queryable (later ones are published).
 """
 
 from __future__ import annotations
@@ -16,10 +17,12 @@ import rerun as rr
 
 from services.viewer import core, outputs
 from services.viewer.blueprint import blueprint
-from shared import keys
-from shared.service import Service
+from shared import keys, schema
+from shared.service import RemoteError, Service, call
 from shared.session import SessionSettings, settings_from_args
 
+#: how long the viewer waits at start for the list of open questions (no store: no list, no wait)
+QUESTIONS_TIMEOUT_S = 2.0
 #: the streams whose times must increase (the contract rejects out-of-order samples)
 TIME_CHECKED = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.TEACH_STATE, keys.EXECUTOR_STATUS)
 
@@ -82,7 +85,21 @@ class ViewerService(Service):
         self.bridge = core.ViewerBridge(rec, compensate=compensate)
         for key in self.bridge.keys:
             self.subscribe(key, lambda msg, k=key: self._handle(k, msg), time_checked=key in TIME_CHECKED)
+        self._load_open_questions()
         self.announce("viewer logging to " + "; ".join(self.outputs.description))
+
+    def _load_open_questions(self) -> None:
+        try:
+            listed = call(self.session, keys.GRAPH_QUESTIONS, timeout=QUESTIONS_TIMEOUT_S)["questions"]
+        except (RemoteError, KeyError, TypeError) as e:
+            self.log.info("no open questions listed (%s)", e)
+            return
+        for q in listed if isinstance(listed, list) else []:
+            try:
+                self._handle(keys.GRAPH_QUESTIONS, schema.validate(keys.GRAPH_QUESTIONS, q))
+            except schema.SchemaError as e:
+                self.counters["rejected.graph/questions"] += 1
+                self.log.warning("ignored a listed question: %s", e)
 
     def _handle(self, key: str, msg: dict[str, Any]) -> None:
         t0 = time.perf_counter()
