@@ -213,7 +213,11 @@ def open_session(settings: SessionSettings | argparse.Namespace | None = None) -
         return zenoh.open(conf)
     except Exception as e:
         where = ", ".join((s.listen if s.mode == "router" else s.connect) or []) or "(no endpoints)"
-        hint = " — is the router running? start one with `intap up`" if s.mode == "client" else ""
+        hint = ""
+        if s.mode == "client":
+            hint = " — is the router running? start one with `intap up`" + (
+                f"; does it accept {s.user}'s credentials from {s.secrets}?" if s.user else
+                "; if it needs a login, give --user and --secrets (docs/security.md)")
         reason = str(e).split(" at /")[0].strip()
         raise ConnectionError(f"cannot open a Zenoh {s.mode} session at {where}{hint} ({reason})") from None
 

@@ -190,6 +190,25 @@ def test_every_identity_queries_only_what_it_may_and_no_one_else_answers(cell, s
     assert alive == servers, "only real services' own tokens are seen"
 
 
+def test_the_access_control_sees_full_keys_so_another_cell_is_denied(secrets, tmp_path):
+    """The router sees a session's namespace as part of the key: the shipped rules are for intap/cell0 only."""
+    with shipped_router("router", secrets["good"], tmp_path) as endpoint:
+        def as_(user: str, namespace: str) -> SessionSettings:
+            return SessionSettings(mode="client", connect=[endpoint], user=user, secrets=str(secrets["good"]),
+                                   namespace=namespace)
+        got: dict[str, list[bytes]] = {"intap/cell1": [], "": []}
+        with open_session(as_("viewer", "intap/cell1")) as cell1, open_session(as_("viewer", "")) as raw, \
+                open_session(as_("executor", "intap/cell1")) as ex1, open_session(as_("executor", "")) as ex_raw:
+            cell1.declare_subscriber(keys.ROBOT_CMD, lambda x: got["intap/cell1"].append(x.payload.to_bytes()))
+            raw.declare_subscriber(f"{keys.DEFAULT_NAMESPACE}/{keys.ROBOT_CMD}",
+                                   lambda x: got[""].append(x.payload.to_bytes()))
+            time.sleep(0.4)
+            ex1.put(keys.ROBOT_CMD, b"cell1")
+            ex_raw.put(f"{keys.DEFAULT_NAMESPACE}/{keys.ROBOT_CMD}", b"full key")
+            time.sleep(SETTLE_S)
+    assert got == {"intap/cell1": [], "": [b"full key"]}
+
+
 # ---- authentication --------------------------------------------------------------------------------------------
 def test_wrong_password_or_no_login_is_refused(secrets, tmp_path):
     bad = tmp_path / "bad"
