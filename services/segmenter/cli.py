@@ -1,4 +1,5 @@
-"""Commands `intap train`, `intap segment` and `intap eval` (ARCHITECTURE.md section 6)."""
+"""Commands `intap train`, `intap segment` and `intap eval` (ARCHITECTURE.md section 6), and
+`intap active-curve` (the label efficiency of questions, issue 8)."""
 
 from __future__ import annotations
 
@@ -23,6 +24,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     _variant_args(p)
     p.add_argument("--jobs", type=int, default=2, help="parallel grid-search jobs (default 2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the example sampling (default 0)")
+    p.add_argument("--answers", nargs="+", type=Path, metavar="DB", default=[],
+                   help="graph-store databases whose answered questions are training examples too")
     p.set_defaults(func=_train)
 
     p = sub.add_parser("segment", help="segment one recording into skills")
@@ -44,6 +47,20 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     _variant_args(p)
     p.add_argument("--jobs", type=int, default=2, help="parallel grid-search jobs (default 2)")
     p.set_defaults(func=_eval)
+
+    p = sub.add_parser("active-curve", help="label efficiency: margin-based questions against random ones")
+    p.add_argument("--train", required=True, type=Path, metavar="DIR",
+                   help="labelled recordings: the pool of segments to query (their truth answers)")
+    p.add_argument("--test", required=True, type=Path, metavar="DIR", help="held-out labelled recordings")
+    _model_arg(p)
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--plots", type=Path, metavar="DIR", help="write active-learning.png into DIR")
+    p.add_argument("--seed", type=int, default=0, help="seed of the seed sets and random queries (default 0)")
+    p.add_argument("--repetitions", type=int, default=10, help="random repetitions (default 10)")
+    p.add_argument("--budget", type=int, default=40, help="queries per run (default 40)")
+    p.add_argument("--answer-demos", type=int, default=20,
+                   help="pool demonstrations whose questions are answered for the before/after count (default 20)")
+    p.set_defaults(func=_active_curve)
 
 
 def _model_arg(p: argparse.ArgumentParser) -> None:
@@ -99,17 +116,110 @@ def _train(args: argparse.Namespace) -> int:
     recs = _read_dir(args.data)
     from services.segmenter.evaluate import labelled
     labelled(recs)
+    answers = _answers(args.answers)
     variant = "thesis" if args.thesis else args.features
     t = time.perf_counter()
     with tqdm(total=len(recs), desc="features", unit="demo", leave=False) as bar:
-        model = train_model(recs, variant, seed=args.seed, n_jobs=args.jobs, progress=bar.update)
+        model = train_model(recs, variant, seed=args.seed, n_jobs=args.jobs, progress=bar.update, answers=answers)
     path = save_model(model, args.out)
     info = model.info
-    print(f"trained on {len(recs)} demonstrations in {time.perf_counter() - t:.1f} s ({variant} features): "
+    used = f" and {info['n_answers']} answers" if info.get("n_answers") else ""
+    print(f"trained on {len(recs)} demonstrations{used} in {time.perf_counter() - t:.1f} s ({variant} features): "
           f"window SVM {info['window']['best_params']} cv balanced accuracy "
           f"{info['window']['cv_balanced_accuracy']:.3f}, segment SVM {info['segment']['best_params']} "
           f"{info['segment']['cv_balanced_accuracy']:.3f}; wrote {path}")
     return 0
+
+
+def _answers(dbs: list[Path]) -> list[Any]:
+    """The answered questions of graph-store databases (`services.graph_store.answers.load_examples`)."""
+    if not dbs:
+        return []
+    missing = [str(p) for p in dbs if not p.is_file()]
+    if missing:
+        raise CliError(f"no graph-store database at {', '.join(missing)}")
+    try:
+        from services.graph_store.answers import load_examples
+    except ImportError as e:
+        raise CliError(f"reading answers needs services.graph_store.answers ({e})") from None
+    out = [ex for db in dbs for ex in load_examples(db)]
+    log.info("%d answered questions in %d database(s)", len(out), len(dbs))
+    return out
+
+
+def _active_curve(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from services.segmenter.active import active_curve, plot_active
+    from services.segmenter.evaluate import labelled
+    for name in ("repetitions", "budget", "answer_demos"):
+        if getattr(args, name) < 1:
+            raise CliError(f"--{name.replace('_', '-')} must be at least 1")
+    pool, test = _read_dir(args.train), _read_dir(args.test)
+    labelled(pool)
+    labelled(test)
+    model = _load(args.model)
+    with tqdm(desc="active learning", unit="step", leave=False) as bar:
+        report = active_curve(pool, test, model, seed=args.seed, repetitions=args.repetitions, budget=args.budget,
+                              answer_demos=args.answer_demos, rule=_store_rule(),
+                              progress=lambda what: (bar.set_postfix_str(what), bar.update()))
+    if args.plots:
+        report["plot"] = str(plot_active(report, args.plots / "active-learning.png"))
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    print(_active_summary(report))
+    return 0
+
+
+def _active_summary(r: dict[str, Any]) -> str:
+    n = r["labelled"]
+    lines = [f"pool {r['pool']['demos']} demonstrations ({r['pool']['contact_segments']} contact segments), "
+             f"held out {r['test']['demos']} ({r['test']['contact_segments']}); segment SVM C {r['svm']['C']} "
+             f"gamma {r['svm']['gamma']}; {r['repetitions']} repetitions, seed set {r['seed_set']}",
+             "labelled   margin          random"]
+    for k in sorted({0, *range(0, len(n), 5), len(n) - 1}):
+        m, rd = r["curves"]["margin"], r["curves"]["random"]
+        lines.append(f"{n[k]:8d}   {m['mean'][k]:.3f} ± {m['std'][k]:.3f}   {rd['mean'][k]:.3f} ± {rd['std'][k]:.3f}")
+    lines.append(f"all pool segments labelled: {r['all_pool_labelled_accuracy']:.3f}")
+    g = r["incremental_vs_full_refit"]
+    lines.append(f"incremental vs full refit (half the pool, then the other half): labels differ on "
+                 f"{g['label_disagreement']:.3f} of the held-out segments, one-vs-one decisions by "
+                 f"{g['mean_decision_difference']:.3f} on average, {g['max_decision_difference']:.3f} at most")
+    c = r["calibration"]
+    lines.append(f"calibration on {c['contact_skills']} contact skills found in pool demonstrations: temperature "
+                 f"fitted {c['temperature_fitted']} (used {c['temperature_used']}); ask margin {c['ask_margin']}")
+    for row in c["margins"]:
+        lines.append(f"  margin < {row['margin']:.2f}: asked {row['asked']:.3f}, wrong among asked "
+                     f"{row['wrong_among_asked']:.3f}, wrong caught {row['wrong_caught']:.3f}")
+    q = r["questions"]
+    for k in ("before", "after"):
+        v = q[k]
+        store = (f", store rule {v['store_rule_questions_per_demo']}" if "store_rule_questions_per_demo" in v
+                 else "")
+        lines.append(f"{k:6s}: {v['questions_per_demo']} label questions per held-out demonstration{store}; "
+                     f"contact accuracy {v['contact_accuracy']:.3f} ({v['wrong_contact_labels']} wrong, "
+                     f"{v['wrong_and_asked']} of them asked)")
+    lines.append(f"learnt from {q['answers']} answers on {q['answer_demos']} pool demonstrations; {r['seconds']} s")
+    if "plot" in r:
+        lines.append(f"plot: {r['plot']}")
+    return "\n".join(lines)
+
+
+def _store_rule() -> Any:
+    """The graph store's own question rule (label and merge questions, at most a few per demonstration)
+    as a count per segmentation, or None if the graph store's questions module is not there."""
+    try:
+        from services.graph_store.questions import ask
+    except ImportError:
+        return None
+
+    def count(rec: Any, seg: Any) -> int:
+        demo = str(rec.meta.get("demo_id", "demo"))
+        skills = [{"id": f"{demo}/{i}", "label": s["label"], "t_start": s["start"], "t_end": s["end"],
+                   **({"scores": s["scores"]} if "scores" in s else {})} for i, s in enumerate(seg.skills())]
+        return len(ask(skills, demo))
+    return count
 
 
 def _segment(args: argparse.Namespace) -> int:

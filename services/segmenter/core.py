@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from services.segmenter import combined as cb
+from services.segmenter.active import calibrated
 from services.segmenter.features import sample_channels, segment_features, sliding_features
 from services.segmenter.model import SegmentationModel
 from services.segmenter.resample import DT, Signals, prepare
@@ -22,7 +23,7 @@ from services.segmenter.semantic import (
     semantic_segments,
 )
 from shared.recording import Recording
-from shared.skills import GRIPPER_SKILLS
+from shared.skills import GRIPPER_SKILLS, is_contact
 
 MIN_SEGMENT = 20  # samples: 0.4 s (thesis 3.2)
 
@@ -45,7 +46,9 @@ class SegmenterConfig:
 
 @dataclass
 class Segmentation:
-    """The three results of one recording, in 50 Hz sample indices from time `t0`."""
+    """The three results of one recording, in 50 Hz sample indices from time `t0`; `scores` (aligned with
+    `combined`): each contact skill's calibrated scores of the contact skills (`contact_scores`), None for
+    the other skills."""
 
     t0: float
     n: int
@@ -53,14 +56,22 @@ class Segmentation:
     data_driven: list[Segment]
     combined: list[Segment]
     meta: dict[str, Any] = field(default_factory=dict)
+    scores: list[dict[str, float] | None] = field(default_factory=list)
 
     def time(self, index: int) -> float:
         return self.t0 + DT * index
 
     def skills(self, which: str = "combined") -> list[dict[str, Any]]:
-        """[{label, start, end}] in seconds, as `intap segment --json` prints them."""
-        return [{"label": s.label, "start": round(self.time(s.start), 4), "end": round(self.time(s.end), 4)}
-                for s in getattr(self, which)]
+        """[{label, start, end}] in seconds, as `intap segment --json` prints them; a combined contact skill
+        also has `scores` {contact skill: score} and `score` (the top one)."""
+        out = [{"label": s.label, "start": round(self.time(s.start), 4), "end": round(self.time(s.end), 4)}
+               for s in getattr(self, which)]
+        if which == "combined":
+            for skill, sc in zip(out, self.scores, strict=False):
+                if sc is not None:
+                    skill["scores"] = sc
+                    skill["score"] = max(sc.values())
+        return out
 
 
 def data_driven(model: SegmentationModel, channels: np.ndarray, lo: int = 0, hi: int | None = None,
@@ -86,6 +97,22 @@ def segment_scorer(model: SegmentationModel, channels: np.ndarray, window_scores
             out = out + (csum[e] - csum[s]) / (e - s)[:, None]
         return out
     return score
+
+
+def contact_scores(model: SegmentationModel, channels: np.ndarray,
+                   segments: list[Segment]) -> list[dict[str, float] | None]:
+    """Per segment: for a contact skill, the segment SVM's one-vs-one decisions on it turned into scores of
+    the contact skills (`active.calibrated`: in [0, 1], summing to 1); None for other skills."""
+    idx = [k for k, s in enumerate(segments) if is_contact(s.label)]
+    out: list[dict[str, float] | None] = [None] * len(segments)
+    if not idx:
+        return out
+    dec = model.segment.ovo(segment_features(channels, [(segments[k].start, segments[k].end) for k in idx],
+                                             model.variant))
+    names, prob = calibrated(dec, model.segment.classes)
+    for k, row in zip(idx, prob, strict=True):
+        out[k] = {c: float(v) for c, v in zip(names, row, strict=True)}
+    return out
 
 
 def combine_range(model: SegmentationModel, config: SegmenterConfig, channels: np.ndarray,
@@ -118,8 +145,9 @@ def segment_signals(sig: Signals, model: SegmentationModel,
     dd = cb.runs(labels)
     parts = [combine_range(model, config, channels, sem, dd, window_scores[a:b], flags.contact, a, b)
              for a, b in cb.gripper_intervals(sem, n)]
-    return Segmentation(float(sig.t[0]), n, sem, dd, assemble(sem, parts),
-                        {"bias": sig.bias.tolist()})
+    final = assemble(sem, parts)
+    return Segmentation(float(sig.t[0]), n, sem, dd, final, {"bias": sig.bias.tolist()},
+                        contact_scores(model, channels, final))
 
 
 def segment_recording(rec: Recording, model: SegmentationModel,

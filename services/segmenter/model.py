@@ -7,7 +7,9 @@
 - the fitted pipelines are exported as plain arrays (scaler, support vectors, dual coefficients) and
   evaluated with numpy (the same numbers as `SVC.decision_function`, checked in the tests): the file is an
   `.npz` read with `allow_pickle=False` plus JSON metadata, with a format version and a SHA-256 of the
-  content, so loading executes no code and a tampered or foreign file is refused with a clear message.
+  content, so loading executes no code and a tampered or foreign file is refused with a clear message;
+- the support vectors, their classes (from `n_support`) and C are what an SVM needs to learn more examples
+  (`SvmArrays.refit_with`): the SVM on its own support vectors is the SVM on all its training data.
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ class SvmArrays:
     dual_coef: np.ndarray
     intercept: np.ndarray
     n_support: np.ndarray
+    C: float = 0.0  # the soft-margin constant it was fitted with (0: unknown, as in files before it was kept)
     _sv_scaled: np.ndarray = field(init=False, repr=False)
     _sv_term: np.ndarray = field(init=False, repr=False)
     _pair_coef: np.ndarray = field(init=False, repr=False)
@@ -88,7 +91,33 @@ class SvmArrays:
             raise ValueError("an SVM needs at least two classes in the training data")
         return cls(tuple(str(c) for c in svc.classes_), float(svc._gamma), scaler.mean_.copy(),
                    scaler.scale_.copy(), svc.support_vectors_.copy(), svc.dual_coef_.copy(),
-                   svc.intercept_.copy(), svc.n_support_.astype(np.int64))
+                   svc.intercept_.copy(), svc.n_support_.astype(np.int64), float(svc.C))
+
+    def sv_labels(self) -> np.ndarray:
+        """(n_sv,) the class of each support vector (libsvm keeps them grouped by class)."""
+        return np.repeat(np.asarray(self.classes), self.n_support)
+
+    def refit_with(self, x: np.ndarray, y: np.ndarray) -> SvmArrays:
+        """The SVM refitted on its support vectors plus the examples `x` (n, features; unscaled) with labels
+        `y`, same scaler, C and gamma.
+
+        Without new examples this is the SVM itself (the examples that are no support vectors have zero
+        dual coefficients: dropping them leaves the optimum where it was). With new examples it is the
+        incremental SVM of Syed et al. (1999): exact when no dropped example would become a support vector
+        of the new optimum, an approximation otherwise (`active.refit_gap` measures how close).
+        """
+        if self.C <= 0:
+            raise ValueError("this SVM does not know its C (an older model file): retrain it with `intap train`")
+        x = np.asarray(x, float).reshape(-1, self.sv.shape[1])
+        y = np.asarray(y).astype(str).reshape(-1)
+        if len(x) != len(y):
+            raise ValueError(f"{len(x)} examples but {len(y)} labels")
+        z = np.concatenate([self.sv, (x - self.mean) / self.scale])
+        labels = np.concatenate([self.sv_labels(), y])
+        svc = SVC(kernel="rbf", C=self.C, gamma=self.gamma, cache_size=500).fit(z, labels)
+        return SvmArrays(tuple(str(c) for c in svc.classes_), self.gamma, self.mean, self.scale,
+                         svc.support_vectors_.copy(), svc.dual_coef_.copy(), svc.intercept_.copy(),
+                         svc.n_support_.astype(np.int64), self.C)
 
     def ovo(self, x: np.ndarray) -> np.ndarray:
         """(n, n_pairs) one-vs-one decision values, pairs (0,1), (0,2), ... as libsvm."""
@@ -163,8 +192,9 @@ def save_model(model: SegmentationModel, path: str | Path) -> Path:
     path = Path(path)
     arrays = _arrays(model)
     meta = {"format": MODEL_FORMAT, "variant": model.variant, "feature_names": model.feature_names,
-            "window": {"classes": list(model.window.classes), "gamma": model.window.gamma},
-            "segment": {"classes": list(model.segment.classes), "gamma": model.segment.gamma},
+            "window": {"classes": list(model.window.classes), "gamma": model.window.gamma, "C": model.window.C},
+            "segment": {"classes": list(model.segment.classes), "gamma": model.segment.gamma,
+                        "C": model.segment.C},
             "info": model.info}
     meta_full = {**meta, "sha256": _digest(arrays, meta)}
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -193,10 +223,17 @@ def load_model(path: str | Path) -> SegmentationModel:
     stored = meta_full.pop("sha256", None)
     if stored != _digest(arrays, meta_full):
         raise ValueError(f"{path}: model content does not match its hash (altered or damaged); refusing it")
+    info = dict(meta_full.get("info", {}))
     try:
         svms = [SvmArrays(tuple(meta_full[p]["classes"]), float(meta_full[p]["gamma"]),
-                          *(arrays[f"{p}__{n}"] for n in _SVM_ARRAYS)) for p in ("window", "segment")]
+                          *(arrays[f"{p}__{n}"] for n in _SVM_ARRAYS), _stored_c(meta_full[p], info.get(p, {})))
+                for p in ("window", "segment")]
     except KeyError as e:
         raise ValueError(f"{path}: model file lacks {e}") from None
-    return SegmentationModel(svms[0], svms[1], meta_full["variant"], list(meta_full["feature_names"]),
-                             dict(meta_full.get("info", {})))
+    return SegmentationModel(svms[0], svms[1], meta_full["variant"], list(meta_full["feature_names"]), info)
+
+
+def _stored_c(meta: dict[str, Any], info: dict[str, Any]) -> float:
+    """C of one SVM: its own field, or (files written before it was kept) the grid search's choice."""
+    c = meta.get("C", info.get("best_params", {}).get("svc__C", 0.0))
+    return float(c) if isinstance(c, int | float) else 0.0

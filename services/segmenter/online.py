@@ -29,6 +29,7 @@ from services.segmenter.core import (
     SegmenterConfig,
     assemble,
     combine_range,
+    contact_scores,
     data_driven,
 )
 from services.segmenter.features import HALF, sample_channels, segment_features
@@ -335,5 +336,5 @@ class OnlineSegmenter:
         channels, sig = self._signals_to(n)
         dd = cb.runs(data_driven(self.model, channels)[0])
         assert self._t0 is not None
-        return Segmentation(float(self._t0), n, sem, dd, assemble(sem, self._final),
-                            {"bias": sig.bias.tolist()})
+        return Segmentation(float(self._t0), n, sem, dd, assemble(sem, self._final), {"bias": sig.bias.tolist()},
+                            contact_scores(self.model, channels, assemble(sem, self._final)))

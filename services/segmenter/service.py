@@ -6,28 +6,39 @@ the recording ends the whole demonstration is solved by the combined method and 
 `graph/final`. Zenoh keeps the order of samples within a key, not across keys, so the start and the end
 of a demonstration are decided by the times in `teach/state`, not by arrival: samples are kept for a
 short pre-roll before the start is heard of, and the end waits until every stream has passed it.
+
+Each contact skill in `graph/final` carries `scores` (the segment SVM's calibrated scores of the contact
+skills, `services.segmenter.active`) and `score` (the top one). The raw samples of the last
+`RECENT_DEMOS` demonstrations are kept; a `graph/labelled` (an answer fixed a skill's label) on one of them
+adds that span as a labelled example and refits the segment SVM on its support vectors plus it
+(`active.learn`); the next demonstration is segmented with the updated model (health: `model_updates`).
 """
 
 from __future__ import annotations
 
 import argparse
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from services.segmenter.active import SpanLabel, learn
 from services.segmenter.core import segment_recording
 from services.segmenter.model import SegmentationModel, load_model
 from services.segmenter.online import OnlineSegmenter
 from shared import keys
+from shared.recording import Recording
 from shared.service import Service
 from shared.session import SessionSettings, settings_from_args
+from shared.skills import DATA_DRIVEN_CLASSES
 
 ROBOT_STREAMS = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER)
 SENSOR_STREAMS = (keys.ROBOT_FT, keys.ROBOT_POSE)
 #: the packaged default model (trained by the documented `intap train` command)
 DEFAULT_MODEL = Path(__file__).with_name("default_model.npz")
+#: finished demonstrations whose raw samples are kept for learning from answers (a 60 s one: about 2 MB)
+RECENT_DEMOS = 20
 
 
 @dataclass
@@ -67,6 +78,8 @@ class SegmenterService(Service):
         self._preroll: deque[tuple[str, dict[str, Any]]] = deque()
         self._tool: dict[str, Any] | None = None
         self._finished: set[str] = set()
+        self._recent: OrderedDict[str, Recording] = OrderedDict()
+        self._learnt: deque[str] = deque(maxlen=1000)  # question ids already learnt from (republished answers)
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -83,11 +96,43 @@ class SegmenterService(Service):
             self.subscribe(key, self._on_sample)
         self.subscribe(keys.ROBOT_TOOL, self._on_tool)
         self.subscribe(keys.TEACH_STATE, self._on_state)
+        self.subscribe(keys.GRAPH_LABELLED, self._on_labelled)
 
     def health_details(self) -> dict[str, Any]:
         d = self.demo
         return {"demo_id": d.demo_id if d else "", "recording": bool(d and d.t1 is None),
-                "demos_finished": len(self._finished), "model": str(self.config.model)}
+                "demos_finished": len(self._finished), "model": str(self.config.model),
+                "model_updates": int(self.model.info.get("online_updates", 0)),
+                "examples_learnt": int(self.model.info.get("online_examples", 0)),
+                "recent_demos": len(self._recent)}
+
+    # ---- learning from answers -------------------------------------------------------------------------
+    def _on_labelled(self, msg: dict[str, Any]) -> None:
+        qid, demo_id, label = msg["question_id"], msg["demo_id"], msg["label"]
+        if qid in self._learnt:
+            return
+        rec = self._recent.get(demo_id)
+        if rec is None:
+            self.counters["labelled.unknown_demo"] += 1
+            self.log.warning("answer %s: demonstration %s is not among the last %d kept; not learnt", qid,
+                             demo_id, RECENT_DEMOS)
+            return
+        if label not in DATA_DRIVEN_CLASSES:
+            self.counters["labelled.not_segment_class"] += 1  # a gripper skill: fixed by the semantic rules
+            return
+        try:
+            t = time.perf_counter()
+            self.model = learn(self.model, [SpanLabel(demo_id, label, msg["t_start"], msg["t_end"], rec)],
+                               jitter_seed=len(self._learnt))
+        except ValueError as e:
+            self.counters["labelled.failed"] += 1
+            self.log.warning("answer %s could not be learnt: %s", qid, e)
+            return
+        self._learnt.append(qid)
+        self.counters["model_updates"] += 1
+        self.log.info("learnt %s for %s %.2f..%.2f s (answer %s) in %.2f s; segment SVM: %d support vectors",
+                      label, demo_id, msg["t_start"], msg["t_end"], qid, time.perf_counter() - t,
+                      len(self.model.segment.sv))
 
     # ---- inputs --------------------------------------------------------------------------------------
     def _on_tool(self, msg: dict[str, Any]) -> None:
@@ -154,10 +199,11 @@ class SegmenterService(Service):
         self.demo = None
         self._finished.add(d.demo_id)
         try:
+            rec = d.online.recording(d.t1)
             if any(t > d.t1 for t in d.last_t.values()):
                 # samples past the end arrived before teach/state said so (Zenoh keeps no order across keys):
                 # the demonstration is what lies inside its span, segmented by the same core
-                seg = segment_recording(d.online.recording(d.t1), self.model)
+                seg = segment_recording(rec, d.online.model)
                 self.counters["demos_trimmed"] += 1
             else:
                 seg = d.online.finish()
@@ -165,17 +211,21 @@ class SegmenterService(Service):
             self.counters["demos_failed"] += 1
             self.log.error("demonstration %s could not be segmented: %s", d.demo_id, e)
             return
-        skills = [{"label": s["label"], "t_start": s["start"], "t_end": s["end"], "status": "final"}
-                  for s in seg.skills("combined")]
+        self._recent[d.demo_id] = rec
+        while len(self._recent) > RECENT_DEMOS:
+            self._recent.popitem(last=False)
+        skills = [{"label": s["label"], "t_start": s["start"], "t_end": s["end"], "status": "final",
+                   **{k: s[k] for k in ("score", "scores") if k in s}} for s in seg.skills("combined")]
         self.publish(keys.GRAPH_FINAL, {"demo_id": d.demo_id, "skills": wire_skills(skills, d.demo_id)})
         self.counters["demos_finished"] += 1
         self.log.info("demonstration %s: %d skills", d.demo_id, len(skills))
 
 
 def wire_skills(skills: list[dict[str, Any]], demo_id: str) -> list[dict[str, Any]]:
-    """The contract `Skill` maps of a demonstration's skill list."""
+    """The contract `Skill` maps of a demonstration's skill list (with `score` and `scores` where given)."""
     return [{"index": i, "id": f"{demo_id}/{i}", "label": s["label"], "t_start": float(s["t_start"]),
-             "t_end": float(s["t_end"]), "status": s["status"], "demo_id": demo_id}
+             "t_end": float(s["t_end"]), "status": s["status"], "demo_id": demo_id,
+             **{k: s[k] for k in ("score", "scores") if k in s}}
             for i, s in enumerate(skills)]
 
 

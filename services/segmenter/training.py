@@ -1,17 +1,20 @@
-"""Training the segmentation model from labelled recordings (their `truth`)."""
+"""Training the segmentation model from labelled recordings (their `truth`) and from answered questions
+(`LabelledExample`s of the graph store: one labelled span of a stored demonstration each)."""
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
 from services.segmenter.core import truth_segments
 from services.segmenter.features import feature_names, sample_channels, segment_features, sliding_features
 from services.segmenter.model import SegmentationModel, SvmArrays, fit_svm
-from services.segmenter.resample import prepare
+from services.segmenter.resample import DT, Signals, prepare
+from services.segmenter.semantic import Segment
 from shared.recording import Recording
 from shared.skills import DATA_DRIVEN_CLASSES
 
@@ -31,14 +34,54 @@ class Examples:
     groups: np.ndarray
 
 
+class LabelledSpan(Protocol):
+    """What `services.graph_store.answers.LabelledExample` holds: a labelled span of one demonstration."""
+
+    @property
+    def demo_id(self) -> str: ...
+    @property
+    def label(self) -> str: ...
+    @property
+    def t_start(self) -> float: ...
+    @property
+    def t_end(self) -> float: ...
+    @property
+    def recording(self) -> Recording: ...
+
+
+def span_indices(sig: Signals, t_start: float, t_end: float) -> tuple[int, int]:
+    """[start, end) 50 Hz sample indices of a time span (as `truth_segments` rounds them); ValueError if the
+    span holds no sample of the signals."""
+    n = len(sig)
+    a = int(np.clip(round((float(t_start) - float(sig.t[0])) / DT), 0, n))
+    b = int(np.clip(round((float(t_end) - float(sig.t[0])) / DT), 0, n))
+    if b <= a:
+        raise ValueError(f"the span {t_start:.3f}..{t_end:.3f} s holds no sample of the recording "
+                         f"({float(sig.t[0]):.3f}..{float(sig.t[-1]):.3f} s)")
+    return a, b
+
+
+def _answer_groups(answers: Sequence[LabelledSpan]) -> list[tuple[Recording, list[LabelledSpan]]]:
+    """The answers of the data-driven classes, grouped by demonstration (one feature pass each)."""
+    groups: dict[str, tuple[Recording, list[LabelledSpan]]] = {}
+    for ex in answers:
+        if ex.label not in DATA_DRIVEN_CLASSES:
+            log.info("answer %r on %s is no Move or contact skill: not a segment example", ex.label, ex.demo_id)
+            continue
+        groups.setdefault(ex.demo_id, (ex.recording, []))[1].append(ex)
+    return list(groups.values())
+
+
 def _stack(rows: list[np.ndarray], labels: list[str], groups: list[int], n_features: int) -> Examples:
     x = np.concatenate(rows) if rows else np.zeros((0, n_features))
     return Examples(x, np.asarray(labels), np.asarray(groups))
 
 
 def collect_examples(recordings: Sequence[Recording], variant: str, seed: int = 0,
-                     progress: Callable[[int], None] | None = None) -> tuple[Examples, Examples]:
-    """(window examples, whole-skill examples) of the Move and contact skills of every recording.
+                     progress: Callable[[int], None] | None = None,
+                     answers: Sequence[LabelledSpan] = ()) -> tuple[Examples, Examples]:
+    """(window examples, whole-skill examples) of the Move and contact skills of every recording, and of
+    every answered span (`answers`, each demonstration of them one more cross-validation group).
 
     Window examples: the windows centred on the samples of each skill (parts of it as large as the
     window, or all of it when shorter); whole-skill examples: each skill as one window, plus copies with
@@ -51,12 +94,18 @@ def collect_examples(recordings: Sequence[Recording], variant: str, seed: int = 
     seg_y: list[str] = []
     seg_g: list[int] = []
     seg_whole: list[bool] = []  # an original skill, not a shifted copy
-    for g, rec in enumerate(recordings):
+    sources: list[tuple[Recording, list[LabelledSpan] | None]] = [(rec, None) for rec in recordings]
+    sources += _answer_groups(answers)
+    for g, (rec, answered) in enumerate(sources):
         sig = prepare(rec)
         channels = sample_channels(sig)
         windows = sliding_features(channels, variant)
         spans, labels = [], []
-        for s in truth_segments(rec, float(sig.t[0]), len(sig)):
+        if answered is None:
+            labelled = truth_segments(rec, float(sig.t[0]), len(sig))
+        else:
+            labelled = [Segment(*span_indices(sig, ex.t_start, ex.t_end), ex.label) for ex in answered]
+        for s in labelled:
             if s.label not in DATA_DRIVEN_CLASSES:
                 continue
             win_rows[s.label].append((g, windows[s.start:s.end]))
@@ -73,7 +122,7 @@ def collect_examples(recordings: Sequence[Recording], variant: str, seed: int = 
             seg_rows.append(segment_features(channels, spans, variant))
             seg_y += labels
             seg_g += [g] * len(labels)
-        if progress:
+        if progress and answered is None:
             progress(1)
     rows, ys, gs = [], [], []
     for label, parts in win_rows.items():
@@ -96,11 +145,14 @@ def collect_examples(recordings: Sequence[Recording], variant: str, seed: int = 
 
 
 def train_model(recordings: Sequence[Recording], variant: str = "directional", seed: int = 0,
-                n_jobs: int = 2, progress: Callable[[int], None] | None = None) -> SegmentationModel:
-    """Collect examples and fit both SVMs with a grid search grouped by demonstration."""
-    if len(recordings) < 2:
+                n_jobs: int = 2, progress: Callable[[int], None] | None = None,
+                answers: Sequence[LabelledSpan] = ()) -> SegmentationModel:
+    """Collect examples (of the recordings' truth and of the answered spans) and fit both SVMs with a grid
+    search grouped by demonstration."""
+    n_answer_demos = len(_answer_groups(answers))
+    if len(recordings) + n_answer_demos < 2:
         raise ValueError("training needs at least two labelled recordings")
-    windows, segments = collect_examples(recordings, variant, seed, progress)
+    windows, segments = collect_examples(recordings, variant, seed, progress, answers)
     missing = [c for c in DATA_DRIVEN_CLASSES if c not in set(segments.y)]
     if len(missing) == len(DATA_DRIVEN_CLASSES):
         raise ValueError("the recordings have no ground-truth Move or contact skills to learn from")
@@ -114,4 +166,7 @@ def train_model(recordings: Sequence[Recording], variant: str = "directional", s
         info[name] = fit_info
         log.info("%s SVM: %s", name, fit_info)
     info["n_recordings"] = len(recordings)
+    if answers:
+        info["n_answers"] = sum(len(exs) for _, exs in _answer_groups(answers))
+        info["n_answer_demos"] = n_answer_demos
     return SegmentationModel(fitted[0], fitted[1], variant, feature_names(variant), info)
