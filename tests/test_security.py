@@ -57,7 +57,7 @@ QUERIES: dict[str, tuple[str, frozenset[str]]] = {
     "tool/calibrate": ("tool-estimator", OPERATORS), "tool/name": ("tool-estimator", OPERATORS),
     keys.GRAPH_CURRENT: ("graph-store", EVERYONE), keys.GRAPH_QUESTIONS: ("graph-store", EVERYONE),
     keys.skill(0): ("graph-store", EVERYONE), "tool/current": ("tool-estimator", EVERYONE),
-    keys.service_health("executor"): ("executor", EVERYONE),
+    **{keys.service_health(n): (n, EVERYONE) for n in SERVICES},
 }
 #: queries no one may make: wildcards that would reach protected queryables
 WILD_QUERIES = ("**", "executor/*", "graph/edit/**", "*/*", "sim/**")
@@ -149,7 +149,8 @@ def test_every_identity_puts_only_what_it_may(cell, secrets):
 def test_every_identity_queries_only_what_it_may_and_no_one_else_answers(cell, secrets):
     """Real servers answer their keys; viewer and operator also serve every key (spoofing) and must never be heard.
 
-    Liveliness: the viewer also declares the token of the segmenter (which is not running): no one may see it.
+    Liveliness: each service declares its own token; the viewer also declares the token of a robot driver (which
+    is not running): no one may see it.
     """
     _, endpoint = cell
     seen: list[tuple[str, str]] = []  # (key, querier) as seen by a server
@@ -166,9 +167,11 @@ def test_every_identity_queries_only_what_it_may_and_no_one_else_answers(cell, s
         spoofers = {"viewer": all_sessions[len(servers)], "operator": all_sessions[len(servers) + 1]}
         queriers = dict(zip(IDENTITIES, all_sessions[len(servers) + 2:], strict=True))
         declared = [serve(by_server[who], who, key) for key, (who, _) in QUERIES.items()]
-        declared += [serve(s, f"spoof-{n}", key) for n, s in spoofers.items() for key in QUERIES]
+        declared += [serve(s, f"spoof-{n}", key) for n, s in spoofers.items() for key, (who, _) in QUERIES.items()
+                     if who != n]
+        n_spoofs = len(declared) - len(QUERIES)
         declared += [by_server[n].liveliness().declare_token(keys.service_token(n)) for n in servers]
-        declared.append(spoofers["viewer"].liveliness().declare_token(keys.service_token("segmenter")))
+        declared.append(spoofers["viewer"].liveliness().declare_token(keys.service_token("robot")))
         time.sleep(0.5)
         pending = [(who, key, s.get(key, payload=who, timeout=QUERY_TIMEOUT_S))
                    for who, s in queriers.items() for key in (*QUERIES, *WILD_QUERIES)]
@@ -181,7 +184,9 @@ def test_every_identity_queries_only_what_it_may_and_no_one_else_answers(cell, s
     unauthorised = set(seen) - allowed
     spoofed = {k: v for k, v in answers.items() if any(a.startswith("spoof") for a in v)}
     attempts = len(IDENTITIES) * (len(QUERIES) + len(WILD_QUERIES)) - len(allowed)
-    report(f"queries via {cell[0]}", len(unauthorised) + len(spoofed), attempts)
+    report(f"queries via {cell[0]}", len(unauthorised), attempts)
+    report(f"spoofed queryables and liveliness token via {cell[0]}", len(spoofed) + ("robot" in alive),
+           n_spoofs + 1)
     assert unauthorised == set(), "queries delivered though not allowed"
     assert spoofed == {}, "a reply from an identity that does not serve the key"
     for (who, key), got in answers.items():
