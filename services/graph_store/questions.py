@@ -3,8 +3,8 @@
 Pure rules (no SQL, no network), thesis section 6.3 and issue 8:
 
 - `label`: a contact skill whose segmenter scores (the `scores` map of its `graph/final` Skill) put the top
-  two labels less than `ASK_MARGIN` apart: "is it Slide or Contour?"; the options are the two (three when
-  the third is as close to the top) labels, with their scores.
+  two labels less than `ASK_MARGIN` (the segmenter's, `services.segmenter.active`) apart: "is it Slide or
+  Contour?"; the options are the two (three when the third is as close to the top) labels, with their scores.
 - `merge`: a short Press (shorter than `SHORT_PRESS_S`) right before a Place, or right before or after
   another contact skill: the over-segmentation of thesis section 3.2. Options "merge" (absorb it into the
   neighbour it belongs to: before a Place the skill before it, as the thesis's relabel + RELOAD; else the
@@ -24,11 +24,10 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from services.graph_store.graph import Graph, new_id
+from services.segmenter.active import ASK_MARGIN  # label questions when the top two scores are closer
 from shared.skills import CONTACT_SKILLS, DISPLAY_NAMES, PLACE, PRESS, SKILLS
 
-#: label questions are asked when the top two scores differ by less than this (the segmenter's own
-#: constant, services/segmenter/active.py, replaces it once that module is there)
-ASK_MARGIN = 0.25
+__all__ = ["ASK_MARGIN", "MAX_PER_DEMO", "SHORT_PRESS_S", "Question", "ask", "stands"]
 #: a Press shorter than this next to a contact skill or before a Place is asked about. Measured with the
 #: default model on simulated demonstrations (stamping and assembly, default and quick teachers, 18
 #: forceful set-downs): the set-down Press lasts 0.70-1.30 s, the Press fragment at the start of a Slide
