@@ -268,35 +268,84 @@ def _contact_skills(demo: _Demo) -> list[tuple[Any, dict[str, float], str]]:
     return [(s, sc, t) for (s, sc), t in zip(pairs, demo.truth, strict=True)]
 
 
-def question_counts(demos: Sequence[_Demo], ask_margin: float = ASK_MARGIN,
-                    rule: Callable[[Recording, Segmentation], int] | None = None) -> dict[str, Any]:
-    """Questions (contact skills with margin < `ask_margin`) per demonstration, the contact skills' label
-    accuracy, and with `rule` (the graph store's own question rule, if given) its count too."""
-    asked = [sum(margin(sc) < ask_margin for _, sc, _ in _contact_skills(d)) for d in demos]
-    skills = [(s.label == t) for d in demos for s, _, t in _contact_skills(d) if t in CONTACT_SKILLS]
-    wrong_asked = sum(margin(sc) < ask_margin and s.label != t
-                      for d in demos for s, sc, t in _contact_skills(d) if t in CONTACT_SKILLS)
-    out: dict[str, Any] = {
-        "questions_per_demo": round(float(np.mean(asked)), 3) if asked else 0.0,
-        "questions_total": int(sum(asked)), "demos": len(demos),
-        "contact_skills": len(skills), "contact_accuracy": _share(sum(skills), len(skills)),
-        "wrong_contact_labels": int(len(skills) - sum(skills)), "wrong_and_asked": int(wrong_asked)}
-    if rule is not None:
-        store = [rule(d.rec, d.seg) for d in demos]
-        out["store_rule_questions_per_demo"] = round(float(np.mean(store)), 3) if store else 0.0
-    return out
+@dataclass(frozen=True)
+class Asked:
+    """A question about contact skill `index` of a segmentation: `kind` "label" (choose among `options`) or
+    "merge" (absorb it into skill `into`)."""
+
+    kind: str
+    index: int
+    options: tuple[str, ...]
+    into: int = -1
 
 
-def answers_from(demos: Sequence[_Demo], ask_margin: float = ASK_MARGIN) -> list[SpanLabel]:
-    """The answers a truthful teacher gives to the label questions on these demonstrations (the truth
-    label covering most of each ambiguous contact skill)."""
+#: the questions about one segmentation (the graph store's rule, or `margin_questions`)
+AskRule = Callable[["Recording", "Segmentation"], list[Asked]]
+
+
+def margin_questions(rec: Recording, seg: Segmentation, ask_margin: float = ASK_MARGIN) -> list[Asked]:
+    """The label questions of the margin rule alone: each contact skill whose top two scores are closer than
+    `ask_margin`, offering those two."""
     out = []
-    for k, d in enumerate(demos):
-        for s, sc, t in _contact_skills(d):
-            if margin(sc) < ask_margin and t in DATA_DRIVEN_CLASSES:
-                out.append(SpanLabel(str(d.rec.meta.get("demo_id", k)), t, d.seg.time(s.start), d.seg.time(s.end),
-                                     d.rec))
+    for i, sc in enumerate(seg.scores):
+        if sc is not None and margin(sc) < ask_margin:
+            out.append(Asked("label", i, tuple(sorted(sc, key=sc.get, reverse=True)[:2])))
     return out
+
+
+def teacher_answer(d: _Demo, q: Asked) -> SpanLabel | None:
+    """What a truthful teacher answers, as the graph store turns it into a labelled span: a label question
+    with the truth among its options relabels the skill (None if the truth is not offered); a merge
+    question is answered "merge" when the truth of most of the short skill is not a Press, and the merged
+    span takes the label of the skill it joins, else "keep" confirms the Press."""
+    from shared.skills import PRESS
+    seg, rec = d.seg, d.rec
+    s = seg.combined[q.index]
+    truth = _majority_truth(rec, seg, s.start, s.end)
+    demo = str(rec.meta.get("demo_id", ""))
+    if q.kind == "label":
+        return SpanLabel(demo, truth, seg.time(s.start), seg.time(s.end), rec) if truth in q.options else None
+    if truth == PRESS:
+        return SpanLabel(demo, PRESS, seg.time(s.start), seg.time(s.end), rec)
+    other = seg.combined[q.into]
+    return SpanLabel(demo, other.label, seg.time(min(s.start, other.start)), seg.time(max(s.end, other.end)), rec)
+
+
+def question_counts(demos: Sequence[_Demo], rule: AskRule) -> dict[str, Any]:
+    """Questions per demonstration (label questions of the margin rule; and of `rule`, all and label ones),
+    and the contact skills' label accuracy."""
+    margin_asked = [len(margin_questions(d.rec, d.seg)) for d in demos]
+    asked = [rule(d.rec, d.seg) for d in demos]
+    skills = [(s.label == t) for d in demos for s, _, t in _contact_skills(d)]
+    return {
+        "demos": len(demos),
+        "margin_questions_per_demo": _mean(margin_asked),
+        "questions_per_demo": _mean([len(q) for q in asked]),
+        "label_questions_per_demo": _mean([sum(x.kind == "label" for x in q) for q in asked]),
+        "contact_skills": len(skills), "contact_accuracy": _share(sum(skills), len(skills))}
+
+
+def _mean(values: Sequence[float]) -> float:
+    return round(float(np.mean(values)), 3) if len(values) else 0.0
+
+
+def teach_stream(demos: Sequence[Recording], model: SegmentationModel, rule: AskRule,
+                 ) -> tuple[SegmentationModel, list[int], int, list[_Demo]]:
+    """Teach the demonstrations one after the other: segment each with the current model, answer its
+    questions truthfully (`teacher_answer`) and update the model before the next (`learn`). Returns the
+    final model, the questions asked per demonstration, the number of answers learnt from, and the
+    segmentations."""
+    asked, done, n_answers = [], [], 0
+    for rec in demos:
+        d = _segment(rec, model)
+        qs = rule(d.rec, d.seg)
+        asked.append(len(qs))
+        done.append(d)
+        answers = [a for a in (teacher_answer(d, q) for q in qs) if a is not None and a.label in DATA_DRIVEN_CLASSES]
+        if answers:
+            model = learn(model, answers, jitter_seed=len(done))
+            n_answers += len(answers)
+    return model, asked, n_answers, done
 
 
 def truth_contact_examples(recordings: Sequence[Recording], variant: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -322,6 +371,52 @@ def _grouped_accuracy(svm: SvmArrays, x: np.ndarray, y: np.ndarray, groups: np.n
     return float(np.mean([np.mean(pred[groups == g] == y[groups == g]) for g in np.unique(groups)]))
 
 
+def _seed_svm(pool_x: np.ndarray, pool_y: np.ndarray, c: float, gamma: float, rng: np.random.Generator,
+              seed_per_class: int) -> tuple[SvmArrays, np.ndarray]:
+    """The SVM of a random seed set of `seed_per_class` pool segments per contact skill, and the mask of
+    the labelled pool segments."""
+    mean = pool_x.mean(axis=0)
+    scale = np.where(pool_x.std(axis=0) > 0, pool_x.std(axis=0), 1.0)  # unlabelled data may set the scale
+    seed = [int(i) for c_ in np.unique(pool_y)
+            for i in rng.choice(np.flatnonzero(pool_y == c_), size=min(seed_per_class, int(np.sum(pool_y == c_))),
+                                replace=False)]
+    labelled = np.zeros(len(pool_y), bool)
+    labelled[seed] = True
+    return fit_arrays(pool_x[labelled], pool_y[labelled], mean, scale, c, gamma), labelled
+
+
+def _ambiguous(svm: SvmArrays, x: np.ndarray) -> np.ndarray:
+    if not len(x):
+        return np.zeros(0, bool)
+    _, p = calibrated(svm.ovo(x), svm.classes)
+    top = np.sort(p, axis=1)
+    return (top[:, -1] - top[:, -2]) < ASK_MARGIN
+
+
+def seed_questions(pool: tuple[np.ndarray, np.ndarray, np.ndarray], test: tuple[np.ndarray, np.ndarray, np.ndarray],
+                   c: float, gamma: float, rng: np.random.Generator, seed_per_class: int = 1) -> dict[str, Any]:
+    """From a seed SVM, on ground-truth contact segments: questions (margin < ASK_MARGIN) per held-out
+    demonstration and held-out accuracy before and after teaching the pool demonstrations one after the
+    other (each one's ambiguous segments answered with their truth, then the incremental refit)."""
+    (px, py, pg), (tx, ty, tg) = pool, test
+    svm, _ = _seed_svm(px, py, c, gamma, rng, seed_per_class)
+
+    def held_out(s: SvmArrays) -> tuple[float, float]:
+        amb = _ambiguous(s, tx)
+        return (float(np.mean([amb[tg == g].sum() for g in np.unique(tg)])),
+                _grouped_accuracy(s, tx, ty, tg))
+    before = held_out(svm)
+    stream = []
+    for g in np.unique(pg):
+        idx = np.flatnonzero(pg == g)
+        ask = idx[_ambiguous(svm, px[idx])]
+        stream.append(len(ask))
+        if len(ask):
+            svm = svm.refit_with(px[ask], py[ask])
+    after = held_out(svm)
+    return {"before": before, "after": after, "answers": int(sum(stream)), "stream": stream}
+
+
 def label_curve(pool_x: np.ndarray, pool_y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray,
                 test_groups: np.ndarray, c: float, gamma: float, strategy: str, budget: int,
                 rng: np.random.Generator, seed_per_class: int = 1) -> list[float]:
@@ -330,14 +425,7 @@ def label_curve(pool_x: np.ndarray, pool_y: np.ndarray, test_x: np.ndarray, test
     each followed by the incremental refit of the segment SVM."""
     if strategy not in ("margin", "random"):
         raise ValueError(f"unknown strategy {strategy!r}")
-    mean = pool_x.mean(axis=0)
-    scale = np.where(pool_x.std(axis=0) > 0, pool_x.std(axis=0), 1.0)  # unlabelled data may set the scale
-    seed = [int(i) for c_ in np.unique(pool_y)
-            for i in rng.choice(np.flatnonzero(pool_y == c_), size=min(seed_per_class, int(np.sum(pool_y == c_))),
-                                replace=False)]
-    labelled = np.zeros(len(pool_y), bool)
-    labelled[seed] = True
-    svm = fit_arrays(pool_x[labelled], pool_y[labelled], mean, scale, c, gamma)
+    svm, labelled = _seed_svm(pool_x, pool_y, c, gamma, rng, seed_per_class)
     acc = [_grouped_accuracy(svm, test_x, test_y, test_groups)]
     for _ in range(budget):
         left = np.flatnonzero(~labelled)
@@ -357,15 +445,16 @@ def label_curve(pool_x: np.ndarray, pool_y: np.ndarray, test_x: np.ndarray, test
 
 def active_curve(pool: Sequence[Recording], test: Sequence[Recording], model: SegmentationModel, seed: int = 0,
                  repetitions: int = 10, budget: int = 40, answer_demos: int = 20,
-                 rule: Callable[[Recording, Segmentation], int] | None = None,
+                 rule: AskRule | None = None,
                  progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """The label-efficiency experiment (see the module text); `pool` (unlabelled, its truth answers the
     queries) and `test` (held out) are labelled recordings, `model` gives C and gamma of the segment SVM
-    and is the model before learning for the question counts."""
+    and is the model before learning for the question counts; `rule` asks the questions while teaching
+    (default `margin_questions`; the CLI passes the graph store's rule)."""
     t0 = time.perf_counter()
     say = progress or (lambda _: None)
     say("contact segments")
-    px, py, _ = truth_contact_examples(pool, model.variant)
+    px, py, pg = truth_contact_examples(pool, model.variant)
     tx, ty, tg = truth_contact_examples(test, model.variant)
     if len(np.unique(py)) < 2 or not len(ty):
         raise ValueError("the pool needs contact skills of at least two kinds and the test set some contact skills")
@@ -387,18 +476,19 @@ def active_curve(pool: Sequence[Recording], test: Sequence[Recording], model: Se
     order = np.random.default_rng(seed).permutation(len(px))
     gap = refit_gap(px[order[:half]], py[order[:half]], px[order[half:]], py[order[half:]], tx, c, gamma)
 
+    seeded = [seed_questions((px, py, pg), (tx, ty, tg), c, gamma, np.random.default_rng([seed, r, 1]))
+              for r in range(repetitions)]
+
     say("questions before learning")
+    rule = rule or margin_questions
     before_test = [_segment(r, model) for r in test]
-    answer_set = [_segment(r, model) for r in pool[:answer_demos]]
+    learnt, stream, n_answers, answer_set = teach_stream(pool[:answer_demos], model, rule)
+    say("questions after learning")
+    after_test = [_segment(r, learnt) for r in test]
     calib_dec = np.concatenate([d.decision for d in answer_set])
     calib_truth = [t for d in answer_set for t in d.truth]
     calib_found = [s.label for d in answer_set for s, _, _ in _contact_skills(d)]
     calib_margin = np.array([margin(sc) for d in answer_set for _, sc, _ in _contact_skills(d)])
-    answers = answers_from(answer_set)
-    say(f"learning from {len(answers)} answers")
-    learnt = learn(model, answers) if answers else model
-    say("questions after learning")
-    after_test = [_segment(r, learnt) for r in test]
     return {
         "pool": {"demos": len(pool), "contact_segments": int(len(py))},
         "test": {"demos": len(test), "contact_segments": int(len(ty))},
@@ -407,15 +497,27 @@ def active_curve(pool: Sequence[Recording], test: Sequence[Recording], model: Se
         "curves": curve_report,
         "all_pool_labelled_accuracy": round(_grouped_accuracy(full, tx, ty, tg), 4),
         "incremental_vs_full_refit": gap,
+        "seed_questions": {
+            "questions_per_demo_before": _mean_std([q["before"][0] for q in seeded]),
+            "questions_per_demo_after": _mean_std([q["after"][0] for q in seeded]),
+            "accuracy_before": _mean_std([q["before"][1] for q in seeded]),
+            "accuracy_after": _mean_std([q["after"][1] for q in seeded]),
+            "answers": _mean_std([q["answers"] for q in seeded])},
         "calibration": {"contact_skills": len(calib_truth), "temperature_fitted": round(
             fit_temperature(calib_dec, model.segment.classes, calib_truth), 3) if len(calib_truth) > 1 else None,
             "temperature_used": TEMPERATURE, "ask_margin": ASK_MARGIN,
             "margins": margin_table(calib_margin, np.array(calib_found) == np.array(calib_truth))},
-        "questions": {"answer_demos": len(answer_set), "answers": len(answers),
-                      "before": question_counts(before_test, rule=rule),
-                      "after": question_counts(after_test, rule=rule)},
+        "questions": {"rule": "graph store" if rule is not margin_questions else "margin",
+                      "answer_demos": len(answer_set), "asked_while_teaching": stream, "answers": n_answers,
+                      "model_updates": int(learnt.info.get("online_updates", 0)),
+                      "examples_learnt": int(learnt.info.get("online_examples", 0)),
+                      "before": question_counts(before_test, rule), "after": question_counts(after_test, rule)},
         "seconds": round(time.perf_counter() - t0, 1),
     }
+
+
+def _mean_std(values: Sequence[float]) -> dict[str, float]:
+    return {"mean": round(float(np.mean(values)), 3), "std": round(float(np.std(values)), 3)}
 
 
 def plot_active(report: dict[str, Any], path: Path) -> Path:
@@ -439,15 +541,29 @@ def plot_active(report: dict[str, Any], path: Path) -> Path:
                  f"{report['repetitions']} repetitions (band: ±1 std)", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=9)
-    q = report["questions"]
-    vals = [q["before"]["questions_per_demo"], q["after"]["questions_per_demo"]]
-    bars = bx.bar(["before", f"after {q['answers']}\nanswers"], vals, color=["0.6", "tab:green"])
-    for b, v, k in zip(bars, vals, ("before", "after"), strict=True):
-        bx.text(b.get_x() + b.get_width() / 2, v, f"{v:.2f}\n(acc. {q[k]['contact_accuracy']:.3f})",
-                ha="center", va="bottom", fontsize=9)
-    bx.set_ylim(0, max(vals + [0.1]) * 1.35)
-    bx.set_ylabel("label questions per held-out demonstration")
-    bx.set_title(f"margin < {report['calibration']['ask_margin']} (full segmenter)", fontsize=10)
+    sq, q = report["seed_questions"], report["questions"]
+    groups = [(f"seed SVM ({report['seed_set']} labels)\ntrue segments, margin rule",
+               sq["questions_per_demo_before"], sq["questions_per_demo_after"],
+               sq["accuracy_before"]["mean"], sq["accuracy_after"]["mean"], f"{sq['answers']['mean']:.0f}"),
+              (f"given model, full segmenter\n{q['rule']} rule",
+               {"mean": q["before"]["questions_per_demo"], "std": 0.0},
+               {"mean": q["after"]["questions_per_demo"], "std": 0.0},
+               q["before"]["contact_accuracy"], q["after"]["contact_accuracy"], str(q["answers"]))]
+    x = np.arange(len(groups))
+    top = 0.1
+    for off, k, colour, name in ((-0.2, 1, "0.6", "before"), (0.2, 2, "tab:green", "after learning the answers")):
+        means = [g[k]["mean"] for g in groups]
+        stds = [g[k]["std"] for g in groups]
+        bx.bar(x + off, means, 0.38, yerr=stds, color=colour, label=name, capsize=3)
+        for xi, m, sd, g in zip(x, means, stds, groups, strict=True):
+            acc = g[k + 2]
+            bx.text(xi + off, m + sd, f"{m:.2f}\nacc {acc:.2f}", ha="center", va="bottom", fontsize=8)
+            top = max(top, m + sd)
+    bx.set_xticks(x, [f"{g[0]}\n({g[5]} answers)" for g in groups], fontsize=8)
+    bx.set_ylim(0, top * 1.45)
+    bx.set_ylabel("questions per held-out demonstration")
+    bx.set_title(f"questions before / after (margin < {report['calibration']['ask_margin']})", fontsize=10)
+    bx.legend(fontsize=8, loc="upper right")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -192,34 +192,46 @@ def _active_summary(r: dict[str, Any]) -> str:
     for row in c["margins"]:
         lines.append(f"  margin < {row['margin']:.2f}: asked {row['asked']:.3f}, wrong among asked "
                      f"{row['wrong_among_asked']:.3f}, wrong caught {row['wrong_caught']:.3f}")
+    sq = r["seed_questions"]
+    lines.append(f"from the seed set, on true contact segments: questions per held-out demonstration "
+                 f"{sq['questions_per_demo_before']['mean']} ± {sq['questions_per_demo_before']['std']} before, "
+                 f"{sq['questions_per_demo_after']['mean']} ± {sq['questions_per_demo_after']['std']} after "
+                 f"teaching the pool ({sq['answers']['mean']} answers); accuracy "
+                 f"{sq['accuracy_before']['mean']:.3f} -> {sq['accuracy_after']['mean']:.3f}")
     q = r["questions"]
+    lines.append(f"full segmenter with the model given, {q['rule']} rule, teaching {q['answer_demos']} pool "
+                 f"demonstrations one by one ({q['answers']} answers, {q['model_updates']} updates, "
+                 f"{q['examples_learnt']} examples); "
+                 f"questions while teaching: {q['asked_while_teaching']}")
     for k in ("before", "after"):
         v = q[k]
-        store = (f", store rule {v['store_rule_questions_per_demo']}" if "store_rule_questions_per_demo" in v
-                 else "")
-        lines.append(f"{k:6s}: {v['questions_per_demo']} label questions per held-out demonstration{store}; "
-                     f"contact accuracy {v['contact_accuracy']:.3f} ({v['wrong_contact_labels']} wrong, "
-                     f"{v['wrong_and_asked']} of them asked)")
-    lines.append(f"learnt from {q['answers']} answers on {q['answer_demos']} pool demonstrations; {r['seconds']} s")
+        lines.append(f"  {k:6s}: per held-out demonstration {v['questions_per_demo']} questions "
+                     f"({v['label_questions_per_demo']} label), {v['margin_questions_per_demo']} by the margin "
+                     f"alone; contact label accuracy {v['contact_accuracy']:.3f} of {v['contact_skills']}")
+    lines.append(f"{r['seconds']} s")
     if "plot" in r:
         lines.append(f"plot: {r['plot']}")
     return "\n".join(lines)
 
 
 def _store_rule() -> Any:
-    """The graph store's own question rule (label and merge questions, at most a few per demonstration)
-    as a count per segmentation, or None if the graph store's questions module is not there."""
+    """The graph store's own question rule (label and merge questions, a few per demonstration at most, with
+    the segmenter's ASK_MARGIN) as an `active.AskRule`, or None if the graph store's questions module is not
+    there."""
     try:
         from services.graph_store.questions import ask
     except ImportError:
         return None
+    from services.segmenter.active import ASK_MARGIN, Asked
 
-    def count(rec: Any, seg: Any) -> int:
+    def rule(rec: Any, seg: Any) -> list[Asked]:
         demo = str(rec.meta.get("demo_id", "demo"))
         skills = [{"id": f"{demo}/{i}", "label": s["label"], "t_start": s["start"], "t_end": s["end"],
                    **({"scores": s["scores"]} if "scores" in s else {})} for i, s in enumerate(seg.skills())]
-        return len(ask(skills, demo))
-    return count
+        ids = {sk["id"]: i for i, sk in enumerate(skills)}
+        return [Asked(q.kind, ids[q.skill_id], tuple(q.options), ids[q.into] if q.into in ids else -1)
+                for q in ask(skills, demo, margin=ASK_MARGIN)]
+    return rule
 
 
 def _segment(args: argparse.Namespace) -> int:

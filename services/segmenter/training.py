@@ -146,9 +146,10 @@ def collect_examples(recordings: Sequence[Recording], variant: str, seed: int = 
 
 def train_model(recordings: Sequence[Recording], variant: str = "directional", seed: int = 0,
                 n_jobs: int = 2, progress: Callable[[int], None] | None = None,
-                answers: Sequence[LabelledSpan] = ()) -> SegmentationModel:
+                answers: Sequence[LabelledSpan] = (),
+                param_grid: dict[str, list[float]] | None = None) -> SegmentationModel:
     """Collect examples (of the recordings' truth and of the answered spans) and fit both SVMs with a grid
-    search grouped by demonstration."""
+    search grouped by demonstration (over `param_grid`, default `model.PARAM_GRID`)."""
     n_answer_demos = len(_answer_groups(answers))
     if len(recordings) + n_answer_demos < 2:
         raise ValueError("training needs at least two labelled recordings")
@@ -161,7 +162,7 @@ def train_model(recordings: Sequence[Recording], variant: str = "directional", s
     info = {}
     fitted = []
     for name, ex in (("window", windows), ("segment", segments)):
-        pipe, fit_info = fit_svm(ex.x, ex.y, ex.groups, n_jobs=n_jobs)
+        pipe, fit_info = fit_svm(ex.x, ex.y, ex.groups, n_jobs=n_jobs, param_grid=param_grid)
         fitted.append(SvmArrays.from_pipeline(pipe))
         info[name] = fit_info
         log.info("%s SVM: %s", name, fit_info)
