@@ -143,6 +143,10 @@ class Service:
         """The key expressions this service subscribes to (validated ones first)."""
         return sorted(self._subs, key=lambda k: (not self._subs[k].decode, k))
 
+    def queried_keys(self) -> list[str]:
+        """The key expressions this service answers queries on (its health queryable included)."""
+        return sorted(self._query_handlers)
+
     def reset_time_guard(self) -> None:
         """Forget the last times seen (e.g. when a robot's clock restarts with a new demonstration)."""
         self._time_guard.reset()

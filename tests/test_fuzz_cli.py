@@ -21,7 +21,9 @@ from shared.cli import CliError, build_parser, parse
 from shared.cli_main import SERVICES, service_available, service_parser
 
 EXAMPLES = int(os.environ.get("INTAP_FUZZ_EXAMPLES", "200"))
-FUZZ = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck))
+#: the default (CI) run is the same every time; a long run with INTAP_FUZZ_EXAMPLES explores at random
+FUZZ = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck),
+                derandomize="INTAP_FUZZ_EXAMPLES" not in os.environ)
 
 
 @cache

@@ -34,7 +34,9 @@ from shared.recording_files import (
 from tests.test_recording_files import make_recording
 
 EXAMPLES = int(os.environ.get("INTAP_FUZZ_EXAMPLES", "100"))
-FUZZ = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck))
+#: the default (CI) run is the same every time; a long run with INTAP_FUZZ_EXAMPLES explores at random
+FUZZ = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck),
+                derandomize="INTAP_FUZZ_EXAMPLES" not in os.environ)
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 

@@ -22,7 +22,9 @@ from shared import keys, schema
 from shared.recording_files import SAMPLED_KEYS, decode_sample
 
 EXAMPLES = int(os.environ.get("INTAP_FUZZ_EXAMPLES", "150"))
-FUZZ = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck), derandomize=False)
+#: the default (CI) run is the same every time; a long run with INTAP_FUZZ_EXAMPLES explores at random
+FUZZ = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck),
+                derandomize="INTAP_FUZZ_EXAMPLES" not in os.environ)
 
 SKILL = {"index": 0, "id": "a", "label": "move", "t_start": 0.0, "t_end": 1.0, "status": "final", "demo_id": "d"}
 #: one valid payload per key of SCHEMAS (the mutated variants start from it)
@@ -39,6 +41,12 @@ VALID: dict[str, dict[str, Any]] = {
     keys.GRAPH_FINAL: {"demo_id": "d", "skills": [SKILL, {**SKILL, "index": 1, "score": 0.5}]},
     keys.GRAPH_CURRENT: {"rev": 1, "skills": [SKILL]},
     keys.EXECUTOR_STATUS: {"t": 1.0, "state": "running", "skill_index": 0, "label": "move"},
+    keys.GRAPH_QUESTIONS: {"id": "q1", "kind": "label", "skill_index": 2, "skill_id": "s2", "demo_id": "d",
+                           "options": ["press", "slide"], "scores": {"press": 0.55, "slide": 0.45},
+                           "state": "open", "text": "Press or Slide?", "t_start": 1.0, "t_end": 2.0},
+    keys.GRAPH_ANSWER: {"choice": "press", "id": "k1"},
+    keys.GRAPH_LABELLED: {"question_id": "q1", "demo_id": "d", "skill_id": "s2", "label": "press",
+                          "t_start": 1.0, "t_end": 2.0, "kind": "label"},
     keys.SIM_TRUTH: {"label": "move", "t_start": 0.0, "t_end": 1.0},
     keys.SIM_TEACHER: {"scenario": "stamping", "seed": 3, "speed": 1.2},
 }
