@@ -37,14 +37,16 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-#: softmax temperature of the segment SVM's decision values (sklearn's one-vs-rest shape: one-vs-one votes
-#: plus squashed summed margins, so one unit is one pairwise vote). Fitted by `fit_temperature` (least
-#: negative log-likelihood of the true label) on the contact skills the default model found in 40 held-out
-#: demonstrations (`intap active-curve`, "calibration"; see services/segmenter/README.md).
+#: scale of the segment SVM's one-vs-one decision values in the pairwise sigmoids of `calibrated`. Fitted by
+#: `fit_temperature` (least negative log-likelihood of the true label) on the 270 contact skills the default
+#: model found in 40 simulated demonstrations none of its training saw (seed 3001); `intap active-curve` refits
+#: it on its held-out set as a check ("calibration"; services/segmenter/README.md).
 TEMPERATURE = 0.54
-#: ask about a contact skill when its top two scores are closer than this (`is_ambiguous`); chosen with
-#: `margin_table` on the same held-out contact skills (see the README: the share of them asked and of the
-#: wrong labels caught at each margin).
+#: ask about a contact skill when its top two scores are closer than this (`is_ambiguous`). Chosen with
+#: `margin_table` on the same 270 held-out contact skills, 19 % of them mislabelled (51): below 0.3 are 5 % of
+#: them (14, 0.35 per demonstration), 71 % of those mislabelled; widening to 0.5 adds 14 questions of which 36 %
+#: fix a label, to 0.7 another 63 at 25 %, no better than asking at random. Few questions, most of them useful;
+#: the confident errors left are mostly short Press fragments, which the store's merge questions address.
 ASK_MARGIN = 0.3
 
 
@@ -485,10 +487,11 @@ def active_curve(pool: Sequence[Recording], test: Sequence[Recording], model: Se
     learnt, stream, n_answers, answer_set = teach_stream(pool[:answer_demos], model, rule)
     say("questions after learning")
     after_test = [_segment(r, learnt) for r in test]
-    calib_dec = np.concatenate([d.decision for d in answer_set])
-    calib_truth = [t for d in answer_set for t in d.truth]
-    calib_found = [s.label for d in answer_set for s, _, _ in _contact_skills(d)]
-    calib_margin = np.array([margin(sc) for d in answer_set for _, sc, _ in _contact_skills(d)])
+    # calibration: the contact skills the given model finds in the held-out demonstrations
+    calib_dec = np.concatenate([d.decision for d in before_test])
+    calib_truth = [t for d in before_test for t in d.truth]
+    calib_found = [s.label for d in before_test for s, _, _ in _contact_skills(d)]
+    calib_margin = np.array([margin(sc) for d in before_test for _, sc, _ in _contact_skills(d)])
     return {
         "pool": {"demos": len(pool), "contact_segments": int(len(py))},
         "test": {"demos": len(test), "contact_segments": int(len(ty))},
