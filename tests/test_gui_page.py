@@ -185,15 +185,19 @@ def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsett
         assert core[0] == "pick" and core[-1] == "place" and core.count("press") >= 3, labels
         surplus = labels.index("place") - 1
         assert labels[surplus] == "press", labels
+        # the store asks about it (active learning): a merge question under that Press
+        asked_here = f"s.questions.some(q => q.kind === 'merge' && q.node === {surplus})"
+        wait_state(page, asked_here)
+        assert page.locator(f".stop:has(.node[data-index='{surplus}']) .question.merge .choice").count() == 2
 
-        # relabel the surplus Press as Place, then RELOAD merges the two Places
+        # relabel the surplus Press as Place (the question is withdrawn), then RELOAD merges the two Places
         page.click("#btn-edit")
         assert page.inner_text("#mode-badge") == "EDITING"
         page.click(f".node[data-index='{surplus}']")
         shot(page, "edit")
         page.click("#ed-relabel")
         page.click(".skill-choice[data-skill='place']")
-        wait_state(page, f"s.nodes[{surplus}].label === 'place'")
+        wait_state(page, f"s.nodes[{surplus}].label === 'place' && !({asked_here})")
         page.click("#ed-done")
         page.click("#btn-reload")
         wait_state(page, f"s.stored === {n - 1}")
