@@ -1,7 +1,8 @@
 """Benchmarks of the segmenter for `intap bench` (ARCHITECTURE.md section 8), on simulated demonstrations.
 
 - `segmenter_offline`: the combined segmentation of a recording, scaled to a 60 s demonstration;
-- `segmenter_online_p99`: the online segmenter's cost per 50 Hz sample (all raw messages of 20 ms), p99;
+- `segmenter_online_p99_per_sample`: the online segmenter's cost per 50 Hz sample (all raw messages of 20 ms),
+  p99;
 - `segmenter_train`: training with grid search on a generated set of demonstrations, 2 jobs.
 """
 
@@ -69,20 +70,26 @@ def bench_offline() -> Result:
 
 
 def bench_online() -> Result:
+    """Wall-clock time of all `push` calls of each 50 Hz sample's 20 ms of messages; the detail adds the
+    same in the thread's CPU time, which time slices given to other processes on a loaded machine do not
+    inflate (the value stays the wall-clock p99)."""
     model, _ = _trained()
     rec = _demos()[-1]
     online = OnlineSegmenter(model)
-    per_sample: dict[int, float] = {}
+    wall: dict[int, float] = {}
+    cpu: dict[int, float] = {}
     t0 = rec.t0
     for key, t, msg in rec.messages():
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.thread_time()
         online.push(key, msg, t)
         k = int((t - t0) / DT)
-        per_sample[k] = per_sample.get(k, 0.0) + time.perf_counter() - start
-    costs = np.array(list(per_sample.values())) * 1000.0
+        wall[k] = wall.get(k, 0.0) + time.perf_counter() - start
+        cpu[k] = cpu.get(k, 0.0) + time.thread_time() - start_cpu
+    costs, cpu_costs = (np.array(list(x.values())) * 1000.0 for x in (wall, cpu))
     p99 = float(np.percentile(costs, 99))
     return Result("segmenter_online_p99_per_sample", p99, "ms", "<= 1 ms", p99 <= 1.0,
-                  f"median {np.median(costs):.3f} ms, max {costs.max():.1f} ms over {len(costs)} samples")
+                  f"median {np.median(costs):.3f} ms, max {costs.max():.1f} ms over {len(costs)} samples; "
+                  f"CPU time p99 {np.percentile(cpu_costs, 99):.3f} ms, max {cpu_costs.max():.1f} ms")
 
 
 BENCHES = {"segmenter_train": bench_train, "segmenter_offline_per_60s": bench_offline,

@@ -6,11 +6,17 @@
 - the semantic result at once: each 50 Hz sample is computed as soon as every stream has a later raw
   sample, and stepped through the state machine;
 - while the semantic segmentation is in a contact skill, the segment SVM's guess of which contact skill
-  it is (status `predicting`);
+  it is (status `predicting`), renewed every `GUESS_EVERY` samples; its work is split over two samples
+  (the feature inputs of the new samples, then the features and the SVM), so no sample carries all of it;
 - when a gripper skill ends, the combined segmentation of the interval before it (status `final`): the
   gripper skills are fixed lines, so that interval is solved exactly as the offline run solves it;
 - `finish()` solves the rest and returns the same `Segmentation` as `core.segment_recording` for the
   recording the messages make up.
+
+Every piece is computed once, as its inputs arrive: the new grid samples from the raw samples around them,
+the feature inputs (`features.sample_channels`) of new grid samples when a guess or an interval needs them.
+Both are the offline numbers exactly (each value depends only on its neighbours, with the same arithmetic),
+which `tests/test_segmenter_online_incremental.py` checks.
 
 The sensor bias is estimated from the first still moment (see `resample.estimate_bias`); until it is
 known (at most `BIAS_SEARCH_S` seconds) no semantic result is produced.
@@ -18,6 +24,8 @@ known (at most `BIAS_SEARCH_S` seconds) no semantic result is produced.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,8 +40,8 @@ from services.segmenter.core import (
     contact_scores,
     data_driven,
 )
-from services.segmenter.features import HALF, sample_channels, segment_features
-from services.segmenter.model import SegmentationModel
+from services.segmenter.features import HALF, N_CHANNELS, sample_channels, window_matrix_features
+from services.segmenter.model import SegmentationModel, SvmArrays
 from services.segmenter.resample import (
     DT,
     Grid,
@@ -92,6 +100,30 @@ class OnlineUpdate:
     skills: list[dict[str, Any]]
 
 
+class _OvrScores:
+    """`SvmArrays.decision` for a few rows with the one-vs-one votes and margins summed by two matrix
+    products (the pair loop of `model._votes_and_margins` costs more than the SVM for one row)."""
+
+    def __init__(self, svm: SvmArrays) -> None:
+        self.svm = svm
+        self.contact = [i for i, c in enumerate(svm.classes) if is_contact(c)]  # the contact skills' columns
+        n = len(svm.classes)
+        pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+        self._first, self._second = np.zeros((len(pairs), n)), np.zeros((len(pairs), n))
+        for k, (i, j) in enumerate(pairs):
+            self._first[k, i] = self._second[k, j] = 1.0
+        self._sign = self._first - self._second
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        dec = self.svm.ovo(x)
+        if len(self.svm.classes) == 2:
+            return np.stack([-dec[:, 0], dec[:, 0]], axis=1)
+        win = dec >= 0
+        votes = win @ self._first + ~win @ self._second
+        conf = dec @ self._sign
+        return votes + conf / (3 * (np.abs(conf) + 1))
+
+
 class OnlineSegmenter:
     """Incremental segmentation of one demonstration (see the module text)."""
 
@@ -101,7 +133,9 @@ class OnlineSegmenter:
         self.config = config or SegmenterConfig()
         self.has_gripper = has_gripper
         self._ft, self._pose, self._grip = _Rows(7), _Rows(8), _Rows(3)
+        self._ends = {keys.ROBOT_FT: -math.inf, keys.ROBOT_POSE: -math.inf, keys.ROBOT_GRIPPER: -math.inf}
         self._tools: list[tuple[float, float, np.ndarray]] = []
+        self._tool_arrays = (np.array([-np.inf]), np.zeros(1), np.zeros((1, 3)))  # time order, as `_raw` needs
         self._last_t = -np.inf
         self._grid = _Rows(1 + 6 + 3 + 4 + 2)
         self._t0: float | None = None
@@ -110,15 +144,20 @@ class OnlineSegmenter:
         self._flagged = 0  # grid samples stepped through the state machine
         self._prev_holding = False
         self._levels = _Rows(2)  # per grid sample: above the contact thresholds, above the release levels
+        self._run_from = 0  # the run of samples above the release levels that sample `_flagged` is in starts here
         self._contact: list[bool] = []
+        self._channels = _Rows(N_CHANNELS)  # the feature inputs of the grid samples, filled when needed
         self._sem: list[Segment] = []
         self._guesses: dict[int, tuple[int, str]] = {}  # contact start -> (sample of the guess, label)
+        self._guessing: Iterator[None] | None = None  # the guess under way (see `_guess`)
+        self._ovr: _OvrScores | None = None  # the segment SVM's scores for the guess
         self._final: list[list[Segment]] = []
         self._solved_to = 0  # end of the last gripper skill: the next interval starts there
         self._final_to = 0  # the combined result is final up to here
         self._pending: list[tuple[int, int, int]] = []  # (interval start, end, end of its gripper skill)
         self._dirty = False
         self._skills: list[dict[str, Any]] = []
+        self._done: tuple[tuple[int, int], list[dict[str, Any]]] = ((0, 0), [])  # the final skills, cached
         self.rev = 0
 
     # ----------------------------------------------------------------------------------------- input
@@ -133,6 +172,10 @@ class OnlineSegmenter:
             self._append(self._grip, [mt, float(msg["width"]), float(msg["status"])], key)
         elif key == keys.ROBOT_TOOL:
             self._tools.append((mt, float(msg["mass"]), np.asarray(msg["com"], float)))
+            order = np.argsort([x[0] for x in self._tools], kind="stable")
+            self._tool_arrays = (np.array([self._tools[i][0] for i in order]),
+                                 np.array([self._tools[i][1] for i in order]),
+                                 np.array([self._tools[i][2] for i in order]).reshape(-1, 3))
         else:
             return None
         self._last_t = max(self._last_t, mt)
@@ -140,11 +183,12 @@ class OnlineSegmenter:
         return self._update() if self._dirty else None
 
     def _append(self, rows: _Rows, row: list[float], key: str) -> None:
-        if not np.all(np.isfinite(row)):
+        if not all(map(math.isfinite, row)):
             raise ValueError(f"{key}: NaN or infinite value at t={row[0]}")
-        if rows.n and row[0] <= rows.view[-1, 0]:
+        if row[0] <= self._ends[key]:
             raise ValueError(f"{key}: time does not increase at t={row[0]:.4f} s")
         rows.append(row)
+        self._ends[key] = row[0]
 
     def _raw(self, t_from: float) -> Raw:
         """The raw samples from just before `t_from` on (all the grid samples from there need)."""
@@ -156,11 +200,7 @@ class OnlineSegmenter:
             grip = tail(self._grip)
         else:
             grip = np.array([[t_from, NO_GRIPPER_WIDTH, NO_GRIPPER_STATUS]])
-        tools = self._tools or [(-np.inf, 0.0, np.zeros(3))]
-        order = np.argsort([x[0] for x in tools], kind="stable")
-        return Raw(ft[:, 0], ft[:, 1:], pose[:, 0], pose[:, 1:], grip[:, 0], grip[:, 1:],
-                   np.array([tools[i][0] for i in order]), np.array([tools[i][1] for i in order]),
-                   np.array([tools[i][2] for i in order]).reshape(-1, 3))
+        return Raw(ft[:, 0], ft[:, 1:], pose[:, 0], pose[:, 1:], grip[:, 0], grip[:, 1:], *self._tool_arrays)
 
     # ------------------------------------------------------------------------------------ processing
     def _grid_view(self) -> Grid:
@@ -173,18 +213,17 @@ class OnlineSegmenter:
             return
         if self._t0 is None:
             self._t0 = max(self._ft.view[0, 0], self._pose.view[0, 0])
-        ends = [self._ft.view[-1, 0], self._pose.view[-1, 0]]
+        limit = min(self._ends[keys.ROBOT_FT], self._ends[keys.ROBOT_POSE])
         if self.has_gripper and not final:
-            ends.append(self._grip.view[-1, 0] if self._grip.n else -np.inf)
-        limit = min(ends)
-        if limit < self._t0:
-            return
+            limit = min(limit, self._ends[keys.ROBOT_GRIPPER])
         k0 = self._grid.n
+        if limit < self._t0 or not final and self._t0 + DT * k0 >= limit:
+            return  # no new grid sample: nothing else can have changed
         # a sample is computed once every stream has a later one (finally: up to the common end)
         if final:
-            k1 = int(np.floor((limit - self._t0) / DT + 1e-9)) + 1  # as `resample.grid_times`
+            k1 = math.floor((limit - self._t0) / DT + 1e-9) + 1  # as `resample.grid_times`
         else:
-            k1 = max(int(np.ceil((limit - self._t0) / DT)), 0)
+            k1 = max(math.ceil((limit - self._t0) / DT), 0)
             while k1 > 0 and self._t0 + DT * (k1 - 1) >= limit:
                 k1 -= 1
             while self._t0 + DT * k1 < limit:
@@ -211,10 +250,12 @@ class OnlineSegmenter:
         a, b = self._flagged, n if final else n - rule.delay()
         if b <= a:
             return
-        high, low = (self._levels.view[:, 0] > 0.5), (self._levels.view[:, 1] > 0.5)
-        before = np.flatnonzero(~low[:a])
-        s = int(before[-1]) + 1 if len(before) else 0  # the contact rule looks back to this run's start
-        contact = contact_from_levels(high[s:n], low[s:n], rule.lookahead)[a - s:b - s]
+        s = self._run_from  # the contact rule looks back to the start of the run sample `a` is in
+        high, low = (self._levels.view[s:n, 0] > 0.5), (self._levels.view[s:n, 1] > 0.5)
+        contact = contact_from_levels(high, low, rule.lookahead)[a - s:b - s]
+        below = np.flatnonzero(~low[a - s:b - s])
+        if len(below):
+            self._run_from = a + int(below[-1]) + 1
         g = self._grid.view[a:b]
         flags = compute_flags(g[:, 14], g[:, 15], contact, self._prev_holding)
         self._prev_holding = bool(flags.holding[-1])
@@ -234,6 +275,16 @@ class OnlineSegmenter:
         sig = signals(self._grid_view().slice(0, b), self._bias)
         return sample_channels(sig), sig
 
+    def _channels_to(self, end: int) -> np.ndarray:
+        """The feature inputs of grid samples [0, end), end < n: each computed once, from its neighbours as
+        in the whole recording."""
+        m = self._channels.n
+        if end > m:
+            lo = max(m - 1, 0)
+            sig = signals(self._grid_view().slice(lo, end + 1), self._bias)
+            self._channels.extend(sample_channels(sig)[m - lo:end - lo])
+        return self._channels.view[:end]
+
     def _solve_ready(self, final: bool) -> None:
         """Solve the intervals before finished gripper skills whose windows have all their samples."""
         n = self._grid.n
@@ -247,7 +298,8 @@ class OnlineSegmenter:
             self._final_to = grip_end
 
     def _solve(self, a: int, b: int, upto: int, final: bool) -> list[Segment]:
-        channels, _ = self._signals_to(upto)
+        # before the end, sample upto - 1 is only a margin: the windows of [a, b) end before it
+        channels = self._signals_to(upto)[0] if final else self._channels_to(upto - 1)
         lo = max(a - HALF, 0)
         labels, scores = data_driven(self.model, channels[lo:], a - lo, b - lo, first=lo == 0,
                                      last=final and upto >= self._grid.n)
@@ -257,17 +309,26 @@ class OnlineSegmenter:
                              a, b)
 
     # -------------------------------------------------------------------------------------- output
-    def _guess(self, start: int) -> str:
-        """The segment SVM's best contact skill for the contact from `start` to the latest interior sample."""
-        end = self._grid.n - 1
-        start = max(start, end - GUESS_SPAN)
-        if end - start < 2:
-            return CONTACT
-        sig = signals(self._grid_view().slice(max(start - 1, 0), end + 1), self._bias)
-        ch = sample_channels(sig)[1 if start > 0 else 0:-1]
-        scores = self.model.segment.decision(segment_features(ch, [(0, len(ch))], self.model.variant))[0]
-        allowed = [i for i, c in enumerate(self.model.segment.classes) if is_contact(c)]
-        return self.model.segment.classes[max(allowed, key=lambda i: scores[i])] if allowed else CONTACT
+    def _guess(self, start: int) -> Iterator[None]:
+        """The segment SVM's best contact skill for the contact from `start` to the latest interior sample,
+        stored in `_guesses` for the sample it was due at; in two steps on consecutive samples (the feature
+        inputs of the samples since the last guess, then the features and the SVM), each costing half."""
+        due, end = self._flagged, self._grid.n - 1
+        first = max(start, end - GUESS_SPAN)
+        if self._ovr is None or self._ovr.svm is not self.model.segment:
+            self._ovr = _OvrScores(self.model.segment)
+        label = CONTACT
+        if end - first >= 2 and self._ovr.contact:
+            self._channels_to(end)
+            yield
+            ch = self._channels.view[first:end]
+            scores = self._ovr(window_matrix_features(ch.T[None], self.model.variant))[0]
+            label = self.model.segment.classes[max(self._ovr.contact, key=lambda i: scores[i])]
+        self._guesses[start] = (due, label)
+
+    def _step_guess(self) -> None:
+        if self._guessing is not None and next(self._guessing, StopIteration) is StopIteration:
+            self._guessing = None
 
     def _skill(self, seg: Segment, status: str) -> dict[str, Any]:
         assert self._t0 is not None
@@ -278,8 +339,11 @@ class OnlineSegmenter:
         """The current skill list (what `graph/preliminary` shows)."""
         if self._t0 is None or self._bias is None:
             return []
-        done = assemble([s for s in self._sem if s.end <= self._final_to], self._final)
-        out = [self._skill(s, "final") for s in done]
+        self._step_guess()
+        if self._done[0] != (len(self._final), self._final_to):
+            done = assemble([s for s in self._sem if s.end <= self._final_to], self._final)
+            self._done = ((len(self._final), self._final_to), [self._skill(s, "final") for s in done])
+        out = [dict(s) for s in self._done[1]]
         for s in self._sem:
             if s.start >= self._final_to:
                 label = self._guesses.get(s.start, (0, s.label))[1] if s.label == CONTACT else s.label
@@ -289,9 +353,11 @@ class OnlineSegmenter:
             label = active.label
             if label == CONTACT:
                 at, label = self._guesses.get(active.start, (-GUESS_EVERY, CONTACT))
-                if self._flagged - at >= GUESS_EVERY:
-                    label = self._guess(active.start)
-                    self._guesses[active.start] = (self._flagged, label)
+                if self._flagged - at >= GUESS_EVERY and self._guessing is None:
+                    self._guessing = self._guess(active.start)
+                    self._guesses[active.start] = (self._flagged, label)  # due: the next one is GUESS_EVERY on
+                    self._step_guess()
+                    label = self._guesses[active.start][1]
             out.append(self._skill(active, "predicting"))
             out[-1]["label"] = label
         return out

@@ -162,26 +162,44 @@ def grid_times(raw: Raw) -> np.ndarray:
 def rotation_matrices(quat: np.ndarray) -> np.ndarray:
     """(n, 3, 3) rotations (frame -> base) of unit quaternions [w, x, y, z]."""
     w, x, y, z = quat.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(-1, 3, 3)
 
 
 def tool_weight_wrench(quat: np.ndarray, mass: np.ndarray, com: np.ndarray) -> np.ndarray:
     """(n, 6) wrench the tool's weight puts on the sensor, in the sensor frame."""
-    rot = rotation_matrices(quat)
-    f = -GRAVITY * mass[:, None] * rot[:, 2, :]  # R^T [0, 0, -m g]
-    return np.concatenate([f, np.cross(com, f)], axis=1)
+    w, x, y, z = quat.T
+    # the last row of `rotation_matrices` (R^T [0, 0, 1]), the cross product written out as np.cross does it
+    rz = (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+    f0, f1, f2 = (-GRAVITY * mass * r for r in rz)
+    c0, c1, c2 = com.T
+    return np.stack([f0, f1, f2, c1 * f2 - c2 * f1, c2 * f0 - c0 * f2, c0 * f1 - c1 * f0], axis=1)
 
 
-def _interp_quat(t: np.ndarray, qt: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Normalised linear interpolation between the bracketing raw quaternions (sign-aligned pairwise)."""
-    j = np.clip(np.searchsorted(qt, t, side="right"), 1, len(qt) - 1)
-    a, b = q[j - 1], q[j]
+def _interp_rows(t: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(values (n, k), bracket index j) of every column of `fp` at `t`: the arithmetic of `np.interp`
+    (slope * (t - xp[j]) + fp[j] with the edge values held), all columns at once; xp[j] <= t < xp[j + 1]
+    where t is inside, j clipped to [0, len(xp) - 2]."""
+    if len(xp) < 2:
+        return np.repeat(fp[:1], len(t), axis=0), np.zeros(len(t), np.intp)
+    j = np.clip(np.searchsorted(xp, t, side="right") - 1, 0, len(xp) - 2)
+    x0, x1, f0, f1 = xp[j], xp[j + 1], fp[j], fp[j + 1]
+    out = (f1 - f0) / (x1 - x0)[:, None] * (t - x0)[:, None] + f0
+    out = np.where((t >= x1)[:, None], f1, out)
+    return np.where((t <= x0)[:, None], f0, out), j
+
+
+def _interp_quat(t: np.ndarray, qt: np.ndarray, q: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """Normalised linear interpolation between the bracketing raw quaternions q[j], q[j + 1] (normalised
+    first, sign-aligned pairwise)."""
+    if len(qt) < 2:
+        return np.repeat(q[:1] / np.linalg.norm(q[:1], axis=1, keepdims=True), len(t), axis=0)
+    a, b = q[j], q[j + 1]
+    a = a / np.linalg.norm(a, axis=1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=1, keepdims=True)
     b = np.where((np.sum(a * b, axis=1) < 0)[:, None], -b, b)
-    u = np.clip((t - qt[j - 1]) / (qt[j] - qt[j - 1]), 0.0, 1.0)[:, None]
+    u = np.clip((t - qt[j]) / (qt[j + 1] - qt[j]), 0.0, 1.0)[:, None]
     out = a + u * (b - a)
     return out / np.linalg.norm(out, axis=1, keepdims=True)
 
@@ -193,11 +211,13 @@ def _hold(t: np.ndarray, st: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 def grid_samples(raw: Raw, t: np.ndarray) -> Grid:
     """The grid samples at times `t`: linear interpolation of wrench and position, normalised linear
-    interpolation of the orientation, the gripper held, the tool weight removed (bias not yet)."""
-    ft = np.stack([np.interp(t, raw.ft_t, raw.ft[:, i]) for i in range(6)], axis=1)
-    pos = np.stack([np.interp(t, raw.pose_t, raw.pose[:, i]) for i in range(3)], axis=1)
-    quat = _interp_quat(t, raw.pose_t, raw.pose[:, 3:] / np.linalg.norm(raw.pose[:, 3:], axis=1,
-                                                                          keepdims=True))
+    interpolation of the orientation, the gripper held, the tool weight removed (bias not yet).
+
+    Each grid sample depends only on the raw samples that bracket it, with the same arithmetic whatever
+    the number of samples asked for, so the online segmenter gets the offline numbers piece by piece."""
+    ft, _ = _interp_rows(t, raw.ft_t, raw.ft)
+    pos, j = _interp_rows(t, raw.pose_t, raw.pose[:, :3])
+    quat = _interp_quat(t, raw.pose_t, raw.pose[:, 3:], j)
     grip = _hold(t, raw.grip_t, raw.grip)
     k = np.clip(np.searchsorted(raw.tool_t, t, side="right") - 1, 0, len(raw.tool_t) - 1)
     wrench = ft - tool_weight_wrench(quat, raw.tool_mass[k], raw.tool_com[k])
@@ -232,9 +252,12 @@ def derivatives(pos: np.ndarray, quat: np.ndarray) -> tuple[np.ndarray, np.ndarr
     vel[1:-1] = (pos[2:] - pos[:-2]) / (2 * DT)
     vel[0] = (pos[1] - pos[0]) / DT
     vel[-1] = (pos[-1] - pos[-2]) / DT
-    omega[1:-1] = _rotvec_between(quat[:-2], quat[2:]) / (2 * DT)
-    omega[0] = _rotvec_between(quat[:1], quat[1:2])[0] / DT
-    omega[-1] = _rotvec_between(quat[-2:-1], quat[-1:])[0] / DT
+    # the central differences and the two one-sided ones in one call (row by row, the same numbers)
+    rv = _rotvec_between(np.concatenate([quat[:-2], quat[:1], quat[-2:-1]]),
+                         np.concatenate([quat[2:], quat[1:2], quat[-1:]]))
+    omega[1:-1] = rv[:-2] / (2 * DT)
+    omega[0] = rv[-2] / DT
+    omega[-1] = rv[-1] / DT
     return vel, omega
 
 
