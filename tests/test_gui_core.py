@@ -229,9 +229,9 @@ def test_answered_and_withdrawn_questions_disappear_and_do_not_come_back():
     ({"state": "maybe"}, "state 'maybe'"),
     ({"options": ["slide", "dance"]}, "options"),
     ({"options": []}, "options"),
-    ({"skill_index": "1"}, "'skill_index' must be a int"),
+    ({"skill_index": "1"}, "'skill_index' must be an integer"),
     ({"id": ""}, "1..128"),
-    ({"scores": None}, "'scores' must be a dict"),
+    ({"scores": None}, "'scores' must be a map"),
 ])
 def test_bad_questions_are_refused_with_the_reason(change, why):
     with pytest.raises(ValueError, match=why):

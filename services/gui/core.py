@@ -68,11 +68,12 @@ def read_question(msg: Any) -> dict[str, Any]:
     if not isinstance(msg, dict):
         raise ValueError(f"a question must be a map, got {type(msg).__name__}")
     q = {}
+    words = {str: "a string", int: "an integer", list: "a list", dict: "a map"}
     for name, kind in (("id", str), ("kind", str), ("skill_index", int), ("skill_id", str), ("demo_id", str),
                        ("options", list), ("scores", dict), ("state", str), ("text", str)):
         v = msg.get(name, "" if name == "text" else None)
         if not isinstance(v, kind) or isinstance(v, bool):
-            raise ValueError(f"question {msg.get('id')!r}: '{name}' must be a {kind.__name__}, got {v!r}")
+            raise ValueError(f"question {msg.get('id')!r}: '{name}' must be {words[kind]}, got {v!r}")
         q[name] = v
     if not 0 < len(q["id"]) <= MAX_ID_LEN:
         raise ValueError(f"question id must have 1..{MAX_ID_LEN} characters, got {q['id']!r}")
