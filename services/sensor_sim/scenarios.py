@@ -8,6 +8,10 @@
 - `thesis-sequence`: thesis fig. 3.2/3.3: Move, Peg-in-hole, Place, Move, Close-gripper, Move, Press,
   Slide (without breaking contact), Move, User, Move (starts holding the peg).
 - `random`: a random order of task blocks that together cover every skill.
+
+`CALIBRATE` is no demonstration and so not in `SCENARIOS` (which data sets and the GUI draw from): the
+person holds the tool still in a few orientations, level and tilted 25-35 degrees both ways about two
+axes, for the tool estimator's calibration motion (`intap tool calibrate --sim`); the teach pedal stays up.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.sensor_sim import model as mdl
-from services.sensor_sim.teacher import Step
+from services.sensor_sim.teacher import CALIBRATION_POSE, Step
 from shared import skills as sk
 
 
@@ -156,6 +160,19 @@ def _random(rng: np.random.Generator) -> tuple[mdl.Layout, list[Step]]:
     return layout, plan
 
 
+def _calibrate(rng: np.random.Generator) -> tuple[mdl.Layout, list[Step]]:
+    """Still poses for the tool calibration: level, then tilted both ways about x and about y (turned
+    yaws in between), each held about a second."""
+    def tilt() -> float:
+        return math.radians(float(rng.uniform(25.0, 35.0)))
+
+    poses = [(0.0, 0.0), (tilt(), 0.0), (-tilt(), 0.0), (0.0, tilt()), (0.0, -tilt()),
+             (0.7 * tilt(), 0.7 * tilt())]
+    plan = [Step(CALIBRATION_POSE, extra={"tilt_x": tx, "tilt_y": ty, "yaw": float(rng.uniform(-0.5, 0.5)),
+                                          "hold": float(rng.uniform(1.0, 1.4))}) for tx, ty in poses]
+    return mdl.Layout(), plan
+
+
 SCENARIOS: dict[str, Scenario] = {
     s.name: s for s in (
         Scenario("stamping", "pick stamp, press into ink pad, press on paper, place back", _stamping(True)),
@@ -178,3 +195,7 @@ def scenario(name: str) -> Scenario:
     except KeyError:
         raise ValueError(f"unknown scenario {name!r}; expected one of: {', '.join(SCENARIOS)}") from None
 
+
+#: the tool calibration motion (not a demonstration; `sim/teacher` takes it by its name)
+CALIBRATE = Scenario("calibrate", "no demonstration: the tool held still in six orientations (tool calibration)",
+                     _calibrate)

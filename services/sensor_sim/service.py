@@ -3,7 +3,9 @@
 Steps the physics in (a multiple of) real time on the service's tick, publishes what the runner
 produces (`robot/*`, `teach/*`, `sim/truth`), executes `robot/cmd` impedance targets, takes pedal presses
 from people (`teach/pedal`), and answers `sim/teacher` by letting the simulated person demonstrate a
-scenario — the reply comes when the demonstration is over.
+scenario — the reply comes when the demonstration is over (`calibrate`: the tool calibration motion, no
+demonstration; a `tool` parameter names the tool of the new cell). With `--no-tool-info` the cell does
+not announce its tool on `robot/tool` (as most real robots: the tool estimator finds it from the wrench).
 """
 
 from __future__ import annotations
@@ -13,9 +15,11 @@ import time
 from dataclasses import fields
 from typing import Any
 
+import numpy as np
+
 from services.sensor_sim import model as mdl
 from services.sensor_sim.runner import CellRunner
-from services.sensor_sim.scenarios import SCENARIOS
+from services.sensor_sim.scenarios import CALIBRATE, SCENARIOS
 from services.sensor_sim.teacher import TeacherKnobs
 from shared import keys
 from shared.service import QueryError, Responder, Service
@@ -32,8 +36,10 @@ class SimService(Service):
     name = "sim"
     tick_period = 0.01
 
-    def __init__(self, settings: SessionSettings | None = None, speed: float = 1.0, seed: int = 0) -> None:
+    def __init__(self, settings: SessionSettings | None = None, speed: float = 1.0, seed: int = 0,
+                 tool_info: bool = True) -> None:
         super().__init__(settings)
+        self.tool_info = tool_info
         if not speed > 0:
             raise ValueError(f"--speed must be > 0, got {speed}")
         self.speed = speed
@@ -47,10 +53,12 @@ class SimService(Service):
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--speed", type=float, default=1.0, help="sim time per wall time (default 1)")
         parser.add_argument("--seed", type=int, default=0, help="seed of the idle cell's layout and noise")
+        parser.add_argument("--no-tool-info", action="store_true",
+                            help="do not announce the tool on robot/tool (the tool estimator finds it)")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> SimService:
-        return cls(settings_from_args(args), speed=args.speed, seed=args.seed)
+        return cls(settings_from_args(args), speed=args.speed, seed=args.seed, tool_info=not args.no_tool_info)
 
     def setup(self) -> None:
         self.runner = CellRunner(seed=self.seed)
@@ -81,13 +89,14 @@ class SimService(Service):
         if self._teacher_reply is not None:
             raise QueryError("busy", f"the simulated person is already demonstrating ({self.runner.demo_id})")
         scenario = args.pop("scenario", None)
-        if scenario not in SCENARIOS:
-            raise QueryError("unknown_scenario",
-                             f"unknown scenario {scenario!r}; expected one of: {', '.join(SCENARIOS)}")
+        if scenario not in SCENARIOS and scenario != CALIBRATE.name:
+            raise QueryError("unknown_scenario", f"unknown scenario {scenario!r}; expected one of: "
+                             f"{', '.join([*SCENARIOS, CALIBRATE.name])}")
         seed = args.pop("seed", 0)
         if isinstance(seed, str) and seed.isdigit():
             seed = int(seed)
         teacher = args.pop("teacher", None)
+        tool = args.pop("tool", None)
         names = [f.name for f in fields(TeacherKnobs)]
         unknown = sorted(set(args) - set(names))
         if unknown:
@@ -95,7 +104,14 @@ class SimService(Service):
                              f"unknown teacher knob(s) {', '.join(unknown)}; expected: {', '.join(names)}")
         try:
             knobs = TeacherKnobs(**args) if args else None
-            info = self.runner.start_demo(scenario, seed, knobs, teacher)
+            if scenario == CALIBRATE.name:
+                if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**32:
+                    raise ValueError(f"seed must be an integer in [0, 2**32), got {seed!r}")
+                rng = np.random.default_rng([seed, len(SCENARIOS)])
+                layout, plan = CALIBRATE.build(rng)
+                info = self.runner.start_plan(plan, layout, seed, knobs, teacher, CALIBRATE.name, rng, tool)
+            else:
+                info = self.runner.start_demo(scenario, seed, knobs, teacher, tool)
         except (ValueError, TypeError) as e:
             raise QueryError("bad_request", str(e)) from None
         self._teacher_reply = responder
@@ -117,7 +133,7 @@ class SimService(Service):
         if n <= 0:
             return
         self._publish_all(r.step(n))
-        if r.t - self._last_tool_t >= TOOL_EVERY_S and r.cell.tool:
+        if self.tool_info and r.t - self._last_tool_t >= TOOL_EVERY_S and r.cell.tool:
             self._last_tool_t = r.t
             self.publish(keys.ROBOT_TOOL, {**r.cell.tool, "t": r.t})
         if self._teacher_reply is not None and r.demo_done:
@@ -127,6 +143,8 @@ class SimService(Service):
 
     def _publish_all(self, messages: list[tuple[str, dict[str, Any]]]) -> None:
         for key, msg in messages:
+            if key == keys.ROBOT_TOOL and not self.tool_info:
+                continue
             if key == keys.SIM_TRUTH:
                 self._truth.append(msg)
             self.publish(key, msg, drop=key in STREAMS)

@@ -25,6 +25,9 @@ from services.sensor_sim import model as mdl
 from shared import skills
 
 TICK = 0.02  # s, the teacher's control period
+#: a plan step that is no skill: hold the tool still in one orientation (the tool calibration motion); a plan
+#: made only of these is no demonstration (the teach pedal is not pressed)
+CALIBRATION_POSE = "calibration_pose"
 #: m, how far the hand's target runs ahead of a tool that friction holds back while pushing along a surface
 MAX_LEAD = 0.01
 Script = Generator[None, None, None]
@@ -622,6 +625,14 @@ class Teacher:
         yield from self._move(self.p + np.array([0, 0, self._u(0.04, 0.08)]), speed=self._u(0.06, 0.15),
                               hesitate=False)
 
+    def _calibration_pose(self, step: Step) -> Script:
+        """Turn the tool to one orientation above the table, hold it still there, as the estimator asks."""
+        e = step.extra
+        q = tool_quat(float(e.get("yaw", 0.0)), float(e.get("tilt_x", 0.0)), float(e.get("tilt_y", 0.0)))
+        p = np.array(step.at[:3] if step.at is not None and len(step.at) >= 3 else mdl.HOME_P, float)
+        yield from self._move(p, q, speed=self._u(0.1, 0.2), hesitate=False)
+        yield from self._wait(float(e.get("hold", 1.0)))
+
     def _open_or_close(self) -> Script:
         yield from self._pedal("gripper")
         yield from self._wait(0.1)
@@ -658,15 +669,18 @@ class Teacher:
 
     def _run(self) -> Script:
         self._holding = self.layout.held
+        demonstrates = any(step.skill != CALIBRATION_POSE for step in self.plan)
         yield from self._wait(self._u(0.2, 0.5))
-        yield from self._pedal("teach")
+        if demonstrates:
+            yield from self._pedal("teach")
         yield from self._pause()
         for step in self.plan:
             yield from self._do(step)
             yield from self._pause()
         yield from self._transit(np.array([*mdl.HOME_P[:2], mdl.HOME_P[2]]), tool_quat(0.0))
         yield from self._pause()
-        yield from self._pedal("teach")
+        if demonstrates:
+            yield from self._pedal("teach")
         yield from self._wait(0.2)
 
     def _do(self, step: Step) -> Script:
@@ -700,5 +714,7 @@ class Teacher:
             yield from self._peg_in_hole(self.layout.fixtures["hole_block"])
         elif s == skills.USER:
             yield from self._user()
+        elif s == CALIBRATION_POSE:
+            yield from self._calibration_pose(step)
         else:
             raise ValueError(f"the teacher cannot perform {s!r}")

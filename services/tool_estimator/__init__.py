@@ -1,0 +1,1 @@
+"""The live tool estimator service (`intap tool-estimator`): mass, centre of mass and sensor bias from the wrench."""
