@@ -2,9 +2,10 @@
 
 Starts a Zenoh router and every service as its own process (as `intap up` would, on a private port and
 namespace), lets the simulated person demonstrate the stamping task with a forceful set-down while the
-task graph forms live, corrects the surplus Press the way thesis section 4.4 describes (relabel it as the
-skill it belongs to, then RELOAD merges), executes the graph and prints a summary. The output folder keeps
-the demonstration and execution recordings (MCAP), the viewer's `.rrd` and the graph store.
+task graph forms live, answers the store's question about the surplus Press of the set-down ("merge": the
+thesis's relabel + RELOAD of section 4.4 as one edit; active learning, issue 8), executes the graph and
+prints a summary. The output folder keeps the demonstration and execution recordings (MCAP), the viewer's
+`.rrd` and the graph store.
 """
 
 from __future__ import annotations
@@ -18,12 +19,13 @@ import time
 from pathlib import Path
 from typing import Any
 
+from services.graph_store import ask
 from shared import keys
 from shared.cli import CliError
 from shared.cli_main import SERVICE_CMD
 from shared.service import RemoteError, alive_services, call, subscribe_valid
 from shared.session import SessionSettings, open_session, router_settings
-from shared.skills import DISPLAY_NAMES, PLACE, PRESS
+from shared.skills import DISPLAY_NAMES
 
 NAMESPACE = "intap/demo"
 MARK = {"predicting": "?", "preliminary": "", "final": ""}
@@ -98,12 +100,6 @@ def _line(skills: list[dict[str, Any]]) -> str:
     return " > ".join(DISPLAY_NAMES.get(s["label"], s["label"]) + MARK.get(s["status"], "") for s in skills)
 
 
-def surplus_presses(skills: list[dict[str, Any]]) -> list[int]:
-    """Indices of Presses that are a forceful set-down: right before a Place (thesis sections 3.2, 4.4)."""
-    return [i for i in range(1, len(skills) - 1)
-            if skills[i]["label"] == PRESS and skills[i + 1]["label"] == PLACE]
-
-
 def run_demo(args: argparse.Namespace) -> int:
     if not args.speed > 0:
         raise CliError(f"demo: --speed must be positive, got {args.speed:g}")
@@ -131,7 +127,7 @@ def run_demo(args: argparse.Namespace) -> int:
                 demo.wait_alive(s, services)
                 demo.say("all services up: " + ", ".join(services))
                 summary.update(_teach(demo, s, args))
-                summary.update(_correct(demo, s))
+                summary.update(_correct(demo, s, summary["demo_id"]))
                 summary.update(_execute(demo, s))
     finally:
         demo.stop_all()
@@ -179,22 +175,26 @@ def _wait_graph(s: Any, ok: Any, timeout: float) -> dict[str, Any]:
         time.sleep(0.2)
 
 
-def _correct(demo: Demo, s: Any) -> dict[str, Any]:
-    graph = call(s, keys.GRAPH_CURRENT)
+def _correct(demo: Demo, s: Any, demo_id: str) -> dict[str, Any]:
+    """Answer the store's questions as the person would: the forceful set-down's surplus Press was not meant
+    (merge it, thesis sections 3.2 and 4.4); label questions are shown and left open (they never block)."""
     corrections = []
-    for i in reversed(surplus_presses(graph["skills"])):
-        before = graph["skills"][i - 1]["label"]
-        call(s, keys.edit("relabel"), {"index": i, "label": before, "id": f"demo-relabel-{i}"})
-        corrections.append(f"relabelled the surplus Press at {i} as {DISPLAY_NAMES[before]}")
+    questions = ask.open_questions(s)
+    for q in questions:
+        demo.say(f"question ({q['kind']}, skill {q['skill_index']}): {q['text']} "
+                 f"[{' / '.join(q['options'])}]")
+    for reply in ask.answer_open(s, "merge", "merge", demo_id):
+        q = reply["question"]
+        corrections.append(f"answered 'merge' to: {q['text']} (rev {reply['rev']})")
         demo.say(corrections[-1])
+    graph = call(s, keys.GRAPH_CURRENT)
     if corrections:
-        reply = call(s, keys.edit("merge"), {"id": "demo-reload"})
-        graph = call(s, keys.GRAPH_CURRENT)
-        corrections.append(f"RELOAD merged consecutive equal skills (rev {reply['rev']})")
-        demo.say(f"{corrections[-1]}: {_line(graph['skills'])}")
+        demo.say(f"task graph after the answers: {_line(graph['skills'])}")
     else:
-        demo.say("no surplus Press to correct")
-    return {"corrections": corrections, "graph": [x["label"] for x in graph["skills"]]}
+        demo.say("no surplus Press to merge")
+    left = [q["text"] for q in ask.open_questions(s)]
+    return {"questions": [q["text"] for q in questions], "corrections": corrections, "open_questions": left,
+            "graph": [x["label"] for x in graph["skills"]]}
 
 
 def _execute(demo: Demo, s: Any) -> dict[str, Any]:
@@ -243,6 +243,8 @@ def _print_summary(summary: dict[str, Any], out: Path) -> None:
     print(f"skills taught ({len(names)}): {' > '.join(names) or '-'}")
     if summary.get("truth"):
         print(f"what the person did:      {' > '.join(DISPLAY_NAMES.get(x, x) for x in summary['truth'])}")
+    for q in summary.get("open_questions", []):
+        print(f"question left open:       {q}")
     for c in summary.get("corrections", []) or ["corrections: none"]:
         print(f"correction: {c}")
     if summary.get("graph"):

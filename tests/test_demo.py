@@ -28,8 +28,9 @@ def test_intap_demo_teaches_corrects_executes_and_saves(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["execution"] == "done"
     assert summary["taught"][1] == "pick" and "press" in summary["taught"]
-    # the forceful set-down's surplus Press is corrected as thesis section 4.4 does it: relabel, then RELOAD
-    assert any(c.startswith("relabelled the surplus Press") for c in summary["corrections"])
+    # the forceful set-down's surplus Press comes back as a merge question; the demo answers "merge"
+    assert any("short Press" in q for q in summary["questions"]), summary["questions"]
+    assert any(c.startswith("answered 'merge'") for c in summary["corrections"])
     assert summary["graph"].count("press") == summary["taught"].count("press") - 1
     for name in ("demo.rrd", "demonstration.mcap", "execution.mcap", "graph.db"):
         assert (out / name).stat().st_size > 0, name
