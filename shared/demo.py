@@ -162,7 +162,12 @@ def _teach(demo: Demo, s: Any, args: argparse.Namespace) -> dict[str, Any]:
     truth = [t["label"] for t in reply.get("truth", [])]
     graph = _wait_graph(s, lambda g: len(g["skills"]) > 0, 30.0)
     demo.say(f"stored task graph (rev {graph['rev']}): {_line(graph['skills'])}")
-    demo.procs["record-demo"].wait(30)
+    try:
+        demo.procs["record-demo"].wait(30)
+    except subprocess.TimeoutExpired:
+        demo.say("the demonstration recorder did not see the end of teaching within 30 s; stopping it")
+        demo.procs["record-demo"].send_signal(signal.SIGINT)
+        demo.procs["record-demo"].wait(15)
     return {"demo_id": reply["demo_id"], "truth": truth, "taught": [x["label"] for x in graph["skills"]]}
 
 
