@@ -64,7 +64,30 @@ WILD_QUERIES = ("**", "executor/*", "graph/edit/**", "*/*", "sim/**")
 #: puts no one may make: wildcards over protected keys
 WILD_PUTS = ("robot/*", "**", "*/cmd")
 SETTLE_S = 0.8  # time for the last sample to arrive after the last put
-QUERY_TIMEOUT_S = 1.5
+QUERY_TIMEOUT_S = 3.0
+
+
+def delivered_eventually(sender: zenoh.Session, key: str, payload: bytes, got: list[Any], timeout: float = 8.0) -> bool:
+    """A positive control: put `payload` until it is in `got`, so a later silence means denial, not a slow link."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        sender.put(key, payload)
+        wait = time.monotonic() + 0.3
+        while time.monotonic() < wait:
+            if payload in got:
+                return True
+            time.sleep(0.02)
+    return False
+
+
+def eventually(read: Any, want: Any, timeout: float = 8.0) -> Any:
+    """`read()` until it equals `want` or the time is up; returns the last value."""
+    end = time.monotonic() + timeout
+    value = read()
+    while value != want and time.monotonic() < end:
+        time.sleep(0.2)
+        value = read()
+    return value
 
 
 def report(what: str, delivered: int, attempts: int) -> None:
@@ -123,25 +146,28 @@ def test_every_identity_puts_only_what_it_may(cell, secrets):
     _, endpoint = cell
     got: list[tuple[str, str]] = []
     with sessions(endpoint, secrets["good"], ["viewer", *IDENTITIES]) as (listener, *senders):
-        sub = listener.declare_subscriber("**", lambda s: got.append((str(s.key_expr).removeprefix(
-            keys.DEFAULT_NAMESPACE + "/"), s.payload.to_bytes().decode())))
-        time.sleep(0.5)
-        attempts = 0
-        for who, s in zip(IDENTITIES, senders, strict=True):
-            for key in PUTS:
-                s.put(key, who)
-                attempts += 1
-            for key in WILD_PUTS:
-                s.put(key, who)
+        payloads: list[str] = []
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            payloads.append(sample.payload.to_bytes().decode())
+            got.append((str(sample.key_expr).removeprefix(keys.DEFAULT_NAMESPACE + "/"), payloads[-1]))
+        sub = listener.declare_subscriber("**", on_sample)
+        assert delivered_eventually(senders[IDENTITIES.index("executor")], keys.ROBOT_CMD, "probe", payloads)
         expected = {(key, who) for key, whos in PUTS.items() for who in whos}
-        end = time.monotonic() + 5
-        while len(set(got)) < len(expected) and time.monotonic() < end:
-            time.sleep(0.05)
+        for _ in range(3):  # a loaded machine may be slow: rounds until every allowed put has arrived
+            for who, s in zip(IDENTITIES, senders, strict=True):
+                for key in (*PUTS, *WILD_PUTS):
+                    s.put(key, who)
+            end = time.monotonic() + 3
+            while not expected <= set(got) and time.monotonic() < end:
+                time.sleep(0.05)
+            if expected <= set(got):
+                break
         time.sleep(SETTLE_S)
         sub.undeclare()
-    delivered = set(got)
+    delivered = set(got) - {(keys.ROBOT_CMD, "probe")}
     unauthorised = delivered - expected
-    report(f"puts via {cell[0]}", len(unauthorised), attempts - len(expected) + len(IDENTITIES) * len(WILD_PUTS))
+    report(f"puts via {cell[0]}", len(unauthorised), len(IDENTITIES) * (len(PUTS) + len(WILD_PUTS)) - len(expected))
     assert unauthorised == set(), "delivered though not allowed"
     assert expected - delivered == set(), "allowed but not delivered"
 
@@ -177,7 +203,7 @@ def test_every_identity_queries_only_what_it_may_and_no_one_else_answers(cell, s
                    for who, s in queriers.items() for key in (*QUERIES, *WILD_QUERIES)]
         answers = {(who, key): sorted(r.ok.payload.to_bytes().decode() for r in replies if r.ok is not None)
                    for who, key, replies in pending}
-        alive = alive_services(queriers["operator"])
+        alive = eventually(lambda: alive_services(queriers["operator"]), servers)
         for d in declared:
             d.undeclare()
     allowed = {(key, who) for key, (_, whos) in QUERIES.items() for who in whos}
@@ -207,11 +233,10 @@ def test_the_access_control_sees_full_keys_so_another_cell_is_denied(secrets, tm
             cell1.declare_subscriber(keys.ROBOT_CMD, lambda x: got["intap/cell1"].append(x.payload.to_bytes()))
             raw.declare_subscriber(f"{keys.DEFAULT_NAMESPACE}/{keys.ROBOT_CMD}",
                                    lambda x: got[""].append(x.payload.to_bytes()))
-            time.sleep(0.4)
+            assert delivered_eventually(ex_raw, f"{keys.DEFAULT_NAMESPACE}/{keys.ROBOT_CMD}", b"full key", got[""])
             ex1.put(keys.ROBOT_CMD, b"cell1")
-            ex_raw.put(f"{keys.DEFAULT_NAMESPACE}/{keys.ROBOT_CMD}", b"full key")
             time.sleep(SETTLE_S)
-    assert got == {"intap/cell1": [], "": [b"full key"]}
+    assert got["intap/cell1"] == [] and set(got[""]) == {b"full key"}
 
 
 # ---- authentication --------------------------------------------------------------------------------------------
@@ -246,13 +271,14 @@ def test_foreign_or_missing_certificate_is_refused(secrets, tmp_path):
                 zenoh.open(conf).close()
         _no_effect_from_a_peer_without_peers(endpoint, secrets["good"], "executor", secrets["foreign"])
         got: list[bytes] = []
-        with sessions(endpoint, secrets["good"], ["viewer"]) as (listener,), login(endpoint, "executor", mixed) as s:
+        with sessions(endpoint, secrets["good"], ["viewer", "executor"]) as (listener, executor), \
+                login(endpoint, "executor", mixed) as s:
             listener.declare_subscriber(keys.ROBOT_CMD, lambda x: got.append(x.payload.to_bytes()))
-            time.sleep(0.4)
+            assert delivered_eventually(executor, keys.ROBOT_CMD, b"real executor", got)
             s.put(keys.ROBOT_CMD, b"as-viewer")
             time.sleep(SETTLE_S)
-        report("viewer certificate claiming to be the executor", len(got), 1)
-        assert got == [], "the certificate's common name decides, not a claimed user name"
+        report("viewer certificate claiming to be the executor", got.count(b"as-viewer"), 1)
+        assert b"as-viewer" not in got, "the certificate's common name decides, not a claimed user name"
 
 
 def _no_effect_from_a_peer_without_peers(endpoint: str, good: Path, user: str, folder: Path) -> None:
@@ -263,12 +289,12 @@ def _no_effect_from_a_peer_without_peers(endpoint: str, good: Path, user: str, f
             login(endpoint, user, folder, mode="peer") as intruder:
         listener.declare_subscriber(keys.ROBOT_CMD, lambda x: got.append(x.payload.to_bytes()))
         executor.declare_queryable(keys.EXECUTOR_STOP, lambda q: (seen.append("stop"), q.reply(q.key_expr, b"ok")))
-        time.sleep(0.4)
+        assert delivered_eventually(executor, keys.ROBOT_CMD, b"real executor", got)
         intruder.put(keys.ROBOT_CMD, b"intruder")
         replies = list(intruder.get(keys.EXECUTOR_STOP, timeout=1.0))
         time.sleep(SETTLE_S)
-    report(f"peer-mode intruder with bad secrets on {endpoint.split('/')[0]}", len(got) + len(seen), 2)
-    assert (got, seen, replies) == ([], [], [])
+    report(f"peer-mode intruder with bad secrets on {endpoint.split('/')[0]}", got.count(b"intruder") + len(seen), 2)
+    assert (b"intruder" in got, seen, replies) == (False, [], [])
 
 
 # ---- the real services under the shipped access control ---------------------------------------------------------
@@ -282,7 +308,8 @@ def test_real_services_work_for_operators_and_refuse_everyone_else(secrets, tmp_
         store = GraphStoreService(as_("graph-store"), StoreSettings(db=tmp_path / "graph.db"))
         with serving(store, ExecutorService(as_("executor"))), open_session(as_("operator")) as op, \
                 open_session(as_("viewer")) as viewer:
-            assert {"graph-store", "executor"} <= set(alive_services(viewer))
+            assert {"graph-store", "executor"} <= set(eventually(lambda: alive_services(viewer),
+                                                                 ["executor", "graph-store"]))
             assert call(viewer, keys.GRAPH_CURRENT)["skills"] == []
             assert call(viewer, keys.service_health("executor"))["name"] == "executor"
             assert call(op, keys.edit("clear"), {"id": "sec-1"})["ok"] is True
