@@ -127,17 +127,21 @@ def _up(args: argparse.Namespace) -> int:
     names = [n for n in (args.only or SERVICES) if n not in args.without and service_available(n)]
     stop = _stop_on_signals()
     env = {**os.environ, "INTAP_CONNECT": args.listen, "INTAP_MODE": "client"}
+    # with INTAP_SECRETS set (docs/security.md), every service logs in as itself: its name is its identity
+    secured = bool(os.environ.get("INTAP_SECRETS"))
+    envs = {n: {**env, "INTAP_USER": n} if secured else env for n in names}
     procs: dict[str, subprocess.Popen[bytes]] = {}
     with open_session(router_settings([args.listen])):
-        print(f"intap: router on {args.listen}; starting {', '.join(names) or 'no services'}", flush=True)
+        login = f"; each logs in as itself with the secrets in {os.environ['INTAP_SECRETS']}" if secured else ""
+        print(f"intap: router on {args.listen}; starting {', '.join(names) or 'no services'}{login}", flush=True)
         for n in names:
-            procs[n] = subprocess.Popen([*SERVICE_CMD, n], env=env)
+            procs[n] = subprocess.Popen([*SERVICE_CMD, n], env=envs[n])
         try:
             while not stop:
                 for n, p in procs.items():
                     if p.poll() is not None and not stop:
                         print(f"intap: service {n} exited with code {p.returncode}; restarting", flush=True)
-                        procs[n] = subprocess.Popen([*SERVICE_CMD, n], env=env)
+                        procs[n] = subprocess.Popen([*SERVICE_CMD, n], env=envs[n])
                 time.sleep(0.5)
         finally:
             for p in procs.values():
