@@ -9,7 +9,7 @@ import pytest
 from services.segmenter import resample
 from services.segmenter.features import sample_channels, segment_features
 from services.segmenter.model import SvmArrays, load_model
-from services.segmenter.online import GUESS_SPAN, OnlineSegmenter, _OvrScores
+from services.segmenter.online import GUESS_EVERY, GUESS_SPAN, OnlineSegmenter, _OvrScores
 from services.segmenter.service import DEFAULT_MODEL
 from services.sensor_sim.simulate import simulate
 from shared import keys
@@ -93,9 +93,8 @@ def test_the_guess_is_the_segment_svm_on_the_contact_so_far(model, rec) -> None:
     assert active is not None and active.label == CONTACT, "the demonstration should be in contact here"
     end = online._grid.n - 1
     first = max(active.start, end - GUESS_SPAN)
-    steps = online._guess(active.start)
-    assert next(steps, "done") is None  # the first step fills the feature inputs ...
-    assert next(steps, "done") == "done"  # ... the second decides
+    steps = len(list(online._guess(active.start)))  # spread over samples, done before the next is due
+    assert 1 < steps + 1 < GUESS_EVERY
     at, label = online._guesses[active.start]
     channels = sample_channels(resample.signals(online._grid_view(), online._bias))
     scores = model.segment.decision(segment_features(channels, [(first, end)], model.variant))[0]

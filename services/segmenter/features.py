@@ -13,9 +13,11 @@ sample repeated beyond its ends. A whole segment is one window of its own length
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
-from services.segmenter.resample import DT, Signals
+from services.segmenter.resample import DT, Signals, norm_rows
 from services.segmenter.semantic import contact_flag
 
 WINDOW = 20
@@ -57,11 +59,11 @@ def sample_channels(sig: Signals, a: int = 0, b: int | None = None) -> np.ndarra
     b = len(sig) if b is None else b
     f, tau = sig.force_base[a:b], sig.torque_base[a:b]
     v, w = sig.vel[a:b], sig.omega[a:b]
-    fn, tn, vn = (np.linalg.norm(x, axis=1) for x in (f, tau, v))
+    fn, tn, vn = (norm_rows(x) for x in (f, tau, v))
     out = np.empty((b - a, N_CHANNELS))
     out[:, 0] = vn
-    out[:, 1] = np.linalg.norm(w, axis=1)
-    out[:, 2] = np.linalg.norm(sig.euler[a:b], axis=1)
+    out[:, 1] = norm_rows(w)
+    out[:, 2] = norm_rows(sig.euler[a:b])
     out[:, 3] = fn
     out[:, 4] = tn
     out[:, _POWER_F] = np.sum(f * v, axis=1)
@@ -110,7 +112,7 @@ def _contact_features(win: np.ndarray) -> np.ndarray:
     slope_to = np.where(has & (peak > first), (f_peak - f_first) / (np.maximum(peak - first, 1) * DT), 0.0)
     slope_from = np.where(has & (last > peak), (f_last - f_peak) / (np.maximum(last - peak, 1) * DT), 0.0)
     pos = win[:, _POS]
-    movement = np.linalg.norm(pos[:, :, -1] - pos[:, :, 0], axis=1)
+    movement = norm_rows(pos[:, :, -1] - pos[:, :, 0])
     fc = force - force.mean(axis=1, keepdims=True)
     tc = torque - torque.mean(axis=1, keepdims=True)
     denom = np.sqrt(np.sum(fc * fc, axis=1) * np.sum(tc * tc, axis=1))
@@ -120,7 +122,7 @@ def _contact_features(win: np.ndarray) -> np.ndarray:
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    na, nb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    na, nb = norm_rows(a), norm_rows(b)
     ok = (na > 1e-6) & (nb > 1e-6)
     cos = np.sum(a * b, axis=1) / np.maximum(na * nb, 1e-12)
     return np.where(ok, np.arccos(np.clip(cos, -1.0, 1.0)), 0.0)
@@ -133,21 +135,30 @@ def _directional_features(win: np.ndarray) -> np.ndarray:
     return np.stack([
         win[:, _VERTICAL].mean(axis=1),
         win[:, _ALIGN].mean(axis=1),
-        np.linalg.norm(fdir.mean(axis=2), axis=1),
-        np.linalg.norm(vdir.mean(axis=2), axis=1),
+        norm_rows(fdir.mean(axis=2)),
+        norm_rows(vdir.mean(axis=2)),
         _angle(fdir[:, :, :max(half, 1)].mean(axis=2), fdir[:, :, half:].mean(axis=2)),
         win[:, _TAU_PER_F].mean(axis=1),
     ], axis=1)
 
 
+def _minimal_features(win: np.ndarray) -> np.ndarray:
+    """(m, 50) tsfresh's minimal features of the five series of windows (m, N_CHANNELS, L)."""
+    return tsfresh_minimal(win[:, _NORMS]).reshape(len(win), -1)
+
+
+def window_feature_blocks(variant: str) -> list[Callable[[np.ndarray], np.ndarray]]:
+    """The functions of the column blocks of `window_matrix_features` (tsfresh's, table 3.3's, the
+    directional ones), so that a caller can spread their cost (the online contact guess)."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown feature variant {variant!r}; expected one of {', '.join(VARIANTS)}")
+    blocks = [_minimal_features, _contact_features]
+    return [*blocks, _directional_features] if variant == "directional" else blocks
+
+
 def window_matrix_features(win: np.ndarray, variant: str) -> np.ndarray:
     """(m, n_features) of windows (m, N_CHANNELS, L) of per-sample channels."""
-    parts = [tsfresh_minimal(win[:, _NORMS]).reshape(len(win), -1), _contact_features(win)]
-    if variant == "directional":
-        parts.append(_directional_features(win))
-    elif variant != "thesis":
-        raise ValueError(f"unknown feature variant {variant!r}; expected one of {', '.join(VARIANTS)}")
-    return np.concatenate(parts, axis=1)
+    return np.concatenate([block(win) for block in window_feature_blocks(variant)], axis=1)
 
 
 def sliding_features(channels: np.ndarray, variant: str, lo: int = 0, hi: int | None = None,
@@ -222,7 +233,7 @@ def segment_features(channels: np.ndarray, segments: list[tuple[int, int]], vari
     f_first, f_peak, f_last = (force[offsets + i] for i in (first, peak, last))
     slope_to = np.where(has & (peak > first), (f_peak - f_first) / (np.maximum(peak - first, 1) * DT), 0.0)
     slope_from = np.where(has & (last > peak), (f_last - f_peak) / (np.maximum(last - peak, 1) * DT), 0.0)
-    movement = np.linalg.norm(channels[ends - 1, _POS] - channels[starts, _POS], axis=1)
+    movement = norm_rows(channels[ends - 1, _POS] - channels[starts, _POS])
     fc, tc = force - mean[seg, 3], torque - mean[seg, 4]
     denom = np.sqrt(np.add.reduceat(fc * fc, offsets) * np.add.reduceat(tc * tc, offsets))
     corr = np.where(denom > 1e-12, np.add.reduceat(fc * tc, offsets) / np.maximum(denom, 1e-300), 0.0)
@@ -237,7 +248,7 @@ def segment_features(channels: np.ndarray, segments: list[tuple[int, int]], vari
         second_half = np.add.reduceat(padded, np.stack([offsets + half, offsets + lengths], 1).ravel(),
                                       axis=0)[::2] / (lengths - half)[:, None]
         parts.append(np.stack([
-            mean[:, _VERTICAL], mean[:, _ALIGN], np.linalg.norm(mean[:, _FDIR], axis=1),
-            np.linalg.norm(mean[:, _VDIR], axis=1), _angle(first_half, second_half), mean[:, _TAU_PER_F],
+            mean[:, _VERTICAL], mean[:, _ALIGN], norm_rows(mean[:, _FDIR]),
+            norm_rows(mean[:, _VDIR]), _angle(first_half, second_half), mean[:, _TAU_PER_F],
         ], axis=1))
     return np.concatenate(parts, axis=1)

@@ -6,8 +6,8 @@
 - the semantic result at once: each 50 Hz sample is computed as soon as every stream has a later raw
   sample, and stepped through the state machine;
 - while the semantic segmentation is in a contact skill, the segment SVM's guess of which contact skill
-  it is (status `predicting`), renewed every `GUESS_EVERY` samples; its work is split over two samples
-  (the feature inputs of the new samples, then the features and the SVM), so no sample carries all of it;
+  it is (status `predicting`), renewed every `GUESS_EVERY` samples; its work is spread over the next few
+  samples (the feature inputs of the new samples, then each block of features), so no sample carries all of it;
 - when a gripper skill ends, the combined segmentation of the interval before it (status `final`): the
   gripper skills are fixed lines, so that interval is solved exactly as the offline run solves it;
 - `finish()` solves the rest and returns the same `Segmentation` as `core.segment_recording` for the
@@ -40,7 +40,7 @@ from services.segmenter.core import (
     contact_scores,
     data_driven,
 )
-from services.segmenter.features import HALF, N_CHANNELS, sample_channels, window_matrix_features
+from services.segmenter.features import HALF, N_CHANNELS, sample_channels, window_feature_blocks
 from services.segmenter.model import SegmentationModel, SvmArrays
 from services.segmenter.resample import (
     DT,
@@ -252,8 +252,10 @@ class OnlineSegmenter:
             return
         s = self._run_from  # the contact rule looks back to the start of the run sample `a` is in
         high, low = (self._levels.view[s:n, 0] > 0.5), (self._levels.view[s:n, 1] > 0.5)
-        contact = contact_from_levels(high, low, rule.lookahead)[a - s:b - s]
-        below = np.flatnonzero(~low[a - s:b - s])
+        mine = low[a - s:b - s]
+        # no contact without a wrench above the release levels (most of the time: no look-back needed)
+        contact = contact_from_levels(high, low, rule.lookahead)[a - s:b - s] if mine.any() else mine
+        below = np.flatnonzero(~mine)
         if len(below):
             self._run_from = a + int(below[-1]) + 1
         g = self._grid.view[a:b]
@@ -311,8 +313,9 @@ class OnlineSegmenter:
     # -------------------------------------------------------------------------------------- output
     def _guess(self, start: int) -> Iterator[None]:
         """The segment SVM's best contact skill for the contact from `start` to the latest interior sample,
-        stored in `_guesses` for the sample it was due at; in two steps on consecutive samples (the feature
-        inputs of the samples since the last guess, then the features and the SVM), each costing half."""
+        stored in `_guesses` for the sample it was due at; in steps of similar cost on consecutive samples
+        (the feature inputs of the samples since the last guess, each block of features, the SVM with the
+        last block), fewer than `GUESS_EVERY`."""
         due, end = self._flagged, self._grid.n - 1
         first = max(start, end - GUESS_SPAN)
         if self._ovr is None or self._ovr.svm is not self.model.segment:
@@ -320,9 +323,12 @@ class OnlineSegmenter:
         label = CONTACT
         if end - first >= 2 and self._ovr.contact:
             self._channels_to(end)
-            yield
-            ch = self._channels.view[first:end]
-            scores = self._ovr(window_matrix_features(ch.T[None], self.model.variant))[0]
+            win = self._channels.view[first:end].T[None]
+            parts = []
+            for block in window_feature_blocks(self.model.variant):
+                yield
+                parts.append(block(win))
+            scores = self._ovr(np.concatenate(parts, axis=1))[0]
             label = self.model.segment.classes[max(self._ovr.contact, key=lambda i: scores[i])]
         self._guesses[start] = (due, label)
 

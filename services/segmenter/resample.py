@@ -177,13 +177,19 @@ def tool_weight_wrench(quat: np.ndarray, mass: np.ndarray, com: np.ndarray) -> n
     return np.stack([f0, f1, f2, c1 * f2 - c2 * f1, c2 * f0 - c0 * f2, c0 * f1 - c1 * f0], axis=1)
 
 
+def norm_rows(x: np.ndarray, keepdims: bool = False) -> np.ndarray:
+    """The Euclidean norm of each row of a 2-D array: `np.linalg.norm(x, axis=1)`'s own reduction without
+    its argument handling (which costs more than the sum for a few rows)."""
+    return np.sqrt(np.add.reduce(x * x, axis=1, keepdims=keepdims))
+
+
 def _interp_rows(t: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(values (n, k), bracket index j) of every column of `fp` at `t`: the arithmetic of `np.interp`
     (slope * (t - xp[j]) + fp[j] with the edge values held), all columns at once; xp[j] <= t < xp[j + 1]
-    where t is inside, j clipped to [0, len(xp) - 2]."""
+    where t is inside, else the first or last pair."""
     if len(xp) < 2:
         return np.repeat(fp[:1], len(t), axis=0), np.zeros(len(t), np.intp)
-    j = np.clip(np.searchsorted(xp, t, side="right") - 1, 0, len(xp) - 2)
+    j = np.searchsorted(xp[1:-1], t, side="right")  # the knots t is past, edges held: in [0, len - 2]
     x0, x1, f0, f1 = xp[j], xp[j + 1], fp[j], fp[j + 1]
     out = (f1 - f0) / (x1 - x0)[:, None] * (t - x0)[:, None] + f0
     out = np.where((t >= x1)[:, None], f1, out)
@@ -194,19 +200,19 @@ def _interp_quat(t: np.ndarray, qt: np.ndarray, q: np.ndarray, j: np.ndarray) ->
     """Normalised linear interpolation between the bracketing raw quaternions q[j], q[j + 1] (normalised
     first, sign-aligned pairwise)."""
     if len(qt) < 2:
-        return np.repeat(q[:1] / np.linalg.norm(q[:1], axis=1, keepdims=True), len(t), axis=0)
+        return np.repeat(q[:1] / norm_rows(q[:1], keepdims=True), len(t), axis=0)
     a, b = q[j], q[j + 1]
-    a = a / np.linalg.norm(a, axis=1, keepdims=True)
-    b = b / np.linalg.norm(b, axis=1, keepdims=True)
+    a = a / norm_rows(a, keepdims=True)
+    b = b / norm_rows(b, keepdims=True)
     b = np.where((np.sum(a * b, axis=1) < 0)[:, None], -b, b)
-    u = np.clip((t - qt[j]) / (qt[j + 1] - qt[j]), 0.0, 1.0)[:, None]
+    u = np.minimum(np.maximum((t - qt[j]) / (qt[j + 1] - qt[j]), 0.0), 1.0)[:, None]
     out = a + u * (b - a)
-    return out / np.linalg.norm(out, axis=1, keepdims=True)
+    return out / norm_rows(out, keepdims=True)
 
 
 def _hold(t: np.ndarray, st: np.ndarray, x: np.ndarray) -> np.ndarray:
     """The last value at or before each t (the first value before the first sample)."""
-    return x[np.clip(np.searchsorted(st, t, side="right") - 1, 0, len(st) - 1)]
+    return x[np.searchsorted(st[1:], t, side="right")]
 
 
 def grid_samples(raw: Raw, t: np.ndarray) -> Grid:
@@ -219,7 +225,7 @@ def grid_samples(raw: Raw, t: np.ndarray) -> Grid:
     pos, j = _interp_rows(t, raw.pose_t, raw.pose[:, :3])
     quat = _interp_quat(t, raw.pose_t, raw.pose[:, 3:], j)
     grip = _hold(t, raw.grip_t, raw.grip)
-    k = np.clip(np.searchsorted(raw.tool_t, t, side="right") - 1, 0, len(raw.tool_t) - 1)
+    k = np.searchsorted(raw.tool_t[1:], t, side="right")  # as `_hold`
     wrench = ft - tool_weight_wrench(quat, raw.tool_mass[k], raw.tool_com[k])
     return Grid(t, wrench, pos, quat, grip[:, 0].copy(), grip[:, 1].copy())
 
@@ -236,7 +242,7 @@ def _rotvec_between(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
     inv = qa * np.array([1.0, -1.0, -1.0, -1.0])
     rel = _quat_mul(qb, inv)
     rel = np.where((rel[:, :1] < 0), -rel, rel)
-    s = np.linalg.norm(rel[:, 1:], axis=1)
+    s = norm_rows(rel[:, 1:])
     angle = 2 * np.arctan2(s, rel[:, 0])
     scale = np.where(s > 1e-12, angle / np.maximum(s, 1e-300), 2.0)
     return rel[:, 1:] * scale[:, None]
