@@ -46,7 +46,7 @@ TEMPERATURE = 0.54
 #: `margin_table` on the same 270 held-out contact skills, 19 % of them mislabelled (51): below 0.3 are 5 % of
 #: them (14, 0.35 per demonstration), 71 % of those mislabelled; widening to 0.5 adds 14 questions of which 36 %
 #: fix a label, to 0.7 another 63 at 25 %, no better than asking at random. Few questions, most of them useful;
-#: the confident errors left are mostly short Press fragments, which the store's merge questions address.
+#: the confident errors left are mostly a Press found within a Slide or Peg-in-hole (merge questions).
 ASK_MARGIN = 0.3
 
 
@@ -529,7 +529,7 @@ def plot_active(report: dict[str, Any], path: Path) -> Path:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.6), gridspec_kw={"width_ratios": [2.2, 1]})
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(13, 5.2), gridspec_kw={"width_ratios": [1.7, 1.3]})
     n = np.asarray(report["labelled"])
     for strategy, colour, name in (("margin", "tab:red", "smallest margin"), ("random", "tab:blue", "random")):
         m = np.asarray(report["curves"][strategy]["mean"])
@@ -545,24 +545,28 @@ def plot_active(report: dict[str, Any], path: Path) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=9)
     sq, q = report["seed_questions"], report["questions"]
-    groups = [(f"seed SVM ({report['seed_set']} labels)\ntrue segments, margin rule",
+    one = lambda v: {"mean": v, "std": 0.0}  # noqa: E731 - a single run has no spread
+    acc = (q["before"]["contact_accuracy"], q["after"]["contact_accuracy"])
+    groups = [(f"seed SVM, {report['seed_set']} labels\ntrue segments\nmargin rule",
                sq["questions_per_demo_before"], sq["questions_per_demo_after"],
                sq["accuracy_before"]["mean"], sq["accuracy_after"]["mean"], f"{sq['answers']['mean']:.0f}"),
-              (f"given model, full segmenter\n{q['rule']} rule",
-               {"mean": q["before"]["questions_per_demo"], "std": 0.0},
-               {"mean": q["after"]["questions_per_demo"], "std": 0.0},
-               q["before"]["contact_accuracy"], q["after"]["contact_accuracy"], str(q["answers"]))]
+              (f"given model\nfull segmenter\n{q['rule']} rule:\nlabel questions",
+               one(q["before"]["label_questions_per_demo"]), one(q["after"]["label_questions_per_demo"]),
+               *acc, str(q["answers"])),
+              (f"given model\nfull segmenter\n{q['rule']} rule:\nlabel + merge",
+               one(q["before"]["questions_per_demo"]), one(q["after"]["questions_per_demo"]), *acc,
+               str(q["answers"]))]
     x = np.arange(len(groups))
     top = 0.1
     for off, k, colour, name in ((-0.2, 1, "0.6", "before"), (0.2, 2, "tab:green", "after learning the answers")):
         means = [g[k]["mean"] for g in groups]
         stds = [g[k]["std"] for g in groups]
-        bx.bar(x + off, means, 0.38, yerr=stds, color=colour, label=name, capsize=3)
+        bx.bar(x + off, means, 0.38, yerr=[sd if sd > 0 else np.nan for sd in stds], color=colour, label=name,
+               capsize=3)
         for xi, m, sd, g in zip(x, means, stds, groups, strict=True):
-            acc = g[k + 2]
-            bx.text(xi + off, m + sd, f"{m:.2f}\nacc {acc:.2f}", ha="center", va="bottom", fontsize=8)
+            bx.text(xi + off, m + sd, f"{m:.2f}\nacc {g[k + 2]:.2f}", ha="center", va="bottom", fontsize=7.5)
             top = max(top, m + sd)
-    bx.set_xticks(x, [f"{g[0]}\n({g[5]} answers)" for g in groups], fontsize=8)
+    bx.set_xticks(x, [f"{g[0]}\n({g[5]} answers)" for g in groups], fontsize=7.5)
     bx.set_ylim(0, top * 1.45)
     bx.set_ylabel("questions per held-out demonstration")
     bx.set_title(f"questions before / after (margin < {report['calibration']['ask_margin']})", fontsize=10)

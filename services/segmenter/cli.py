@@ -187,8 +187,9 @@ def _active_summary(r: dict[str, Any]) -> str:
                  f"{g['label_disagreement']:.3f} of the held-out segments, one-vs-one decisions by "
                  f"{g['mean_decision_difference']:.3f} on average, {g['max_decision_difference']:.3f} at most")
     c = r["calibration"]
-    lines.append(f"calibration on {c['contact_skills']} contact skills found in pool demonstrations: temperature "
-                 f"fitted {c['temperature_fitted']} (used {c['temperature_used']}); ask margin {c['ask_margin']}")
+    lines.append(f"calibration on the {c['contact_skills']} contact skills the model found in the held-out "
+                 f"demonstrations: temperature fitted {c['temperature_fitted']} (used {c['temperature_used']}); "
+                 f"ask margin {c['ask_margin']}")
     for row in c["margins"]:
         lines.append(f"  margin < {row['margin']:.2f}: asked {row['asked']:.3f}, wrong among asked "
                      f"{row['wrong_among_asked']:.3f}, wrong caught {row['wrong_caught']:.3f}")
