@@ -107,6 +107,19 @@ def test_contact_windows_are_rejected() -> None:
     assert abs(fit.loads[0].mass - MASS) < 0.005
 
 
+def test_a_press_before_any_rest_is_not_taken_for_the_payload() -> None:
+    """After a Pick the person may press at once: the first still windows of the span push the tool up so
+    hard that the apparent mass is negative; the free-space windows after it are the payload."""
+    rng = np.random.default_rng(6)
+    win = _windows(_tilted(rng, 14, 20.0), MASS, COM, BIAS * 0.1, (0.01, 0.001), rng)
+    wrench = win.wrench.copy()
+    wrench[:5, 2] -= 2.2 * MASS * 9.81  # five windows of one long press (pushing up), first in time
+    wrench[:5, 3] -= 0.2
+    fit = fit_static(StillWindows(win.t, win.gravity, wrench, win.span), TARED)
+    assert fit.n_outliers == 5
+    assert abs(fit.loads[0].mass - MASS) < 0.01
+
+
 def test_two_spans_share_one_bias() -> None:
     rng = np.random.default_rng(5)
     q = _tilted(rng, 20, 25.0)
@@ -166,7 +179,7 @@ def test_change_of_tool_in_a_stamping_demo() -> None:
     msgs = announcements(spans, REGISTRY)
     assert len(spans) == 3
     for s, (t, _) in zip(spans[1:], truth[1:], strict=True):
-        assert abs(s.t_start - t) < 0.3  # the payload changes where the gripper event ends
+        assert abs(s.t_start - t) < 0.05  # where the fingers closed on the stamp, and where they opened
     for s, (_, tool) in zip(spans, truth, strict=True):
         assert abs(s.load.mass / tool["mass"] - 1) < 0.03
     assert [m["name"] for _, m in msgs] == ["gripper", UNKNOWN, "gripper"]

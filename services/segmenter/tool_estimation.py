@@ -420,14 +420,18 @@ def estimate_tool_spans(rec: Recording, bias_prior: BiasPrior | None = TARED,
 
 def _change_time(grid: Grid, spans: Sequence[tuple[int, int]], usable: np.ndarray, k: int, grasp: bool) -> float:
     """When the payload changed between span k-1 and span k: a grasp adds its object when the fingers have
-    closed on it, a release drops it as they open. Spans without a still moment just before span k (the
-    fingers trembling on the object, or settling) took the old payload by inheritance: a grasp goes back
-    over those that hold already, a release over those that hold no more."""
+    closed on it (the status says holding, however long they tremble on it after), a release drops it as
+    they start to open. Spans without a still moment just before span k (the fingers trembling on the
+    object, or settling) took the old payload by inheritance: a grasp goes back over those that hold
+    already, a release over those that hold no more."""
     j = k
     if grasp:
         while j - 1 > 0 and not usable[j - 1] and grid.status[spans[j - 1][0]] == 1:
             j -= 1
-        return float(grid.t[spans[j][0]])
+        a, floor = spans[j][0], spans[j - 1][1] if j > 0 else 0
+        while a - 1 >= floor and grid.status[a - 1] == 1:
+            a -= 1
+        return float(grid.t[a])
     while j - 1 > 0 and not usable[j - 1] and grid.status[spans[j - 1][0]] != 1:
         j -= 1
     return float(grid.t[spans[j - 1][1]])

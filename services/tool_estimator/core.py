@@ -7,12 +7,14 @@ of constant payload. A span ends at a gripper event (a Pick or a Place: the fing
 of fingers settling on an object make no span of their own) or, outside demonstrations (a tool is swapped
 between them, not during one: then only a Pick or a Place changes the payload), when two consecutive still
 windows agree with each other and not with its payload (a negative apparent mass is a press, never a
-payload). A new payload holds from where the fingers closed on it, or, lighter, from where they started to
-open. The first `start_grace_s` of a demonstration count as outside it. A span's payload is fitted with the
-sensor bias prior (a tared sensor, or the bias of the last calibration) and published once its mass is
-known well enough; a span with the same payload as the one before it (a Close Gripper on nothing) is
-merged back into it. The estimate is recognised among the registry's tools; an unknown one can be named
-(`name_current`) and is added to the registry.
+payload). The first `start_grace_s` of a demonstration count as outside it. A new payload holds from where
+the fingers closed on it, or, lighter, from where they started to open (`robot/tool`'s `t`).
+
+A span's payload is fitted with the sensor bias prior (a tared sensor, or the bias of the last
+calibration) and published once its mass is known well enough; a span with the same payload as the one
+before it (a Close Gripper on nothing) is merged back into it, one with the payload of an earlier span (the
+tool again after a Place) is fitted with that span's windows too. The estimate is recognised among the
+registry's tools; an unknown one can be named (`name_current`) and is added to the registry.
 
 The calibration motion (`start_calibration`): the still windows of the current span from then on are
 fitted without any prior until they determine mass, centre of mass and the sensor bias on their own
@@ -99,6 +101,7 @@ class Span:
     t_start: float
     reason: str  # "start", "gripper", "change", "calibration"
     t_open: float | None = None  # the start of the gripper motion that began the span (a release drops there)
+    t_hold: float | None = None  # when the fingers held an object during that motion (a grasp weighs from there)
     t: list[float] = field(default_factory=list)
     gravity: list[np.ndarray] = field(default_factory=list)
     wrench: list[np.ndarray] = field(default_factory=list)
@@ -194,7 +197,9 @@ class LiveToolEstimator:
         self._ft, self._pose, self._grip = _Stream(6), _Stream(7), _Stream(2)
         self._moving = False
         self._motion_start = -np.inf
-        self._boundaries: list[tuple[float, float]] = []  # gripper motions (start, end) not yet turned into spans
+        self._holding_since = np.inf
+        #: gripper motions (start, holding since, end) not yet turned into spans
+        self._boundaries: list[tuple[float, float, float]] = []
         self._processed = -np.inf  # still windows are found up to here
         self._window_end = -np.inf  # the end of the last still window filed
         self.spans: list[Span] = []
@@ -217,10 +222,14 @@ class LiveToolEstimator:
             return
         rate = abs(width - prev[0]) / (t - prev_t) if prev is not None else 0.0
         moving = status == 0 or rate > WIDTH_RATE_MAX
+        if status == 1 and (prev is None or prev[1] != 1):
+            self._holding_since = t
+        elif status != 1:
+            self._holding_since = np.inf
         if moving and not self._moving:
             self._motion_start = prev_t if prev_t is not None else t
         if self._moving and not moving:
-            self._boundaries.append((self._motion_start, t))
+            self._boundaries.append((self._motion_start, min(max(self._holding_since, self._motion_start), t), t))
         self._moving = moving
 
     def set_recording(self, recording: bool, t: float) -> None:
@@ -252,9 +261,11 @@ class LiveToolEstimator:
     def _holds_from(self, span: Span) -> float:
         i = next((k for k, s in enumerate(self.spans) if s is span), 0)
         before = next((s.load for s in reversed(self.spans[:i]) if s.load is not None), None)
-        if span.t_open is not None and before is not None and span.load is not None and span.load.mass < before.mass:
+        if span.t_open is None or before is None or span.load is None:
+            return span.t_start
+        if span.load.mass < before.mass:
             return span.t_open
-        return span.t_start
+        return span.t_hold if span.t_hold is not None else span.t_start
 
     # ---- processing -------------------------------------------------------------------------------------
     def update(self) -> list[dict[str, Any]]:
@@ -268,7 +279,7 @@ class LiveToolEstimator:
             if w[0] >= start - DT - 1e-9:  # the stretch's grid may start a sample early: one may overlap
                 self._file(*w)
                 self._window_end = w[0] + STILL_WINDOW * DT
-        while self._boundaries and self._boundaries[0][1] <= limit:
+        while self._boundaries and self._boundaries[0][2] <= limit:
             self._gripper_span(*self._boundaries.pop(0))
         self._processed = limit
         for s in (self._ft, self._pose, self._grip):
@@ -293,13 +304,14 @@ class LiveToolEstimator:
         end = win.t + STILL_WINDOW * DT
         return [(float(t), g, w) for t, g, w, e in zip(win.t, win.gravity, win.wrench, end, strict=True) if e <= t1]
 
-    def _gripper_span(self, t_open: float, t_closed: float) -> None:
+    def _gripper_span(self, t_open: float, t_hold: float, t_closed: float) -> None:
         """A gripper motion ended: a new span, unless the current one has no still moment yet (fingers
         settling on an object, trembling: the same payload change)."""
         cur = self.current
         if cur is not None and cur.reason == "gripper" and not cur.t:
             return
-        self._new_span(t_closed, "gripper").t_open = t_open
+        span = self._new_span(t_closed, "gripper")
+        span.t_open, span.t_hold = t_open, t_hold
 
     def _new_span(self, t: float, reason: str) -> Span:
         span = Span(t, reason)
@@ -313,7 +325,7 @@ class LiveToolEstimator:
     def _file(self, t: float, g: np.ndarray, w: np.ndarray) -> None:
         """One new still window into the span it belongs to."""
         self.counters["windows"] += 1
-        while self._boundaries and self._boundaries[0][1] <= t:
+        while self._boundaries and self._boundaries[0][2] <= t:
             self._gripper_span(*self._boundaries.pop(0))
         span = self.current or self._new_span(t, "start")
         span.add(t, g, w, self.config.max_span_windows)

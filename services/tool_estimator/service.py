@@ -7,7 +7,8 @@ holds) whenever a payload is known well enough or changed, and again every secon
 Two publishers on `robot/tool`: with `--publish auto` (default) the service publishes only while nobody
 else announces a tool; when the cell announces its own (any `robot/tool` without `source: "estimated"`
 within the last `ANNOUNCED_GRACE_S`), it only cross-checks: its health reports the announced tool, the
-estimate and their recognition distance, and a disagreement is logged. `--publish always|never` force it.
+estimate and their recognition distance, and a disagreement is logged. For its first `ANNOUNCED_GRACE_S`
+it only listens (a cell re-announces its tool at least that often). `--publish always|never` force it.
 
 Queryables (namespace-relative):
 - `tool/current` `{}` -> the current estimate, its recognition, the calibration state, the mode;
@@ -62,6 +63,7 @@ class ToolEstimatorService(Service):
         self._last_msg: dict[str, Any] | None = None
         self._last_sent = -1e9
         self._calibrating: tuple[Responder, float] | None = None
+        self._up_since = time.monotonic()
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -75,6 +77,7 @@ class ToolEstimatorService(Service):
         return cls(settings_from_args(args), args.registry, args.publish, EstimatorConfig(gripper=not args.no_gripper))
 
     def setup(self) -> None:
+        self._up_since = time.monotonic()
         self.subscribe(keys.ROBOT_FT, self._on_ft)
         self.subscribe(keys.ROBOT_POSE, self._on_pose)
         if self.estimator.config.gripper:
@@ -142,11 +145,16 @@ class ToolEstimatorService(Service):
 
     # ---- the loop ------------------------------------------------------------------------------------------
     def _mode(self) -> str:
+        """publish; cross-check (the cell announces its tool, or --publish never); listening (auto, just
+        started: whether the cell announces is not known yet)."""
         if self.publish_mode == "never":
             return "cross-check"
         if self.publish_mode == "always":
             return "publish"
-        return "cross-check" if time.monotonic() - self._announced_at < ANNOUNCED_GRACE_S else "publish"
+        now = time.monotonic()
+        if now - self._announced_at < ANNOUNCED_GRACE_S:
+            return "cross-check"
+        return "listening" if now - self._up_since < ANNOUNCED_GRACE_S else "publish"
 
     def on_tick(self) -> None:
         self.drain()

@@ -1,0 +1,208 @@
+"""The live tool estimator: its core on simulated streams (the calibration motion within the goal, a tool
+swapped between demonstrations), and the service in the cell over a real Zenoh router with the real
+simulator (the change of tool after a Pick and a Place, calibration and naming of an unknown tool, the
+cross-check when the cell announces its own tool, a clean exit)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+
+from services.segmenter.tool_registry import UNKNOWN, load_registry, save_registry, simulator_tools
+from services.sensor_sim.service import SimService
+from services.sensor_sim.simulate import simulate
+from services.tool_estimator.core import LiveToolEstimator
+from services.tool_estimator.offline import replay, simulate_calibration
+from services.tool_estimator.service import TOOL_CALIBRATE, TOOL_CURRENT, TOOL_NAME, ToolEstimatorService
+from shared import keys, schema
+from shared.recording import Recording
+from shared.service import RemoteError, alive_services, call
+from shared.session import open_session
+from tests.conftest import serving
+
+REGISTRY = [t for t in simulator_tools() if t.name in ("gripper", "gripper+camera", "light-gripper")]
+
+
+def _truth(rec: Recording) -> dict[str, Any]:
+    return sorted(rec.tools, key=lambda x: x[0])[-1][1]
+
+
+def _within_goal(m: dict[str, Any], truth: dict[str, Any]) -> bool:
+    return abs(m["mass"] / truth["mass"] - 1) < 0.03 and np.linalg.norm(np.subtract(m["com"], truth["com"])) < 0.005
+
+
+@pytest.mark.parametrize("tool", ["gripper", "gripper+adapter", "gripper+tool-changer"])
+def test_calibration_motion_gives_an_estimate_within_the_goal(tool: str) -> None:
+    rec = simulate_calibration(seed=2, tool=tool)
+    est = LiveToolEstimator(REGISTRY)
+    replay(est, rec, calibrate_at=float(rec.ft_t[0]))
+    assert est.calibration is not None and est.calibration.fit is not None, est.calibration.last_error
+    r = est.calibration_result()
+    truth = _truth(rec)
+    assert _within_goal(r, truth), (r, truth)
+    assert abs(r["mass"] - truth["mass"]) < 5 * r["mass_std"] + 0.002  # the uncertainty is honest
+    assert r["name"] == (tool if tool in {t.name for t in REGISTRY} else UNKNOWN)
+    assert est.summary()["bias_prior"] == "calibrated"
+
+
+def test_still_poses_without_tilts_do_not_calibrate() -> None:
+    rec = simulate("stamping", 0, tool="gripper")  # ordinary demonstration: tilts of a few degrees only
+    est = LiveToolEstimator(REGISTRY)
+    replay(est, rec, calibrate_at=float(rec.ft_t[0]))
+    assert est.calibration.fit is None
+    with pytest.raises(ValueError, match="no calibration"):
+        est.calibration_result()
+
+
+def test_live_estimate_follows_pick_and_place_of_a_tool() -> None:
+    """The stamp picked (an unknown payload) and placed back, estimated causally as the service does."""
+    rec = simulate("stamping", 0, tool="gripper")
+    msgs = replay(LiveToolEstimator(REGISTRY), rec)
+    truth = sorted(rec.tools, key=lambda x: x[0])
+    names = [m["name"] for m in msgs]
+    assert names[0] == "gripper" and UNKNOWN in names and names[-1] == "gripper"
+    changes = sorted({m["t"] for m in msgs})
+    assert len(changes) == 3
+    for t_est, (t_true, _) in zip(changes[1:], truth[1:], strict=True):
+        assert abs(t_est - t_true) < 0.1
+    held = [m for m in msgs if m["name"] == UNKNOWN][-1]
+    assert abs(held["mass"] / truth[1][1]["mass"] - 1) < 0.03
+    assert all(m["source"] == "estimated" and len(m["com_std"]) == 3 for m in msgs)
+
+
+def test_tool_swapped_between_demonstrations_is_found_without_a_gripper_event() -> None:
+    a, b = simulate_calibration(1, "gripper"), simulate_calibration(3, "gripper+camera")
+    shift = float(a.ft_t[-1] - b.ft_t[0]) + 0.002  # b continues a's clock, the tool swapped in between
+    rec = Recording(np.r_[a.ft_t, b.ft_t + shift], np.r_[a.ft, b.ft], np.r_[a.pose_t, b.pose_t + shift],
+                    np.r_[a.pose, b.pose], np.r_[a.grip_t, b.grip_t + shift], np.r_[a.grip, b.grip])
+    est = LiveToolEstimator(REGISTRY)
+    msgs = replay(est, rec)
+    assert [m["name"] for m in msgs][0] == "gripper" and msgs[-1]["name"] == "gripper+camera"
+    assert est.counters["changes"] >= 1
+    assert abs(msgs[-1]["t"] - (b.ft_t[0] + shift)) < 1.5
+
+
+# ----- the service in the cell ------------------------------------------------------------------------
+
+class Tools:
+    """Collects `robot/tool` messages."""
+
+    def __init__(self, session: Any) -> None:
+        self.got: list[dict[str, Any]] = []
+        self.sub = session.declare_subscriber(keys.ROBOT_TOOL, lambda s: self.got.append(
+            schema.decode(keys.ROBOT_TOOL, s.payload.to_bytes())))
+
+    def wait(self, pred: Any, timeout: float) -> dict[str, Any]:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            hit = [m for m in list(self.got) if pred(m)]
+            if hit:
+                return hit[-1]
+            time.sleep(0.05)
+        raise AssertionError(f"no robot/tool message as expected within {timeout} s; got {self.got[-5:]}")
+
+
+@pytest.fixture
+def registry_path(tmp_path):
+    return save_registry(REGISTRY, tmp_path / "tools.json")
+
+
+def test_change_of_tool_in_the_cell(zsettings, registry_path):
+    """gripper -> unknown (the stamp picked) -> gripper (placed back), on robot/tool from the estimator only."""
+    sim = SimService(zsettings, speed=4.0, tool_info=False)
+    with serving(sim, ToolEstimatorService(zsettings, registry_path)), open_session(zsettings) as s:
+        tools = Tools(s)
+        reply = call(s, keys.SIM_TEACHER, {"scenario": "stamping", "seed": 0, "tool": "gripper"}, timeout=120)
+        truth = {seg["label"]: seg for seg in reply["truth"]}
+        time.sleep(1.0)
+        got = list(tools.got)
+        assert got and all(m["source"] == "estimated" for m in got), "the cell announces nothing itself"
+        names = [m["name"] for m in got]
+        assert "gripper" in names and UNKNOWN in names and names[-1] == "gripper"
+        held = [m for m in got if m["name"] == UNKNOWN][-1]
+        assert abs(held["t"] - truth["pick"]["t_end"]) < 0.1  # holds from where the fingers closed
+        assert 0.98 < held["mass"] / 1.02 < 1.02  # gripper 0.85 kg + stamp 0.17 kg
+        assert abs(got[-1]["t"] - truth["place"]["t_start"]) < 0.15  # dropped where the fingers opened
+        h = call(s, keys.service_health("tool-estimator"))
+        assert h["mode"] == "publish" and h["tool"]["name"] == "gripper"
+
+
+def test_calibration_and_naming_of_an_unknown_tool_in_the_cell(zsettings, registry_path):
+    sim = SimService(zsettings, speed=4.0, tool_info=False)
+    with serving(sim, ToolEstimatorService(zsettings, registry_path)), open_session(zsettings) as s:
+        tools = Tools(s)
+        tools.wait(lambda m: m["name"] == "gripper", 20)  # the idle cell's tool, recognised
+        with pytest.raises(RemoteError, match="already known"):
+            call(s, TOOL_NAME, {"name": "mine"})
+        out: dict[str, Any] = {}
+        th = threading.Thread(target=lambda: out.update(call(s, TOOL_CALIBRATE, {"timeout_s": 60}, timeout=70)))
+        th.start()
+        time.sleep(0.3)
+        call(s, keys.SIM_TEACHER, {"scenario": "calibrate", "seed": 4, "tool": "gripper+tool-changer"}, timeout=90)
+        th.join(75)
+        truth = sim.runner.cell.tool
+        assert out and _within_goal(out, truth), (out, truth)
+        assert out["name"] == UNKNOWN and len(out["bias"]) == 6
+        with pytest.raises(RemoteError, match="already has a tool"):
+            call(s, TOOL_NAME, {"name": "gripper"})
+        reply = call(s, TOOL_NAME, {"name": "tool-changer"})
+        assert reply["ok"] and reply["tool"]["name"] == "tool-changer"
+        assert tools.wait(lambda m: m["name"] == "tool-changer", 5)["mass"] == reply["tool"]["mass"]
+        assert "tool-changer" in [t.name for t in load_registry(registry_path)]
+        with pytest.raises(RemoteError, match="already known"):
+            call(s, TOOL_NAME, {"name": "again"})
+        with pytest.raises(RemoteError, match="timeout_s"):
+            call(s, TOOL_CALIBRATE, {"timeout_s": -1})
+        current = call(s, TOOL_CURRENT)
+        assert current["tool"]["name"] == "tool-changer" and current["calibration"]["done"]
+
+
+def test_cross_check_when_the_cell_announces_its_tool(zsettings, registry_path):
+    with serving(SimService(zsettings, speed=4.0), ToolEstimatorService(zsettings, registry_path)), \
+            open_session(zsettings) as s:
+        tools = Tools(s)
+        end = time.monotonic() + 20
+        while time.monotonic() < end and "tool" not in call(s, TOOL_CURRENT):
+            time.sleep(0.2)
+        time.sleep(1.5)
+        current = call(s, TOOL_CURRENT)
+        assert current["mode"] == "cross-check" and current["announced"]["name"] == "gripper"
+        assert current["tool"]["name"] == "gripper" and current["agreement"] < 4.3
+        assert tools.got and not [m for m in tools.got if m.get("source") == "estimated"], "one publisher only"
+
+
+def test_service_runs_as_a_module_and_exits_cleanly(router, registry_path):
+    proc = subprocess.Popen([sys.executable, "-m", "services.tool_estimator", "--connect", router,
+                             "--namespace", "intap/test", "--registry", str(registry_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        from shared.session import SessionSettings
+        with open_session(SessionSettings(mode="client", connect=[router], namespace="intap/test")) as s:
+            end = time.monotonic() + 20
+            while "tool-estimator" not in alive_services(s) and time.monotonic() < end:
+                time.sleep(0.2)
+            assert "tool-estimator" in alive_services(s)
+            h = call(s, keys.service_health("tool-estimator"))
+            assert h["mode"] == "listening" and "tool" not in h  # just up: no robot, no estimate yet
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(15) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_bad_registry_is_a_clear_error(tmp_path):
+    p = tmp_path / "tools.json"
+    p.write_text(json.dumps([{"name": "x", "mass": "heavy", "com": [0, 0, 0]}]))
+    proc = subprocess.run([sys.executable, "-m", "services.tool_estimator", "--registry", str(p)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "entry 0" in proc.stderr and "Traceback" not in proc.stderr
