@@ -1,20 +1,23 @@
 """Running a chain of skill plans against the robot's streams: the one command loop of the executor; pure.
 
 `RobotState` folds the contract messages `robot/ft|pose|gripper|tool` into the latest observation (pose,
-contact force in the base frame with the tool's weight removed, gripper status). `Execution.update(obs)`
-is called once per control period with that observation and returns the `robot/cmd` payload to send;
-plan time follows the robot's clock, so a faster or slower simulation is followed exactly, but advances at
-most `MAX_PLAN_STEP_S` per update: after a stall of the command loop (a loaded machine, a burst of late
-messages) the plan goes on from where it stopped instead of skipping ahead, so the impedance target never
-jumps (a jump of 6 cm after a 0.22 s stall shook the tool hard enough to read 28 N). It checks every
-command and the measured force (`safety`), waits for the gripper to settle in gripper skills, and queues
-`executor/status` events whenever the skill (or the state) changes. The live service and the offline
-`run_on_runner` both use it.
+contact force in the base frame with the tool's weight removed, gripper status, and the largest contact
+force of every `robot/ft` sample since the previous observation: a spike between two updates is not
+missed). `Execution.update(obs)` is called once per control period with that observation and returns the
+`robot/cmd` payload to send; plan time follows the robot's clock, so a faster or slower simulation is
+followed exactly, but advances at most `MAX_PLAN_STEP_S` per update: after a stall of the command loop (a
+loaded machine, a burst of late messages) the plan goes on from where it stopped instead of skipping
+ahead, so the impedance target never jumps (a jump of 6 cm after a 0.22 s stall shook the tool hard enough
+to read 28 N). It checks every command and the measured force (`safety`), waits for the gripper to settle
+in gripper skills, and queues `executor/status` events whenever the skill (or the state) changes. A stop
+holds the last commanded target (the tool comes to rest where it was going); a stop for too much force
+holds the measured pose. The live service and the offline `run_on_runner` both use it.
 """
 
 from __future__ import annotations
 
 import logging
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -23,7 +26,7 @@ import numpy as np
 
 from services.executor.learning import contact_force
 from services.executor.plan import RATE_HZ, SkillPlan
-from services.executor.safety import Limits, SafetyError, check_force, check_step
+from services.executor.safety import ForceLimitError, Limits, SafetyError, check_force, check_step
 from shared import keys
 
 log = logging.getLogger(__name__)
@@ -35,6 +38,8 @@ GRIPPER_START_S = 0.3
 #: plan time advances at most this much per update (s of robot time; normal: one control period of the
 #: robot's clock, 10-20 ms): longer gaps between updates delay the plan instead of making the target jump
 MAX_PLAN_STEP_S = 0.05
+#: robot/ft readings kept between two observations for the force check (500 Hz: 1 s)
+UNSEEN_FT = 500
 
 
 @dataclass
@@ -46,6 +51,7 @@ class Observation:
     force: np.ndarray  # (3,) contact force on the tool, base frame
     status: int  # gripper -1/0/1
     width: float
+    peak: float = 0.0  # N, the largest contact force norm of the robot/ft samples since the previous observation
 
 
 class RobotState:
@@ -54,6 +60,8 @@ class RobotState:
     def __init__(self) -> None:
         self.t: float | None = None  # time of the latest robot/ft
         self.ft: np.ndarray | None = None
+        #: raw robot/ft readings since the previous observation (bounded: an idle service observes nothing)
+        self._unseen: deque[list[float]] = deque(maxlen=UNSEEN_FT)
         self.pose: np.ndarray | None = None
         self.status = -1
         self.width = 1.0
@@ -63,6 +71,7 @@ class RobotState:
         if key == keys.ROBOT_FT:
             self.t = float(msg["t"])
             self.ft = np.array([*msg["f"], *msg["tau"]], float)
+            self._unseen.append([*msg["f"], *msg["tau"]])
         elif key == keys.ROBOT_POSE:
             self.pose = np.array([*msg["p"], *msg["q"]], float)
         elif key == keys.ROBOT_GRIPPER:
@@ -79,8 +88,11 @@ class RobotState:
         if not self.ready:
             raise RuntimeError("no robot/ft and robot/pose received yet")
         q = self.pose[3:] / np.linalg.norm(self.pose[3:])
-        f = contact_force(self.ft[None], q[None], self.tool)[0]
-        return Observation(self.t, self.pose.copy(), f, self.status, self.width)
+        raw = np.array(self._unseen, float) if self._unseen else self.ft[None]
+        self._unseen.clear()
+        f = contact_force(raw, np.tile(q, (len(raw), 1)), self.tool)
+        return Observation(self.t, self.pose.copy(), f[-1], self.status, self.width,
+                           float(np.linalg.norm(f, axis=1).max()))
 
 
 @dataclass
@@ -139,18 +151,21 @@ class Execution:
                         "goes on from where it was, %.3f s late", gap, gap - MAX_PLAN_STEP_S)
         try:
             return self._update(obs, min(gap, MAX_PLAN_STEP_S))
+        except ForceLimitError as e:
+            return self.fail(str(e), obs, at_target=False)
         except SafetyError as e:
             return self.fail(str(e), obs)
 
-    def fail(self, message: str, obs: Observation | None) -> dict[str, Any] | None:
-        """Stop with an error: the robot is told to hold where it is (no force)."""
-        return self._halt("error", message, obs)
+    def fail(self, message: str, obs: Observation | None, at_target: bool = True) -> dict[str, Any] | None:
+        """Stop with an error and hold without force: at the last commanded target (`at_target`, a smooth
+        stop), or where the robot is measured (after too much force: that eases the contact)."""
+        return self._halt("error", message, obs, at_target)
 
     def stop(self, obs: Observation | None, message: str = "stopped on request") -> dict[str, Any] | None:
-        """Stop on request: hold where the robot is."""
-        return self._halt("stopped", message, obs)
+        """Stop on request: hold at the last commanded target, without force."""
+        return self._halt("stopped", message, obs, True)
 
-    def _halt(self, state: str, message: str, obs: Observation | None) -> dict[str, Any] | None:
+    def _halt(self, state: str, message: str, obs: Observation | None, at_target: bool) -> dict[str, Any] | None:
         if self.finished:
             return None
         self._close_span(obs.t if obs is not None else None)
@@ -158,7 +173,15 @@ class Execution:
         plan = self.current
         self._event(state, plan, message)
         log.log(logging.WARNING if state == "error" else logging.INFO, "execution %s: %s", state, message)
-        return None if obs is None else hold_command(obs)
+        if obs is None:
+            return None
+        if at_target and self._last is not None:
+            # the tool trails its target by the impedance's lag (~8 mm at 0.1 m/s): holding the last target
+            # lets it come to rest where it was going; holding the measured pose, which is older than the
+            # robot by the streams' latency, would pull it back
+            pose = self._last[0]
+            return {"t": obs.t, "p": pose[:3].tolist(), "q": (pose[3:] / np.linalg.norm(pose[3:])).tolist()}
+        return hold_command(obs)
 
     def _event(self, state: str, plan: SkillPlan | None, message: str = "") -> None:
         ev: dict[str, Any] = {"state": state, "skill_index": plan.skill_index if plan else -1,
@@ -186,7 +209,7 @@ class Execution:
         else:
             self._tau += step
         tau = self._tau
-        check_force(obs.force, plan.allowed_force,
+        check_force(max(obs.peak, float(np.linalg.norm(obs.force))), plan.allowed_force,
                     f"skill {plan.skill_index} ({plan.label}{', transition' if plan.kind == 'transition' else ''})")
         if plan.kind == "gripper" and obs.status == 0:
             self._seen_moving = True
@@ -233,5 +256,5 @@ class Execution:
 
 
 def hold_command(obs: Observation) -> dict[str, Any]:
-    """Stay where the robot is, without force."""
+    """Stay where the robot is measured, without force."""
     return {"t": obs.t, "p": obs.pose[:3].tolist(), "q": (obs.pose[3:] / np.linalg.norm(obs.pose[3:])).tolist()}

@@ -8,6 +8,11 @@ s in [0, 1], the tool weight removed from the wrench and the force turned into t
 alike) in standardised coordinates, one mixture per group of dimensions (position, orientation, force), its
 number of components chosen by BIC. GMR conditions the mixtures on s and gives the reference pose (and, for
 contact skills, the force the environment exerts on the tool).
+
+The reference is anchored at its ends: a mixture's regression is smoothest, and least faithful, at the ends
+of its time range (a Move that starts with a quick lift off a surface came out 8 mm low at s = 0), while the
+ends are where a skill meets its neighbours, often on a surface. So the demonstrations' mean start and end
+(pose and force) replace the regression's there, the correction fading out over `END_FADE_S`.
 """
 
 from __future__ import annotations
@@ -42,6 +47,8 @@ REG_COVAR = 1e-4
 SCALE_FLOOR = {"pos": 2e-3, "quat": 2e-3, "force": 0.2}
 #: a sample is in contact when the contact force exceeds this (N); the demonstrated force is averaged there
 CONTACT_FORCE_N = 2.0
+#: the reference's correction to the demonstrated start and end fades out over this long (s; at most half the skill)
+END_FADE_S = 0.4
 #: gripper command of each gripper skill
 GRIPPER_COMMAND = {sk.PICK: "close", sk.CLOSE_GRIPPER: "close", sk.PLACE: "open", sk.OPEN_GRIPPER: "open"}
 
@@ -210,8 +217,21 @@ class TimeModel:
 
     def predict(self, s: np.ndarray) -> np.ndarray:
         """GMR: E[y | s] (m, d)."""
-        mean, _ = gmr(self.mixture, (s - self.centre[0]) / self.scale[0])
+        mean, _ = gmr(self.mixture, (np.asarray(s, float) - self.centre[0]) / self.scale[0])
         return mean * self.scale[1:] + self.centre[1:]
+
+
+def min_jerk(s: np.ndarray) -> np.ndarray:
+    """The minimum-jerk blend 0..1 of s (clipped to [0, 1])."""
+    s = np.clip(s, 0.0, 1.0)
+    return s ** 3 * (10 - 15 * s + 6 * s * s)
+
+
+def end_weights(s: np.ndarray, fade: float) -> tuple[np.ndarray, np.ndarray]:
+    """Weights (m,) of the start and of the end correction at normalised times s: 1 at their end, fading
+    smoothly (minimum jerk) to 0 over `fade` of normalised time (at most 0.5)."""
+    fade = float(np.clip(fade, 1e-6, 0.5))
+    return 1.0 - min_jerk(s / fade), 1.0 - min_jerk((1.0 - s) / fade)
 
 
 @dataclass
@@ -227,6 +247,8 @@ class LearnedSkill:
     force_mean: float  # N, demonstrated mean contact force where in contact (0 when never in contact)
     force_peak: float  # N, demonstrated largest contact force
     gripper: str | None = None  # "open" / "close" for gripper skills
+    #: per group: the demonstrations' mean first and last value (the reference is anchored there)
+    ends: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     meta: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -238,12 +260,22 @@ class LearnedSkill:
     def has_force(self) -> bool:
         return "force" in self.models
 
+    def predict(self, group: str, s: np.ndarray) -> np.ndarray:
+        """One group's GMR at normalised times s (m,), anchored at the demonstrated start and end."""
+        y = self.models[group].predict(s)
+        if group in self.ends:
+            start, end = self.ends[group]
+            g0, g1 = self.models[group].predict(np.array([0.0, 1.0]))
+            w0, w1 = end_weights(s, END_FADE_S / max(self.duration, 1e-9))
+            y = y + w0[:, None] * (start - g0) + w1[:, None] * (end - g1)
+        return y
+
     def reference(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """GMR at normalised times s (m,): pose (m, 7) with unit quaternions, contact force (m, 3)."""
+        """The reference at normalised times s (m,): pose (m, 7) with unit quaternions, contact force (m, 3)."""
         s = np.clip(np.asarray(s, float), 0.0, 1.0)
-        quat = self.models["quat"].predict(s)
-        pose = np.column_stack([self.models["pos"].predict(s), quat / np.linalg.norm(quat, axis=1, keepdims=True)])
-        force = self.models["force"].predict(s) if self.has_force else np.zeros((len(s), 3))
+        quat = self.predict("quat", s)
+        pose = np.column_stack([self.predict("pos", s), quat / np.linalg.norm(quat, axis=1, keepdims=True)])
+        force = self.predict("force", s) if self.has_force else np.zeros((len(s), 3))
         return pose, force
 
 
@@ -271,12 +303,14 @@ def learn_skill(label: str, demos: Sequence[Demo], seed: int = 0,
     if kind == "contact":
         groups["force"] = stack([d.force for d in demos])
     models = {g: TimeModel.fit(s, y, SCALE_FLOOR[g], max_components, seed) for g, y in groups.items()}
+    per_demo = len(grid)
+    ends = {g: (y[::per_demo].mean(0), y[per_demo - 1::per_demo].mean(0)) for g, y in groups.items()}
     force = np.concatenate([np.linalg.norm(d.force, axis=1) for d in demos])
     touching = force[force > CONTACT_FORCE_N]
     return LearnedSkill(
         label=label, kind=kind, duration=duration, models=models,
         n_demos=len(demos), force_mean=float(touching.mean()) if len(touching) else 0.0,
-        force_peak=float(force.max()), gripper=GRIPPER_COMMAND.get(label))
+        force_peak=float(force.max()), gripper=GRIPPER_COMMAND.get(label), ends=ends)
 
 
 def learn_from_samples(label: str, samples: Sequence[Recording], seed: int = 0) -> LearnedSkill:

@@ -9,11 +9,11 @@ own samples (the replay of thesis section 4.1); `transition` joins the robot's p
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from services.executor.learning import GRIPPER_COMMAND, Demo, LearnedSkill, align_quats, skill_kind
+from services.executor.learning import GRIPPER_COMMAND, Demo, LearnedSkill, align_quats, min_jerk, skill_kind
 from services.executor.safety import Limits, check_speeds, check_workspace
 from shared import skills as sk
 
@@ -28,6 +28,10 @@ FAR = 0.03
 TRANSIT_LIFT = 0.05
 #: a gap smaller than this between skills needs no transition (m)
 NEAR = 5e-4
+#: a contact skill whose first or last push is above this (N) eases it in or out over EASE_S (s): a
+#: person's push rises and falls in 0.1-0.35 s, it never steps
+EASE_N = 1.0
+EASE_S = 0.2
 
 
 @dataclass
@@ -113,11 +117,6 @@ def plan_demo(skill_index: int, label: str, demo: Demo, limits: Limits) -> Skill
                           limits, peak)
 
 
-def _min_jerk(s: np.ndarray) -> np.ndarray:
-    s = np.clip(s, 0.0, 1.0)
-    return s ** 3 * (10 - 15 * s + 6 * s * s)
-
-
 def _straight(p0: np.ndarray, p1: np.ndarray, speed: float, angular: float) -> tuple[np.ndarray, np.ndarray]:
     """Minimum-jerk segment between two poses: times and poses at RATE_HZ (peak speed = 1.875 mean)."""
     dist = float(np.linalg.norm(p1[:3] - p0[:3]))
@@ -125,16 +124,22 @@ def _straight(p0: np.ndarray, p1: np.ndarray, speed: float, angular: float) -> t
     ang = 2 * float(np.arccos(np.clip(abs(np.dot(p0[3:], q1)), 0.0, 1.0)))
     duration = max(0.1, 1.875 * dist / speed, 1.875 * ang / angular)
     t = np.linspace(0.0, duration, max(2, int(np.ceil(duration * RATE_HZ)) + 1))
-    s = _min_jerk(t / duration)[:, None]
+    s = min_jerk(t / duration)[:, None]
     pos = p0[:3] + s * (p1[:3] - p0[:3])
     quat = p0[3:] + s * (q1 - p0[3:])
     quat /= np.linalg.norm(quat, axis=1, keepdims=True)
     return t, np.concatenate([pos, quat], 1)
 
 
-def transition(skill_index: int, label: str, start: np.ndarray, goal: np.ndarray, limits: Limits) -> SkillPlan | None:
+def transition(skill_index: int, label: str, start: np.ndarray, goal: np.ndarray, limits: Limits,
+               wrenches: tuple[np.ndarray | None, np.ndarray | None] = (None, None),
+               allowed: float | None = None) -> SkillPlan | None:
     """Targets from pose `start` to pose `goal` (a skill's first target), or None when they are close;
-    far apart, the tool is lifted, carried above the goal and lowered onto it."""
+    far apart, the tool is lifted, carried above the goal and lowered onto it.
+
+    `wrenches`: the feed-forward where the previous plan ended and where the next one starts, given when
+    the contact goes on from one skill into the next: the push blends from the one to the other (it does
+    not stop for the transition) under the contact allowance `allowed`."""
     start, goal = np.asarray(start, float), np.asarray(goal, float)
     dist = float(np.linalg.norm(goal[:3] - start[:3]))
     if dist < NEAR and abs(float(np.dot(start[3:], goal[3:]))) > 1 - 1e-6:
@@ -155,22 +160,74 @@ def transition(skill_index: int, label: str, start: np.ndarray, goal: np.ndarray
         ts.append(ts[-1][-1] + t[1:])
         ps.append(p[1:])
     t, p = np.concatenate(ts), np.concatenate(ps)
-    return SkillPlan(skill_index, label, "transition", t, p, None, None, limits.free_force)
+    w0, w1 = wrenches
+    if w0 is None and w1 is None:
+        return SkillPlan(skill_index, label, "transition", t, p, None, None, limits.free_force)
+    w0 = np.zeros(6) if w0 is None else np.asarray(w0, float)
+    w1 = np.zeros(6) if w1 is None else np.asarray(w1, float)
+    wrench = w0 + min_jerk(t / t[-1])[:, None] * (w1 - w0)
+    return SkillPlan(skill_index, label, "transition", t, p, wrench, None,
+                     max(limits.free_force, allowed or 0.0))
+
+
+def _eased(plan: SkillPlan, at_start: bool) -> SkillPlan:
+    """The plan with its push eased in from nothing before its first target (`at_start`) or out to nothing
+    after its last one, the pose held there for `EASE_S`: the force of a contact skill never steps."""
+    n = max(2, int(round(EASE_S * RATE_HZ)) + 1)
+    t = np.linspace(0.0, EASE_S, n)
+    grow = min_jerk(t / EASE_S)[:, None]
+    if at_start:
+        pose = np.tile(plan.pose[0], (n, 1))
+        t_all = np.concatenate([t, EASE_S + plan.t[1:]])
+        return replace(plan, t=t_all, pose=np.concatenate([pose, plan.pose[1:]]),
+                       wrench=np.concatenate([grow * plan.wrench[0], plan.wrench[1:]]))
+    pose = np.tile(plan.pose[-1], (n - 1, 1))
+    return replace(plan, t=np.concatenate([plan.t, plan.t[-1] + t[1:]]), pose=np.concatenate([plan.pose, pose]),
+                   wrench=np.concatenate([plan.wrench, (1.0 - grow[1:]) * plan.wrench[-1]]))
+
+
+def _contact_goes_on(a: SkillPlan | None, b: SkillPlan | None) -> bool:
+    """Plan b carries on the contact of plan a (both push, b starts near where a ended)."""
+    return (a is not None and b is not None and a.wrench is not None and b.wrench is not None
+            and float(np.linalg.norm(b.pose[0, :3] - a.pose[-1, :3])) < FAR)
+
+
+def _pushes(wrench: np.ndarray) -> bool:
+    return float(np.linalg.norm(wrench[:3])) > EASE_N
 
 
 def plan_graph(skills: list[tuple[int, str, SkillPlan]], start_pose: np.ndarray, limits: Limits) -> list[SkillPlan]:
     """Chain skill plans `(graph index, label, plan)` from the robot's pose, with transitions between them,
     and check the whole stream (workspace, speeds): a plan that would leave the limits is refused here,
-    before the robot moves, with a `SafetyError` naming the skill."""
+    before the robot moves, with a `SafetyError` naming the skill.
+
+    The contact force is continuous: a contact that goes on from one skill into the next is pushed through
+    their transition; a contact skill that starts or ends pushing (its span cut while the person still
+    pushed) eases its push in or out at its first or last pose (`_eased`), as a person's hand does."""
+    plans = [p for _, _, p in skills]
+    for k, plan in enumerate(plans):
+        if plan.wrench is None:
+            continue
+        if _pushes(plan.wrench[0]) and not _contact_goes_on(plans[k - 1] if k else None, plan):
+            plan = _eased(plan, at_start=True)
+        if _pushes(plan.wrench[-1]) and not _contact_goes_on(plan, plans[k + 1] if k + 1 < len(plans) else None):
+            plan = _eased(plan, at_start=False)
+        plans[k] = plan
     out: list[SkillPlan] = []
     here = np.asarray(start_pose, float)
-    for index, label, plan in skills:
+    prev: SkillPlan | None = None
+    for (index, label, _), plan in zip(skills, plans, strict=True):
         sk.check_label(label)
-        move = transition(index, label, here, plan.pose[0], limits)
+        if _contact_goes_on(prev, plan):
+            move = transition(index, label, here, plan.pose[0], limits, (prev.wrench[-1], plan.wrench[0]),
+                              max(plan.allowed_force, prev.allowed_force))
+        else:
+            move = transition(index, label, here, plan.pose[0], limits)
         for p in ([move] if move is not None else []) + [plan]:
             what = f"skill {index} ({label}{', transition' if p.kind == 'transition' else ''})"
             check_workspace(p.pose[:, :3], limits, f"{what}: target")
             check_speeds(p.t, p.pose, limits, f"{what}: the targets would")
             out.append(p)
         here = plan.pose[-1]
+        prev = plan
     return out

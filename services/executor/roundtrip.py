@@ -4,7 +4,10 @@
 segmentation model, else the simulator's ground truth is the graph); the robot replays each skill's
 demonstration, learns from demonstration and replay, the objects are put back and the learned graph is
 executed; that execution is segmented again. Reports whether the two skill sequences are equal, whether the
-task succeeded (`success.TaskJudge`) and the executed vs demonstrated mean contact force of Press and Slide.
+task succeeded (`success.TaskJudge`; the same judge watches the demonstration, so a task the person did not
+achieve is told apart from one the robot did not reproduce) and the executed vs demonstrated mean contact
+force of each Press and Slide (where above `CONTACT_FORCE_N`, on the demonstration's and the execution's
+samples of the skill alike).
 
     python -m services.executor.roundtrip --model M --seeds 10 [--scenario stamping --scenario assembly]
 """
@@ -26,11 +29,14 @@ from services.executor.offline import TaughtSkill, execute_plans, learn_skills, 
 from services.executor.safety import Limits
 from services.executor.success import TaskJudge
 from services.graph_store.samples import slice_samples
-from services.sensor_sim.runner import CellRunner
+from services.sensor_sim.runner import STEPS_PER_TICK, CellRunner, Message
 from shared import skills as sk
 from shared.recording import Recording
 
 log = logging.getLogger(__name__)
+
+#: the scenarios `success.TaskJudge` judges
+JUDGED = ("stamping", "assembly")
 
 
 def _segments(rec: Recording, model: Any) -> list[dict[str, Any]]:
@@ -46,11 +52,25 @@ def _executed_force(rec: Recording, t0: float, t1: float) -> float:
     return float(f.mean()) if len(f) else 0.0
 
 
+def _demonstrate(runner: CellRunner, scenario: str, seed: int) -> tuple[list[Message], TaskJudge | None]:
+    """The simulated person demonstrates; the messages, and the task judge that watched them do it."""
+    runner.start_demo(scenario, seed)
+    judge = TaskJudge(scenario, runner.cell) if scenario in JUDGED else None
+    out: list[Message] = []
+    limit = runner.t + 600.0
+    while not runner.demo_done:
+        if runner.t > limit:
+            raise RuntimeError(f"the {scenario} demonstration (seed {seed}) did not finish within 600 s")
+        out += runner.step(STEPS_PER_TICK)
+        if judge is not None:
+            judge.observe()
+    return out, judge
+
+
 def roundtrip(scenario: str, seed: int, model: Any = None, limits: Limits | None = None) -> dict[str, Any]:
     limits = limits or Limits()
     runner = CellRunner(seed=seed)
-    runner.start_demo(scenario, seed)
-    messages = runner.run_demo()
+    messages, demo_judge = _demonstrate(runner, scenario, seed)
     demo = Recording.from_messages(messages)
     graph = _segments(demo, model)
     skills = [TaughtSkill(i, s["label"], [slice_samples(demo, s["start"], s["end"])]) for i, s in enumerate(graph)]
@@ -58,7 +78,7 @@ def roundtrip(scenario: str, seed: int, model: Any = None, limits: Limits | None
     replays, rep = replay(runner, skills, limits)
     learned = learn_skills(skills, replays if rep.state == "done" else None)
     runner.reset_objects()
-    judge = TaskJudge(scenario, runner.cell) if scenario in ("stamping", "assembly") else None
+    judge = TaskJudge(scenario, runner.cell) if scenario in JUDGED else None
     ex, out = execute_plans(runner, learned_plans(learned, limits), limits,
                             on_tick=(lambda _r: judge.observe()) if judge else None)
     executed = Recording.from_messages(out)
@@ -66,14 +86,16 @@ def roundtrip(scenario: str, seed: int, model: Any = None, limits: Limits | None
     forces = []
     for span in ex.spans:
         if span.kind == "contact" and span.label in (sk.PRESS, sk.SLIDE):
+            taught = graph[span.skill_index]
             forces.append({"index": span.skill_index, "label": span.label,
-                           "demonstrated": round(learned[span.skill_index].force_mean, 2),
+                           "demonstrated": round(_executed_force(demo, taught["start"], taught["end"]), 2),
                            "executed": round(_executed_force(executed, span.t_start, span.t_end), 2)})
     ok, why = judge.verdict() if judge else (None, [])
+    demo_ok, demo_why = demo_judge.verdict() if demo_judge else (None, [])
     return {"scenario": scenario, "seed": seed, "graph": [s["label"] for s in graph],
             "executed": [s["label"] for s in again], "same_sequence": [s["label"] for s in graph] == [
                 s["label"] for s in again], "replay": rep.state, "execution": ex.state, "message": ex.message,
-            "success": ok, "why": why, "forces": forces}
+            "success": ok, "why": why, "demo_success": demo_ok, "demo_why": demo_why, "forces": forces}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -96,13 +118,17 @@ def main(argv: list[str] | None = None) -> int:
         rs = [r for r in results if r["scenario"] == scenario]
         forces = [f for r in rs for f in r["forces"]]
         within = [abs(f["executed"] - f["demonstrated"]) <= 0.2 * f["demonstrated"] for f in forces]
+        errors = [abs(f["executed"] - f["demonstrated"]) / f["demonstrated"] for f in forces if f["demonstrated"]]
         print(f"{scenario}: same skill sequence {sum(r['same_sequence'] for r in rs)}/{len(rs)}, "
-              f"task success {sum(bool(r['success']) for r in rs)}/{len(rs)}, "
+              f"task success {sum(bool(r['success']) for r in rs)}/{len(rs)} "
+              f"(the demonstrations: {sum(bool(r['demo_success']) for r in rs)}/{len(rs)}), "
               f"executions done {sum(r['execution'] == 'done' for r in rs)}/{len(rs)}, "
-              f"Press/Slide force within 20 %: {sum(within)}/{len(within)}")
+              f"Press/Slide force within 20 %: {sum(within)}/{len(within)}"
+              + (f" (error median {np.median(errors):.1%}, max {max(errors):.1%})" if errors else ""))
         for r in rs:
             if not r["same_sequence"] or not r["success"]:
-                print(f"  seed {r['seed']}: graph {r['graph']} executed {r['executed']} {r['why']} {r['message']}")
+                print(f"  seed {r['seed']}: graph {r['graph']} executed {r['executed']} {r['why']} {r['message']}"
+                      + (f" (demonstration: {r['demo_why']})" if r["demo_why"] else ""))
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0

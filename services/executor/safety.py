@@ -17,6 +17,10 @@ class SafetyError(ValueError):
     """A command or plan outside the limits, or a measurement that makes the executor stop."""
 
 
+class ForceLimitError(SafetyError):
+    """The measured contact force is above what the running skill allows."""
+
+
 @dataclass(frozen=True)
 class Limits:
     """The limits one execution runs under; each field: meaning and unit."""
@@ -91,8 +95,8 @@ def check_step(p_prev: np.ndarray, q_prev: np.ndarray, p: np.ndarray, q: np.ndar
         check_speeds(np.array([0.0, dt]), np.array([[*p_prev, *q_prev], [*p, *q]]), limits, "the command would")
 
 
-def check_force(force: np.ndarray, allowed: float, what: str) -> None:
-    """Stop when the measured contact force (3,) exceeds what the running skill allows."""
+def check_force(force: np.ndarray | float, allowed: float, what: str) -> None:
+    """Stop when the measured contact force (3,), or its norm, exceeds what the running skill allows."""
     f = float(np.linalg.norm(force))
     if f > allowed:
-        raise SafetyError(f"contact force {f:.1f} N during {what} exceeds the limit of {allowed:.1f} N")
+        raise ForceLimitError(f"contact force {f:.1f} N during {what} exceeds the limit of {allowed:.1f} N")
