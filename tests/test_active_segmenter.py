@@ -213,3 +213,29 @@ def test_service_publishes_scores_and_learns_from_labelled(zsettings, model, dem
         sub.undeclare()
     assert health["model_updates"] == 1 and health["examples_learnt"] == 3, health  # the repeat is ignored
     assert health["counters"]["labelled.unknown_demo"] == 1
+
+
+def test_an_answer_in_the_graph_store_updates_the_segmenter(zsettings, model, demos, tmp_path) -> None:
+    """The whole loop over Zenoh: the segmenter's scores -> the store's label question -> an answer -> the
+    store's graph/labelled -> the segmenter's segment SVM refitted."""
+    from services.graph_store.ask import answer, wait_question
+    from services.graph_store.service import GraphStoreService, StoreSettings
+    rec = demos[0]
+    store = GraphStoreService(zsettings, StoreSettings(db=tmp_path / "graph.db", ask_margin=1.01))  # ask always
+    labelled: list[dict[str, Any]] = []
+    with serving(store, SegmenterService(zsettings, model=model)), open_session(zsettings) as s:
+        sub = s.declare_subscriber(keys.GRAPH_LABELLED, lambda x: labelled.append(
+            schema.decode(keys.GRAPH_LABELLED, x.payload.to_bytes())))
+        time.sleep(0.5)
+        _publish_demo(s, rec, "demo-b")
+        q = wait_question(s, kind="label", demo_id="demo-b", timeout=60)
+        choice = q["options"][1]  # the runner-up: the answer corrects the segmenter
+        assert answer(s, q["id"], choice)["ok"]
+        end = time.monotonic() + 20
+        health = call(s, keys.service_health("segmenter"))
+        while health["model_updates"] < 1 and time.monotonic() < end:
+            time.sleep(0.2)
+            health = call(s, keys.service_health("segmenter"))
+        sub.undeclare()
+    assert [m["label"] for m in labelled] == [choice] and labelled[0]["demo_id"] == "demo-b"
+    assert health["model_updates"] == 1 and health["examples_learnt"] == 3, health
