@@ -19,7 +19,7 @@ import pytest
 from services.segmenter.tool_registry import UNKNOWN, load_registry, save_registry, simulator_tools
 from services.sensor_sim.service import SimService
 from services.sensor_sim.simulate import simulate
-from services.tool_estimator.core import LiveToolEstimator
+from services.tool_estimator.core import EstimatorConfig, LiveToolEstimator
 from services.tool_estimator.offline import replay, simulate_calibration
 from services.tool_estimator.service import TOOL_CALIBRATE, TOOL_CURRENT, TOOL_NAME, ToolEstimatorService
 from shared import keys, schema
@@ -78,16 +78,26 @@ def test_live_estimate_follows_pick_and_place_of_a_tool() -> None:
     assert all(m["source"] == "estimated" and len(m["com_std"]) == 3 for m in msgs)
 
 
-def test_tool_swapped_between_demonstrations_is_found_without_a_gripper_event() -> None:
-    a, b = simulate_calibration(1, "gripper"), simulate_calibration(3, "gripper+camera")
-    shift = float(a.ft_t[-1] - b.ft_t[0]) + 0.002  # b continues a's clock, the tool swapped in between
-    rec = Recording(np.r_[a.ft_t, b.ft_t + shift], np.r_[a.ft, b.ft], np.r_[a.pose_t, b.pose_t + shift],
-                    np.r_[a.pose, b.pose], np.r_[a.grip_t, b.grip_t + shift], np.r_[a.grip, b.grip])
-    est = LiveToolEstimator(REGISTRY)
+@pytest.mark.parametrize("keep", [300, 6])  # 6: a span forgets its middle windows (a long idle time)
+def test_tools_swapped_between_demonstrations_are_found_without_a_gripper_event(keep: int) -> None:
+    parts = [simulate_calibration(1, "gripper"), simulate_calibration(3, "gripper+camera"),
+             simulate_calibration(5, "gripper+tool-changer")]
+    starts, streams = [], {"ft": [], "pose": [], "grip": []}
+    shift = 0.0
+    for i, r in enumerate(parts):  # each continues the clock of the one before, the tool swapped in between
+        shift = 0.0 if i == 0 else float(streams["ft"][-1][0][-1] - r.ft_t[0]) + 0.002
+        starts.append(float(r.ft_t[0]) + shift)
+        for name in streams:
+            streams[name].append((getattr(r, f"{name}_t") + shift, getattr(r, name)))
+    rec = Recording(*[np.concatenate([x[j] for x in streams[name]]) for name in ("ft", "pose", "grip") for j in (0, 1)])
+    est = LiveToolEstimator(REGISTRY, config=EstimatorConfig(max_span_windows=keep))
     msgs = replay(est, rec)
-    assert [m["name"] for m in msgs][0] == "gripper" and msgs[-1]["name"] == "gripper+camera"
-    assert est.counters["changes"] >= 1
-    assert abs(msgs[-1]["t"] - (b.ft_t[0] + shift)) < 1.5
+    firsts = [next(m for m in msgs if m["t"] >= s - 1e-9) for s in starts]
+    assert [m["name"] for m in firsts] == ["gripper", "gripper+camera", UNKNOWN]
+    assert est.counters["changes"] == 2
+    for m, s in zip(firsts[1:], starts[1:], strict=True):
+        assert 0 <= m["t"] - s < 1.5  # found at the first still moments of the new tool
+    assert abs(msgs[-1]["mass"] / parts[-1].tools[-1][1]["mass"] - 1) < 0.03
 
 
 # ----- the service in the cell ------------------------------------------------------------------------

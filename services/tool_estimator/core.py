@@ -85,8 +85,8 @@ class EstimatorConfig:
 class CalibrationGoal:
     """When the calibration motion has done its job (relative mass std, com std per axis, windows)."""
 
-    mass_rel_std: float = 0.004
-    com_std: float = 0.0015  # m
+    mass_rel_std: float = 0.002
+    com_std: float = 0.0005  # m
     min_windows: int = 2 * MIN_WINDOWS
 
 
@@ -205,7 +205,8 @@ class LiveToolEstimator:
         self.spans: list[Span] = []
         self.recording = False
         self._recording_since = -np.inf
-        self._run: list[int] = []  # indices (in the current span) of consecutive disagreeing windows
+        #: consecutive still windows (t, gravity, wrench) of the current span disagreeing with its payload
+        self._run: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.calibration: Calibration | None = None
         self.counters: dict[str, int] = {"windows": 0, "spans": 0, "changes": 0, "merged": 0, "skipped_chunks": 0}
 
@@ -335,9 +336,9 @@ class LiveToolEstimator:
         if abs(a - span.load.mass) <= CONSENSUS_KG or a < -CONSENSUS_KG or self._in_demonstration(t):
             self._run = []
             return
-        self._run.append(len(span.t) - 1)
-        masses = apparent_mass(np.asarray([span.gravity[i] for i in self._run]),
-                               np.asarray([span.wrench[i] for i in self._run]), self.bias_prior.mean)
+        self._run.append((t, g, w))
+        masses = apparent_mass(np.asarray([r[1] for r in self._run]), np.asarray([r[2] for r in self._run]),
+                               self.bias_prior.mean)
         if masses.max() - masses.min() > CONSENSUS_KG:
             self._run = self._run[-1:]
             return
@@ -346,11 +347,11 @@ class LiveToolEstimator:
 
     def _split(self, span: Span) -> None:
         """A payload change without a gripper event: the disagreeing windows start a span of their own."""
-        idx = self._run
-        new = Span(span.t[idx[0]], "change")
-        for i in idx:
-            new.add(span.t[i], span.gravity[i], span.wrench[i], self.config.max_span_windows)
-        for i in reversed(idx):
+        new = Span(self._run[0][0], "change")
+        for t, g, w in self._run:
+            new.add(t, g, w, self.config.max_span_windows)
+        moved = {t for t, _, _ in self._run}
+        for i in reversed([i for i, t in enumerate(span.t) if t in moved]):
             for lst in (span.t, span.gravity, span.wrench):
                 del lst[i]
         self.spans.append(new)
