@@ -313,22 +313,28 @@ class OnlineSegmenter:
     # -------------------------------------------------------------------------------------- output
     def _guess(self, start: int) -> Iterator[None]:
         """The segment SVM's best contact skill for the contact from `start` to the latest interior sample,
-        stored in `_guesses` for the sample it was due at; in steps of similar cost on consecutive samples
-        (the feature inputs of the samples since the last guess, each block of features, the SVM with the
-        last block), fewer than `GUESS_EVERY`."""
+        stored in `_guesses` for the sample it was due at; in steps of similar cost (about 0.1 ms) on
+        consecutive samples, fewer than `GUESS_EVERY`: the derived signals of the samples since the last
+        guess; their feature inputs and tsfresh's features; table 3.3's; the directional ones and the SVM."""
         due, end = self._flagged, self._grid.n - 1
         first = max(start, end - GUESS_SPAN)
         if self._ovr is None or self._ovr.svm is not self.model.segment:
             self._ovr = _OvrScores(self.model.segment)
         label = CONTACT
         if end - first >= 2 and self._ovr.contact:
-            self._channels_to(end)
-            win = self._channels.view[first:end].T[None]
+            m = self._channels.n
+            lo = max(m - 1, 0)
+            sig = signals(self._grid_view().slice(lo, end + 1), self._bias) if end > m else None
+            yield
+            if sig is not None and self._channels.n == m:  # (an interval solve may have filled them meanwhile)
+                self._channels.extend(sample_channels(sig)[m - lo:end - lo])
+            win = self._channels_to(end)[first:end].T[None]
+            *blocks, last = window_feature_blocks(self.model.variant)
             parts = []
-            for block in window_feature_blocks(self.model.variant):
-                yield
+            for block in blocks:
                 parts.append(block(win))
-            scores = self._ovr(np.concatenate(parts, axis=1))[0]
+                yield
+            scores = self._ovr(np.concatenate([*parts, last(win)], axis=1))[0]
             label = self.model.segment.classes[max(self._ovr.contact, key=lambda i: scores[i])]
         self._guesses[start] = (due, label)
 
