@@ -8,12 +8,13 @@ from typing import Any
 
 import numpy as np
 import pytest
+import zenoh
 
 from services.segmenter import active
 from services.segmenter.core import segment_recording, truth_segments
 from services.segmenter.model import SegmentationModel, load_model, save_model
 from services.segmenter.online import OnlineSegmenter
-from services.segmenter.service import DEFAULT_MODEL, SegmenterService
+from services.segmenter.service import DEFAULT_MODEL, SegmenterService, SegmenterSettings
 from services.sensor_sim.simulate import simulate
 from shared import keys, schema
 from shared.recording import Recording
@@ -163,24 +164,30 @@ def test_incremental_refit_is_close_to_the_full_refit(model, demos) -> None:
     assert gap["mean_decision_difference"] < 0.2, gap
 
 
+def _put(session, key: str, msg: dict[str, Any]) -> None:
+    """Publish without dropping (Zenoh's default drops samples under congestion)."""
+    session.put(key, schema.encode(key, msg), congestion_control=zenoh.CongestionControl.BLOCK)
+
+
 def _publish_demo(session, rec: Recording, demo_id: str) -> None:
-    def put(key: str, msg: dict[str, Any]) -> None:
-        session.put(key, schema.encode(key, msg))
-    put(keys.TEACH_STATE, {"t": rec.t0, "recording": True, "demo_id": demo_id})
+    """A recorded demonstration as the cell publishes it: teach/state, the robot streams, teach/state."""
+    _put(session, keys.TEACH_STATE, {"t": rec.t0, "recording": True, "demo_id": demo_id})
     time.sleep(0.3)
     for i, (key, _, msg) in enumerate(rec.messages()):
         if key in (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.ROBOT_TOOL):
-            put(key, msg)
+            _put(session, key, msg)
             if i % 500 == 0:
                 time.sleep(0.01)
     time.sleep(0.3)
-    put(keys.TEACH_STATE, {"t": rec.t1, "recording": False, "demo_id": demo_id})
+    _put(session, keys.TEACH_STATE, {"t": rec.t1, "recording": False, "demo_id": demo_id})
 
 
-def test_service_publishes_scores_and_learns_from_labelled(zsettings, model, demos) -> None:
+def test_service_publishes_scores_and_learns_from_labelled(zsettings, model, demos, tmp_path) -> None:
     rec = demos[2]
     finals: list[dict[str, Any]] = []
-    with serving(SegmenterService(zsettings, model=model)), open_session(zsettings) as s:
+    learnt = tmp_path / "learnt.npz"
+    config = SegmenterSettings(save_learnt=learnt)
+    with serving(SegmenterService(zsettings, config, model=model)) as (svc,), open_session(zsettings) as s:
         sub = s.declare_subscriber(keys.GRAPH_FINAL, lambda x: finals.append(
             schema.decode(keys.GRAPH_FINAL, x.payload.to_bytes())))
         time.sleep(0.5)
@@ -203,7 +210,7 @@ def test_service_publishes_scores_and_learns_from_labelled(zsettings, model, dem
         labelled = {"question_id": "q1", "demo_id": "demo-a", "skill_id": sk["id"], "label": other,
                     "t_start": sk["t_start"], "t_end": sk["t_end"]}
         for msg in (labelled, labelled, {**labelled, "question_id": "q2", "demo_id": "unknown"}):
-            s.put(keys.GRAPH_LABELLED, schema.encode(keys.GRAPH_LABELLED, msg))
+            _put(s, keys.GRAPH_LABELLED, msg)
         end = time.monotonic() + 20
         while time.monotonic() < end:
             health = call(s, keys.service_health("segmenter"))
@@ -211,8 +218,11 @@ def test_service_publishes_scores_and_learns_from_labelled(zsettings, model, dem
                 break
             time.sleep(0.2)
         sub.undeclare()
-    assert health["model_updates"] == 1 and health["examples_learnt"] == 3, health  # the repeat is ignored
+    assert health["model_updates"] == 1 and health["examples_learnt"] == 3, health["counters"]  # the repeat: once
     assert health["counters"]["labelled.unknown_demo"] == 1
+    saved = load_model(learnt)  # what was learnt survives a restart with --model learnt.npz
+    assert saved.info["online_updates"] == 1
+    np.testing.assert_array_equal(saved.segment.sv, svc.model.segment.sv)
 
 
 def test_an_answer_in_the_graph_store_updates_the_segmenter(zsettings, model, demos, tmp_path) -> None:

@@ -11,7 +11,8 @@ Each contact skill in `graph/final` carries `scores` (the segment SVM's calibrat
 skills, `services.segmenter.active`) and `score` (the top one). The raw samples of the last
 `RECENT_DEMOS` demonstrations are kept; a `graph/labelled` (an answer fixed a skill's label) on one of them
 adds that span as a labelled example and refits the segment SVM on its support vectors plus it
-(`active.learn`); the next demonstration is segmented with the updated model (health: `model_updates`).
+(`active.learn`); the next demonstration is segmented with the updated model (health: `model_updates`), which
+`--save-learnt MODEL` also writes to a file after each update.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from typing import Any
 
 from services.segmenter.active import SpanLabel, learn
 from services.segmenter.core import segment_recording
-from services.segmenter.model import SegmentationModel, load_model
+from services.segmenter.model import SegmentationModel, load_model, save_model
 from services.segmenter.online import OnlineSegmenter
 from shared import keys
 from shared.recording import Recording
@@ -49,6 +50,7 @@ class SegmenterSettings:
     preroll_s: float = 2.0  # robot samples kept before the start of a demonstration is heard of
     end_grace_s: float = 1.0  # longest wait for the streams to pass the end of a demonstration
     gripper: bool = True  # the robot publishes robot/gripper (--no-gripper: taken as closed and holding)
+    save_learnt: Path | None = None  # write the model here after each update from an answer (--save-learnt)
 
 
 class _Demo:
@@ -86,10 +88,14 @@ class SegmenterService(Service):
         parser.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="segmentation model (.npz)")
         parser.add_argument("--no-gripper", action="store_true",
                             help="the robot has no gripper stream: taken as closed and holding (as CSV data)")
+        parser.add_argument("--save-learnt", type=Path, metavar="MODEL",
+                            help="write the model to MODEL after each update from an answer (start with --model "
+                                 "MODEL to keep what was learnt)")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> SegmenterService:
-        return cls(settings_from_args(args), SegmenterSettings(model=args.model, gripper=not args.no_gripper))
+        return cls(settings_from_args(args), SegmenterSettings(model=args.model, gripper=not args.no_gripper,
+                                                               save_learnt=args.save_learnt))
 
     def setup(self) -> None:
         for key in ROBOT_STREAMS:
@@ -130,6 +136,13 @@ class SegmenterService(Service):
             return
         self._learnt.append(qid)
         self.counters["model_updates"] += 1
+        if self.config.save_learnt is not None:
+            try:
+                tmp = save_model(self.model, self.config.save_learnt.with_name(self.config.save_learnt.name + ".tmp"))
+                tmp.replace(self.config.save_learnt)  # readers never see half a file
+            except OSError as e:
+                self.counters["labelled.not_saved"] += 1
+                self.log.error("the updated model could not be written to %s: %s", self.config.save_learnt, e)
         self.log.info("learnt %s for %s %.2f..%.2f s (answer %s) in %.2f s; segment SVM: %d support vectors",
                       label, demo_id, msg["t_start"], msg["t_end"], qid, time.perf_counter() - t,
                       len(self.model.segment.sv))
