@@ -78,18 +78,27 @@ def test_live_estimate_follows_pick_and_place_of_a_tool() -> None:
     assert all(m["source"] == "estimated" and len(m["com_std"]) == 3 for m in msgs)
 
 
-@pytest.mark.parametrize("keep", [300, 6])  # 6: a span forgets its middle windows (a long idle time)
-def test_tools_swapped_between_demonstrations_are_found_without_a_gripper_event(keep: int) -> None:
-    parts = [simulate_calibration(1, "gripper"), simulate_calibration(3, "gripper+camera"),
-             simulate_calibration(5, "gripper+tool-changer")]
-    starts, streams = [], {"ft": [], "pose": [], "grip": []}
-    shift = 0.0
-    for i, r in enumerate(parts):  # each continues the clock of the one before, the tool swapped in between
+def _chain(parts: list[Recording]) -> tuple[Recording, list[float]]:
+    """Recordings one after the other on one clock (the tool swapped in between), and their start times."""
+    starts, streams, states = [], {"ft": [], "pose": [], "grip": []}, []
+    for i, r in enumerate(parts):
         shift = 0.0 if i == 0 else float(streams["ft"][-1][0][-1] - r.ft_t[0]) + 0.002
         starts.append(float(r.ft_t[0]) + shift)
         for name in streams:
             streams[name].append((getattr(r, f"{name}_t") + shift, getattr(r, name)))
-    rec = Recording(*[np.concatenate([x[j] for x in streams[name]]) for name in ("ft", "pose", "grip") for j in (0, 1)])
+        states += [(t + shift, {**m, "t": t + shift}) for t, m in r.states]
+        if r.states:
+            end = float(r.ft_t[-1]) + shift
+            states.append((end, {"t": end, "recording": False, "demo_id": "x"}))
+    arrays = [np.concatenate([x[j] for x in streams[name]]) for name in ("ft", "pose", "grip") for j in (0, 1)]
+    return Recording(*arrays, states=states), starts
+
+
+@pytest.mark.parametrize("keep", [300, 6])  # 6: a span forgets its middle windows (a long idle time)
+def test_tools_swapped_between_demonstrations_are_found_without_a_gripper_event(keep: int) -> None:
+    parts = [simulate_calibration(1, "gripper"), simulate_calibration(3, "gripper+camera"),
+             simulate_calibration(5, "gripper+tool-changer")]
+    rec, starts = _chain(parts)
     est = LiveToolEstimator(REGISTRY, config=EstimatorConfig(max_span_windows=keep))
     msgs = replay(est, rec)
     firsts = [next(m for m in msgs if m["t"] >= s - 1e-9) for s in starts]
@@ -98,6 +107,19 @@ def test_tools_swapped_between_demonstrations_are_found_without_a_gripper_event(
     for m, s in zip(firsts[1:], starts[1:], strict=True):
         assert 0 <= m["t"] - s < 1.5  # found at the first still moments of the new tool
     assert abs(msgs[-1]["mass"] / parts[-1].tools[-1][1]["mass"] - 1) < 0.03
+
+
+def test_a_demonstration_started_right_after_a_tool_swap_gets_its_own_payload() -> None:
+    """The tool swapped just before the pedal (no still moment in between) and no gripper event until the
+    Pick: the demonstration's start is where the payload may change."""
+    a, b = simulate("stamping", 0, tool="gripper"), simulate("stamping", 1, tool="gripper+camera")
+    rec, starts = _chain([a, b])
+    # no grace at the start: only the demonstration's start tells the payload may have changed
+    msgs = replay(LiveToolEstimator(REGISTRY, config=EstimatorConfig(start_grace_s=0.0)), rec)
+    truth = sorted(b.tools, key=lambda x: x[0])[0][1]
+    first = next(m for m in msgs if m["t"] >= starts[1] - 0.05)
+    assert abs(first["t"] - starts[1]) < 0.05  # from the start of the demonstration on
+    assert first["name"] == "gripper+camera" and abs(first["mass"] / truth["mass"] - 1) < 0.03
 
 
 # ----- the service in the cell ------------------------------------------------------------------------

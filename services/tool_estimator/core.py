@@ -4,11 +4,12 @@ sample by sample, with payload changes, recognition, naming and the calibration 
 Samples are buffered per stream; `update()` takes the stretch every stream has passed, finds its still
 windows with the offline code (`raw_grid`, `gripper_spans`, `still_windows`), and files them into spans
 of constant payload. A span ends at a gripper event (a Pick or a Place: the fingers moved; the trembles
-of fingers settling on an object make no span of their own) or, outside demonstrations (a tool is swapped
-between them, not during one: then only a Pick or a Place changes the payload), when two consecutive still
-windows agree with each other and not with its payload (a negative apparent mass is a press, never a
-payload). The first `start_grace_s` of a demonstration count as outside it. A new payload holds from where
-the fingers closed on it, or, lighter, from where they started to open (`robot/tool`'s `t`).
+of fingers settling on an object make no span of their own), at the start of a demonstration (the tool may
+have been swapped before it), or, outside demonstrations (a tool is swapped between them, not during one:
+within one only a Pick or a Place changes the payload), when two consecutive still windows agree with each
+other and not with its payload (a negative apparent mass is a press, never a payload). The first
+`start_grace_s` of a demonstration count as outside it. A new payload holds from where the fingers closed
+on it, or, lighter, from where they started to open (`robot/tool`'s `t`).
 
 A span's payload is fitted with the sensor bias prior (a tared sensor, or the bias of the last
 calibration) and published once its mass is known well enough; a span with the same payload as the one
@@ -24,6 +25,7 @@ every later fit.
 
 from __future__ import annotations
 
+import bisect
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -99,7 +101,7 @@ class Span:
     """A stretch of constant payload: its still windows and its current estimate."""
 
     t_start: float
-    reason: str  # "start", "gripper", "change", "calibration"
+    reason: str  # "start", "gripper", "demonstration", "change", "calibration"
     t_open: float | None = None  # the start of the gripper motion that began the span (a release drops there)
     t_hold: float | None = None  # when the fingers held an object during that motion (a grasp weighs from there)
     t: list[float] = field(default_factory=list)
@@ -198,8 +200,9 @@ class LiveToolEstimator:
         self._moving = False
         self._motion_start = -np.inf
         self._holding_since = np.inf
-        #: gripper motions (start, holding since, end) not yet turned into spans
-        self._boundaries: list[tuple[float, float, float]] = []
+        #: payload boundaries not yet turned into spans, by time: (t, "gripper", motion start, holding since) at
+        #: the end of a gripper motion, (t, "demonstration", t, t) at the start of a recording
+        self._boundaries: list[tuple[float, str, float, float]] = []
         self._processed = -np.inf  # still windows are found up to here
         self._window_end = -np.inf  # the end of the last still window filed
         self.spans: list[Span] = []
@@ -230,13 +233,15 @@ class LiveToolEstimator:
         if moving and not self._moving:
             self._motion_start = prev_t if prev_t is not None else t
         if self._moving and not moving:
-            self._boundaries.append((self._motion_start, min(max(self._holding_since, self._motion_start), t), t))
+            bisect.insort(self._boundaries,
+                          (t, "gripper", self._motion_start, min(max(self._holding_since, self._motion_start), t)))
         self._moving = moving
 
     def set_recording(self, recording: bool, t: float) -> None:
         """`teach/state`: a demonstration is recorded (from robot time t on) or not."""
         if recording and not self.recording:
             self._recording_since = t
+            bisect.insort(self._boundaries, (t, "demonstration", t, t))
         self.recording = recording
 
     def _in_demonstration(self, t: float) -> bool:
@@ -280,8 +285,8 @@ class LiveToolEstimator:
             if w[0] >= start - DT - 1e-9:  # the stretch's grid may start a sample early: one may overlap
                 self._file(*w)
                 self._window_end = w[0] + STILL_WINDOW * DT
-        while self._boundaries and self._boundaries[0][2] <= limit:
-            self._gripper_span(*self._boundaries.pop(0))
+        while self._boundaries and self._boundaries[0][0] <= limit:
+            self._boundary(*self._boundaries.pop(0))
         self._processed = limit
         for s in (self._ft, self._pose, self._grip):
             s.forget_before(limit - self.config.overlap_s - 1.0)
@@ -305,14 +310,24 @@ class LiveToolEstimator:
         end = win.t + STILL_WINDOW * DT
         return [(float(t), g, w) for t, g, w, e in zip(win.t, win.gravity, win.wrench, end, strict=True) if e <= t1]
 
-    def _gripper_span(self, t_open: float, t_hold: float, t_closed: float) -> None:
-        """A gripper motion ended: a new span, unless the current one has no still moment yet (fingers
-        settling on an object, trembling: the same payload change)."""
+    def _boundary(self, t: float, kind: str, t_open: float, t_hold: float) -> None:
+        """A gripper motion ended, or a demonstration started (the tool may have been swapped before it): a
+        new span (merged back if it shows the payload before it), unless the current one has no still moment
+        yet (fingers settling on an object, trembling: the same payload change). Still windows after a
+        demonstration's start filed before it was heard of (Zenoh keeps no order across keys) move along."""
         cur = self.current
-        if cur is not None and cur.reason == "gripper" and not cur.t:
+        if cur is not None and cur.reason in ("gripper", "demonstration") and not cur.t:
             return
-        span = self._new_span(t_closed, "gripper")
-        span.t_open, span.t_hold = t_open, t_hold
+        span = self._new_span(t, kind)
+        if kind == "gripper":
+            span.t_open, span.t_hold = t_open, t_hold
+        elif cur is not None:
+            late = [i for i, tw in enumerate(cur.t) if tw >= t]
+            for i in late:
+                span.add(cur.t[i], cur.gravity[i], cur.wrench[i], self.config.max_span_windows)
+            for i in reversed(late):
+                for lst in (cur.t, cur.gravity, cur.wrench):
+                    del lst[i]
 
     def _new_span(self, t: float, reason: str) -> Span:
         span = Span(t, reason)
@@ -326,8 +341,8 @@ class LiveToolEstimator:
     def _file(self, t: float, g: np.ndarray, w: np.ndarray) -> None:
         """One new still window into the span it belongs to."""
         self.counters["windows"] += 1
-        while self._boundaries and self._boundaries[0][2] <= t:
-            self._gripper_span(*self._boundaries.pop(0))
+        while self._boundaries and self._boundaries[0][0] <= t:
+            self._boundary(*self._boundaries.pop(0))
         span = self.current or self._new_span(t, "start")
         span.add(t, g, w, self.config.max_span_windows)
         if span.load is None:
@@ -377,8 +392,8 @@ class LiveToolEstimator:
             return
         span.recognition = recognise(span.load, self.registry)
         prev = self.spans[-2] if len(self.spans) > 1 else None
-        if (prev is not None and prev.load is not None and span.reason == "gripper" and span.name is None
-                and same_payload(prev.load, span.load)):
+        if (prev is not None and prev.load is not None and span.reason in ("gripper", "demonstration")
+                and span.name is None and same_payload(prev.load, span.load)):
             # the same payload as before the gripper event (nothing grasped or nothing released): one span
             for t, g, w in zip(span.t, span.gravity, span.wrench, strict=True):
                 prev.add(t, g, w, self.config.max_span_windows)
@@ -389,7 +404,7 @@ class LiveToolEstimator:
                 prev.recognition = recognise(prev.load, self.registry)
             except NotIdentifiable:
                 pass
-        elif span.reason == "gripper" and not span.pooled:
+        elif span.reason in ("gripper", "demonstration") and not span.pooled:
             self._pool(span)
         self._calibrate_step()
 
