@@ -109,9 +109,6 @@ def test_taught_graph_executes_end_to_end(cell):
     assert health["state"] == "done" and health["learned_skills"] == KEEP
 
 
-# known timing flake on a loaded 2-core machine (about 1 run in 8 ends in an executor error in skill 2 after the
-# previous test left the robot at the ink pad); one rerun, visible in the report, until the cause is found
-@pytest.mark.flaky(reruns=1)
 def test_start_from_the_middle(cell):
     reply = _run(cell, from_index=2)
     assert reply["skills"] == KEEP - 2

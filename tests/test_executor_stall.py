@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.executor.execution import MAX_PLAN_STEP_S, Execution, Observation, RobotState
+from services.executor.execution import MAX_PLAN_STEP_S, MAX_TARGET_STEP_M, Execution, Observation, RobotState
 from services.executor.learning import contact_force
 from services.executor.offline import CONTROL_STEPS
 from services.executor.plan import plan_graph, plan_reference
@@ -67,17 +67,35 @@ def _run(stall_at: float | None) -> tuple[Execution, np.ndarray, float]:
 def test_plan_clock_advances_at_most_one_capped_step_per_update():
     limits = Limits()
     start = np.array([0.4, 0.0, 0.25, 0.0, 1.0, 0.0, 0.0])
-    plan = _descent(start, 0.12, 0.5, limits)
+    plan = _descent(start, 0.12, 1.0, limits)  # ~0.15 m/s: a capped step stays under MAX_TARGET_STEP_M
     ex = Execution([plan], limits)
     z = [ex.update(Observation(t, start, np.zeros(3), -1, 1.0))["p"][2] for t in (0.0, 0.01, 0.02, 0.02 + STALL_S)]
     assert z[2] == pytest.approx(plan.at(0.02)[0][2])
     # after the stall the plan goes on from where it was by one capped step, not by the stall's length
     assert z[3] == pytest.approx(plan.at(0.02 + MAX_PLAN_STEP_S)[0][2])
-    assert z[3] > plan.at(0.02 + STALL_S)[0][2] + 0.03
+    assert z[3] > plan.at(0.02 + STALL_S)[0][2] + 0.02
     assert ex.stalls == 1 and ex.state == "running"
     # then it follows the robot's clock again
     z4 = ex.update(Observation(0.03 + STALL_S, start, np.zeros(3), -1, 1.0))["p"][2]
     assert z4 == pytest.approx(plan.at(0.03 + MAX_PLAN_STEP_S)[0][2])
+
+
+def test_seldom_updates_slow_the_plan_instead_of_stepping_the_target_far():
+    """Updates 40 ms of robot time apart (a simulation at 4x the wall clock) on a fast descent (~0.3 m/s peak):
+    no command is further than MAX_TARGET_STEP_M from the previous one, and the plan still ends."""
+    limits = Limits()
+    start = np.array([0.4, 0.0, 0.25, 0.0, 1.0, 0.0, 0.0])
+    plan = _descent(start, 0.12, 0.5, limits)
+    ex = Execution([plan], limits)
+    ps, t = [], 0.0
+    while not ex.finished and t < 5.0:
+        cmd = ex.update(Observation(t, start, np.zeros(3), -1, 1.0))
+        ps.append(cmd["p"])
+        t += 0.04
+    steps = np.linalg.norm(np.diff(np.array(ps), axis=0), axis=1)
+    assert ex.state == "done" and steps.max() <= MAX_TARGET_STEP_M * 1.02  # a straight-line estimate per step
+    assert steps.max() > 0.9 * MAX_TARGET_STEP_M, "the cap was needed (0.3 m/s x 40 ms = 12 mm)"
+    assert ps[-1][2] == pytest.approx(plan.pose[-1, 2])
 
 
 def test_a_stalled_command_loop_does_not_jerk_the_robot_on_the_cell():

@@ -8,10 +8,11 @@ missed). `Execution.update(obs)` is called once per control period with that obs
 followed exactly, but advances at most `MAX_PLAN_STEP_S` per update: after a stall of the command loop (a
 loaded machine, a burst of late messages) the plan goes on from where it stopped instead of skipping
 ahead, so the impedance target never jumps (a jump of 6 cm after a 0.22 s stall shook the tool hard enough
-to read 28 N). It checks every command and the measured force (`safety`), waits for the gripper to settle
-in gripper skills, and queues `executor/status` events whenever the skill (or the state) changes. A stop
-holds the last commanded target (the tool comes to rest where it was going); a stop for too much force
-holds the measured pose. The live service and the offline `run_on_runner` both use it.
+to read 28 N); and no command moves the target more than `MAX_TARGET_STEP_M` from the previous one. It
+checks every command and the measured force (`safety`), waits for the gripper to settle in gripper skills,
+and queues `executor/status` events whenever the skill (or the state) changes. A stop holds the last
+commanded target (the tool comes to rest where it was going); a stop for too much force holds the measured
+pose. The live service and the offline `run_on_runner` both use it.
 """
 
 from __future__ import annotations
@@ -38,6 +39,10 @@ GRIPPER_START_S = 0.3
 #: plan time advances at most this much per update (s of robot time; normal: one control period of the
 #: robot's clock, 10-20 ms): longer gaps between updates delay the plan instead of making the target jump
 MAX_PLAN_STEP_S = 0.05
+#: a command moves the target at most this far from the previous one (m): where updates come seldom (a loaded
+#: machine, a simulation faster than the wall clock) the plan is slowed instead, since each step of the target
+#: jolts the tool (1 cm: ~5 N of inertia on the sensor; 4 cm gave 21 N and the 20 N stop in a Move)
+MAX_TARGET_STEP_M = 0.01
 #: robot/ft readings kept between two observations for the force check (500 Hz: 1 s)
 UNSEEN_FT = 500
 
@@ -230,6 +235,12 @@ class Execution:
                 return cmd
             return self._update(obs, 0.0)
         pose, wrench = plan.at(tau)
+        if self._last is not None and step > 0:
+            jump = float(np.linalg.norm(pose[:3] - self._last[0][:3]))
+            if jump > MAX_TARGET_STEP_M:
+                # the plan's path is straight over one step: go as far along it as the cap allows
+                tau = self._tau = tau - step * (1.0 - MAX_TARGET_STEP_M / jump)
+                pose, wrench = plan.at(tau)
         clock = self._clock + min(tau, plan.duration)
         if self._last is not None:
             # a command follows the previous one by a control period at least (plans meet within NEAR)

@@ -4,7 +4,8 @@ A `SkillPlan` is one skill's targets at `RATE_HZ` (time from the skill's start, 
 gripper command, the contact force allowed). `plan_skill` samples a learned skill's GMR reference and
 slows it down where it would exceed the speed limits; `plan_demo` does the same from a demonstration's
 own samples (the replay of thesis section 4.1); `transition` joins the robot's pose to a skill's start
-(lift, travel, lower when far). `plan_graph` chains them and checks the whole stream before anything moves.
+(lift, travel, lower when far). `plan_graph` chains them, keeps the contact force continuous across them,
+makes the targets lead the tool by its impedance lag, and checks the whole stream before anything moves.
 """
 
 from __future__ import annotations
@@ -28,9 +29,15 @@ FAR = 0.03
 TRANSIT_LIFT = 0.05
 #: a gap smaller than this between skills needs no transition (m)
 NEAR = 5e-4
+#: the tool follows its impedance target as a critically damped spring of this natural frequency (rad/s): the
+#: simulated cell's 800 N/m against the 1.0-1.6 kg it guides (22-28 rad/s); the tool trails a moving target
+#: by 2 / TRACK_OMEGA (~80 ms, 8 mm at 0.1 m/s) unless the targets lead it (`lead_targets`)
+TRACK_OMEGA = 25.0
 #: a contact skill whose first or last push is above this (N) eases it in or out over EASE_S (s): a
-#: person's push rises and falls in 0.1-0.35 s, it never steps
-EASE_N = 1.0
+#: person's push rises and falls in 0.1-0.35 s, it never steps. Below the contact threshold (5 N) the rest
+#: of a push ends as in the demonstration, within the neighbouring skill's first samples (easing such small
+#: rests held the tool still for 0.2 s at every Press's end, which read as a surplus Slide)
+EASE_N = 5.0
 EASE_S = 0.2
 
 
@@ -170,6 +177,22 @@ def transition(skill_index: int, label: str, start: np.ndarray, goal: np.ndarray
                      max(limits.free_force, allowed or 0.0))
 
 
+def lead_targets(plan: SkillPlan, omega: float = TRACK_OMEGA) -> SkillPlan:
+    """The plan with its positions ahead of the reference by what the impedance makes the tool trail:
+    target = x + 2 x' / w + x'' / w^2 inverts the critically damped spring x'' + 2 w x' + w^2 x = w^2 target,
+    so the tool moves along the reference, on time (it reaches a surface at the demonstrated speed, not
+    late and faster); each target is also held for a control period, half a period more lead. Still poses
+    and contacts (no motion) are unchanged."""
+    if len(plan.t) < 3:
+        return plan
+    p = plan.pose[:, :3]
+    v = np.gradient(p, plan.t, axis=0)
+    a = np.gradient(v, plan.t, axis=0)
+    pose = plan.pose.copy()
+    pose[:, :3] = p + (2.0 / omega + 0.5 / RATE_HZ) * v + a / omega ** 2
+    return replace(plan, pose=pose)
+
+
 def _eased(plan: SkillPlan, at_start: bool) -> SkillPlan:
     """The plan with its push eased in from nothing before its first target (`at_start`) or out to nothing
     after its last one, the pose held there for `EASE_S`: the force of a contact skill never steps."""
@@ -203,7 +226,8 @@ def plan_graph(skills: list[tuple[int, str, SkillPlan]], start_pose: np.ndarray,
 
     The contact force is continuous: a contact that goes on from one skill into the next is pushed through
     their transition; a contact skill that starts or ends pushing (its span cut while the person still
-    pushed) eases its push in or out at its first or last pose (`_eased`), as a person's hand does."""
+    pushed) eases its push in or out at its first or last pose (`_eased`), as a person's hand does. Every
+    plan's targets lead the tool by its impedance lag (`lead_targets`)."""
     plans = [p for _, _, p in skills]
     for k, plan in enumerate(plans):
         if plan.wrench is None:
@@ -224,6 +248,7 @@ def plan_graph(skills: list[tuple[int, str, SkillPlan]], start_pose: np.ndarray,
         else:
             move = transition(index, label, here, plan.pose[0], limits)
         for p in ([move] if move is not None else []) + [plan]:
+            p = lead_targets(p)
             what = f"skill {index} ({label}{', transition' if p.kind == 'transition' else ''})"
             check_workspace(p.pose[:, :3], limits, f"{what}: target")
             check_speeds(p.t, p.pose, limits, f"{what}: the targets would")
