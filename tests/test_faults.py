@@ -1,0 +1,320 @@
+"""Faults injected into a live cell of real processes (a router and every service, as `intap up` runs them).
+
+- each service killed with SIGKILL while the simulated person teaches, and restarted: the others notice
+  through liveliness (their health's `missing`), the system goes on teaching, and no acknowledged edit or
+  stored skill is lost;
+- the sensor stream stopping (the sim frozen with SIGSTOP) during execution: the executor stops the robot
+  (its watchdog); the delay from the last `robot/ft` to the stop is measured and reported, not asserted;
+- the sim killed in the middle of a demonstration: the segmenter closes that demonstration;
+- the router killed and restarted: every service reconnects (Zenoh clients retry their endpoint) and the cell
+  works again.
+The tests share one cell (module scope) and run in file order; together they take about two minutes.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from services.segmenter.service import DEFAULT_MODEL
+from shared import keys
+from shared.cli_main import SERVICE_CMD
+from shared.service import RemoteError, alive_services, call, subscribe_valid
+from shared.session import SessionSettings, open_session
+from tests.conftest import free_port
+
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")]
+NAMESPACE = "intap/faults"
+SERVICES = ("sim", "segmenter", "graph-store", "executor", "gui")
+#: who watches whom (Service.watch_services): the observers that must report a missing service
+OBSERVERS = {"sim": ("executor", "gui"), "graph-store": ("executor", "gui"), "segmenter": ("gui",),
+             "executor": ("gui",), "gui": ()}
+#: a short demonstration (about 10 s of wall time at --speed 2)
+TEACH = {"scenario": "stamping-incorrect", "pause": 0.3, "duration": 0.6}
+
+
+class Cell:
+    """The processes of one cell: `intap router` and each service, restartable; a client session."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.env = {**os.environ, "INTAP_CONNECT": self.endpoint, "INTAP_MODE": "client",
+                    "INTAP_NAMESPACE": NAMESPACE}
+        self.args = {"router": ["router", "--listen", self.endpoint], "sim": ["sim", "--speed", "2"],
+                     "segmenter": ["segmenter"], "graph-store": ["graph-store", "--db", str(tmp / "graph.db")],
+                     "executor": ["executor"], "gui": ["gui", "--port", str(free_port())]}
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.session: Any = None
+        self.events: list[str] = []
+
+    def start(self, name: str) -> None:
+        log = open(self.tmp / f"{name}.log", "ab")
+        self.procs[name] = subprocess.Popen([*SERVICE_CMD, "-v", *self.args[name]], env=self.env, stdout=log,
+                                            stderr=subprocess.STDOUT)
+        log.close()
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        p = self.procs[name]
+        p.send_signal(sig)
+        if sig in (signal.SIGKILL, signal.SIGTERM):
+            p.wait(15)
+        self.events.append(f"{time.monotonic():.3f} {signal.Signals(sig).name} {name}")
+
+    def alive(self) -> set[str]:
+        return set(alive_services(self.session, 0.5))
+
+    def health(self, name: str) -> dict[str, Any]:
+        return call(self.session, keys.service_health(name), timeout=3.0)
+
+    def stop_all(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGCONT)
+                p.send_signal(signal.SIGTERM)
+        for p in self.procs.values():
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+    def log_tail(self, name: str, n: int = 3000) -> str:
+        path = self.tmp / f"{name}.log"
+        return path.read_text(errors="replace")[-n:] if path.exists() else ""
+
+
+def wait(cond: Callable[[], Any], timeout: float, what: str) -> Any:
+    end = time.monotonic() + timeout
+    while True:
+        try:
+            got = cond()
+        except RemoteError:
+            got = None
+        if got:
+            return got
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+        time.sleep(0.2)
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
+    c = Cell(tmp_path_factory.mktemp("faults"))
+    try:
+        c.start("router")
+        wait(lambda: _port_open(c.endpoint), 30, "the router to listen")
+        for name in SERVICES:
+            c.start(name)
+        with open_session(SessionSettings(mode="client", connect=[c.endpoint], namespace=NAMESPACE)) as s:
+            c.session = s
+            wait(lambda: set(SERVICES) <= c.alive(), 90, "every service up")
+            yield c
+    finally:
+        c.stop_all()
+
+
+def _port_open(endpoint: str) -> bool:
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    with socket.socket() as sock:
+        return sock.connect_ex((host, int(port))) == 0
+
+
+class Teacher:
+    """Lets the simulated person demonstrate one demonstration after another (new seeds) in a thread."""
+
+    def __init__(self, cell: Cell, seed: int) -> None:
+        self.cell = cell
+        self.seed = seed
+        self.results: list[tuple[int, str]] = []  # (seed, demo_id or "error: ...")
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                reply = call(self.cell.session, keys.SIM_TEACHER, {**TEACH, "seed": self.seed}, timeout=120)
+                self.results.append((self.seed, reply["demo_id"]))
+            except RemoteError as e:
+                self.results.append((self.seed, f"error: {e}"))
+                time.sleep(0.5)
+            self.seed += 1
+
+    def __enter__(self) -> Teacher:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(150)
+
+
+def stored(cell: Cell) -> dict[str, Any]:
+    return call(cell.session, keys.GRAPH_CURRENT, timeout=5.0)
+
+
+def graph_with(cell: Cell, demo_id: str) -> dict[str, Any] | None:
+    """The stored graph if it holds skills of `demo_id`, else None."""
+    graph = stored(cell)
+    return graph if demo_id in {s["demo_id"] for s in graph["skills"]} else None
+
+
+def skill_set(graph: dict[str, Any]) -> set[tuple[str, str]]:
+    return {(s["id"], s["label"]) for s in graph["skills"]}
+
+
+def kill_and_restart(cell: Cell, name: str) -> dict[str, float]:
+    """SIGKILL `name`; check liveliness and the observers see it go and come back; return the delays (s)."""
+    t0 = time.monotonic()
+    cell.kill(name)
+    wait(lambda: name not in cell.alive(), 5, f"{name}'s liveliness token to go")
+    gone = time.monotonic() - t0
+    for obs in OBSERVERS[name]:
+        wait(lambda o=obs: name in cell.health(o)["missing"], 15, f"{obs} to report {name} missing")
+    reported = time.monotonic() - t0
+    cell.start(name)
+    wait(lambda: name in cell.alive(), 90, f"{name} to come back")
+    back = time.monotonic() - t0
+    for obs in OBSERVERS[name]:
+        wait(lambda o=obs: name not in cell.health(o)["missing"], 15, f"{obs} to see {name} back")
+    return {"token_gone_s": gone, "reported_missing_s": reported, "back_s": back}
+
+
+def test_each_service_killed_mid_teaching_and_restarted(cell: Cell, record_property: Any) -> None:
+    # a first demonstration without faults, and an acknowledged edit on it
+    reply = call(cell.session, keys.SIM_TEACHER, {**TEACH, "seed": 1}, timeout=120)
+    graph = wait(lambda: (g := stored(cell))["skills"] and g, 30, "the first demonstration stored")
+    assert {s["demo_id"] for s in graph["skills"]} == {reply["demo_id"]}
+    index = next(i for i, s in enumerate(graph["skills"]) if s["label"] == "press")
+    ack = call(cell.session, keys.edit("relabel"), {"index": index, "label": "slide", "id": "fault-edit-1"})
+    assert ack["ok"] and ack["rev"] > graph["rev"]
+    acked = stored(cell)
+    assert acked["rev"] == ack["rev"] and acked["skills"][index]["label"] == "slide"
+
+    delays = {}
+    with Teacher(cell, seed=10) as teacher:
+        wait(lambda: cell.health("segmenter")["recording"], 30, "the segmenter to record a demonstration")
+        for name in ("graph-store", "executor", "gui", "segmenter"):
+            before = stored(cell)
+            delays[name] = kill_and_restart(cell, name)
+            after = stored(cell)
+            # nothing stored is lost: every skill (id, label) there before is there after, at a rev not older
+            assert skill_set(before) <= skill_set(after) and after["rev"] >= before["rev"], name
+            assert (acked["skills"][index]["id"], "slide") in skill_set(after)
+        done = len(teacher.results)
+        wait(lambda: len(teacher.results) >= done + 1, 120, "one more demonstration after the restarts")
+    # the system went on: a demonstration that ran entirely after the last restart is stored
+    last_seed, last_demo = teacher.results[-1]
+    assert not last_demo.startswith("error"), teacher.results
+    final = wait(lambda: graph_with(cell, last_demo), 30, f"demonstration {last_demo} stored")
+    assert skill_set(acked) <= skill_set(final)
+    demos = {s["demo_id"] for s in final["skills"]}
+    record_property("kill_delays", delays)
+    record_property("demonstrations", teacher.results)
+    record_property("stored_demos", sorted(demos))
+    print(f"\nkill/restart delays: {delays}\nteaching during the faults: {teacher.results}\n"
+          f"stored demonstrations: {sorted(demos)}")
+
+
+def test_sensor_stream_stops_during_execution(cell: Cell, record_property: Any) -> None:
+    """The sim frozen mid-execution: the executor must stop the robot (hold) after its 100 ms watchdog."""
+    ft_times: list[float] = []
+    cmds: list[tuple[float, dict[str, Any]]] = []
+    status: list[tuple[float, dict[str, Any]]] = []
+    subs = [subscribe_valid(cell.session, keys.ROBOT_FT, lambda m: ft_times.append(time.monotonic())),
+            subscribe_valid(cell.session, keys.ROBOT_CMD, lambda m: cmds.append((time.monotonic(), m))),
+            subscribe_valid(cell.session, keys.EXECUTOR_STATUS, lambda m: status.append((time.monotonic(), m)))]
+    try:
+        wait(lambda: "sim" not in cell.health("executor")["missing"], 10, "the executor to see the sim")
+        call(cell.session, keys.EXECUTOR_RUN, {"from_index": 0}, timeout=10)
+        wait(lambda: cell.health("executor")["state"] == "running", 90, "the execution to run")
+        wait(lambda: len(cmds) > 20, 10, "commands to flow")
+        cell.kill("sim", signal.SIGSTOP)
+        t_stop = time.monotonic()
+        try:
+            stopped = wait(lambda: next((t for t, m in status if t > t_stop and m["state"] == "error"), None), 10,
+                           "the executor to stop on the missing stream")
+        finally:
+            cell.kill("sim", signal.SIGCONT)
+    finally:
+        for sub in subs:
+            sub.undeclare()
+    last_ft = max(t for t in ft_times if t <= stopped)
+    message = next(m for t, m in status if t == stopped).get("message", "")
+    assert "stopped answering" in message, message
+    after = [t for t, _ in cmds if t > stopped + 0.05]
+    # the hold command is the last one: nothing moves the robot after the stop
+    assert not after, f"{len(after)} robot/cmd after the stop"
+    last_cmd = max(t for t, _ in cmds)
+    delay_ms = (stopped - last_ft) * 1000
+    record_property("watchdog_delay_ms", round(delay_ms, 1))
+    print(f"\nlast robot/ft -> executor stop (status error): {delay_ms:.1f} ms; "
+          f"last robot/ft -> last robot/cmd (the hold): {(last_cmd - last_ft) * 1000:.1f} ms")
+    wait(lambda: cell.health("sim") and "sim" not in cell.health("executor")["missing"], 15, "the sim back")
+
+
+# services/segmenter/service.py has no end for a demonstration whose stream stops for good: it stays
+# `recording` forever, and the next demonstration after the sim's restart is ignored (lost), since a new
+# `teach/state` recording=true is only taken while no demonstration is open. Proposed fix (to the segmenter's
+# owner): in `on_tick`, close an open demonstration at its last sample time when no robot sample came for
+# 2 s, and in `_on_state` let a recording=true of another demo_id close the open one (as the graph store does).
+@pytest.mark.xfail(strict=True, reason="segmenter: an open demonstration whose sensor stream stopped is never "
+                   "closed, and the next one is lost (see the comment above)")
+def test_sim_killed_mid_demonstration_segmenter_closes_it(cell: Cell) -> None:
+    done: list[Any] = []
+    th = threading.Thread(target=lambda: done.append(_teach_once(cell, 40)), daemon=True)
+    th.start()
+    wait(lambda: cell.health("segmenter")["recording"], 30, "the segmenter to record")
+    killed = cell.health("segmenter")["demo_id"]
+    time.sleep(2.0)
+    cell.kill("sim")
+    th.join(30)
+    assert done and str(done[0]).startswith("error"), done
+    cell.start("sim")
+    wait(lambda: "sim" in cell.alive(), 90, "the sim to come back")
+    # the demonstration whose stream stopped for good is closed, and the next one is segmented and stored
+    wait(lambda: (h := cell.health("segmenter"))["demo_id"] != killed or not h["recording"], 10,
+         f"the segmenter to close {killed}")
+    demo = _teach_once(cell, 41)
+    assert not str(demo).startswith("error"), demo
+    wait(lambda: graph_with(cell, demo), 30, f"demonstration {demo} stored")
+
+
+def _teach_once(cell: Cell, seed: int) -> str:
+    try:
+        return call(cell.session, keys.SIM_TEACHER, {**TEACH, "seed": seed}, timeout=120)["demo_id"]
+    except RemoteError as e:
+        return f"error: {e}"
+
+
+def test_router_restarted_services_reconnect(cell: Cell, record_property: Any) -> None:
+    before = stored(cell)
+    t0 = time.monotonic()
+    cell.kill("router")
+    time.sleep(1.0)
+    cell.start("router")
+    wait(lambda: _port_open(cell.endpoint), 30, "the router to listen again")
+    wait(lambda: set(SERVICES) <= cell.alive(), 60, "every service to reconnect")
+    reconnect_s = time.monotonic() - t0
+    # the cell works again: streams, queries, health, an edit
+    got: list[float] = []
+    sub = subscribe_valid(cell.session, keys.ROBOT_FT, lambda m: got.append(m["t"]))
+    wait(lambda: len(got) > 50, 10, "robot/ft streaming again")
+    sub.undeclare()
+    assert skill_set(before) <= skill_set(stored(cell))
+    for name in SERVICES:
+        assert cell.health(name)["name"] == name
+    reply = call(cell.session, keys.edit("undo"), {"id": "fault-undo-after-router"})
+    assert reply["ok"]
+    record_property("router_reconnect_s", round(reconnect_s, 1))
+    print(f"\nrouter killed and restarted: every service back after {reconnect_s:.1f} s")
