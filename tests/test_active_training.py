@@ -109,14 +109,15 @@ def test_active_curve_runs_on_a_tiny_set(recs, tmp_path, capsys) -> None:
     write_recording(simulate("thesis-sequence", seed=34), test / "demo.mcap")
     plots = tmp_path / "plots"
     assert main(["active-curve", "--train", str(pool), "--test", str(test), "--json", "--plots", str(plots),
-                 "--repetitions", "2", "--budget", "3", "--answer-demos", "2"]) == 0
+                 "--repetitions", "2", "--budget", "3", "--answer-demos", "2", "--orders", "2"]) == 0
     report = json.loads(capsys.readouterr().out)
     for strategy in ("margin", "random"):
         curve = report["curves"][strategy]["mean"]
         assert len(curve) == 4 and all(0.0 <= v <= 1.0 for v in curve)
     assert report["labelled"][0] == report["seed_set"] >= 2
     q = report["questions"]
-    assert q["rule"] == "graph store" and q["answer_demos"] == 2 and len(q["asked_while_teaching"]) == 2
+    assert q["rule"] == "graph store" and q["answer_demos"] == 2 and q["orders"] == 2
+    assert [len(stream) for stream in q["asked_while_teaching"]] == [2, 2]
     assert q["before"]["demos"] == q["after"]["demos"] == 1
     assert 0.0 < report["calibration"]["temperature_fitted"] < 20.0
     assert (plots / "active-learning.png").stat().st_size > 20_000

@@ -446,13 +446,14 @@ def label_curve(pool_x: np.ndarray, pool_y: np.ndarray, test_x: np.ndarray, test
 
 
 def active_curve(pool: Sequence[Recording], test: Sequence[Recording], model: SegmentationModel, seed: int = 0,
-                 repetitions: int = 10, budget: int = 40, answer_demos: int = 20,
+                 repetitions: int = 10, budget: int = 40, answer_demos: int = 20, orders: int = 3,
                  rule: AskRule | None = None,
                  progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """The label-efficiency experiment (see the module text); `pool` (unlabelled, its truth answers the
     queries) and `test` (held out) are labelled recordings, `model` gives C and gamma of the segment SVM
     and is the model before learning for the question counts; `rule` asks the questions while teaching
-    (default `margin_questions`; the CLI passes the graph store's rule)."""
+    (default `margin_questions`; the CLI passes the graph store's rule); the first `answer_demos` pool
+    demonstrations are taught in `orders` orders (the updates depend on the order)."""
     t0 = time.perf_counter()
     say = progress or (lambda _: None)
     say("contact segments")
@@ -484,9 +485,14 @@ def active_curve(pool: Sequence[Recording], test: Sequence[Recording], model: Se
     say("questions before learning")
     rule = rule or margin_questions
     before_test = [_segment(r, model) for r in test]
-    learnt, stream, n_answers, answer_set = teach_stream(pool[:answer_demos], model, rule)
-    say("questions after learning")
-    after_test = [_segment(r, learnt) for r in test]
+    runs = []
+    for o in range(orders):  # the pool demonstrations taught in `orders` orders (the first: as given)
+        order = (np.arange(min(answer_demos, len(pool))) if o == 0 else
+                 np.random.default_rng([seed, o, 2]).permutation(min(answer_demos, len(pool))))
+        learnt, stream, n_answers, _ = teach_stream([pool[int(i)] for i in order], model, rule)
+        say(f"questions after learning ({o + 1}/{orders})")
+        runs.append((learnt, stream, n_answers, question_counts([_segment(r, learnt) for r in test], rule)))
+    after = {k: [r[3][k] for r in runs] for k in runs[0][3]}
     # calibration: the contact skills the given model finds in the held-out demonstrations
     calib_dec = np.concatenate([d.decision for d in before_test])
     calib_truth = [t for d in before_test for t in d.truth]
@@ -511,10 +517,14 @@ def active_curve(pool: Sequence[Recording], test: Sequence[Recording], model: Se
             "temperature_used": TEMPERATURE, "ask_margin": ASK_MARGIN,
             "margins": margin_table(calib_margin, np.array(calib_found) == np.array(calib_truth))},
         "questions": {"rule": "graph store" if rule is not margin_questions else "margin",
-                      "answer_demos": len(answer_set), "asked_while_teaching": stream, "answers": n_answers,
-                      "model_updates": int(learnt.info.get("online_updates", 0)),
-                      "examples_learnt": int(learnt.info.get("online_examples", 0)),
-                      "before": question_counts(before_test, rule), "after": question_counts(after_test, rule)},
+                      "answer_demos": min(answer_demos, len(pool)), "orders": orders,
+                      "asked_while_teaching": [r[1] for r in runs],
+                      "answers": _mean([r[2] for r in runs]),
+                      "model_updates": _mean([r[0].info.get("online_updates", 0) for r in runs]),
+                      "examples_learnt": _mean([r[0].info.get("online_examples", 0) for r in runs]),
+                      "before": question_counts(before_test, rule),
+                      "after": {k: _mean(v) for k, v in after.items()},
+                      "after_std": {k: round(float(np.std(v)), 3) for k, v in after.items()}},
         "seconds": round(time.perf_counter() - t0, 1),
     }
 
@@ -551,11 +561,13 @@ def plot_active(report: dict[str, Any], path: Path) -> Path:
                sq["questions_per_demo_before"], sq["questions_per_demo_after"],
                sq["accuracy_before"]["mean"], sq["accuracy_after"]["mean"], f"{sq['answers']['mean']:.0f}"),
               (f"given model\nfull segmenter\n{q['rule']} rule:\nlabel questions",
-               one(q["before"]["label_questions_per_demo"]), one(q["after"]["label_questions_per_demo"]),
-               *acc, str(q["answers"])),
+               one(q["before"]["label_questions_per_demo"]),
+               {"mean": q["after"]["label_questions_per_demo"], "std": q["after_std"]["label_questions_per_demo"]},
+               *acc, f"{q['answers']:.0f}"),
               (f"given model\nfull segmenter\n{q['rule']} rule:\nlabel + merge",
-               one(q["before"]["questions_per_demo"]), one(q["after"]["questions_per_demo"]), *acc,
-               str(q["answers"]))]
+               one(q["before"]["questions_per_demo"]),
+               {"mean": q["after"]["questions_per_demo"], "std": q["after_std"]["questions_per_demo"]}, *acc,
+               f"{q['answers']:.0f}")]
     x = np.arange(len(groups))
     top = 0.1
     for off, k, colour, name in ((-0.2, 1, "0.6", "before"), (0.2, 2, "tab:green", "after learning the answers")):
@@ -569,7 +581,8 @@ def plot_active(report: dict[str, Any], path: Path) -> Path:
     bx.set_xticks(x, [f"{g[0]}\n({g[5]} answers)" for g in groups], fontsize=7.5)
     bx.set_ylim(0, top * 1.45)
     bx.set_ylabel("questions per held-out demonstration")
-    bx.set_title(f"questions before / after (margin < {report['calibration']['ask_margin']})", fontsize=10)
+    bx.set_title(f"questions before / after (margin < {report['calibration']['ask_margin']}); ±1 std over\n"
+                 f"{report['repetitions']} seed sets / {q.get('orders', 1)} teaching orders", fontsize=10)
     bx.legend(fontsize=8, loc="upper right")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

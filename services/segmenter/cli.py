@@ -60,6 +60,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--budget", type=int, default=40, help="queries per run (default 40)")
     p.add_argument("--answer-demos", type=int, default=20,
                    help="pool demonstrations whose questions are answered for the before/after count (default 20)")
+    p.add_argument("--orders", type=int, default=3,
+                   help="orders in which those demonstrations are taught, the first as given (default 3)")
     p.set_defaults(func=_active_curve)
 
 
@@ -152,7 +154,7 @@ def _active_curve(args: argparse.Namespace) -> int:
 
     from services.segmenter.active import active_curve, plot_active
     from services.segmenter.evaluate import labelled
-    for name in ("repetitions", "budget", "answer_demos"):
+    for name in ("repetitions", "budget", "answer_demos", "orders"):
         if getattr(args, name) < 1:
             raise CliError(f"--{name.replace('_', '-')} must be at least 1")
     pool, test = _read_dir(args.train), _read_dir(args.test)
@@ -161,7 +163,7 @@ def _active_curve(args: argparse.Namespace) -> int:
     model = _load(args.model)
     with tqdm(desc="active learning", unit="step", leave=False) as bar:
         report = active_curve(pool, test, model, seed=args.seed, repetitions=args.repetitions, budget=args.budget,
-                              answer_demos=args.answer_demos, rule=_store_rule(),
+                              answer_demos=args.answer_demos, orders=args.orders, rule=_store_rule(),
                               progress=lambda what: (bar.set_postfix_str(what), bar.update()))
     if args.plots:
         report["plot"] = str(plot_active(report, args.plots / "active-learning.png"))
@@ -201,14 +203,17 @@ def _active_summary(r: dict[str, Any]) -> str:
                  f"{sq['accuracy_before']['mean']:.3f} -> {sq['accuracy_after']['mean']:.3f}")
     q = r["questions"]
     lines.append(f"full segmenter with the model given, {q['rule']} rule, teaching {q['answer_demos']} pool "
-                 f"demonstrations one by one ({q['answers']} answers, {q['model_updates']} updates, "
-                 f"{q['examples_learnt']} examples); "
-                 f"questions while teaching: {q['asked_while_teaching']}")
+                 f"demonstrations one by one in {q['orders']} orders (on average {q['answers']} answers, "
+                 f"{q['model_updates']} updates, {q['examples_learnt']} examples); questions while teaching, "
+                 f"first order: {q['asked_while_teaching'][0]}")
     for k in ("before", "after"):
-        v = q[k]
-        lines.append(f"  {k:6s}: per held-out demonstration {v['questions_per_demo']} questions "
-                     f"({v['label_questions_per_demo']} label), {v['margin_questions_per_demo']} by the margin "
-                     f"alone; contact label accuracy {v['contact_accuracy']:.3f} of {v['contact_skills']}")
+        v, sd = q[k], q.get(f"{k}_std", {})
+
+        def pm(name: str, v: dict[str, Any] = v, sd: dict[str, Any] = sd) -> str:
+            return f"{v[name]}" + (f" ± {sd[name]}" if name in sd else "")
+        lines.append(f"  {k:6s}: per held-out demonstration {pm('questions_per_demo')} questions "
+                     f"({pm('label_questions_per_demo')} label), {pm('margin_questions_per_demo')} by the margin "
+                     f"alone; contact label accuracy {pm('contact_accuracy')} of {v['contact_skills']}")
     lines.append(f"{r['seconds']} s")
     if "plot" in r:
         lines.append(f"plot: {r['plot']}")
