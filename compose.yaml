@@ -58,6 +58,12 @@ services:
     volumes:
       - graph-data:/data
 
+  tool-estimator:
+    <<: *intap
+    command: ["tool-estimator"]
+    environment: {<<: *env, INTAP_USER: tool-estimator}
+    secrets: [{source: tool-estimator, target: tool-estimator.password}]
+
   executor:
     <<: *intap
     command: ["executor"]
@@ -92,6 +98,7 @@ secrets:
   executor: {file: ./secrets/executor.password}
   viewer: {file: ./secrets/viewer.password}
   gui: {file: ./secrets/gui.password}
+  tool-estimator: {file: ./secrets/tool-estimator.password}
 
 volumes:
   graph-data:

@@ -29,6 +29,7 @@ SERVICES: dict[str, str] = {
     "executor": "services.executor.service:ExecutorService",
     "viewer": "services.viewer.service:ViewerService",
     "gui": "services.gui.service:GuiService",
+    "tool-estimator": "services.tool_estimator.service:ToolEstimatorService",
 }
 
 
