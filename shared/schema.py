@@ -129,6 +129,17 @@ class Schema:
         return out
 
 
+def scores_map(max_len: int = 32) -> Check:
+    """A map of names (skill ids, answer options) to scores in [0, 1]."""
+    unit = number(0.0, 1.0)
+
+    def check(v: Any, where: str) -> dict[str, float]:
+        if not isinstance(v, Mapping) or len(v) > max_len:
+            raise SchemaError(f"{where}: expected a map of at most {max_len} names to scores")
+        return {text(64)(k, f"{where} key"): unit(x, f"{where}.{k}") for k, x in v.items()}
+    return check
+
+
 TIME = number(0.0, 1e10)
 SKILL = Schema(
     {
@@ -141,20 +152,9 @@ SKILL = Schema(
         "status": one_of(*STATUSES),
         "demo_id": text(),
     },
-    optional={"score": number(), "scores": any_value, "truth": any_value},
+    optional={"score": number(0.0, 1.0), "scores": scores_map(), "truth": any_value},
 )
 SKILL_LIST = list_of(SKILL, 100_000)
-
-
-def scores_map(max_len: int = 32) -> Check:
-    """A map of names (skill ids, answer options) to scores in [0, 1]."""
-    unit = number(0.0, 1.0)
-
-    def check(v: Any, where: str) -> dict[str, float]:
-        if not isinstance(v, Mapping) or len(v) > max_len:
-            raise SchemaError(f"{where}: expected a map of at most {max_len} names to scores")
-        return {text(64)(k, f"{where} key"): unit(x, f"{where}.{k}") for k, x in v.items()}
-    return check
 
 
 #: one active-learning question (`graph/questions`); `skill_index` is -1 once its skill left the graph
