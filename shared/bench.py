@@ -36,7 +36,9 @@ class Result:
     detail: str = ""
 
 
-def collect() -> dict[str, Callable[[], Result]]:
+def collect(optional: bool = False) -> dict[str, Callable[[], Result]]:
+    """The benchmarks of every part; with `optional`, also the heavy ones a module lists in `OPTIONAL_BENCHES`
+    (run only when named with `--only`, e.g. `intap bench --only load`)."""
     benches: dict[str, Callable[[], Result]] = {}
     for name in BENCH_MODULES:
         try:
@@ -46,6 +48,8 @@ def collect() -> dict[str, Callable[[], Result]]:
                 continue
             raise
         benches.update(module.BENCHES)
+        if optional:
+            benches.update(getattr(module, "OPTIONAL_BENCHES", {}))
     return benches
 
 
@@ -58,9 +62,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    benches = collect()
+    benches = collect(optional=bool(args.list or args.only))
     if args.list:
-        print("\n".join(benches))
+        default = collect()
+        print("\n".join(n if n in default else f"{n} (optional: only with --only)" for n in benches))
         return 0
     if args.only:
         unknown = set(args.only) - set(benches)

@@ -3,11 +3,21 @@
 - `live_latency_p99`: a sensor sample published at 500 Hz -> the `graph/preliminary` that reflects it
   (its `t_data` is that sample's time or later), p99, with the segmenter service as its own process;
 - `segmenter_memory`: that process's peak resident memory (VmHWM) after segmenting the demonstration.
+- `load` (optional, `intap bench --only load`; cells from `INTAP_BENCH_CELLS`, default 10): that many cells
+  (namespaces `intap/cell0..N-1`) through one router, each a sim process streaming at 500 Hz and a segmenter
+  process, every simulated person teaching at once. Per cell: `robot/ft` samples lost (gaps in the 2 ms grid
+  of sample times as a subscriber of the router sees them) or misrouted (a time that does not follow the
+  cell's own sequence), and the latency from a sample reaching the router's subscribers to the
+  `graph/preliminary` that reflects it (its `t_data`), p99; a cell is held when nothing was lost or
+  misrouted (nor dropped by its segmenter's queue) and its p99 is within the 25 ms target.
 """
 
 from __future__ import annotations
 
+import logging
+import os
 import subprocess
+import threading
 import time
 from functools import cache
 from pathlib import Path
@@ -18,10 +28,12 @@ import numpy as np
 from shared import keys, schema
 from shared.bench import Result
 from shared.cli_main import SERVICE_CMD
-from shared.service import alive_services
+from shared.service import RemoteError, alive_services, call
 from shared.session import SessionSettings, open_session, router_settings
 
 NAMESPACE = "intap/bench"
+LATENCY_TARGET_MS = 25.0
+log = logging.getLogger(__name__)
 
 
 def _free_port() -> int:
@@ -102,5 +114,147 @@ def bench_memory() -> Result:
     return Result("segmenter_memory", rss, "MB", "<= 300 MB", rss <= 300.0, "peak RSS of the segmenter process")
 
 
+def _load_run(cells: int, scenario: str = "stamping-incorrect", timeout_s: float = 300.0) -> dict[str, Any]:
+    """Run `cells` cells (sim + segmenter processes each) through one router while every one is taught."""
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    names = [f"intap/cell{i}" for i in range(cells)]
+    procs: list[subprocess.Popen[bytes]] = []
+    # the subscriber callbacks only store what came (decoding later): a slow subscriber would make the
+    # router drop samples to it (the sims publish with congestion control DROP) and count as lost
+    samples: list[tuple[float, str, bytes]] = []
+    with open_session(router_settings([endpoint])):
+        try:
+            for i, ns in enumerate(names):
+                for service in (["sim", "--seed", str(i)], ["segmenter"]):
+                    procs.append(subprocess.Popen([*SERVICE_CMD, *service, "--connect", endpoint, "--namespace", ns],
+                                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+            settings = SessionSettings(mode="client", connect=[endpoint], namespace="")
+            with open_session(settings) as s:
+                want = {f"{ns}/service/{svc}" for ns in names for svc in ("sim", "segmenter")}
+                end = time.monotonic() + 180
+                while True:
+                    up = {str(r.ok.key_expr) for r in s.liveliness().get("intap/*/service/*", timeout=1.0)
+                          if r.ok is not None}
+                    if want <= up:
+                        break
+                    if time.monotonic() > end or any(p.poll() is not None for p in procs):
+                        raise RuntimeError(f"load: {len(want - up)} of {len(want)} services did not start")
+                    time.sleep(0.5)
+                put = samples.append
+                subs = [s.declare_subscriber(f"intap/*/{key}", lambda x: put(
+                    (time.perf_counter(), str(x.key_expr), x.payload.to_bytes())))
+                    for key in (keys.ROBOT_FT, keys.GRAPH_PRELIMINARY)]
+                before = {ns: _counters(s, ns) for ns in names}
+                replies: dict[str, str] = {}
+
+                def teach(ns: str, seed: int) -> None:
+                    try:
+                        reply = call(s, f"{ns}/{keys.SIM_TEACHER}", {"scenario": scenario, "seed": seed},
+                                     timeout=timeout_s)
+                        replies[ns] = str(reply["demo_id"])
+                    except RemoteError as e:
+                        replies[ns] = f"error: {e}"
+
+                t0 = time.perf_counter()
+                threads = [threading.Thread(target=teach, args=(ns, 100 + i)) for i, ns in enumerate(names)]
+                for th in threads:
+                    th.start()
+                for th in threads:
+                    th.join(timeout_s + 10)
+                time.sleep(2.0)
+                wall = time.perf_counter() - t0
+                after = {ns: _counters(s, ns) for ns in names}
+                for sub in subs:
+                    sub.undeclare()
+        finally:
+            for p in procs:
+                p.terminate()
+            for p in procs:
+                try:
+                    p.wait(15)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+    return {"cells": _per_cell(names, samples, before, after, replies), "wall_s": wall}
+
+
+def _counters(s: Any, ns: str) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for svc in ("sim", "segmenter"):
+        try:
+            h = call(s, f"{ns}/{keys.service_health(svc)}", timeout=5.0)
+        except RemoteError as e:
+            log.warning("load: no health from %s/%s: %s", ns, svc, e)
+            continue
+        out[svc] = h["counters"]
+    return out
+
+
+def _delta(before: dict[str, Any], after: dict[str, Any], svc: str, name: str) -> int:
+    return int(after.get(svc, {}).get(name, 0)) - int(before.get(svc, {}).get(name, 0))
+
+
+def _per_cell(names: list[str], samples: list[tuple[float, str, bytes]], before: dict[str, Any],
+              after: dict[str, Any], replies: dict[str, str]) -> list[dict[str, Any]]:
+    ft: dict[str, list[tuple[float, float]]] = {ns: [] for ns in names}  # ns -> [(t, arrival)]
+    prelim: dict[str, list[tuple[float, float]]] = {ns: [] for ns in names}  # ns -> [(t_data, arrival)]
+    for arrival, key, data in samples:
+        ns, _, rel = key.partition("/")
+        ns2, _, rel = rel.partition("/")
+        ns = f"{ns}/{ns2}"
+        if ns not in ft:
+            continue
+        try:
+            msg = schema.decode(rel, data)
+        except schema.SchemaError:
+            continue
+        if rel == keys.ROBOT_FT:
+            ft[ns].append((msg["t"], arrival))
+        elif "t_data" in msg:
+            prelim[ns].append((msg["t_data"], arrival))
+    out = []
+    for ns in names:
+        ts = np.array([t for t, _ in ft[ns]])
+        steps = np.round(np.diff(ts) / 0.002) if len(ts) > 1 else np.zeros(0)
+        lost = int(np.sum(steps[steps > 1] - 1))
+        misrouted = int(np.sum(steps <= 0))  # a time that does not follow on: another cell's, or a repeat
+        seen = {round(t, 6): a for t, a in ft[ns]}
+        lat = np.array([(a - seen[round(t, 6)]) * 1000.0 for t, a in prelim[ns] if round(t, 6) in seen])
+        p99 = float(np.percentile(lat, 99)) if len(lat) else float("nan")
+        out.append({
+            "namespace": ns, "demo": replies.get(ns, "no reply"), "ft_received": len(ts), "lost": lost,
+            "misrouted": misrouted, "updates": len(lat), "p99_ms": p99,
+            "median_ms": float(np.median(lat)) if len(lat) else float("nan"),
+            "sim_published_ft": _delta(before[ns], after[ns], "sim", f"published.{keys.ROBOT_FT}"),
+            "segmenter_received_ft": _delta(before[ns], after[ns], "segmenter", f"received.{keys.ROBOT_FT}"),
+            "segmenter_dropped": _delta(before[ns], after[ns], "segmenter", "dropped.queue_full"),
+            "sim_clock_jumps": _delta(before[ns], after[ns], "sim", "clock_jumps"),
+        })
+        r = out[-1]
+        r["held"] = (bool(len(lat)) and lost == 0 and misrouted == 0 and r["segmenter_dropped"] == 0
+                     and p99 <= LATENCY_TARGET_MS and not r["demo"].startswith(("error", "no reply")))
+    return out
+
+
+def bench_load() -> Result:
+    cells = int(os.environ.get("INTAP_BENCH_CELLS", "10"))
+    if cells < 1:
+        raise ValueError(f"INTAP_BENCH_CELLS must be at least 1, got {cells}")
+    run = _load_run(cells)
+    rows = run["cells"]
+    held = sum(r["held"] for r in rows)
+    for r in rows:
+        log.info("load %s", r)
+    p99 = [r["p99_ms"] for r in rows]
+    detail = (f"{held}/{cells} cells held (0 lost/misrouted/dropped, p99 <= {LATENCY_TARGET_MS:g} ms); lost "
+              f"{sum(r['lost'] for r in rows)}, misrouted {sum(r['misrouted'] for r in rows)} of "
+              f"{sum(r['ft_received'] for r in rows)} robot/ft; p99 per cell "
+              + " ".join(f"{v:.0f}" for v in p99) + " ms; segmenter queue drops "
+              f"{sum(r['segmenter_dropped'] for r in rows)}; sim clock jumps {sum(r['sim_clock_jumps'] for r in rows)};"
+              f" demos failed {sum(r['demo'].startswith(('error', 'no reply')) for r in rows)}")
+    return Result(f"load_{cells}_cells", float(held), "cells", f"= {cells} held", held == cells, detail)
+
+
 BENCHES = {"live_latency_p99": bench_latency, "segmenter_memory": bench_memory}
+#: heavy benchmarks run only when named with `intap bench --only`
+OPTIONAL_BENCHES = {"load": bench_load}
 
