@@ -25,6 +25,9 @@ EXECUTOR_STOP = "executor/stop"
 EXECUTOR_STATUS = "executor/status"
 SIM_TRUTH = "sim/truth"
 SIM_TEACHER = "sim/teacher"
+TOOL_CURRENT = "tool/current"  # the tool estimator's queryables
+TOOL_CALIBRATE = "tool/calibrate"
+TOOL_NAME = "tool/name"
 SERVICE = "service"  # service/<name> liveliness, service/<name>/health queryable
 
 #: the streams a recording holds, in the order they are written

@@ -21,7 +21,7 @@ from services.sensor_sim.service import SimService
 from services.sensor_sim.simulate import simulate
 from services.tool_estimator.core import EstimatorConfig, LiveToolEstimator
 from services.tool_estimator.offline import replay, simulate_calibration
-from services.tool_estimator.service import TOOL_CALIBRATE, TOOL_CURRENT, TOOL_NAME, ToolEstimatorService
+from services.tool_estimator.service import ToolEstimatorService
 from shared import keys, schema
 from shared.recording import Recording
 from shared.service import RemoteError, alive_services, call
@@ -173,9 +173,9 @@ def test_calibration_and_naming_of_an_unknown_tool_in_the_cell(zsettings, regist
         tools = Tools(s)
         tools.wait(lambda m: m["name"] == "gripper", 20)  # the idle cell's tool, recognised
         with pytest.raises(RemoteError, match="already known"):
-            call(s, TOOL_NAME, {"name": "mine"})
+            call(s, keys.TOOL_NAME, {"name": "mine"})
         out: dict[str, Any] = {}
-        th = threading.Thread(target=lambda: out.update(call(s, TOOL_CALIBRATE, {"timeout_s": 60}, timeout=70)))
+        th = threading.Thread(target=lambda: out.update(call(s, keys.TOOL_CALIBRATE, {"timeout_s": 60}, timeout=70)))
         th.start()
         time.sleep(0.3)
         call(s, keys.SIM_TEACHER, {"scenario": "calibrate", "seed": 4, "tool": "gripper+tool-changer"}, timeout=90)
@@ -184,16 +184,16 @@ def test_calibration_and_naming_of_an_unknown_tool_in_the_cell(zsettings, regist
         assert out and _within_goal(out, truth), (out, truth)
         assert out["name"] == UNKNOWN and len(out["bias"]) == 6
         with pytest.raises(RemoteError, match="already has a tool"):
-            call(s, TOOL_NAME, {"name": "gripper"})
-        reply = call(s, TOOL_NAME, {"name": "tool-changer"})
+            call(s, keys.TOOL_NAME, {"name": "gripper"})
+        reply = call(s, keys.TOOL_NAME, {"name": "tool-changer"})
         assert reply["ok"] and reply["tool"]["name"] == "tool-changer"
         assert tools.wait(lambda m: m["name"] == "tool-changer", 5)["mass"] == reply["tool"]["mass"]
         assert "tool-changer" in [t.name for t in load_registry(registry_path)]
         with pytest.raises(RemoteError, match="already known"):
-            call(s, TOOL_NAME, {"name": "again"})
+            call(s, keys.TOOL_NAME, {"name": "again"})
         with pytest.raises(RemoteError, match="timeout_s"):
-            call(s, TOOL_CALIBRATE, {"timeout_s": -1})
-        current = call(s, TOOL_CURRENT)
+            call(s, keys.TOOL_CALIBRATE, {"timeout_s": -1})
+        current = call(s, keys.TOOL_CURRENT)
         assert current["tool"]["name"] == "tool-changer" and current["calibration"]["done"]
 
 
@@ -202,10 +202,10 @@ def test_cross_check_when_the_cell_announces_its_tool(zsettings, registry_path):
             open_session(zsettings) as s:
         tools = Tools(s)
         end = time.monotonic() + 20
-        while time.monotonic() < end and "tool" not in call(s, TOOL_CURRENT):
+        while time.monotonic() < end and "tool" not in call(s, keys.TOOL_CURRENT):
             time.sleep(0.2)
         time.sleep(1.5)
-        current = call(s, TOOL_CURRENT)
+        current = call(s, keys.TOOL_CURRENT)
         assert current["mode"] == "cross-check" and current["announced"]["name"] == "gripper"
         assert current["tool"]["name"] == "gripper" and current["agreement"] < 4.3
         assert tools.got and not [m for m in tools.got if m.get("source") == "estimated"], "one publisher only"

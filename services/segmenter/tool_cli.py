@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from shared import keys
 from shared.cli import CliError
 from shared.recording import Recording
 
@@ -147,8 +148,6 @@ def _calibrate(args: argparse.Namespace) -> int:
     import threading
     import time
 
-    from services.tool_estimator.service import TOOL_CALIBRATE
-    from shared import keys
     from shared.service import RemoteError, call
     from shared.session import open_session
     if not 0 < args.timeout <= 600:
@@ -157,7 +156,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     with open_session(args) as session:
         def ask() -> None:
             try:
-                out["reply"] = call(session, TOOL_CALIBRATE, {"timeout_s": args.timeout}, timeout=args.timeout + 5)
+                out["reply"] = call(session, keys.TOOL_CALIBRATE, {"timeout_s": args.timeout}, timeout=args.timeout + 5)
             except RemoteError as e:
                 out["error"] = e.message
         th = threading.Thread(target=ask, daemon=True)
@@ -185,15 +184,13 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def _name(args: argparse.Namespace) -> int:
-    from services.tool_estimator.service import TOOL_NAME
-    r = _query(args, TOOL_NAME, {"name": args.tool_name})
+    r = _query(args, keys.TOOL_NAME, {"name": args.tool_name})
     print(f"intap: added to the registry: {_tool_line(r['tool'])}")
     return 0
 
 
 def _show(args: argparse.Namespace) -> int:
-    from services.tool_estimator.service import TOOL_CURRENT
-    r = _query(args, TOOL_CURRENT, {})
+    r = _query(args, keys.TOOL_CURRENT, {})
     if args.json:
         print(json.dumps(r))
         return 0

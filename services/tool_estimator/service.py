@@ -33,9 +33,6 @@ from shared import keys
 from shared.service import QueryError, Responder, Service
 from shared.session import SessionSettings, settings_from_args
 
-TOOL_CURRENT = "tool/current"
-TOOL_CALIBRATE = "tool/calibrate"
-TOOL_NAME = "tool/name"
 #: the cell counts as announcing its tool while its last announcement is younger than this (s, wall time)
 ANNOUNCED_GRACE_S = 3.0
 #: the estimate is announced again this often (s, wall time), for late joiners
@@ -84,9 +81,9 @@ class ToolEstimatorService(Service):
             self.subscribe(keys.ROBOT_GRIPPER, self._on_gripper)
         self.subscribe(keys.TEACH_STATE, self._on_state)
         self.subscribe(keys.ROBOT_TOOL, self._on_tool, remote_only=True)
-        self.queryable(TOOL_CURRENT, lambda args, key: self._state())
-        self.queryable(TOOL_CALIBRATE, self._on_calibrate, deferred=True)
-        self.queryable(TOOL_NAME, self._on_name)
+        self.queryable(keys.TOOL_CURRENT, lambda args, key: self._state())
+        self.queryable(keys.TOOL_CALIBRATE, self._on_calibrate, deferred=True)
+        self.queryable(keys.TOOL_NAME, self._on_name)
 
     # ---- inputs ------------------------------------------------------------------------------------------
     def _on_ft(self, msg: dict[str, Any]) -> None:
