@@ -2,9 +2,12 @@
 
 A `Service` opens one Zenoh session, declares its liveliness token `service/<name>` and a
 `service/<name>/health` queryable, and runs one worker thread: Zenoh callbacks only put the raw sample or
-query on a bounded queue (a full queue drops and counts), and the worker decodes, validates and calls the
-handlers. So handlers never run on Zenoh's threads, need no locks, and bad input is counted, logged and
-dropped in one place. SIGINT/SIGTERM stop the loop; the session is always closed.
+query on a bounded queue, and the worker decodes, validates and calls the handlers. The queue holds about
+40 s of the robot streams (3 x 500 Hz), so a worker that lags on a loaded machine catches up instead of
+losing samples; only a worker stalled for longer drops (counted as `dropped.queue_full`, logged with the
+backlog once a second; the health's `queue_max` is the longest backlog seen). So handlers never run on
+Zenoh's threads, need no locks, and bad input is counted, logged and dropped in one place. SIGINT/SIGTERM
+stop the loop; the session is always closed.
 """
 
 from __future__ import annotations
@@ -90,7 +93,9 @@ class Service:
     """Base of a service: subclass, declare subscriptions and queryables in `setup()`, run with `run()`."""
 
     name = "service"
-    queue_size = 10_000
+    #: items queued for the worker: about 40 s of robot/ft + robot/pose + robot/gripper at 500 Hz each (an item
+    #: is about 0.3 kB: some 20 MB when full); 10 000 overflowed under load (a 3 s gap in a demonstration)
+    queue_size = 60_000
     tick_period: float | None = None  # seconds between `on_tick()` calls, None for no ticks
 
     def __init__(self, settings: SessionSettings | None = None) -> None:
@@ -99,6 +104,8 @@ class Service:
         self.log = logging.getLogger(f"intap.{self.name}")
         self.session: zenoh.Session | None = None
         self._queue: queue.Queue[tuple[str, Any, Any]] = queue.Queue(self.queue_size)
+        self._queue_max = 0
+        self._dropped_logged = (0, 0.0)  # (drops reported, monotonic time of the report)
         self._subs: dict[str, _Sub] = {}
         self._query_handlers: dict[str, Callable[..., Any]] = {}
         self._deferred: set[str] = set()
@@ -229,6 +236,7 @@ class Service:
             "name": self.name,
             "uptime_s": round(time.time() - self.started, 3),
             "queue": self._queue.qsize(),
+            "queue_max": self._queue_max,
             "counters": dict(self.counters),
             "missing": self.missing(),
             **self.health_details(),
@@ -252,11 +260,23 @@ class Service:
                 item = None
             if item is not None:
                 self._guard("dispatch", self._dispatch, item)
+                self._watch_queue()
             if self.tick_period is not None and time.monotonic() >= next_tick:
                 next_tick += self.tick_period
                 if next_tick < time.monotonic() - 1.0:  # fell far behind: don't try to catch up
                     next_tick = time.monotonic() + self.tick_period
                 self._guard("tick", self.on_tick)
+
+    def _watch_queue(self) -> None:
+        """Keep the longest backlog; log new drops (at most once a second)."""
+        size = self._queue.qsize()
+        self._queue_max = max(self._queue_max, size)
+        dropped, (reported, at) = self.counters["dropped.queue_full"], self._dropped_logged
+        if dropped > reported and time.monotonic() - at >= 1.0:
+            self.log.warning("worker queue full (%d items): %d samples/queries dropped since the last report "
+                             "(%d in all); the worker lags behind its inputs", self.queue_size, dropped - reported,
+                             dropped)
+            self._dropped_logged = (dropped, time.monotonic())
 
     def drain(self, max_items: int = 100_000) -> int:
         """Handle what is queued now (for services whose tick must see the latest inputs)."""

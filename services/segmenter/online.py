@@ -18,6 +18,11 @@ the feature inputs (`features.sample_channels`) of new grid samples when a guess
 Both are the offline numbers exactly (each value depends only on its neighbours, with the same arithmetic),
 which `tests/test_segmenter_online_incremental.py` checks.
 
+Samples lost on the way (a gap of more than `resample.MAX_GAP_S` in `robot/ft` or `robot/pose`) are bridged:
+the grid samples in the gap are interpolated linearly between the samples around it, as for any spacing, and
+the gap is listed in `gaps` (the offline `check_recording` refuses such a recording unless `max_gap=None`,
+which bridges it the same way).
+
 The sensor bias is estimated from the first still moment (see `resample.estimate_bias`); until it is
 known (at most `BIAS_SEARCH_S` seconds) no semantic result is produced.
 """
@@ -44,6 +49,7 @@ from services.segmenter.features import HALF, N_CHANNELS, sample_channels, windo
 from services.segmenter.model import SegmentationModel, SvmArrays
 from services.segmenter.resample import (
     DT,
+    MAX_GAP_S,
     Grid,
     Raw,
     estimate_bias,
@@ -134,6 +140,8 @@ class OnlineSegmenter:
         self.has_gripper = has_gripper
         self._ft, self._pose, self._grip = _Rows(7), _Rows(8), _Rows(3)
         self._ends = {keys.ROBOT_FT: -math.inf, keys.ROBOT_POSE: -math.inf, keys.ROBOT_GRIPPER: -math.inf}
+        #: (key, time before, length in s) of each gap bridged in robot/ft or robot/pose, in arrival order
+        self.gaps: list[tuple[str, float, float]] = []
         self._tools: list[tuple[float, float, np.ndarray]] = []
         self._tool_arrays = (np.array([-np.inf]), np.zeros(1), np.zeros((1, 3)))  # time order, as `_raw` needs
         self._last_t = -np.inf
@@ -187,6 +195,8 @@ class OnlineSegmenter:
             raise ValueError(f"{key}: NaN or infinite value at t={row[0]}")
         if row[0] <= self._ends[key]:
             raise ValueError(f"{key}: time does not increase at t={row[0]:.4f} s")
+        if key != keys.ROBOT_GRIPPER and rows.n and row[0] - self._ends[key] > MAX_GAP_S:
+            self.gaps.append((key, self._ends[key], row[0] - self._ends[key]))
         rows.append(row)
         self._ends[key] = row[0]
 

@@ -95,7 +95,8 @@ class Signals:
         return len(self.t)
 
 
-def _check_stream(name: str, t: np.ndarray, x: np.ndarray, width: int, required: bool) -> None:
+def _check_stream(name: str, t: np.ndarray, x: np.ndarray, width: int, required: bool,
+                  max_gap: float | None = MAX_GAP_S) -> None:
     if len(t) == 0:
         if required:
             raise ValueError(f"recording has no {name} samples (channel missing or empty)")
@@ -109,22 +110,32 @@ def _check_stream(name: str, t: np.ndarray, x: np.ndarray, width: int, required:
     if np.any(dt <= 0):
         i = int(np.flatnonzero(dt <= 0)[0])
         raise ValueError(f"{name}: time does not increase at t={t[i + 1]:.4f} s (after {t[i]:.4f} s)")
-    if required and np.any(dt > MAX_GAP_S):
-        i = int(np.flatnonzero(dt > MAX_GAP_S)[0])
-        raise ValueError(f"{name}: gap of {dt[i]:.3f} s at t={t[i]:.3f} s (more than {MAX_GAP_S} s)")
+    if required and max_gap is not None and np.any(dt > max_gap):
+        i = int(np.flatnonzero(dt > max_gap)[0])
+        raise ValueError(f"{name}: gap of {dt[i]:.3f} s at t={t[i]:.3f} s (more than {max_gap:g} s)")
 
 
-def check_recording(rec: Recording) -> Raw:
+def stream_gaps(t: np.ndarray, max_gap: float = MAX_GAP_S) -> list[tuple[float, float]]:
+    """(time before, length) of each gap longer than `max_gap` between consecutive times `t`."""
+    t = np.asarray(t, float)
+    dt = np.diff(t)
+    return [(float(t[i]), float(dt[i])) for i in np.flatnonzero(dt > max_gap)]
+
+
+def check_recording(rec: Recording, max_gap: float | None = MAX_GAP_S) -> Raw:
     """Check a recording's streams and return them as arrays; raise ValueError with one line if unusable.
 
     Handled, not refused: any sample rate (resampled), no gripper data (closed and holding, section 5),
     gripper samples at any spacing (each value held until the next), no tool (mass zero, logged).
+    A gap in ft or pose longer than `max_gap` is refused; with `max_gap=None` it is bridged as any other
+    spacing (the grid samples in it interpolated linearly between the samples around it, as the online
+    segmenter does with samples lost on the way).
     """
     ft_t, ft = np.asarray(rec.ft_t, float), np.asarray(rec.ft, float)
     pose_t, pose = np.asarray(rec.pose_t, float), np.asarray(rec.pose, float)
-    _check_stream("robot/ft", ft_t, ft.reshape(len(ft_t), -1) if ft.size else ft.reshape(0, 6), 6, True)
+    _check_stream("robot/ft", ft_t, ft.reshape(len(ft_t), -1) if ft.size else ft.reshape(0, 6), 6, True, max_gap)
     _check_stream("robot/pose", pose_t, pose.reshape(len(pose_t), -1) if pose.size else pose.reshape(0, 7),
-                  7, True)
+                  7, True, max_gap)
     grip_t, grip = (np.asarray(a, float) for a in rec.gripper_or_default())
     _check_stream("robot/gripper", grip_t, grip.reshape(len(grip_t), -1), 2, False)
     qn = np.linalg.norm(pose[:, 3:], axis=1)
@@ -318,9 +329,10 @@ def signals(grid: Grid, bias: np.ndarray) -> Signals:
                    grid.width, grid.status, np.asarray(bias, float))
 
 
-def prepare(rec: Recording) -> Signals:
-    """Check, resample to 50 Hz, compensate tool weight and bias, derive: the segmentation's input."""
-    raw = check_recording(rec)
+def prepare(rec: Recording, max_gap: float | None = MAX_GAP_S) -> Signals:
+    """Check, resample to 50 Hz, compensate tool weight and bias, derive: the segmentation's input
+    (`max_gap` as in `check_recording`)."""
+    raw = check_recording(rec, max_gap)
     grid = grid_samples(raw, grid_times(raw))
     bias, when, _ = estimate_bias(grid)
     if when is None:

@@ -7,6 +7,18 @@ the recording ends the whole demonstration is solved by the combined method and 
 of a demonstration are decided by the times in `teach/state`, not by arrival: samples are kept for a
 short pre-roll before the start is heard of, and the end waits until every stream has passed it.
 
+A demonstration is never lost silently:
+- samples lost on the way (a gap over 0.25 s in `robot/ft` or `robot/pose`, e.g. a process that stalled)
+  are bridged by linear interpolation (`OnlineSegmenter.gaps`): a warning names the gap as soon as it is
+  seen, health counts `gaps_bridged`, and the demonstration is segmented and published as usual (the skills
+  next to a long gap may be off; the offline `intap segment` refuses such a recording);
+- a demonstration whose sensor stream stops (the sim died, a cable) is closed at its last sample after
+  `stream_timeout_s` (10 s) without samples (while the worker has nothing queued: a lagging worker is not a
+  stopped stream), segmented and published on `graph/final` (health: `demos_stream_stopped`); a
+  `teach/state` recording=true of another demonstration closes the open one the same way;
+- a demonstration that cannot be segmented at all (e.g. no overlap of ft and pose) is logged as an error
+  and counted (`demos_failed`); nothing is published for it.
+
 Each contact skill in `graph/final` carries `scores` (the segment SVM's calibrated scores of the contact
 skills, `services.segmenter.active`) and `score` (the top one). The raw samples of the last
 `RECENT_DEMOS` demonstrations are kept; a `graph/labelled` (an answer fixed a skill's label) on one of them
@@ -25,9 +37,10 @@ from pathlib import Path
 from typing import Any
 
 from services.segmenter.active import SpanLabel, learn
-from services.segmenter.core import segment_recording
+from services.segmenter.core import segment_signals
 from services.segmenter.model import SegmentationModel, load_model, save_model
 from services.segmenter.online import OnlineSegmenter
+from services.segmenter.resample import prepare
 from shared import keys
 from shared.recording import Recording
 from shared.service import Service
@@ -49,6 +62,9 @@ class SegmenterSettings:
     model: Path = DEFAULT_MODEL  # the trained segmentation model (--model)
     preroll_s: float = 2.0  # robot samples kept before the start of a demonstration is heard of
     end_grace_s: float = 1.0  # longest wait for the streams to pass the end of a demonstration
+    #: an open demonstration without robot samples this long is closed (--stream-timeout); a loaded machine
+    #: paused the streams of a live sim for 3-4 s, so not much less
+    stream_timeout_s: float = 10.0
     gripper: bool = True  # the robot publishes robot/gripper (--no-gripper: taken as closed and holding)
     save_learnt: Path | None = None  # write the model here after each update from an answer (--save-learnt)
 
@@ -63,6 +79,8 @@ class _Demo:
         self.ended_at = 0.0  # monotonic time the end was heard of
         self.online = OnlineSegmenter(model, has_gripper=gripper)
         self.last_t: dict[str, float] = {}
+        self.last_sample_at = time.monotonic()  # monotonic time a robot sample was last taken in
+        self.gaps_reported = 0
 
 
 class SegmenterService(Service):
@@ -78,6 +96,7 @@ class SegmenterService(Service):
             self.log.info("no gripper stream: the gripper is taken as closed and holding")
         self.demo: _Demo | None = None
         self._preroll: deque[tuple[str, dict[str, Any]]] = deque()
+        self._last_seen: dict[str, float] = {}  # per robot stream: the time of its last sample
         self._tool: dict[str, Any] | None = None
         self._finished: set[str] = set()
         self._recent: OrderedDict[str, Recording] = OrderedDict()
@@ -88,14 +107,19 @@ class SegmenterService(Service):
         parser.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="segmentation model (.npz)")
         parser.add_argument("--no-gripper", action="store_true",
                             help="the robot has no gripper stream: taken as closed and holding (as CSV data)")
+        parser.add_argument("--stream-timeout", type=float, default=SegmenterSettings.stream_timeout_s, metavar="S",
+                            help="close an open demonstration after S s without robot samples (default %(default)g)")
         parser.add_argument("--save-learnt", type=Path, metavar="MODEL",
                             help="write the model to MODEL after each update from an answer (start with --model "
                                  "MODEL to keep what was learnt)")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> SegmenterService:
+        if not args.stream_timeout > 0:
+            raise ValueError(f"--stream-timeout must be > 0, got {args.stream_timeout:g}")
         return cls(settings_from_args(args), SegmenterSettings(model=args.model, gripper=not args.no_gripper,
-                                                               save_learnt=args.save_learnt))
+                                                               save_learnt=args.save_learnt,
+                                                               stream_timeout_s=args.stream_timeout))
 
     def setup(self) -> None:
         for key in ROBOT_STREAMS:
@@ -159,6 +183,12 @@ class SegmenterService(Service):
 
     def _on_sample(self, msg: dict[str, Any]) -> None:
         key = msg.pop("_key")
+        last = self._last_seen.get(key)
+        if last is not None and msg["t"] < last:  # Zenoh keeps the order within a key: the robot's clock restarted
+            self.log.info("%s: time went back from %.3f to %.3f s (the robot restarted): pre-roll forgotten", key,
+                          last, msg["t"])
+            self._preroll.clear()
+        self._last_seen[key] = msg["t"]
         self._preroll.append((key, msg))
         while self._preroll and msg["t"] - self._preroll[0][1]["t"] > self.config.preroll_s:
             self._preroll.popleft()
@@ -169,6 +199,9 @@ class SegmenterService(Service):
     def _on_state(self, msg: dict[str, Any]) -> None:
         d = self.demo
         if msg["recording"]:
+            if d is not None and d.demo_id != msg["demo_id"] and msg["demo_id"] not in self._finished:
+                self._close_open(d, f"demonstration {msg['demo_id']} started")
+                d = self.demo
             if d is None and msg["demo_id"] not in self._finished:
                 self._start(msg["demo_id"], msg["t"])
         elif d is not None and d.demo_id == msg["demo_id"] and d.t1 is None:
@@ -193,6 +226,15 @@ class SegmenterService(Service):
             return
         if "t" in msg:
             d.last_t[key] = msg["t"]
+        if key != keys.ROBOT_TOOL:
+            d.last_sample_at = time.monotonic()
+        if len(d.online.gaps) > d.gaps_reported:
+            for name, before, gap in d.online.gaps[d.gaps_reported:]:
+                self.counters["gaps_bridged"] += 1
+                self.log.warning("demonstration %s: %s has a gap of %.3f s after t=%.3f s (samples lost on the "
+                                 "way): bridged by linear interpolation; the skills around it may be off",
+                                 d.demo_id, name, gap, before)
+            d.gaps_reported = len(d.online.gaps)
         if update is not None:
             self.publish(keys.GRAPH_PRELIMINARY, {"demo_id": d.demo_id, "rev": update.rev,
                                                   "skills": wire_skills(update.skills, d.demo_id),
@@ -201,12 +243,26 @@ class SegmenterService(Service):
     # ---- the end of a demonstration ----------------------------------------------------------------------
     def on_tick(self) -> None:
         d = self.demo
-        if d is None or d.t1 is None:
+        if d is None:
+            return
+        if d.t1 is None:
+            idle = time.monotonic() - d.last_sample_at
+            if idle > self.config.stream_timeout_s and self._queue.empty():  # queued samples: lagging, not stopped
+                self.counters["demos_stream_stopped"] += 1
+                self._close_open(d, f"no robot sample for {idle:.1f} s (the sensor stream stopped)")
             return
         streams = ROBOT_STREAMS if self.config.gripper else SENSOR_STREAMS
         passed = all(d.last_t.get(k, -1.0) >= d.t1 - 0.011 for k in streams)
         if passed or time.monotonic() - d.ended_at > self.config.end_grace_s:
             self._finish(d)
+
+    def _close_open(self, d: _Demo, why: str) -> None:
+        """End demonstration `d` without its end in `teach/state`: at its last sample, and segment it."""
+        if d.t1 is None:
+            d.t1 = max(d.last_t.values(), default=d.t0)
+            self.log.warning("demonstration %s: %s before its end was heard of: closed at its last sample "
+                             "t=%.3f s and segmented as far as it goes", d.demo_id, why, d.t1)
+        self._finish(d)
 
     def _finish(self, d: _Demo) -> None:
         self.demo = None
@@ -215,8 +271,9 @@ class SegmenterService(Service):
             rec = d.online.recording(d.t1)
             if any(t > d.t1 for t in d.last_t.values()):
                 # samples past the end arrived before teach/state said so (Zenoh keeps no order across keys):
-                # the demonstration is what lies inside its span, segmented by the same core
-                seg = segment_recording(rec, d.online.model)
+                # the demonstration is what lies inside its span, segmented by the same core (gaps bridged as
+                # online)
+                seg = segment_signals(prepare(rec, max_gap=None), d.online.model)
                 self.counters["demos_trimmed"] += 1
             else:
                 seg = d.online.finish()
@@ -231,7 +288,8 @@ class SegmenterService(Service):
                    **{k: s[k] for k in ("score", "scores") if k in s}} for s in seg.skills("combined")]
         self.publish(keys.GRAPH_FINAL, {"demo_id": d.demo_id, "skills": wire_skills(skills, d.demo_id)})
         self.counters["demos_finished"] += 1
-        self.log.info("demonstration %s: %d skills", d.demo_id, len(skills))
+        gaps = f" ({len(d.online.gaps)} gap(s) in the samples bridged)" if d.online.gaps else ""
+        self.log.info("demonstration %s: %d skills%s", d.demo_id, len(skills), gaps)
 
 
 def wire_skills(skills: list[dict[str, Any]], demo_id: str) -> list[dict[str, Any]]:

@@ -1,0 +1,207 @@
+"""The live segmenter under faults: samples lost on the way (a gap is bridged, warned about and counted, the
+demonstration is still segmented), a sensor stream that stops mid-demonstration (closed at its last sample
+after the stream timeout, or when another demonstration starts), and a worker that lags (the service queue
+holds the backlog: nothing dropped)."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from services.segmenter.core import segment_signals
+from services.segmenter.model import SegmentationModel, load_model
+from services.segmenter.online import OnlineSegmenter
+from services.segmenter.resample import check_recording, prepare
+from services.segmenter.service import DEFAULT_MODEL, SegmenterService, SegmenterSettings
+from services.sensor_sim.simulate import simulate
+from shared import keys, schema
+from shared.recording import Recording
+from shared.service import Service, call
+from shared.session import open_session
+from tests.conftest import serving
+
+pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")
+STREAMS = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.ROBOT_TOOL)
+
+
+@pytest.fixture(scope="module")
+def model() -> SegmentationModel:
+    return load_model(DEFAULT_MODEL)
+
+
+@pytest.fixture(scope="module")
+def rec() -> Recording:
+    return simulate("stamping-incorrect", 5)
+
+
+def _without(rec: Recording, t_from: float, t_to: float) -> Recording:
+    """The recording with every ft, pose and gripper sample in [t_from, t_to) lost."""
+    return Recording.from_messages([(k, m) for k, t, m in rec.messages()
+                                    if not (k in STREAMS[:3] and t_from <= t < t_to)])
+
+
+def _skills(seg: Any) -> list[tuple[str, float, float]]:
+    return [(s["label"], s["start"], s["end"]) for s in seg.skills("combined")]
+
+
+def _wire(final: dict[str, Any]) -> list[tuple[str, float, float]]:
+    return [(s["label"], s["t_start"], s["t_end"]) for s in final["skills"]]
+
+
+def _offline(svc: SegmenterService, demo_id: str) -> list[tuple[str, float, float]]:
+    """The offline segmentation (gaps bridged) of the samples the service took in for `demo_id` (on a loaded
+    machine a few more may be lost on the way than the test left out)."""
+    return _skills(segment_signals(prepare(svc._recent[demo_id], max_gap=None), svc.model))
+
+
+def test_a_gap_is_bridged_online_as_offline_with_max_gap_none(model, rec) -> None:
+    t_gap = rec.t0 + 0.6 * (rec.t1 - rec.t0)
+    holed = _without(rec, t_gap, t_gap + 1.5)
+    with pytest.raises(ValueError, match=r"robot/ft: gap of 1\.50\d s"):
+        check_recording(holed)  # the offline default: refused with one line
+    online = OnlineSegmenter(model)
+    for key, t, msg in holed.messages():
+        online.push(key, msg, t)
+    assert [(k, round(g, 2)) for k, _, g in online.gaps] == [(keys.ROBOT_FT, 1.5), (keys.ROBOT_POSE, 1.5)]
+    assert all(before < t_gap for _, before, _ in online.gaps)
+    bridged = segment_signals(prepare(holed, max_gap=None), model)
+    assert _skills(online.finish()) == _skills(bridged)
+    # without a gap nothing is listed (and online equals the offline default, as tests elsewhere check)
+    whole = OnlineSegmenter(model)
+    for key, t, msg in rec.messages():
+        whole.push(key, msg, t)
+    assert whole.gaps == []
+
+
+def _put(session: zenoh.Session, key: str, msg: dict[str, Any]) -> None:
+    session.put(key, schema.encode(key, msg), congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def _stream(session: zenoh.Session, rec: Recording, until: float = np.inf) -> None:
+    for i, (key, t, msg) in enumerate(rec.messages()):
+        if key in STREAMS and t <= until:
+            _put(session, key, msg)
+            if i % 500 == 0:
+                time.sleep(0.01)
+
+
+def _wait(cond: Any, timeout: float, what: str) -> None:
+    end = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < end, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+def _finals(session: zenoh.Session) -> tuple[list[dict[str, Any]], Any]:
+    got: list[dict[str, Any]] = []
+    sub = session.declare_subscriber(keys.GRAPH_FINAL, lambda x: got.append(
+        schema.decode(keys.GRAPH_FINAL, x.payload.to_bytes())))
+    return got, sub
+
+
+def test_service_segments_a_demonstration_with_lost_samples_and_says_so(zsettings, model, rec, caplog) -> None:
+    t_gap = rec.t0 + 0.4 * (rec.t1 - rec.t0)
+    holed = _without(rec, t_gap, t_gap + 3.0)
+    caplog.set_level(logging.WARNING, logger="intap.segmenter")
+    with serving(SegmenterService(zsettings, model=model)) as (svc,), open_session(zsettings) as s:
+        finals, sub = _finals(s)
+        time.sleep(0.5)
+        _put(s, keys.TEACH_STATE, {"t": holed.t0, "recording": True, "demo_id": "holed"})
+        time.sleep(0.3)
+        _stream(s, holed)
+        time.sleep(0.3)
+        _put(s, keys.TEACH_STATE, {"t": holed.t1, "recording": False, "demo_id": "holed"})
+        _wait(lambda: finals, 60, "graph/final")
+        health = call(s, keys.service_health("segmenter"))
+        sub.undeclare()
+    assert finals[0]["demo_id"] == "holed"
+    assert _wire(finals[0]) == _offline(svc, "holed")
+    assert health["counters"]["gaps_bridged"] >= 2 and health["counters"].get("demos_failed", 0) == 0
+    assert health["counters"].get("dropped.queue_full", 0) == 0
+    warned = [r.getMessage() for r in caplog.records if "gap of 3.0" in r.getMessage()]
+    assert len(warned) == 2 and all("bridged" in m and "holed" in m for m in warned), warned
+
+
+def test_a_stream_that_stops_closes_the_demonstration_at_its_last_sample(zsettings, model, rec) -> None:
+    cut = rec.t0 + 0.7 * (rec.t1 - rec.t0)
+    config = SegmenterSettings(stream_timeout_s=1.0)
+    with serving(SegmenterService(zsettings, config, model=model)) as (svc,), open_session(zsettings) as s:
+        finals, sub = _finals(s)
+        time.sleep(0.5)
+        _put(s, keys.TEACH_STATE, {"t": rec.t0, "recording": True, "demo_id": "stopped"})
+        time.sleep(0.3)
+        _stream(s, rec, until=cut)  # then nothing: the cell died mid-demonstration
+        _wait(lambda: finals, 30, "graph/final of the stopped demonstration")
+        health = call(s, keys.service_health("segmenter"))
+        assert not health["recording"] and health["counters"]["demos_stream_stopped"] == 1
+        # the next demonstration (another id) is taken and segmented as usual
+        _put(s, keys.TEACH_STATE, {"t": rec.t0, "recording": True, "demo_id": "next"})
+        time.sleep(0.3)
+        _stream(s, rec)
+        _put(s, keys.TEACH_STATE, {"t": rec.t1, "recording": False, "demo_id": "next"})
+        _wait(lambda: len(finals) == 2, 60, "graph/final of the next demonstration")
+        sub.undeclare()
+    assert finals[0]["demo_id"] == "stopped" and _wire(finals[0]) == _offline(svc, "stopped")
+    assert svc._recent["stopped"].ft_t[-1] == pytest.approx(cut, abs=0.01)  # closed at its last sample
+    assert finals[1]["demo_id"] == "next" and _wire(finals[1]) == _offline(svc, "next")
+
+
+def test_a_new_demonstration_closes_the_open_one(zsettings, model, rec) -> None:
+    cut = rec.t0 + 0.5 * (rec.t1 - rec.t0)
+    with serving(SegmenterService(zsettings, model=model)) as (svc,), open_session(zsettings) as s:
+        finals, sub = _finals(s)
+        time.sleep(0.5)
+        _put(s, keys.TEACH_STATE, {"t": rec.t0, "recording": True, "demo_id": "first"})
+        time.sleep(0.3)
+        _stream(s, rec, until=cut)
+        time.sleep(0.5)
+        _put(s, keys.TEACH_STATE, {"t": cut + 5.0, "recording": True, "demo_id": "second"})
+        _wait(lambda: finals, 30, "graph/final of the first demonstration")
+        health = call(s, keys.service_health("segmenter"))
+        sub.undeclare()
+    assert finals[0]["demo_id"] == "first" and _wire(finals[0]) == _offline(svc, "first")
+    assert svc._recent["first"].ft_t[-1] == pytest.approx(cut, abs=0.01)
+    assert health["recording"] and health["demo_id"] == "second"
+
+
+class _Stalling(Service):
+    """A service whose worker stalls on its first sample until `go` is set (as a loaded machine's may)."""
+
+    name = "stalling"
+
+    def __init__(self, *args: Any, go: threading.Event) -> None:
+        super().__init__(*args)
+        self.go = go
+        self.seen = 0
+
+    def setup(self) -> None:
+        self.subscribe(keys.ROBOT_FT, self._on_ft)
+
+    def _on_ft(self, msg: dict[str, Any]) -> None:
+        if not self.seen:
+            self.go.wait(60)
+        self.seen += 1
+
+
+def test_a_lagging_worker_loses_no_sample(zsettings) -> None:
+    n = 20_000  # 13 s of robot/ft + robot/pose + robot/gripper at 500 Hz each: more than the old queue held
+    sent = threading.Event()
+    svc = _Stalling(zsettings, go=sent)
+    with serving(svc), open_session(zsettings) as s:
+        pub = s.declare_publisher(keys.ROBOT_FT, congestion_control=zenoh.CongestionControl.BLOCK)
+        time.sleep(0.3)
+        for i in range(n):
+            pub.put(schema.encode(keys.ROBOT_FT, {"t": i * 0.002, "f": [0.0, 0.0, 1.0], "tau": [0.0, 0.0, 0.0]}))
+        _wait(lambda: svc._queue.qsize() >= n - 1, 30, "every sample queued")
+        sent.set()
+        _wait(lambda: svc.seen == n, 60, f"{n} samples handled")
+        health = call(s, keys.service_health("stalling"))
+    assert health["counters"].get("dropped.queue_full", 0) == 0
+    assert health["counters"]["received.robot/ft"] == n
+    assert health["queue_max"] >= n - 1  # the backlog was longer than the old queue (10 000) held
