@@ -83,9 +83,9 @@ def _put(session: zenoh.Session, key: str, msg: dict[str, Any]) -> None:
     session.put(key, schema.encode(key, msg), congestion_control=zenoh.CongestionControl.BLOCK)
 
 
-def _stream(session: zenoh.Session, rec: Recording, until: float = np.inf) -> None:
+def _stream(session: zenoh.Session, rec: Recording, until: float = np.inf, since: float = -np.inf) -> None:
     for i, (key, t, msg) in enumerate(rec.messages()):
-        if key in STREAMS and t <= until:
+        if key in STREAMS and since < t <= until:
             _put(session, key, msg)
             if i % 500 == 0:
                 time.sleep(0.01)
@@ -140,16 +140,22 @@ def test_a_stream_that_stops_closes_the_demonstration_at_its_last_sample(zsettin
         _wait(lambda: finals, 30, "graph/final of the stopped demonstration")
         health = call(s, keys.service_health("segmenter"))
         assert not health["recording"] and health["counters"]["demos_stream_stopped"] == 1
-        # the next demonstration (another id) is taken and segmented as usual
-        _put(s, keys.TEACH_STATE, {"t": rec.t0, "recording": True, "demo_id": "next"})
-        time.sleep(0.3)
-        _stream(s, rec)
+        # the cell restarts (its clock from the start again): the next demonstration is taken as usual
+        t0 = rec.t0 + 1.0
+        _stream(s, rec, until=t0 + 0.5)
+        _put(s, keys.TEACH_STATE, {"t": t0, "recording": True, "demo_id": "next"})
+        _stream(s, rec, since=t0 + 0.5)
         _put(s, keys.TEACH_STATE, {"t": rec.t1, "recording": False, "demo_id": "next"})
         _wait(lambda: len(finals) == 2, 60, "graph/final of the next demonstration")
+        health = call(s, keys.service_health("segmenter"))
         sub.undeclare()
+    assert not any(k.startswith("rejected.") for k in health["counters"]), health["counters"]
     assert finals[0]["demo_id"] == "stopped" and _wire(finals[0]) == _offline(svc, "stopped")
     assert svc._recent["stopped"].ft_t[-1] == pytest.approx(cut, abs=0.01)  # closed at its last sample
     assert finals[1]["demo_id"] == "next" and _wire(finals[1]) == _offline(svc, "next")
+    taken = svc._recent["next"].ft_t
+    assert taken[0] >= t0 and np.all(np.diff(taken) > 0)  # nothing of the stopped stream's pre-roll
+    assert len(taken) >= 0.95 * np.count_nonzero(np.asarray(rec.ft_t) >= t0)
 
 
 def test_a_new_demonstration_closes_the_open_one(zsettings, model, rec) -> None:

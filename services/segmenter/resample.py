@@ -115,13 +115,6 @@ def _check_stream(name: str, t: np.ndarray, x: np.ndarray, width: int, required:
         raise ValueError(f"{name}: gap of {dt[i]:.3f} s at t={t[i]:.3f} s (more than {max_gap:g} s)")
 
 
-def stream_gaps(t: np.ndarray, max_gap: float = MAX_GAP_S) -> list[tuple[float, float]]:
-    """(time before, length) of each gap longer than `max_gap` between consecutive times `t`."""
-    t = np.asarray(t, float)
-    dt = np.diff(t)
-    return [(float(t[i]), float(dt[i])) for i in np.flatnonzero(dt > max_gap)]
-
-
 def check_recording(rec: Recording, max_gap: float | None = MAX_GAP_S) -> Raw:
     """Check a recording's streams and return them as arrays; raise ValueError with one line if unusable.
 

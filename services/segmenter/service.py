@@ -15,7 +15,8 @@ A demonstration is never lost silently:
 - a demonstration whose sensor stream stops (the sim died, a cable) is closed at its last sample after
   `stream_timeout_s` (10 s) without samples (while the worker has nothing queued: a lagging worker is not a
   stopped stream), segmented and published on `graph/final` (health: `demos_stream_stopped`); a
-  `teach/state` recording=true of another demonstration closes the open one the same way;
+  `teach/state` recording=true of another demonstration, or a robot clock that restarts (a stream's time
+  going back), closes the open one the same way;
 - a demonstration that cannot be segmented at all (e.g. no overlap of ft and pose) is logged as an error
   and counted (`demos_failed`); nothing is published for it.
 
@@ -188,6 +189,8 @@ class SegmenterService(Service):
             self.log.info("%s: time went back from %.3f to %.3f s (the robot restarted): pre-roll forgotten", key,
                           last, msg["t"])
             self._preroll.clear()
+            if self.demo is not None:
+                self._close_open(self.demo, "the robot's clock restarted")
         self._last_seen[key] = msg["t"]
         self._preroll.append((key, msg))
         while self._preroll and msg["t"] - self._preroll[0][1]["t"] > self.config.preroll_s:
