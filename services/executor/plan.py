@@ -33,6 +33,9 @@ NEAR = 5e-4
 #: simulated cell's 800 N/m against the 1.0-1.6 kg it guides (22-28 rad/s); the tool trails a moving target
 #: by 2 / TRACK_OMEGA (~80 ms, 8 mm at 0.1 m/s) unless the targets lead it (`lead_targets`)
 TRACK_OMEGA = 25.0
+#: the targets lead the tool fully where a plan pushes less than LEAD_FREE_N, not at all above LEAD_CONTACT_N (N)
+LEAD_FREE_N = 1.0
+LEAD_CONTACT_N = 3.0
 #: a contact skill whose first or last push is above this (N) eases it in or out over EASE_S (s): a
 #: person's push rises and falls in 0.1-0.35 s, it never steps. Below the contact threshold (5 N) the rest
 #: of a push ends as in the demonstration, within the neighbouring skill's first samples (easing such small
@@ -181,15 +184,20 @@ def lead_targets(plan: SkillPlan, omega: float = TRACK_OMEGA) -> SkillPlan:
     """The plan with its positions ahead of the reference by what the impedance makes the tool trail:
     target = x + 2 x' / w + x'' / w^2 inverts the critically damped spring x'' + 2 w x' + w^2 x = w^2 target,
     so the tool moves along the reference, on time (it reaches a surface at the demonstrated speed, not
-    late and faster); each target is also held for a control period, half a period more lead. Still poses
-    and contacts (no motion) are unchanged."""
+    late and faster); each target is also held for a control period, half a period more lead. Where the plan
+    pushes (above `LEAD_FREE_N`, fading out by `LEAD_CONTACT_N`) the surface, not the spring, stops the tool:
+    no lead there (leading a set-down's stop pulled the target back and pressed 25 % too lightly)."""
     if len(plan.t) < 3:
         return plan
     p = plan.pose[:, :3]
     v = np.gradient(p, plan.t, axis=0)
     a = np.gradient(v, plan.t, axis=0)
+    lead = (2.0 / omega + 0.5 / RATE_HZ) * v + a / omega ** 2
+    if plan.wrench is not None:
+        push = np.linalg.norm(plan.wrench[:, :3], axis=1)
+        lead *= np.clip((LEAD_CONTACT_N - push) / (LEAD_CONTACT_N - LEAD_FREE_N), 0.0, 1.0)[:, None]
     pose = plan.pose.copy()
-    pose[:, :3] = p + (2.0 / omega + 0.5 / RATE_HZ) * v + a / omega ** 2
+    pose[:, :3] = p + lead
     return replace(plan, pose=pose)
 
 
