@@ -40,6 +40,7 @@ SERVICES = ("sim", "segmenter", "graph-store", "executor", "gui")
 OBSERVERS = {"sim": ("executor", "gui"), "graph-store": ("executor", "gui"), "segmenter": ("gui",),
              "executor": ("gui",), "gui": ()}
 #: a short demonstration (about 10 s of wall time at --speed 2)
+STARTED = ("running", "error")  # an execution that ran, or stopped at once
 TEACH = {"scenario": "stamping-incorrect", "pause": 0.3, "duration": 0.6}
 
 
@@ -57,6 +58,7 @@ class Cell:
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self.session: Any = None
         self.events: list[str] = []
+        self.down: dict[str, list[float]] = {}  # service -> [killed, back] monotonic times
 
     def start(self, name: str) -> None:
         log = open(self.tmp / f"{name}.log", "ab")
@@ -137,17 +139,20 @@ class Teacher:
         self.cell = cell
         self.seed = seed
         self.results: list[tuple[int, str]] = []  # (seed, demo_id or "error: ...")
+        self.spans: list[tuple[float, float]] = []  # (start, end) monotonic time of each result
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
         while not self._stop.is_set():
+            start = time.monotonic()
             try:
                 reply = call(self.cell.session, keys.SIM_TEACHER, {**TEACH, "seed": self.seed}, timeout=120)
                 self.results.append((self.seed, reply["demo_id"]))
             except RemoteError as e:
                 self.results.append((self.seed, f"error: {e}"))
                 time.sleep(0.5)
+            self.spans.append((start, time.monotonic()))
             self.seed += 1
 
     def __enter__(self) -> Teacher:
@@ -177,6 +182,7 @@ def kill_and_restart(cell: Cell, name: str) -> dict[str, float]:
     """SIGKILL `name`; check liveliness and the observers see it go and come back; return the delays (s)."""
     t0 = time.monotonic()
     cell.kill(name)
+    cell.down.setdefault(name, []).append(t0)
     wait(lambda: name not in cell.alive(), 5, f"{name}'s liveliness token to go")
     gone = time.monotonic() - t0
     for obs in OBSERVERS[name]:
@@ -185,6 +191,7 @@ def kill_and_restart(cell: Cell, name: str) -> dict[str, float]:
     cell.start(name)
     wait(lambda: name in cell.alive(), 90, f"{name} to come back")
     back = time.monotonic() - t0
+    cell.down[name].append(time.monotonic())
     for obs in OBSERVERS[name]:
         wait(lambda o=obs: name not in cell.health(o)["missing"], 15, f"{obs} to see {name} back")
     return {"token_gone_s": gone, "reported_missing_s": reported, "back_s": back}
@@ -219,33 +226,55 @@ def test_each_service_killed_mid_teaching_and_restarted(cell: Cell, record_prope
     final = wait(lambda: graph_with(cell, last_demo), 30, f"demonstration {last_demo} stored")
     assert skill_set(acked) <= skill_set(final)
     demos = {s["demo_id"] for s in final["skills"]}
+    # every demonstration taught while the segmenter ran is stored; one it was killed during is lost with its
+    # in-memory segmentation (the graph store keeps its samples until `keep_unfinished_s`)
+    killed, back = cell.down["segmenter"]
+    lost = [d for (_, d), (a, b) in zip(teacher.results, teacher.spans, strict=True) if d not in demos]
+    assert all(a < back and b > killed for (_, d), (a, b) in zip(teacher.results, teacher.spans, strict=True)
+               if d in lost), (lost, teacher.results, teacher.spans, cell.down)
+    record_property("demonstrations_lost_in_flight", lost)
     record_property("kill_delays", delays)
     record_property("demonstrations", teacher.results)
     record_property("stored_demos", sorted(demos))
     print(f"\nkill/restart delays: {delays}\nteaching during the faults: {teacher.results}\n"
-          f"stored demonstrations: {sorted(demos)}")
+          f"stored demonstrations: {sorted(demos)}; lost in flight (segmenter killed during them): {lost}")
 
 
 def test_sensor_stream_stops_during_execution(cell: Cell, record_property: Any) -> None:
-    """The sim frozen mid-execution: the executor must stop the robot (hold) after its 100 ms watchdog."""
+    """The sim frozen mid-execution: the executor must stop the robot (hold) after its 100 ms watchdog.
+
+    On a loaded machine the watchdog may also trip by itself before the freeze (a late robot/ft): such a run
+    is counted and retried, up to three times.
+    """
     ft_times: list[float] = []
     cmds: list[tuple[float, dict[str, Any]]] = []
     status: list[tuple[float, dict[str, Any]]] = []
     subs = [subscribe_valid(cell.session, keys.ROBOT_FT, lambda m: ft_times.append(time.monotonic())),
             subscribe_valid(cell.session, keys.ROBOT_CMD, lambda m: cmds.append((time.monotonic(), m))),
             subscribe_valid(cell.session, keys.EXECUTOR_STATUS, lambda m: status.append((time.monotonic(), m)))]
+    spontaneous = 0
     try:
-        wait(lambda: "sim" not in cell.health("executor")["missing"], 10, "the executor to see the sim")
-        call(cell.session, keys.EXECUTOR_RUN, {"from_index": 0}, timeout=10)
-        wait(lambda: cell.health("executor")["state"] == "running", 90, "the execution to run")
-        wait(lambda: len(cmds) > 20, 10, "commands to flow")
-        cell.kill("sim", signal.SIGSTOP)
-        t_stop = time.monotonic()
-        try:
-            stopped = wait(lambda: next((t for t, m in status if t > t_stop and m["state"] == "error"), None), 10,
-                           "the executor to stop on the missing stream")
-        finally:
-            cell.kill("sim", signal.SIGCONT)
+        for _attempt in range(3):
+            wait(lambda: not cell.health("executor")["missing"] and cell.health("executor")["state"] not in
+                 ("learning", "running"), 20, "the executor ready")
+            t_run = time.monotonic()
+            call(cell.session, keys.EXECUTOR_RUN, {"from_index": 0}, timeout=10)
+            running = wait(lambda t0=t_run: next((t for t, m in status if t > t0 and m["state"] in STARTED), None),
+                           120, "the execution to start")
+            wait(lambda t0=running: sum(t > t0 for t, _ in cmds) > 20 or status[-1][1]["state"] == "error", 10,
+                 "commands to flow")
+            if status[-1][1]["state"] != "error":
+                cell.kill("sim", signal.SIGSTOP)
+                t_stop = time.monotonic()
+                try:
+                    stopped = wait(lambda t0=t_stop: next((t for t, m in status if t > t0 and m["state"] == "error"),
+                                                        None), 10, "the executor to stop on the missing stream")
+                finally:
+                    cell.kill("sim", signal.SIGCONT)
+                break
+            spontaneous += 1  # the watchdog (or another limit) tripped before the freeze
+        else:
+            pytest.fail(f"the execution never ran long enough to freeze the sim: {[m for _, m in status][-3:]}")
     finally:
         for sub in subs:
             sub.undeclare()
@@ -258,32 +287,31 @@ def test_sensor_stream_stops_during_execution(cell: Cell, record_property: Any) 
     last_cmd = max(t for t, _ in cmds)
     delay_ms = (stopped - last_ft) * 1000
     record_property("watchdog_delay_ms", round(delay_ms, 1))
-    print(f"\nlast robot/ft -> executor stop (status error): {delay_ms:.1f} ms; "
-          f"last robot/ft -> last robot/cmd (the hold): {(last_cmd - last_ft) * 1000:.1f} ms")
+    record_property("spontaneous_stops", spontaneous)
+    print(f"\nlast robot/ft -> executor stop (status error): {delay_ms:.1f} ms; last robot/ft -> last robot/cmd "
+          f"(the hold): {(last_cmd - last_ft) * 1000:.1f} ms; spontaneous stops before the freeze: {spontaneous}")
     wait(lambda: cell.health("sim") and "sim" not in cell.health("executor")["missing"], 15, "the sim back")
 
 
-# services/segmenter/service.py has no end for a demonstration whose stream stops for good: it stays
-# `recording` forever, and the next demonstration after the sim's restart is ignored (lost), since a new
-# `teach/state` recording=true is only taken while no demonstration is open. Proposed fix (to the segmenter's
-# owner): in `on_tick`, close an open demonstration at its last sample time when no robot sample came for
-# 2 s, and in `_on_state` let a recording=true of another demo_id close the open one (as the graph store does).
-@pytest.mark.xfail(strict=True, reason="segmenter: an open demonstration whose sensor stream stopped is never "
-                   "closed, and the next one is lost (see the comment above)")
 def test_sim_killed_mid_demonstration_segmenter_closes_it(cell: Cell) -> None:
+    """The stream of a demonstration stops for good: the segmenter closes it, and the next one is stored."""
     done: list[Any] = []
     th = threading.Thread(target=lambda: done.append(_teach_once(cell, 40)), daemon=True)
     th.start()
-    wait(lambda: cell.health("segmenter")["recording"], 30, "the segmenter to record")
-    killed = cell.health("segmenter")["demo_id"]
-    time.sleep(2.0)
-    cell.kill("sim")
-    th.join(30)
-    assert done and str(done[0]).startswith("error"), done
-    cell.start("sim")
+    try:
+        wait(lambda: cell.health("segmenter")["recording"], 30, "the segmenter to record")
+        killed = cell.health("segmenter")["demo_id"]
+        time.sleep(2.0)
+        cell.kill("sim")
+    finally:
+        if cell.procs["sim"].poll() is not None:
+            cell.start("sim")
     wait(lambda: "sim" in cell.alive(), 90, "the sim to come back")
+    th.join(130)
+    assert done and str(done[0]).startswith("error"), done  # the demonstration in flight failed
     # the demonstration whose stream stopped for good is closed, and the next one is segmented and stored
-    wait(lambda: (h := cell.health("segmenter"))["demo_id"] != killed or not h["recording"], 10,
+    # (the segmenter's --stream-timeout is 10 s)
+    wait(lambda: (h := cell.health("segmenter"))["demo_id"] != killed or not h["recording"], 20,
          f"the segmenter to close {killed}")
     demo = _teach_once(cell, 41)
     assert not str(demo).startswith("error"), demo
@@ -304,7 +332,7 @@ def test_router_restarted_services_reconnect(cell: Cell, record_property: Any) -
     time.sleep(1.0)
     cell.start("router")
     wait(lambda: _port_open(cell.endpoint), 30, "the router to listen again")
-    wait(lambda: set(SERVICES) <= cell.alive(), 60, "every service to reconnect")
+    wait(lambda: set(SERVICES) <= cell.alive(), 60, "every service to reconnect")  # (the text says who not)
     reconnect_s = time.monotonic() - t0
     # the cell works again: streams, queries, health, an edit
     got: list[float] = []
@@ -314,6 +342,9 @@ def test_router_restarted_services_reconnect(cell: Cell, record_property: Any) -
     assert skill_set(before) <= skill_set(stored(cell))
     for name in SERVICES:
         assert cell.health(name)["name"] == name
+    # the watchers saw the tokens go with the router and come back: nobody reports a service missing
+    for obs in ("executor", "gui"):
+        wait(lambda o=obs: not cell.health(o)["missing"], 15, f"{obs} to see every service again")
     reply = call(cell.session, keys.edit("undo"), {"id": "fault-undo-after-router"})
     assert reply["ok"]
     record_property("router_reconnect_s", round(reconnect_s, 1))
