@@ -1,6 +1,6 @@
 """Malformed payloads on every key the services subscribe to: each is rejected, counted, and changes nothing.
 
-The sim, segmenter, graph store and executor run over a real Zenoh router; a separate session sends, on
+The sim, segmenter, graph store, executor and GUI run over a real Zenoh router; a separate session sends, on
 each key any of them subscribes to, undecodable bytes, a non-map, a map missing fields, NaN, a wrong type and
 an oversized payload. Every service must still answer its health query with one rejection counted per bad
 payload on each of its keys, and the stored graph must be untouched.
@@ -17,6 +17,8 @@ import zenoh
 
 from services.executor.service import ExecutorService
 from services.graph_store.service import GraphStoreService, StoreSettings
+from services.gui.service import GuiService
+from services.gui.web import WebSettings
 from services.segmenter.service import DEFAULT_MODEL, SegmenterService
 from services.sensor_sim.service import SimService
 from shared import keys, schema
@@ -38,6 +40,11 @@ VALID: dict[str, dict[str, Any]] = {
     keys.GRAPH_CURRENT: {"rev": 1, "skills": [SKILL]},
     keys.GRAPH_PRELIMINARY: {"demo_id": "bad", "rev": 1, "skills": [SKILL]},
     keys.EXECUTOR_STATUS: {"t": 1.0, "state": "idle"},
+    keys.GRAPH_LABELLED: {"question_id": "q", "demo_id": "bad", "skill_id": "s", "label": "press", "t_start": 0.0,
+                          "t_end": 1.0},
+    keys.GRAPH_QUESTIONS: {"id": "q", "kind": "label", "skill_index": 0, "skill_id": "s", "demo_id": "bad",
+                           "options": ["press", "slide"], "scores": {"press": 0.6, "slide": 0.4}, "state": "open",
+                           "text": "Press or Slide?"},
 }
 
 
@@ -81,7 +88,7 @@ def bad_payloads(key: str) -> list[bytes]:
 @pytest.fixture
 def services(zsettings, tmp_path):
     svcs = [SimService(zsettings), GraphStoreService(zsettings, StoreSettings(db=tmp_path / "g.db")),
-            ExecutorService(zsettings)]
+            ExecutorService(zsettings), GuiService(zsettings, WebSettings(port=0))]
     if DEFAULT_MODEL.is_file():
         svcs.append(SegmenterService(zsettings))
     with serving(*svcs):
