@@ -94,7 +94,7 @@ class Service:
 
     name = "service"
     #: items queued for the worker: about 40 s of robot/ft + robot/pose + robot/gripper at 500 Hz each (an item
-    #: is about 0.3 kB: some 20 MB when full); 10 000 overflowed under load (a 3 s gap in a demonstration)
+    #: is about 0.2 kB: some 12 MB when full); 10 000 overflowed under load (a 3 s gap in a demonstration)
     queue_size = 60_000
     tick_period: float | None = None  # seconds between `on_tick()` calls, None for no ticks
 
