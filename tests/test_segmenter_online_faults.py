@@ -211,3 +211,28 @@ def test_a_lagging_worker_loses_no_sample(zsettings) -> None:
     assert health["counters"].get("dropped.queue_full", 0) == 0
     assert health["counters"]["received.robot/ft"] == n
     assert health["queue_max"] >= n - 1  # the backlog was longer than the old queue (10 000) held
+
+
+class _TinyQueue(_Stalling):
+    name = "tiny-queue"
+    queue_size = 100
+
+
+def test_a_worker_stalled_past_its_queue_counts_and_logs_the_drops(zsettings, caplog) -> None:
+    caplog.set_level(logging.WARNING, logger="intap.tiny-queue")
+    sent = threading.Event()
+    svc = _TinyQueue(zsettings, go=sent)
+    with serving(svc), open_session(zsettings) as s:
+        pub = s.declare_publisher(keys.ROBOT_FT, congestion_control=zenoh.CongestionControl.BLOCK)
+        time.sleep(0.3)
+        for i in range(1000):
+            pub.put(schema.encode(keys.ROBOT_FT, {"t": i * 0.002, "f": [0.0, 0.0, 1.0], "tau": [0.0, 0.0, 0.0]}))
+        _wait(lambda: svc._queue.full(), 30, "the queue to fill")
+        time.sleep(0.5)
+        sent.set()
+        _wait(lambda: svc._queue.empty() and svc.seen > 1, 30, "the backlog handled")
+        health = call(s, keys.service_health("tiny-queue"))
+    dropped = health["counters"]["dropped.queue_full"]
+    assert dropped == 1000 - health["counters"]["received.robot/ft"] > 0
+    warned = [r.getMessage() for r in caplog.records if "queue full" in r.getMessage()]
+    assert warned and f"({dropped} in all)" in warned[-1], warned
