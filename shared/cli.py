@@ -37,9 +37,14 @@ class CliError(Exception):
         self.code = code
 
 
+def one_line(text: str) -> str:
+    """`text` with its control characters (newlines of an argument or a file name...) shown escaped."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, not argparse's usage dump
-        raise CliError(f"{self.prog}: {message} (see --help)")
+        raise CliError(one_line(f"{self.prog}: {message} (see --help)"))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -83,10 +88,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         return int(args.func(args) or 0)
     except CliError as e:
-        print(f"intap: {e}", file=sys.stderr)
+        text = str(e)  # a parser's own message starts with its program name ("intap graph: ...")
+        print(one_line(text if text.startswith("intap") else f"intap: {text}"), file=sys.stderr)
         return e.code
     except (ValueError, OSError) as e:
-        print(f"intap: {e}", file=sys.stderr)
+        print(one_line(f"intap: {e}"), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("intap: interrupted", file=sys.stderr)

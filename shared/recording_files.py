@@ -44,6 +44,8 @@ PROFILE = "intap"
 META_NAME = "intap"
 #: meta entries that describe one read of a file, set by the reader and never written
 READ_META = ("truncated", "rejected")
+#: the largest uncompressed chunk read (this project writes 1 MiB chunks; a larger claim is a corrupt size)
+MAX_CHUNK_BYTES = 1 << 30
 #: streams whose samples must have strictly increasing times
 SAMPLED_KEYS = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER)
 
@@ -274,6 +276,9 @@ def read_mcap_messages(path: str | os.PathLike[str]) -> McapContents:
                     if isinstance(record, Header):
                         seen_header = True
                     elif isinstance(record, Chunk):
+                        if record.uncompressed_size > MAX_CHUNK_BYTES:  # a corrupt size: never allocate it
+                            raise RecordingError(f"{path}: corrupt MCAP chunk (it claims "
+                                                 f"{record.uncompressed_size} bytes uncompressed)")
                         take(breakup_chunk(record, validate_crc=True))
                     elif isinstance(record, DataEnd | Footer):
                         continue
@@ -289,7 +294,7 @@ def read_mcap_messages(path: str | os.PathLike[str]) -> McapContents:
         raise RecordingError(f"{path}: cannot read: {e.strerror or e}") from None
     except CRCValidationError as e:
         raise RecordingError(f"{path}: corrupt MCAP file ({e})") from None
-    except (zstandard.ZstdError, RuntimeError) as e:  # lz4 raises RuntimeError for corrupt data
+    except (zstandard.ZstdError, RuntimeError, OverflowError, MemoryError) as e:  # lz4: RuntimeError
         raise RecordingError(f"{path}: corrupt MCAP chunk ({e})") from None
     except (McapError, struct.error, ValueError) as e:
         what = str(e) or type(e).__name__
