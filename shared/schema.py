@@ -197,7 +197,9 @@ SCHEMAS: dict[str, Schema] = {
     # t_data: the robot time of the newest sample the segmenter had taken in (for latency measurements)
     keys.GRAPH_PRELIMINARY: Schema({"demo_id": text(), "rev": integer(0), "skills": SKILL_LIST},
                                    optional={"t_data": TIME}, max_bytes=GRAPH),
-    keys.GRAPH_FINAL: Schema({"demo_id": text(), "skills": SKILL_LIST}, max_bytes=GRAPH),
+    # warnings: what the segmenter had to work around in this demonstration (a bridged gap, a stream that stopped)
+    keys.GRAPH_FINAL: Schema({"demo_id": text(), "skills": SKILL_LIST}, optional={"warnings": list_of(text(300), 32)},
+                             max_bytes=GRAPH),
     keys.GRAPH_CURRENT: Schema({"rev": integer(0), "skills": SKILL_LIST}, max_bytes=GRAPH),
     keys.EXECUTOR_STATUS: Schema(
         {"t": TIME, "state": one_of("idle", "learning", "running", "done", "error")},

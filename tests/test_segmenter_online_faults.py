@@ -126,6 +126,8 @@ def test_service_segments_a_demonstration_with_lost_samples_and_says_so(zsetting
     assert health["counters"].get("dropped.queue_full", 0) == 0
     warned = [r.getMessage() for r in caplog.records if "gap of 3.0" in r.getMessage()]
     assert len(warned) == 2 and all("bridged" in m and "holed" in m for m in warned), warned
+    said = finals[0]["warnings"]  # and graph/final says it too (the store and the page can show it)
+    assert len(said) == 2 and all("gap of 3.0" in w and "bridged" in w for w in said), said
 
 
 def test_a_stream_that_stops_closes_the_demonstration_at_its_last_sample(zsettings, model, rec) -> None:
@@ -151,6 +153,8 @@ def test_a_stream_that_stops_closes_the_demonstration_at_its_last_sample(zsettin
         sub.undeclare()
     assert not any(k.startswith("rejected.") for k in health["counters"]), health["counters"]
     assert finals[0]["demo_id"] == "stopped" and _wire(finals[0]) == _offline(svc, "stopped")
+    assert any("sensor stream stopped" in w for w in finals[0]["warnings"]), finals[0]
+    assert "warnings" not in finals[1]
     assert svc._recent["stopped"].ft_t[-1] == pytest.approx(cut, abs=0.01)  # closed at its last sample
     assert finals[1]["demo_id"] == "next" and _wire(finals[1]) == _offline(svc, "next")
     taken = svc._recent["next"].ft_t

@@ -82,6 +82,8 @@ class _Demo:
         self.last_t: dict[str, float] = {}
         self.last_sample_at = time.monotonic()  # monotonic time a robot sample was last taken in
         self.gaps_reported = 0
+        self.retro_tool = False  # an estimated tool arrived that holds from a time already taken in
+        self.warnings: list[str] = []  # said in graph/final: what had to be worked around
 
 
 class SegmenterService(Service):
@@ -179,8 +181,13 @@ class SegmenterService(Service):
                 k: self._tool.get(k) for k in ("name", "mass", "com")}:
             return  # the periodic re-announcement of the same tool
         self._tool = msg
-        if self.demo is not None and self.demo.t1 is None:
-            self._push(self.demo, keys.ROBOT_TOOL, msg, msg.get("t", self.demo.last_t.get(keys.ROBOT_FT, 0.0)))
+        d = self.demo
+        if d is not None and d.t1 is None:
+            t_ft = d.last_t.get(keys.ROBOT_FT, 0.0)
+            # an estimate holds from where its payload changed, usually before now: the online grid can only
+            # use it from here on, so the final graph is segmented again with it in place (services/tool_estimator)
+            d.retro_tool |= msg.get("source") == "estimated" and msg.get("t", t_ft) < t_ft
+            self._push(d, keys.ROBOT_TOOL, msg, msg.get("t", t_ft))
 
     def _on_sample(self, msg: dict[str, Any]) -> None:
         key = msg.pop("_key")
@@ -265,6 +272,7 @@ class SegmenterService(Service):
             d.t1 = max(d.last_t.values(), default=d.t0)
             self.log.warning("demonstration %s: %s before its end was heard of: closed at its last sample "
                              "t=%.3f s and segmented as far as it goes", d.demo_id, why, d.t1)
+            d.warnings.append(f"closed at its last sample t={d.t1:.3f} s: {why}"[:300])
         self._finish(d)
 
     def _finish(self, d: _Demo) -> None:
@@ -272,12 +280,13 @@ class SegmenterService(Service):
         self._finished.add(d.demo_id)
         try:
             rec = d.online.recording(d.t1)
-            if any(t > d.t1 for t in d.last_t.values()):
-                # samples past the end arrived before teach/state said so (Zenoh keeps no order across keys):
+            if d.retro_tool or any(t > d.t1 for t in d.last_t.values()):
+                # samples past the end arrived before teach/state said so (Zenoh keeps no order across keys),
+                # or an estimated tool that holds from the past (retro_tool):
                 # the demonstration is what lies inside its span, segmented by the same core (gaps bridged as
                 # online)
                 seg = segment_signals(prepare(rec, max_gap=None), d.online.model)
-                self.counters["demos_trimmed"] += 1
+                self.counters["demos_retro_tool" if d.retro_tool else "demos_trimmed"] += 1
             else:
                 seg = d.online.finish()
         except ValueError as e:
@@ -289,7 +298,10 @@ class SegmenterService(Service):
             self._recent.popitem(last=False)
         skills = [{"label": s["label"], "t_start": s["start"], "t_end": s["end"], "status": "final",
                    **{k: s[k] for k in ("score", "scores") if k in s}} for s in seg.skills("combined")]
-        self.publish(keys.GRAPH_FINAL, {"demo_id": d.demo_id, "skills": wire_skills(skills, d.demo_id)})
+        warnings = d.warnings + [f"{name} had a gap of {gap:.3f} s after t={before:.3f} s, bridged by linear "
+                                 f"interpolation" for name, before, gap in d.online.gaps]
+        final = {"demo_id": d.demo_id, "skills": wire_skills(skills, d.demo_id)}
+        self.publish(keys.GRAPH_FINAL, {**final, "warnings": warnings[:32]} if warnings else final)
         self.counters["demos_finished"] += 1
         gaps = f" ({len(d.online.gaps)} gap(s) in the samples bridged)" if d.online.gaps else ""
         self.log.info("demonstration %s: %d skills%s", d.demo_id, len(skills), gaps)
