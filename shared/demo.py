@@ -82,7 +82,7 @@ class Demo:
         for log in self.logs:
             log.close()
 
-    def wait_alive(self, session: Any, names: list[str], timeout: float = 60.0) -> None:
+    def wait_alive(self, session: Any, names: list[str], timeout: float = 180.0) -> None:
         end = time.monotonic() + timeout
         while True:
             alive = set(alive_services(session, 0.5))
