@@ -1,10 +1,14 @@
-"""The segment pool of algorithm 2 (the example of thesis fig. 3.5), greedy selection and merging."""
+"""The segment pool of algorithm 2 (the example of thesis fig. 3.5), greedy and best-tiling selection, merging."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from services.segmenter.combined import (
+    Scorer,
+    best_tiling,
+    combine_interval,
     greedy_select,
     keyframes,
     merge_short,
@@ -12,7 +16,7 @@ from services.segmenter.combined import (
     segment_pool,
 )
 from services.segmenter.semantic import Segment
-from shared.skills import CONTACT, MOVE, PRESS, SLIDE
+from shared.skills import CONTACT, MOVE, PEG_IN_HOLE, PRESS, SLIDE
 
 
 def test_pool_of_fig_3_5() -> None:
@@ -57,3 +61,50 @@ def test_merge_short() -> None:
 def test_runs() -> None:
     expected = [Segment(5, 7, "a"), Segment(7, 8, "b"), Segment(8, 9, "a")]
     assert runs(["a", "a", "b", "a"], offset=5) == expected
+
+
+CLASSES = (MOVE, PRESS, SLIDE, PEG_IN_HOLE)
+
+
+def _scorer(table: dict[tuple[int, int], list[float]]) -> Scorer:
+    return lambda spans: np.array([table[s] for s in spans])
+
+
+def test_tiling_keeps_a_whole_skill_over_its_textbook_first_part() -> None:
+    """A Slide's press-down (0.4 s, looks like a Press: it scores higher as a Press than the whole Slide
+    scores as a Slide) before its sliding part: greedy best-first takes the Press fragment, the best
+    tiling the whole Slide, which explains its 100 samples better than the two parts do."""
+    sem = [Segment(0, 100, CONTACT)]
+    dd = [Segment(0, 20, PRESS), Segment(20, 100, SLIDE)]
+    table = {(0, 20): [0.0, 5.3, 4.0, 1.0], (20, 100): [0.0, 3.0, 5.2, 1.0], (0, 100): [0.0, 4.0, 5.25, 1.0]}
+    greedy = combine_interval(sem, dd, 0, 100, _scorer(table), CLASSES, 20, selection="greedy")
+    assert greedy == [Segment(0, 20, PRESS), Segment(20, 100, SLIDE)]
+    assert combine_interval(sem, dd, 0, 100, _scorer(table), CLASSES, 20, selection="tiling") == [
+        Segment(0, 100, SLIDE)]
+
+
+def test_tiling_keeps_a_real_press_before_a_slide() -> None:
+    """A Press held for 1.5 s, then a Slide in the same contact: their union is neither (it scores low as
+    both), so the tiling keeps the two skills."""
+    sem = [Segment(0, 200, CONTACT)]
+    dd = [Segment(0, 75, PRESS), Segment(75, 200, SLIDE)]
+    table = {(0, 75): [0.0, 5.3, 4.0, 1.0], (75, 200): [0.0, 3.0, 5.2, 1.0], (0, 200): [0.0, 4.2, 4.6, 1.0]}
+    assert combine_interval(sem, dd, 0, 200, _scorer(table), CLASSES, 20, selection="tiling") == [
+        Segment(0, 75, PRESS), Segment(75, 200, SLIDE)]
+
+
+def test_best_tiling_maximises_the_summed_per_sample_score() -> None:
+    pool = [Segment(0, 10, MOVE), Segment(0, 30, MOVE), Segment(10, 30, PRESS), Segment(10, 20, PRESS),
+            Segment(20, 30, SLIDE)]
+    scores = np.array([[1.0, 0, 0, 0], [0.9, 0, 0, 0], [0, 2.0, 0, 0], [0, 3.0, 0, 0], [0, 0, 0.5, 0]])
+    # 10*1 + 20*2 = 50 beats 30*0.9 = 27 and 10*1 + 10*3 + 10*0.5 = 45
+    assert best_tiling(pool, scores, CLASSES, 0, 30) == [Segment(0, 10, MOVE), Segment(10, 30, PRESS)]
+    scores[1, 0] = 2.0  # now the one long Move: 60
+    assert best_tiling(pool, scores, CLASSES, 0, 30) == [Segment(0, 30, MOVE)]
+    scores[1, 0] = -np.inf  # forbidden (the semantic gate): never taken
+    assert Segment(0, 30, MOVE) not in best_tiling(pool, scores, CLASSES, 0, 30)
+    with pytest.raises(ValueError, match="does not tile"):
+        best_tiling(pool[:2], scores[:2], CLASSES, 0, 40)
+    with pytest.raises(ValueError, match="unknown selection"):
+        combine_interval([Segment(0, 30, MOVE)], [Segment(0, 30, MOVE)], 0, 30, lambda s: np.zeros((len(s), 4)),
+                         CLASSES, 20, selection="best")

@@ -11,15 +11,16 @@ from sklearn.preprocessing import StandardScaler
 from sklearn.svm import SVC
 
 from services.segmenter import model as mdl
+from services.segmenter.features import feature_names
 
 
-def _fit(n_classes: int, seed: int = 0) -> tuple[Pipeline, np.ndarray]:
+def _fit(n_classes: int, seed: int = 0, width: int = 5) -> tuple[Pipeline, np.ndarray]:
     rng = np.random.default_rng(seed)
-    x = rng.normal(size=(240, 5))
+    x = rng.normal(size=(240, width))
     y = np.array(list("abcdef"[:n_classes]))[rng.integers(0, n_classes, 240)]
     x[:, 0] += (y == "a") * 2.0
     pipe = Pipeline([("scale", StandardScaler()), ("svc", SVC(C=3.0, gamma=0.2))]).fit(x, y)
-    return pipe, rng.normal(size=(40, 5))
+    return pipe, rng.normal(size=(40, width))
 
 
 @pytest.mark.parametrize("n_classes", [2, 3, 6])
@@ -35,10 +36,19 @@ def test_decisions_equal_sklearn(n_classes: int) -> None:
     assert arrays.classes == tuple(pipe.classes_)
 
 
-def _model() -> mdl.SegmentationModel:
-    pipe, _ = _fit(3)
+def _model(variant: str = "thesis", names: list[str] | None = None) -> mdl.SegmentationModel:
+    names = feature_names(variant) if names is None else names
+    pipe, _ = _fit(3, width=len(names))
     svm = mdl.SvmArrays.from_pipeline(pipe)
-    return mdl.SegmentationModel(svm, svm, "thesis", ["f0", "f1", "f2", "f3", "f4"], {"note": "test"})
+    return mdl.SegmentationModel(svm, svm, variant, names, {"note": "test"})
+
+
+def test_features_of_another_version_refused(tmp_path) -> None:
+    """A model whose features are not this version's (e.g. a directional model from before the last two
+    directional features) is refused with a clear message, not evaluated with shifted columns."""
+    path = mdl.save_model(_model("directional", feature_names("directional")[:-2]), tmp_path / "m.npz")
+    with pytest.raises(ValueError, match="features are not this version's; retrain"):
+        mdl.load_model(path)
 
 
 def test_save_load_and_version_refusal(tmp_path) -> None:

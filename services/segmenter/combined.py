@@ -17,6 +17,7 @@ from services.segmenter.semantic import Segment
 from shared.skills import CONTACT, GRIPPER_SKILLS, MOVE, is_contact
 
 GATES = ("none", "contact", "both")
+SELECTIONS = ("greedy", "tiling")
 #: scores (n_segments, n_classes) of [start, end) index pairs
 Scorer = Callable[[list[tuple[int, int]]], np.ndarray]
 
@@ -92,6 +93,39 @@ def greedy_select(pool: Sequence[Segment], scores: np.ndarray, classes: Sequence
     return sorted(taken)
 
 
+def best_tiling(pool: Sequence[Segment], scores: np.ndarray, classes: Sequence[str], a: int,
+                b: int) -> list[Segment]:
+    """The tiling of [a, b) by pool segments whose summed per-sample score is the highest: each segment
+    counts its best class's score once per sample it covers (dynamic programming over the segments' ends).
+
+    The greedy selection takes the single best-scoring segment first, whatever its length, so a short part
+    that looks like a textbook skill (the press-down before a Slide or a Peg-in-hole: a Press) wins over the
+    whole skill it belongs to, which scores a little lower. Here the whole skill wins when, sample for
+    sample, it explains the interval better than its parts do; a Press that really precedes a Slide in the
+    same contact stays, because the union of both scores worse as either. Raises ValueError when the pool
+    does not tile [a, b) (every keyframe's segment to the next keyframe is in an algorithm-2 pool)."""
+    best = np.argmax(scores, axis=1) if len(pool) else np.zeros(0, int)
+    value = scores[np.arange(len(pool)), best] if len(pool) else np.zeros(0)
+    total: dict[int, float] = {a: 0.0}
+    back: dict[int, int] = {}
+    for k in sorted(range(len(pool)), key=lambda i: (pool[i].end, pool[i].start)):
+        s = pool[k]
+        if s.start not in total or not np.isfinite(value[k]) or s.end > b:
+            continue
+        v = total[s.start] + (s.end - s.start) * float(value[k])
+        if v > total.get(s.end, -np.inf):
+            total[s.end], back[s.end] = v, k
+    if b not in back:
+        raise ValueError(f"the pool does not tile [{a}, {b})")
+    out: list[Segment] = []
+    pos = b
+    while pos > a:
+        k = back[pos]
+        out.append(Segment(pool[k].start, pool[k].end, classes[int(best[k])]))
+        pos = pool[k].start
+    return out[::-1]
+
+
 def merge_equal(segments: Sequence[Segment]) -> list[Segment]:
     """Join neighbours with the same label (and no gap between them)."""
     out: list[Segment] = []
@@ -150,7 +184,7 @@ def fill_uncovered(taken: Sequence[Segment], a: int, b: int, score: Scorer,
 
 def combine_interval(sem: Sequence[Segment], dd: Sequence[Segment], a: int, b: int, score: Scorer,
                      classes: Sequence[str], min_len: int, contact: np.ndarray | None = None,
-                     gate: str = "none") -> list[Segment]:
+                     gate: str = "none", selection: str = "greedy") -> list[Segment]:
     """Move/contact skills of the interval [a, b) between gripper skills, from the semantic and the
     data-driven segments that cover it.
 
@@ -158,6 +192,10 @@ def combine_interval(sem: Sequence[Segment], dd: Sequence[Segment], a: int, b: i
     any label win; "contact" forbids Move for a segment that is mostly in contact (a wrench above the
     thresholds is never free motion, while the SVMs may see a light contact the flag misses); "both"
     also forbids contact labels for a segment that is mostly not in contact.
+
+    `selection`: "greedy" (the thesis) takes the best-scoring segments one by one without overlap and scores
+    the parts left uncovered as segments of their own; "tiling" takes the tiling of the interval with the
+    best summed per-sample score (`best_tiling`).
     """
     pool = segment_pool(keyframes(clip(sem, a, b)), keyframes(clip(dd, a, b)), b)
     spans = [(s.start, s.end) for s in pool]
@@ -165,6 +203,8 @@ def combine_interval(sem: Sequence[Segment], dd: Sequence[Segment], a: int, b: i
     allowed = None
     if gate not in GATES:
         raise ValueError(f"unknown gate {gate!r}; expected one of {', '.join(GATES)}")
+    if selection not in SELECTIONS:
+        raise ValueError(f"unknown selection {selection!r}; expected one of {', '.join(SELECTIONS)}")
     if gate != "none" and contact is not None:
         contact_cls = np.array([is_contact(c) for c in classes])
         csum = np.concatenate([[0], np.cumsum(contact)])
@@ -177,6 +217,8 @@ def combine_interval(sem: Sequence[Segment], dd: Sequence[Segment], a: int, b: i
 
         mask = np.stack([allowed(s, e) for s, e in spans])
         scores = np.where(mask, scores, -np.inf)
+    if selection == "tiling":
+        return merge_short(best_tiling(pool, scores, classes, a, b), min_len)
     taken = greedy_select(pool, scores, classes)
     return merge_short(fill_uncovered(taken, a, b, score, classes, allowed), min_len)
 

@@ -37,11 +37,12 @@ class SegmenterConfig:
     semantic_gate: str = "contact"  # combined: Move not where the semantic Contact flag holds (combined.GATES)
     min_segment: int = MIN_SEGMENT
     window_evidence: bool = True  # combined: a pool segment's score adds the window SVM's mean over it
+    selection: str = "tiling"  # combined: the best-scoring tiling, not greedy best-first (combined.SELECTIONS)
 
     @classmethod
     def thesis(cls) -> SegmenterConfig:
         return cls(contact=ContactRule.thesis(), contact_ends_on_gripper=False, semantic_gate="none",
-                   window_evidence=False)
+                   window_evidence=False, selection="greedy")
 
 
 @dataclass
@@ -122,7 +123,7 @@ def combine_range(model: SegmentationModel, config: SegmenterConfig, channels: n
     (`window_scores`: the window SVM's scores of its samples)."""
     scorer = segment_scorer(model, channels, window_scores if config.window_evidence else None, a)
     return cb.combine_interval(sem, dd, a, b, scorer, model.segment.classes, config.min_segment, contact,
-                               config.semantic_gate)
+                               config.semantic_gate, config.selection)
 
 
 def assemble(sem: list[Segment], parts: list[list[Segment]]) -> list[Segment]:

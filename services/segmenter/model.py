@@ -28,6 +28,8 @@ from sklearn.pipeline import Pipeline
 from sklearn.preprocessing import StandardScaler
 from sklearn.svm import SVC
 
+from services.segmenter.features import VARIANTS, feature_names
+
 log = logging.getLogger(__name__)
 
 MODEL_FORMAT = "intap-segmenter-model/1"
@@ -35,19 +37,20 @@ PARAM_GRID: dict[str, list[float]] = {"svc__C": [1.0, 10.0, 100.0], "svc__gamma"
 _SVM_ARRAYS = ("mean", "scale", "sv", "dual_coef", "intercept", "n_support")
 
 
-def _votes_and_margins(dec: np.ndarray, n_classes: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per class: the one-vs-one votes won and the summed one-vs-one margins (sklearn's confidences)."""
-    votes = np.zeros((len(dec), n_classes))
-    conf = np.zeros((len(dec), n_classes))
-    k = 0
-    for i in range(n_classes):
-        for j in range(i + 1, n_classes):
-            conf[:, i] += dec[:, k]
-            conf[:, j] -= dec[:, k]
-            votes[:, i] += dec[:, k] >= 0
-            votes[:, j] += dec[:, k] < 0
-            k += 1
-    return votes, conf
+def _pair_matrices(n_classes: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n_pairs, n_classes) indicators of each one-vs-one pair's first and second class, pairs (0,1), (0,2), ..."""
+    pairs = [(i, j) for i in range(n_classes) for j in range(i + 1, n_classes)]
+    first, second = np.zeros((len(pairs), n_classes)), np.zeros((len(pairs), n_classes))
+    for k, (i, j) in enumerate(pairs):
+        first[k, i] = second[k, j] = 1.0
+    return first, second
+
+
+def _votes_and_margins(dec: np.ndarray, first: np.ndarray, second: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per class: the one-vs-one votes won and the summed one-vs-one margins (sklearn's confidences), as two
+    matrix products over the pair indicators of `_pair_matrices`."""
+    win = dec >= 0
+    return win @ first + ~win @ second, dec @ (first - second)
 
 
 @dataclass
@@ -66,6 +69,7 @@ class SvmArrays:
     _sv_scaled: np.ndarray = field(init=False, repr=False)
     _sv_term: np.ndarray = field(init=False, repr=False)
     _pair_coef: np.ndarray = field(init=False, repr=False)
+    _pairs: tuple[np.ndarray, np.ndarray] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         # exp(-g |z - s|^2) = exp(2g z.s - g |z|^2 - g |s|^2); one matrix holds every pair's coefficients
@@ -83,6 +87,7 @@ class SvmArrays:
                 coef[sj, k] = self.dual_coef[i, sj]
                 k += 1
         self._pair_coef = coef
+        self._pairs = _pair_matrices(n)
 
     @classmethod
     def from_pipeline(cls, pipe: Pipeline) -> SvmArrays:
@@ -137,7 +142,7 @@ class SvmArrays:
         dec = self.ovo(x)
         if len(self.classes) == 2:
             return np.stack([-dec[:, 0], dec[:, 0]], axis=1)
-        votes, conf = _votes_and_margins(dec, len(self.classes))
+        votes, conf = _votes_and_margins(dec, *self._pairs)
         return votes + conf / (3 * (np.abs(conf) + 1))
 
     def predict(self, x: np.ndarray) -> np.ndarray:
@@ -230,7 +235,10 @@ def load_model(path: str | Path) -> SegmentationModel:
                 for p in ("window", "segment")]
     except KeyError as e:
         raise ValueError(f"{path}: model file lacks {e}") from None
-    return SegmentationModel(svms[0], svms[1], meta_full["variant"], list(meta_full["feature_names"]), info)
+    variant, names = meta_full["variant"], list(meta_full["feature_names"])
+    if variant not in VARIANTS or names != feature_names(variant):
+        raise ValueError(f"{path}: the model's {variant!r} features are not this version's; retrain with `intap train`")
+    return SegmentationModel(svms[0], svms[1], variant, names, info)
 
 
 def _stored_c(meta: dict[str, Any], info: dict[str, Any]) -> float:
