@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import os
 import subprocess
+import tempfile
 import threading
 import time
 from functools import cache
@@ -122,12 +123,12 @@ def _load_run(cells: int, scenario: str = "stamping-incorrect", timeout_s: float
     # the subscriber callbacks only store what came (decoding later): a slow subscriber would make the
     # router drop samples to it (the sims publish with congestion control DROP) and count as lost
     samples: list[tuple[float, str, bytes]] = []
-    with open_session(router_settings([endpoint])):
+    with open_session(router_settings([endpoint])), tempfile.TemporaryFile() as logs:
         try:
             for i, ns in enumerate(names):
                 for service in (["sim", "--seed", str(i)], ["segmenter"]):
                     procs.append(subprocess.Popen([*SERVICE_CMD, *service, "--connect", endpoint, "--namespace", ns],
-                                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+                                                  stdout=subprocess.DEVNULL, stderr=logs))
             settings = SessionSettings(mode="client", connect=[endpoint], namespace="")
             with open_session(settings) as s:
                 want = {f"{ns}/service/{svc}" for ns in names for svc in ("sim", "segmenter")}
@@ -138,7 +139,10 @@ def _load_run(cells: int, scenario: str = "stamping-incorrect", timeout_s: float
                     if want <= up:
                         break
                     if time.monotonic() > end or any(p.poll() is not None for p in procs):
-                        raise RuntimeError(f"load: {len(want - up)} of {len(want)} services did not start")
+                        logs.seek(0)
+                        tail = logs.read().decode(errors="replace").strip().splitlines()[-3:]
+                        raise RuntimeError(f"load: {len(want - up)} of {len(want)} services did not start "
+                                           f"({', '.join(sorted(want - up)[:4])}...); last log lines: {tail}")
                     time.sleep(0.5)
                 put = samples.append
                 subs = [s.declare_subscriber(f"intap/*/{key}", lambda x: put(
