@@ -66,30 +66,12 @@ def _stream(plans) -> np.ndarray:
     return np.concatenate([np.zeros(len(p.t)) if p.wrench is None else p.wrench[:, 2] for p in plans])
 
 
-def test_a_skill_that_starts_where_the_previous_ended_carries_on_without_stopping():
-    """Two Moves 2 mm apart at the boundary, the tool moving there at 0.1 m/s: no rest-to-rest transition;
-    the second starts at the first one's end and blends into its own targets."""
-    lim = Limits()
-    a, b = np.array([0.35, 0.0, 0.1]), np.array([0.45, 0.0, 0.1])
-    t, xyz = np.linspace(0.0, 1.0, 101), np.linspace(a, b, 101)
-    first = plan_reference(0, "move", "motion", t, np.column_stack([xyz, np.tile(DOWN, (101, 1))]), None, lim)
-    xyz2 = np.linspace(b + [0.002, 0, 0], b + [0.102, 0, 0], 101)
-    second = plan_reference(1, "move", "motion", t, np.column_stack([xyz2, np.tile(DOWN, (101, 1))]), None, lim)
-    plans = plan_graph([(0, "move", first), (1, "move", second)], np.r_[a, DOWN], lim)
-    assert [p.kind for p in plans] == ["motion", "motion"]
-    x = np.concatenate([plans[0].pose[:, 0], plans[1].pose[1:, 0]])
-    v = np.diff(x) * RATE_HZ
-    assert v[95:110].min() > 0.09, "the tool does not stop at the boundary"
-    assert plans[1].pose[0, 0] == pytest.approx(plans[0].pose[-1, 0], abs=1e-3), "it starts where the first ended"
-    assert plans[1].pose[50, 0] > b[0] + 0.052, "then follows its own targets (plus the lead)"
-
-
 def test_the_push_goes_on_through_a_transition_between_two_contact_skills():
-    """Press then Slide without breaking contact, their ends 6 mm apart: the transition pushes too."""
+    """Press then Slide without breaking contact, their ends 2 mm apart: the transition pushes too."""
     lim = Limits()
     a = np.array([0.45, 0.0, 0.05])
     press = _contact(0, "press", a, a, 12.0, lim)
-    slide = _contact(1, "slide", a + [0.006, 0, 0], a + [0.04, 0, 0], 10.0, lim)
+    slide = _contact(1, "slide", a + [0.002, 0, 0], a + [0.04, 0, 0], 10.0, lim)
     plans = plan_graph([press, slide], np.r_[a, DOWN], lim)
     kinds = [p.kind for p in plans]
     assert kinds == ["contact", "transition", "contact"]

@@ -29,12 +29,6 @@ FAR = 0.03
 TRANSIT_LIFT = 0.05
 #: a gap smaller than this between skills needs no transition (m)
 NEAR = 5e-4
-#: a skill starting within JOIN_M (and JOIN_RAD of turn) of where the previous one ended carries on from there:
-#: its first JOIN_S blend from that pose into its own targets, without stopping (a rest-to-rest transition
-#: stopped the tool at every boundary: a set-down lost its impact, pressing 25 % too lightly)
-JOIN_M = 0.004
-JOIN_RAD = 0.05
-JOIN_S = 0.2
 #: the tool follows its impedance target as a critically damped spring of this natural frequency (rad/s): the
 #: simulated cell's 800 N/m against the 1.0-1.6 kg it guides (22-28 rad/s); the tool trails a moving target
 #: by 2 / TRACK_OMEGA (~80 ms, 8 mm at 0.1 m/s) unless the targets lead it (`lead_targets`)
@@ -207,23 +201,6 @@ def lead_targets(plan: SkillPlan, omega: float = TRACK_OMEGA) -> SkillPlan:
     return replace(plan, pose=pose)
 
 
-def joined(plan: SkillPlan, here: np.ndarray) -> SkillPlan | None:
-    """The plan starting at pose `here` and blending into its own targets over its first `JOIN_S` (minimum
-    jerk), or None when `here` is further than `JOIN_M` / `JOIN_RAD` from its start (a transition is needed)."""
-    here = np.asarray(here, float)
-    q0 = plan.pose[0, 3:]
-    q_here = here[3:] if np.dot(here[3:], q0) >= 0 else -here[3:]
-    turn = 2 * float(np.arccos(np.clip(abs(np.dot(q_here, q0)), 0.0, 1.0)))
-    if float(np.linalg.norm(here[:3] - plan.pose[0, :3])) > JOIN_M or turn > JOIN_RAD:
-        return None
-    w = (1.0 - min_jerk(plan.t / min(JOIN_S, max(plan.duration, 1e-9))))[:, None]
-    pose = plan.pose.copy()
-    pose[:, :3] += w * (here[:3] - plan.pose[0, :3])
-    quat = pose[:, 3:] + w * (q_here - q0)
-    pose[:, 3:] = quat / np.linalg.norm(quat, axis=1, keepdims=True)
-    return replace(plan, pose=pose)
-
-
 def _eased(plan: SkillPlan, at_start: bool) -> SkillPlan:
     """The plan with its push eased in from nothing before its first target (`at_start`) or out to nothing
     after its last one, the pose held there for `EASE_S`: the force of a contact skill never steps."""
@@ -255,11 +232,10 @@ def plan_graph(skills: list[tuple[int, str, SkillPlan]], start_pose: np.ndarray,
     and check the whole stream (workspace, speeds): a plan that would leave the limits is refused here,
     before the robot moves, with a `SafetyError` naming the skill.
 
-    A skill that starts (about) where the previous one ended carries on from there without a transition
-    (`joined`). The contact force is continuous: a contact that goes on from one skill into the next is
-    pushed through their transition; a contact skill that starts or ends pushing (its span cut while the
-    person still pushed) eases its push in or out at its first or last pose (`_eased`), as a person's hand
-    does. Every plan's targets lead the tool by its impedance lag (`lead_targets`)."""
+    The contact force is continuous: a contact that goes on from one skill into the next is pushed through
+    their transition; a contact skill that starts or ends pushing (its span cut while the person still
+    pushed) eases its push in or out at its first or last pose (`_eased`), as a person's hand does. Every
+    plan's targets lead the tool by its impedance lag (`lead_targets`)."""
     plans = [p for _, _, p in skills]
     for k, plan in enumerate(plans):
         if plan.wrench is None:
@@ -274,10 +250,7 @@ def plan_graph(skills: list[tuple[int, str, SkillPlan]], start_pose: np.ndarray,
     prev: SkillPlan | None = None
     for (index, label, _), plan in zip(skills, plans, strict=True):
         sk.check_label(label)
-        carried = joined(plan, here)
-        if carried is not None:
-            plan, move = carried, None
-        elif _contact_goes_on(prev, plan):
+        if _contact_goes_on(prev, plan):
             move = transition(index, label, here, plan.pose[0], limits, (prev.wrench[-1], plan.wrench[0]),
                               max(plan.allowed_force, prev.allowed_force))
         else:
