@@ -101,6 +101,9 @@ def test_best_tiling_maximises_the_summed_per_sample_score() -> None:
     assert best_tiling(pool, scores, CLASSES, 0, 30) == [Segment(0, 10, MOVE), Segment(10, 30, PRESS)]
     scores[1, 0] = 2.0  # now the one long Move: 60
     assert best_tiling(pool, scores, CLASSES, 0, 30) == [Segment(0, 30, MOVE)]
+    scores[1, 0] = 1.6  # 48 < 50: the split, unless each segment costs more than 1 (50 - 2 c < 48 - c)
+    assert best_tiling(pool, scores, CLASSES, 0, 30) == [Segment(0, 10, MOVE), Segment(10, 30, PRESS)]
+    assert best_tiling(pool, scores, CLASSES, 0, 30, segment_cost=2.5) == [Segment(0, 30, MOVE)]
     scores[1, 0] = -np.inf  # forbidden (the semantic gate): never taken
     assert Segment(0, 30, MOVE) not in best_tiling(pool, scores, CLASSES, 0, 30)
     with pytest.raises(ValueError, match="does not tile"):

@@ -94,7 +94,7 @@ def greedy_select(pool: Sequence[Segment], scores: np.ndarray, classes: Sequence
 
 
 def best_tiling(pool: Sequence[Segment], scores: np.ndarray, classes: Sequence[str], a: int,
-                b: int) -> list[Segment]:
+                b: int, segment_cost: float = 0.0) -> list[Segment]:
     """The tiling of [a, b) by pool segments whose summed per-sample score is the highest: each segment
     counts its best class's score once per sample it covers (dynamic programming over the segments' ends).
 
@@ -102,8 +102,11 @@ def best_tiling(pool: Sequence[Segment], scores: np.ndarray, classes: Sequence[s
     that looks like a textbook skill (the press-down before a Slide or a Peg-in-hole: a Press) wins over the
     whole skill it belongs to, which scores a little lower. Here the whole skill wins when, sample for
     sample, it explains the interval better than its parts do; a Press that really precedes a Slide in the
-    same contact stays, because the union of both scores worse as either. Raises ValueError when the pool
-    does not tile [a, b) (every keyframe's segment to the next keyframe is in an algorithm-2 pool)."""
+    same contact stays, because the union of both scores worse as either. Each segment of the tiling costs
+    `segment_cost` (score x samples), so a split must gain more than that: the segment SVM's scores of
+    the candidates are close (they saturate at the votes), and a fragment that scores a little higher than
+    the whole skill would otherwise still split it. Raises ValueError when the pool does not tile [a, b)
+    (every keyframe's segment to the next keyframe is in an algorithm-2 pool)."""
     best = np.argmax(scores, axis=1) if len(pool) else np.zeros(0, int)
     value = scores[np.arange(len(pool)), best] if len(pool) else np.zeros(0)
     total: dict[int, float] = {a: 0.0}
@@ -112,7 +115,7 @@ def best_tiling(pool: Sequence[Segment], scores: np.ndarray, classes: Sequence[s
         s = pool[k]
         if s.start not in total or not np.isfinite(value[k]) or s.end > b:
             continue
-        v = total[s.start] + (s.end - s.start) * float(value[k])
+        v = total[s.start] + (s.end - s.start) * float(value[k]) - segment_cost
         if v > total.get(s.end, -np.inf):
             total[s.end], back[s.end] = v, k
     if b not in back:
@@ -184,7 +187,7 @@ def fill_uncovered(taken: Sequence[Segment], a: int, b: int, score: Scorer,
 
 def combine_interval(sem: Sequence[Segment], dd: Sequence[Segment], a: int, b: int, score: Scorer,
                      classes: Sequence[str], min_len: int, contact: np.ndarray | None = None,
-                     gate: str = "none", selection: str = "greedy") -> list[Segment]:
+                     gate: str = "none", selection: str = "greedy", segment_cost: float = 0.0) -> list[Segment]:
     """Move/contact skills of the interval [a, b) between gripper skills, from the semantic and the
     data-driven segments that cover it.
 
@@ -218,7 +221,7 @@ def combine_interval(sem: Sequence[Segment], dd: Sequence[Segment], a: int, b: i
         mask = np.stack([allowed(s, e) for s, e in spans])
         scores = np.where(mask, scores, -np.inf)
     if selection == "tiling":
-        return merge_short(best_tiling(pool, scores, classes, a, b), min_len)
+        return merge_short(best_tiling(pool, scores, classes, a, b, segment_cost), min_len)
     taken = greedy_select(pool, scores, classes)
     return merge_short(fill_uncovered(taken, a, b, score, classes, allowed), min_len)
 

@@ -26,6 +26,12 @@ from shared.recording import Recording
 from shared.skills import GRIPPER_SKILLS, is_contact
 
 MIN_SEGMENT = 20  # samples: 0.4 s (thesis 3.2)
+#: what each segment of the combined tiling costs, in score x samples (`combined.best_tiling`): splitting one
+#: span into two skills must explain it better by this much, e.g. by 3 (about half a one-vs-one vote of each
+#: SVM) over 20 samples. Chosen among 0, 20, 30, 40, 60, 80 on 40 simulated demonstrations that neither the
+#: packaged model's training nor the held-out figures use (seed 3001: mean diagonal 0.975, 0.979, 0.984,
+#: 0.985, 0.990, 0.987); without it a Slide's press-down often stays a Press of its own.
+SEGMENT_COST = 60.0
 
 
 @dataclass(frozen=True)
@@ -38,11 +44,12 @@ class SegmenterConfig:
     min_segment: int = MIN_SEGMENT
     window_evidence: bool = True  # combined: a pool segment's score adds the window SVM's mean over it
     selection: str = "tiling"  # combined: the best-scoring tiling, not greedy best-first (combined.SELECTIONS)
+    segment_cost: float = SEGMENT_COST  # combined, tiling: what each segment of the tiling costs
 
     @classmethod
     def thesis(cls) -> SegmenterConfig:
         return cls(contact=ContactRule.thesis(), contact_ends_on_gripper=False, semantic_gate="none",
-                   window_evidence=False, selection="greedy")
+                   window_evidence=False, selection="greedy", segment_cost=0.0)
 
 
 @dataclass
@@ -123,7 +130,7 @@ def combine_range(model: SegmentationModel, config: SegmenterConfig, channels: n
     (`window_scores`: the window SVM's scores of its samples)."""
     scorer = segment_scorer(model, channels, window_scores if config.window_evidence else None, a)
     return cb.combine_interval(sem, dd, a, b, scorer, model.segment.classes, config.min_segment, contact,
-                               config.semantic_gate, config.selection)
+                               config.semantic_gate, config.selection, config.segment_cost)
 
 
 def assemble(sem: list[Segment], parts: list[list[Segment]]) -> list[Segment]:
