@@ -240,6 +240,18 @@ def test_each_service_killed_mid_teaching_and_restarted(cell: Cell, record_prope
           f"stored demonstrations: {sorted(demos)}; lost in flight (segmenter killed during them): {lost}")
 
 
+def remove_skills_without_data(cell: Cell) -> list[str]:
+    """Remove (acknowledged edits) the stored skills that have no samples, which the executor cannot learn:
+    a demonstration the graph store joined late (it was restarted during it) has them; return their ids."""
+    removed = []
+    graph = stored(cell)
+    for i in reversed(range(len(graph["skills"]))):
+        if not call(cell.session, keys.skill(i), {"rev": graph["rev"]}, timeout=10)["has_data"]:
+            removed.append(graph["skills"][i]["id"])
+            graph = {**graph, "rev": call(cell.session, keys.edit("remove"), {"index": i})["rev"]}
+    return removed
+
+
 def test_sensor_stream_stops_during_execution(cell: Cell, record_property: Any) -> None:
     """The sim frozen mid-execution: the executor must stop the robot (hold) after its 100 ms watchdog.
 
@@ -253,6 +265,7 @@ def test_sensor_stream_stops_during_execution(cell: Cell, record_property: Any) 
             subscribe_valid(cell.session, keys.ROBOT_CMD, lambda m: cmds.append((time.monotonic(), m))),
             subscribe_valid(cell.session, keys.EXECUTOR_STATUS, lambda m: status.append((time.monotonic(), m)))]
     spontaneous = 0
+    without_data = remove_skills_without_data(cell)
     try:
         for _attempt in range(3):
             wait(lambda: not cell.health("executor")["missing"] and cell.health("executor")["state"] not in
@@ -288,8 +301,10 @@ def test_sensor_stream_stops_during_execution(cell: Cell, record_property: Any) 
     delay_ms = (stopped - last_ft) * 1000
     record_property("watchdog_delay_ms", round(delay_ms, 1))
     record_property("spontaneous_stops", spontaneous)
+    record_property("skills_stored_without_data", without_data)
     print(f"\nlast robot/ft -> executor stop (status error): {delay_ms:.1f} ms; last robot/ft -> last robot/cmd "
-          f"(the hold): {(last_cmd - last_ft) * 1000:.1f} ms; spontaneous stops before the freeze: {spontaneous}")
+          f"(the hold): {(last_cmd - last_ft) * 1000:.1f} ms; spontaneous stops before the freeze: {spontaneous}; "
+          f"skills without samples removed first: {without_data}")
     wait(lambda: cell.health("sim") and "sim" not in cell.health("executor")["missing"], 15, "the sim back")
 
 
