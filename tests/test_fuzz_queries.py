@@ -53,7 +53,7 @@ def system(tmp_path_factory: pytest.TempPathFactory):
             svcs.append(SegmenterService(zs))
         with serving(*svcs), open_session(zs) as client:
             time.sleep(0.5)
-            yield {"services": svcs, "client": client, "sent": Counter(), "teaching": [], "known": 0}
+            yield {"services": svcs, "client": client, "sent": Counter(), "teaching": []}
 
 
 words = st.sampled_from(["0", "1", "-1", "2.5", "abc", "", "99999999999999999999", "index", "label", "skill",
@@ -95,22 +95,7 @@ def send(sys_: dict[str, Any], svc_name: str, key: str, payload: bytes, selector
         return
     err = schema.unpack(reply.err.payload.to_bytes(), schema.LARGE)
     assert set(err) >= {"error", "message"} and err["message"], err
-    if known_bug(key, payload):
-        sys_["known"] += 1
-        return
     assert err["error"] != "internal", (key, payload, selector, err)
-
-
-def known_bug(key: str, payload: bytes) -> bool:
-    """The open bug of `test_regression_unhashable_scenario` (left out of the fuzz so that it explores on;
-    remove this with that test's xfail mark once the sim is fixed)."""
-    if key != keys.SIM_TEACHER:
-        return False
-    try:
-        scenario = schema.unpack(payload).get("scenario")
-    except schema.SchemaError:
-        return False
-    return isinstance(scenario, dict | list)
 
 
 @FUZZ
@@ -145,12 +130,10 @@ def test_services_survive_and_count(system: dict[str, Any]) -> None:
     for svc in system["services"]:
         h = call(z, keys.service_health(svc.name), timeout=5.0)
         answered = sum(v for k, v in h["counters"].items() if k.startswith(("queries.", "query_errors.")))
-        # (a started demonstration answers at its end; the known bug's replies are counted as errors)
-        unanswered = (len(system["teaching"]) + system["known"]) if svc.name == "sim" else 0
+        # (a started demonstration answers at its end)
+        unanswered = len(system["teaching"]) if svc.name == "sim" else 0
         assert answered >= system["sent"][svc.name] - unanswered, svc.name
         errors = {k: v for k, v in h["counters"].items() if k.startswith("errors.")}
-        if svc.name == "sim" and errors.get(f"errors.query.{keys.SIM_TEACHER}") == system["known"]:
-            errors.pop(f"errors.query.{keys.SIM_TEACHER}")
         assert not errors, (svc.name, h["counters"])
     try:
         call(z, keys.GRAPH_CURRENT, timeout=5.0)
@@ -158,9 +141,6 @@ def test_services_survive_and_count(system: dict[str, Any]) -> None:
         pytest.fail(f"the graph store no longer answers: {e}")
 
 
-@pytest.mark.xfail(strict=True, reason="services/sensor_sim/service.py `_on_teacher`: `scenario not in SCENARIOS` "
-                   "with a map or list scenario raises TypeError (unhashable) -> an 'internal' error reply; "
-                   "fix requested from the sim's owner (check isinstance(scenario, str) first)")
 @pytest.mark.parametrize("scenario", [{"a": 1}, [1, 2]])
 def test_regression_unhashable_scenario(system: dict[str, Any], scenario: Any) -> None:
     with pytest.raises(RemoteError) as e:

@@ -15,6 +15,7 @@ left in its hole, an object pushed onto the table), where the gripper starts to 
 from __future__ import annotations
 
 import logging
+import secrets
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -196,6 +197,8 @@ class CellRunner:
         self._last_tool: dict[str, Any] | None = None
         self._pending: list[Message] = []
         self._demos = 0
+        # ids stay unique across restarts of the sim (the store ignores a demo_id it has stored before)
+        self._run = secrets.token_hex(3)
         self._demo_id_spent = False  # the current demo_id's recording has ended
         self._ncon_t: list[tuple[np.ndarray, np.ndarray]] = []  # (t, ncon) of the physics steps since the last tick
         self._ncon_before = 0
@@ -238,7 +241,7 @@ class CellRunner:
         self._last_tool = None
         self.teacher = Teacher(plan, layout, k, rng, self.cell.tcp_pose())
         self._demos += 1
-        self.demo_id = f"sim-{scenario}-{seed}-{self._demos}"
+        self.demo_id = f"sim-{scenario}-{seed}-{self._demos}-{self._run}"
         self._demo_id_spent = False
         self.demo_done = False
         self.info = DemoInfo(self.demo_id, scenario, seed, who.name if knobs is None else f"{who.name}+knobs",
@@ -373,7 +376,7 @@ class CellRunner:
         if on:
             if not self.demo_id or self._demo_id_spent:  # every recording is a demonstration of its own
                 self._demos += 1
-                self.demo_id = f"live-{self._demos}"
+                self.demo_id = f"live-{self._demos}-{self._run}"
             self._demo_id_spent = False
             self._truth = TruthTracker(t, self.cell.status) if self.teacher is not None else None
         elif self._truth is not None:

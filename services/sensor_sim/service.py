@@ -89,7 +89,7 @@ class SimService(Service):
         if self._teacher_reply is not None:
             raise QueryError("busy", f"the simulated person is already demonstrating ({self.runner.demo_id})")
         scenario = args.pop("scenario", None)
-        if scenario not in SCENARIOS and scenario != CALIBRATE.name:
+        if not isinstance(scenario, str) or (scenario not in SCENARIOS and scenario != CALIBRATE.name):
             raise QueryError("unknown_scenario", f"unknown scenario {scenario!r}; expected one of: "
                              f"{', '.join([*SCENARIOS, CALIBRATE.name])}")
         seed = args.pop("seed", 0)
