@@ -15,7 +15,6 @@ left in its hole, an object pushed onto the table), where the gripper starts to 
 from __future__ import annotations
 
 import logging
-import secrets
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -181,7 +180,8 @@ class StreamArrays:
 class CellRunner:
     """The simulator's loop: a cell, optionally a teacher demonstrating, and the messages they produce."""
 
-    def __init__(self, config: CellConfig = DEFAULT_CONFIG, seed: int = 0, streams_as_arrays: bool = False) -> None:
+    def __init__(self, config: CellConfig = DEFAULT_CONFIG, seed: int = 0, streams_as_arrays: bool = False,
+                 run_id: str = "") -> None:
         self.config = config
         #: with `streams_as_arrays`, the robot streams go here instead of into `step`'s messages
         self.streams: StreamArrays | None = StreamArrays() if streams_as_arrays else None
@@ -197,8 +197,9 @@ class CellRunner:
         self._last_tool: dict[str, Any] | None = None
         self._pending: list[Message] = []
         self._demos = 0
-        # ids stay unique across restarts of the sim (the store ignores a demo_id it has stored before)
-        self._run = secrets.token_hex(3)
+        # `run_id` (the live service: random per process) keeps ids unique across restarts of the sim (the store
+        # ignores a demo_id it has stored before); recordings made from a seed stay reproducible without it
+        self._suffix = f"-{run_id}" if run_id else ""
         self._demo_id_spent = False  # the current demo_id's recording has ended
         self._ncon_t: list[tuple[np.ndarray, np.ndarray]] = []  # (t, ncon) of the physics steps since the last tick
         self._ncon_before = 0
@@ -241,7 +242,7 @@ class CellRunner:
         self._last_tool = None
         self.teacher = Teacher(plan, layout, k, rng, self.cell.tcp_pose())
         self._demos += 1
-        self.demo_id = f"sim-{scenario}-{seed}-{self._demos}-{self._run}"
+        self.demo_id = f"sim-{scenario}-{seed}-{self._demos}{self._suffix}"
         self._demo_id_spent = False
         self.demo_done = False
         self.info = DemoInfo(self.demo_id, scenario, seed, who.name if knobs is None else f"{who.name}+knobs",
@@ -376,7 +377,7 @@ class CellRunner:
         if on:
             if not self.demo_id or self._demo_id_spent:  # every recording is a demonstration of its own
                 self._demos += 1
-                self.demo_id = f"live-{self._demos}-{self._run}"
+                self.demo_id = f"live-{self._demos}{self._suffix}"
             self._demo_id_spent = False
             self._truth = TruthTracker(t, self.cell.status) if self.teacher is not None else None
         elif self._truth is not None:

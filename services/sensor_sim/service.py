@@ -11,6 +11,7 @@ not announce its tool on `robot/tool` (as most real robots: the tool estimator f
 from __future__ import annotations
 
 import argparse
+import secrets
 import time
 from dataclasses import fields
 from typing import Any
@@ -61,7 +62,7 @@ class SimService(Service):
         return cls(settings_from_args(args), speed=args.speed, seed=args.seed, tool_info=not args.no_tool_info)
 
     def setup(self) -> None:
-        self.runner = CellRunner(seed=self.seed)
+        self.runner = CellRunner(seed=self.seed, run_id=secrets.token_hex(3))
         self._wall0, self._sim0 = time.monotonic(), self.runner.t
         self._last_tool_t = -1e9
         self.subscribe(keys.ROBOT_CMD, self._on_cmd)
