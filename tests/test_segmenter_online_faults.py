@@ -240,3 +240,35 @@ def test_a_worker_stalled_past_its_queue_counts_and_logs_the_drops(zsettings, ca
     assert dropped == 1000 - health["counters"]["received.robot/ft"] > 0
     warned = [r.getMessage() for r in caplog.records if "queue full" in r.getMessage()]
     assert warned and f"({dropped} in all)" in warned[-1], warned
+
+
+def test_an_estimated_tool_that_holds_from_the_past_is_in_place_in_the_final_graph(zsettings, model) -> None:
+    """The tool estimator publishes a payload change about a second after it happened, with `t` where it
+    happened: the online grid could only use it from its arrival, so graph/final is the segmentation of the
+    demonstration with every tool in place (the offline result of the same samples and tools)."""
+    stamping = simulate("stamping", 3)
+    late = 1.0
+    with serving(SegmenterService(zsettings, model=model)) as (svc,), open_session(zsettings) as s:
+        finals, sub = _finals(s)
+        time.sleep(0.5)
+        _put(s, keys.TEACH_STATE, {"t": stamping.t0, "recording": True, "demo_id": "estimated"})
+        time.sleep(0.3)
+        pending: list[tuple[float, dict[str, Any]]] = []
+        for i, (key, t, msg) in enumerate(stamping.messages()):
+            while pending and pending[0][0] + late <= t:
+                t_tool, tool = pending.pop(0)
+                _put(s, keys.ROBOT_TOOL, {**tool, "source": "estimated", "t": t_tool})
+            if key == keys.ROBOT_TOOL:
+                pending.append((t, msg))
+            elif key in STREAMS:
+                _put(s, key, msg)
+                if i % 500 == 0:
+                    time.sleep(0.01)
+        _put(s, keys.TEACH_STATE, {"t": stamping.t1, "recording": False, "demo_id": "estimated"})
+        _wait(lambda: finals, 60, "graph/final")
+        health = call(s, keys.service_health("segmenter"))
+        sub.undeclare()
+    assert health["counters"]["demos_retro_tool"] == 1
+    taken = svc._recent["estimated"]
+    assert len(taken.tools) >= 2  # the gripper, then gripper + stamp from where the fingers closed, ...
+    assert _wire(finals[0]) == _offline(svc, "estimated")
