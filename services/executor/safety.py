@@ -34,7 +34,9 @@ class Limits:
     free_force: float = 20.0  # N, contact force that stops the robot outside planned contact skills
     contact_margin: float = 1.5  # a contact skill may reach this times its demonstrated peak force
     max_contact_force: float = 60.0  # N, never more, whatever was demonstrated
-    watchdog_s: float = 0.1  # s without robot/ft before the executor stops
+    # s without robot/ft before the executor stops: with its 10 ms tick and the send, the hold goes out within
+    # 100 ms of the last sample (measured 107 ms median with 0.1)
+    watchdog_s: float = 0.085
 
     @property
     def speed(self) -> float:
