@@ -20,7 +20,10 @@ from shared.service import RemoteError, Service, call
 from shared.session import SessionSettings, open_session, router_settings
 from tests.conftest import serving
 
-SPEED = 4.0  # sim time per wall time
+# sim time per wall time: at 4x a loaded machine's stalls of the command loop (four services share this
+# process) become 4x longer in robot time, and a Move overshot into the ink pad (21-27 N force stops, 2 of 2
+# runs with two CPU burners); at 2x, 3 of 3 such runs passed
+SPEED = 2.0
 #: four services share one process (and the GIL) on a busy 2-core machine: a stall of 100 ms (the default
 #: watchdog) happens here without anything being wrong, so the tests watch for 0.5 s of silence
 WATCHDOG_S = 0.5
