@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import socket
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,14 @@ def router() -> Iterator[str]:
 def zsettings(router: str) -> SessionSettings:
     """Client settings for the test router, in a namespace of the test's own."""
     return SessionSettings(mode="client", connect=[router], namespace="intap/test")
+
+
+@pytest.fixture
+def client(zsettings: SessionSettings) -> Iterator[Any]:
+    """A client session on the test router (after a moment for its routes to settle)."""
+    with open_session(zsettings) as s:
+        time.sleep(0.2)
+        yield s
 
 
 @contextlib.contextmanager

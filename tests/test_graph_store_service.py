@@ -19,7 +19,6 @@ from services.graph_store.service import GraphStoreService, StoreSettings, defau
 from shared import keys, schema
 from shared.cli import main as intap
 from shared.service import RemoteError, call
-from shared.session import open_session
 from tests.conftest import serving
 
 
@@ -33,13 +32,6 @@ def running(zsettings, db) -> Iterator[GraphStoreService]:
 def store(zsettings, tmp_path):
     with running(zsettings, tmp_path / "graph.db") as svc:
         yield svc
-
-
-@pytest.fixture
-def client(zsettings):
-    with open_session(zsettings) as s:
-        time.sleep(0.2)
-        yield s
 
 
 def wait_for(cond, timeout=3.0) -> bool:

@@ -4,10 +4,8 @@ live cell -> segmenter -> store teaching loop with a forceful set-down."""
 
 from __future__ import annotations
 
-import contextlib
 import json
 import time
-from collections.abc import Iterator
 from typing import Any
 
 import pytest
@@ -22,21 +20,9 @@ from shared.cli import main as intap
 from shared.service import RemoteError, call, subscribe_valid
 from shared.session import open_session
 from tests.conftest import serving
+from tests.test_graph_store_service import running
 
 AMBIGUOUS = {"slide": 0.44, "contour": 0.41, "press": 0.1, "peg_in_hole": 0.05}
-
-
-@contextlib.contextmanager
-def running(zsettings, db) -> Iterator[GraphStoreService]:
-    with serving(GraphStoreService(zsettings, StoreSettings(db=db, final_grace_s=0.5))) as (svc,):
-        yield svc
-
-
-@pytest.fixture
-def client(zsettings):
-    with open_session(zsettings) as s:
-        time.sleep(0.2)
-        yield s
 
 
 def wait_for(cond, timeout: float = 5.0) -> bool:
