@@ -28,8 +28,12 @@ from shared.session import SessionSettings, settings_from_args
 
 #: robot streams go out with congestion control DROP: a slow subscriber never stalls the robot
 STREAMS = {keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER}
-#: never step more than this much sim time in one tick (after a stall, the clock jumps instead)
-MAX_CATCH_UP_S = 0.25
+#: never step more than this much sim time in one tick, nor more than CATCH_UP_TICKS ticks' worth: after a
+#: stall the clock jumps instead (the cell slows down, it never computes ahead blind: commands that arrive
+#: meanwhile would act late; 0.25 s computed at once after a stall pulled the tool 6 cm behind an executor's
+#: targets and read 22 N in free motion)
+MAX_CATCH_UP_S = 0.04
+CATCH_UP_TICKS = 2.5
 TOOL_EVERY_S = 1.0
 
 
@@ -126,10 +130,11 @@ class SimService(Service):
         r = self.runner
         target = self._sim0 + (time.monotonic() - self._wall0) * self.speed
         lag = target - r.t
-        if lag > MAX_CATCH_UP_S:  # fell behind (stall, slow machine): jump the clock, count it
+        most = max(MAX_CATCH_UP_S, CATCH_UP_TICKS * self.tick_period * self.speed)
+        if lag > most:  # fell behind (stall, slow machine): jump the clock, count it
             self.counters["clock_jumps"] += 1
-            self._sim0 += lag - MAX_CATCH_UP_S
-            lag = MAX_CATCH_UP_S
+            self._sim0 += lag - most
+            lag = most
         n = int(lag / mdl.TIMESTEP)
         if n <= 0:
             return
