@@ -136,3 +136,23 @@ def test_contact_skills_are_above_and_moves_below_the_contact_threshold(demos: l
     moves = [s for s in levels if s.label == sk.MOVE]
     assert np.median([s.p99_force for s in moves]) < 2.0
     assert max(s.p99_force for s in moves) < 2.5, max(moves, key=lambda s: s.p99_force)  # nothing drags in a Move
+
+
+def test_the_glue_stick_slides_over_the_area_on_every_surface() -> None:
+    """The person's hand runs ahead of the tool by what the friction takes (up to the stickiest surface, 0.9):
+    with a fixed 1 cm lead the glue stick stuck on most surfaces and slid 0.4-1.9 cm of its 6-10 cm stroke."""
+    from services.executor.success import TaskJudge
+    from services.sensor_sim.runner import STEPS_PER_TICK, CellRunner
+
+    frictions, slid = [], []
+    for seed in range(4):
+        runner = CellRunner(seed=seed)
+        runner.start_demo("assembly", seed)
+        judge = TaskJudge("assembly", runner.cell)
+        while not runner.demo_done:
+            runner.step(STEPS_PER_TICK)
+            judge.observe()
+        frictions.append(runner.cell.layout.friction)
+        slid.append(judge.slid)
+    assert max(frictions) > 0.8 and min(frictions) < 0.45, "the seeds cover sticky and slippery surfaces"
+    assert min(slid) >= 0.04, [f"{s * 100:.1f} cm at friction {f:.2f}" for s, f in zip(slid, frictions, strict=True)]

@@ -28,8 +28,14 @@ TICK = 0.02  # s, the teacher's control period
 #: a plan step that is no skill: hold the tool still in one orientation (the tool calibration motion); a plan
 #: made only of these is no demonstration (the teach pedal is not pressed)
 CALIBRATION_POSE = "calibration_pose"
-#: m, how far the hand's target runs ahead of a tool that friction holds back while pushing along a surface
+#: m, how far the hand's target runs ahead of a tool that friction holds back while pushing along a surface,
+#: beyond the stretch of the hand's spring that friction takes (`FRICTION_FELT`)
 MAX_LEAD = 0.01
+#: the friction a person pushes against along a surface, as a share of the push into it: the stickiest surface
+#: of the simulated cells (`scenarios._friction`, 0.35-0.9); the hand runs that much further ahead (at the
+#: hand's 800 N/m) so that the tool slides on any of them, and comes back as the push ends
+FRICTION_FELT = 0.9
+HAND_STIFFNESS = 800.0
 Script = Generator[None, None, None]
 
 
@@ -326,8 +332,9 @@ class Teacher:
                 lead = p - self.obs.pose[:3]
                 lead -= normal * float(np.dot(lead, normal))
                 n_lead = float(np.linalg.norm(lead))
-                if n_lead > MAX_LEAD:
-                    p = p - lead * (1 - MAX_LEAD / n_lead)
+                cap = MAX_LEAD + FRICTION_FELT * cmd / HAND_STIFFNESS
+                if n_lead > cap:
+                    p = p - lead * (1 - cap / n_lead)
                 self.p = p
             yield
         if not keep:
