@@ -306,3 +306,25 @@ def test_cli_refuses_bad_model_and_input(data_dir, tmp_path, capsys) -> None:
     empty.mkdir()
     assert main(["train", "--data", str(empty), "--out", str(tmp_path / "m.npz")]) == 2
     assert "no .mcap or .csv recordings" in capsys.readouterr().err
+
+
+def test_a_folder_is_read_in_parallel_in_name_order_and_a_bad_file_is_named(data_dir, tmp_path, capsys) -> None:
+    """Eight files or more are read by `--jobs` processes: the same recordings, in name order, as one process
+    reads them; a damaged file stops the command with one line that names it."""
+    import shutil
+
+    from services.segmenter.cli import _read_dir
+    from shared.cli import main
+    folder = tmp_path / "many"
+    folder.mkdir()
+    sources = sorted(data_dir.glob("*.mcap"))
+    for i in range(9):
+        shutil.copy(sources[i % len(sources)], folder / f"rec{i}.mcap")
+    one, two = _read_dir(folder, 1), _read_dir(folder, 2)
+    assert [r.meta["file"] for r in two] == [f"rec{i}.mcap" for i in range(9)]
+    for a, b in zip(one, two, strict=True):
+        assert np.array_equal(a.ft, b.ft) and np.array_equal(a.pose, b.pose) and a.truth == b.truth
+    (folder / "rec4.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\0" * 64)
+    assert main(["train", "--data", str(folder), "--out", str(tmp_path / "m.npz"), "--jobs", "2"]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("intap")]  # not tqdm's bars
+    assert len(err) == 1 and "rec4.mcap" in err[0], err

@@ -92,22 +92,29 @@ def _config(args: argparse.Namespace) -> Any:
     return SegmenterConfig.thesis() if args.thesis else SegmenterConfig()
 
 
-def _read_dir(folder: Path) -> list[Any]:
+def _read_one(path: Path) -> Any:
+    from shared.recording_files import read_recording
+    rec = read_recording(path)
+    rec.meta.setdefault("file", path.name)
+    return rec
+
+
+def _read_dir(folder: Path, jobs: int = 2) -> list[Any]:
+    """Every recording of `folder`, in name order, read by `jobs` processes (decoding MCAP is ~0.3 s a file)."""
+    from joblib import Parallel, delayed
     from tqdm import tqdm
 
-    from shared.recording_files import read_recording
     if not folder.is_dir():
         raise CliError(f"{folder} is not a folder")
+    if jobs < 1:
+        raise CliError(f"--jobs must be at least 1, got {jobs}")
     files = sorted(p for p in folder.iterdir()
                    if p.suffix.lower() in (".mcap", ".csv") and not p.name.endswith(".labels.csv"))
     if not files:
         raise CliError(f"{folder} holds no .mcap or .csv recordings")
-    out = []
-    for p in tqdm(files, desc="reading", unit="file", leave=False):
-        rec = read_recording(p)
-        rec.meta.setdefault("file", p.name)
-        out.append(rec)
-    return out
+    n = min(jobs, len(files)) if len(files) >= 8 else 1  # a few files: not worth starting processes
+    reads = Parallel(n_jobs=n, return_as="generator")(delayed(_read_one)(p) for p in files)
+    return list(tqdm(reads, total=len(files), desc="reading", unit="file", leave=False))
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -115,7 +122,7 @@ def _train(args: argparse.Namespace) -> int:
 
     from services.segmenter.model import save_model
     from services.segmenter.training import train_model
-    recs = _read_dir(args.data)
+    recs = _read_dir(args.data, args.jobs)
     from services.segmenter.evaluate import labelled
     labelled(recs)
     answers = _answers(args.answers)
@@ -275,7 +282,7 @@ def _eval(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from services.segmenter.evaluate import cross_validate, evaluate_model, write_plots
-    recs = _read_dir(args.data)
+    recs = _read_dir(args.data, args.jobs)
     config = _config(args)
     if args.model is not None:
         model = _load(args.model)
