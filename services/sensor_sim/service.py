@@ -128,14 +128,7 @@ class SimService(Service):
     def on_tick(self) -> None:
         self.drain()  # apply the commands that arrived before stepping
         r = self.runner
-        target = self._sim0 + (time.monotonic() - self._wall0) * self.speed
-        lag = target - r.t
-        most = max(MAX_CATCH_UP_S, CATCH_UP_TICKS * self.tick_period * self.speed)
-        if lag > most:  # fell behind (stall, slow machine): jump the clock, count it
-            self.counters["clock_jumps"] += 1
-            self._sim0 += lag - most
-            lag = most
-        n = int(lag / mdl.TIMESTEP)
+        n = int(self.sim_time_due(time.monotonic(), r.t) / mdl.TIMESTEP)
         if n <= 0:
             return
         self._publish_all(r.step(n))
@@ -146,6 +139,21 @@ class SimService(Service):
             reply, self._teacher_reply = self._teacher_reply, None
             reply.reply({"demo_id": r.demo_id, "duration_s": r.t - self._demo_start, "truth": self._truth,
                          "scenario": r.info.scenario if r.info else ""})
+
+    def sim_time_due(self, now: float, t: float) -> float:
+        """The sim time to step now (monotonic `now`, sim time `t`) to keep `speed` x real time.
+
+        Behind by more than 2.5 ticks' worth (>= `MAX_CATCH_UP_S`) after a stall or on a slow machine, the
+        cell steps only that much and forgets the rest (counted in `clock_jumps`): from there it keeps real
+        time again, later than the wall clock by what it forgot.
+        """
+        lag = self._sim0 + (now - self._wall0) * self.speed - t
+        most = max(MAX_CATCH_UP_S, CATCH_UP_TICKS * self.tick_period * self.speed)
+        if lag > most:
+            self.counters["clock_jumps"] += 1
+            self._sim0 -= lag - most  # the reference moves back: what was not computed is forgotten
+            lag = most
+        return lag
 
     def _publish_all(self, messages: list[tuple[str, dict[str, Any]]]) -> None:
         for key, msg in messages:
