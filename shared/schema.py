@@ -3,6 +3,12 @@
 `encode(key, msg)` checks a message against its key's schema and packs it; `decode(key, data)` bounds the
 size, unpacks safely (ARCHITECTURE.md section 9) and checks the result. Both raise `SchemaError`, whose
 text says what is wrong, so a service can log it, count it and drop the message.
+
+The 500 Hz robot streams (`robot/ft`, `robot/pose`, `robot/gripper`) take a fast path in both: a message of
+the exact form every producer of this project writes (floats where the schema takes numbers, the gripper
+status an int, no other field) is checked with a few type tests and packed or returned as the full path
+would (the same bytes, the same map); anything else goes the full way, which decides and explains. So the
+fast path never decides on its own (tests/test_schema_fast_paths.py fuzzes both against the full path).
 """
 
 from __future__ import annotations
@@ -257,13 +263,63 @@ def unpack(data: bytes | bytearray | memoryview, max_bytes: int = SMALL) -> dict
 
 def encode(key: str, msg: Mapping[str, Any]) -> bytes:
     """Validate `msg` for `key` and pack it."""
+    fast = _FAST.get(key)
+    if fast is not None and type(msg) is dict:
+        out = fast(msg)
+        if out is not None:
+            out["v"] = SCHEMA_VERSION
+            return msgpack.packb(out, use_bin_type=True)
     return pack(validate(key, msg))
 
 
 def decode(key: str, data: bytes | bytearray | memoryview) -> dict[str, Any]:
     """Unpack and validate a payload received on `key`."""
+    fast = _FAST.get(key)
+    if fast is not None and type(data) is bytes and len(data) <= SMALL:
+        try:
+            obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
+        except Exception:  # left to the full path, which says what is wrong
+            obj = None
+        if type(obj) is dict and obj.pop("v", SCHEMA_VERSION) == SCHEMA_VERSION:
+            out = fast(obj)
+            if out is not None:
+                return out
     schema = _schema(key)
     return schema(unpack(data, schema.max_bytes))
+
+
+def _time_ok(t: Any) -> bool:
+    return type(t) is float and 0.0 <= t <= 1e10
+
+
+def _floats_ok(v: Any, n: int) -> bool:
+    return type(v) is list and len(v) == n and all(type(x) is float and -math.inf < x < math.inf for x in v)
+
+
+def _fast_ft(m: dict[str, Any]) -> dict[str, Any] | None:
+    """`m` (without "v") as the full path returns it, if it has the exact form of this project's writers."""
+    if len(m) == 3 and _time_ok(m.get("t")) and _floats_ok(m.get("f"), 3) and _floats_ok(m.get("tau"), 3):
+        return {"t": m["t"], "f": list(m["f"]), "tau": list(m["tau"])}
+    return None
+
+
+def _fast_pose(m: dict[str, Any]) -> dict[str, Any] | None:
+    if len(m) == 3 and _time_ok(m.get("t")) and _floats_ok(m.get("p"), 3) and _floats_ok(m.get("q"), 4):
+        return {"t": m["t"], "p": list(m["p"]), "q": list(m["q"])}
+    return None
+
+
+def _fast_gripper(m: dict[str, Any]) -> dict[str, Any] | None:
+    w, s = m.get("width"), m.get("status")
+    if len(m) == 3 and _time_ok(m.get("t")) and type(w) is float and 0.0 <= w <= 1.0 and type(s) is int \
+            and s in (-1, 0, 1):
+        return {"t": m["t"], "width": w, "status": s}
+    return None
+
+
+#: the fast paths of the high-rate streams (see the module docstring)
+_FAST: dict[str, Callable[[dict[str, Any]], dict[str, Any] | None]] = {
+    keys.ROBOT_FT: _fast_ft, keys.ROBOT_POSE: _fast_pose, keys.ROBOT_GRIPPER: _fast_gripper}
 
 
 class TimeGuard:
