@@ -143,3 +143,28 @@ def test_learned_press_reproduces_the_demonstrated_force_on_the_cell():
     f = np.linalg.norm(demos_from_samples(slice_samples(out, press.t_start, press.t_end))[0].force, axis=1)
     executed = f[f > 2.0].mean()
     assert executed == pytest.approx(learned[3].force_mean, rel=0.2)
+
+
+def test_a_press_pushes_along_one_line_where_it_pushes():
+    """A demonstrated Press whose tool drifted 6 mm sideways while the push rose (the compliance of the part
+    and the hand): the plan keeps the targets on the push's line while it pushes, and starts and ends where
+    the demonstration did (the same push makes the same drift by itself)."""
+    from services.executor.plan import PUSH_N, along_push, plan_reference
+
+    t = np.linspace(0.0, 2.0, 201)
+    push = 15.0 * np.clip(np.minimum(t - 0.5, 1.7 - t) / 0.2, 0.0, 1.0)  # rises from 0.5 s, falls by 1.7 s
+    pose = np.tile([0.45, 0.0, 0.10, 0.0, 1.0, 0.0, 0.0], (len(t), 1))
+    pose[:, 2] -= 0.003 * np.clip((t - 0.4) / 0.4, 0, 1)  # a little way down into the push
+    pose[:, 0] += 0.006 * np.clip((t - 0.5) / 0.6, 0, 1) * (t < 1.7)  # the drift while it pushes
+    force = np.zeros((len(t), 3))
+    force[:, 2] = push  # the surface pushes the tool up
+    plan = plan_reference(0, "press", "contact", t, pose, force, Limits())
+    f = np.stack([np.interp(plan.t, t, force[:, i]) for i in range(3)], 1)
+    pushing = np.linalg.norm(f, axis=1) > PUSH_N
+    x = plan.pose[:, 0]
+    assert np.ptp(x[pushing]) < 1e-6, "no sideways motion while it pushes"
+    assert x[0] == pytest.approx(0.45) and x[-1] == pytest.approx(0.45)
+    assert plan.pose[pushing, 2].min() == pytest.approx(0.097, abs=1e-4), "along the push it goes as shown"
+    assert np.array_equal(along_push(pose[:, :3], np.zeros_like(force)), pose[:, :3]), "no push: unchanged"
+    slide = plan_reference(0, "slide", "contact", t, pose, force, Limits())
+    assert np.ptp(slide.pose[:, 0]) > 0.005, "a Slide keeps its motion along the surface"

@@ -20,9 +20,9 @@ from shared.service import RemoteError, Service, call
 from shared.session import SessionSettings, open_session, router_settings
 from tests.conftest import serving
 
-# sim time per wall time: at 4x a loaded machine's stalls of the command loop (four services share this
-# process) become 4x longer in robot time, and a Move overshot into the ink pad (21-27 N force stops, 2 of 2
-# runs with two CPU burners); at 2x, 3 of 3 such runs passed
+# sim time per wall time (four services share this process on a loaded machine; the cell slows down after a
+# stall instead of computing ahead blind, which once made a Move read 21-27 N: 8 of 8 runs from 0 and from 2
+# pass with two CPU burners at 2x and at 4x)
 SPEED = 2.0
 #: four services share one process (and the GIL) on a busy 2-core machine: a stall of 100 ms (the default
 #: watchdog) happens here without anything being wrong, so the tests watch for 0.5 s of silence
@@ -112,10 +112,6 @@ def test_taught_graph_executes_end_to_end(cell):
     assert health["state"] == "done" and health["learned_skills"] == KEEP
 
 
-# KNOWN WEAKNESS (issue 5): under load the Move into the ink pad sometimes ends with 21-27 N, over the 20 N stop
-# outside contact skills (the target's lead into a surface at a Move's end; 1 of 3 fresh-clone CI runs today):
-# visible reruns until the executor fades the lead where a Move ends in contact
-@pytest.mark.flaky(reruns=2)
 def test_start_from_the_middle(cell):
     reply = _run(cell, from_index=2)
     assert reply["skills"] == KEEP - 2

@@ -42,6 +42,8 @@ LEAD_CONTACT_N = 3.0
 #: rests held the tool still for 0.2 s at every Press's end, which read as a surplus Slide)
 EASE_N = 5.0
 EASE_S = 0.2
+#: a Press pushes along one line while its contact force is above this (N): `along_push`
+PUSH_N = 5.0
 
 
 @dataclass
@@ -102,12 +104,33 @@ def plan_reference(skill_index: int, label: str, kind: str, t: np.ndarray, pose:
     allowed = limits.allowed_force(kind == "contact", force_peak)
     if kind == "contact" and force is not None:
         f = np.stack([np.interp(tt, t, force[:, i]) for i in range(3)], 1)
+        if label == sk.PRESS:
+            p[:, :3] = along_push(p[:, :3], f)
         # the environment pushed the tool with f: the robot pushes with -f, never more than allowed
         norm = np.linalg.norm(f, axis=1, keepdims=True)
         f = np.where(norm > 0.8 * allowed, f * (0.8 * allowed / np.maximum(norm, 1e-9)), f)
         wrench = np.concatenate([-f, np.zeros_like(f)], 1)
     gripper = GRIPPER_COMMAND[label] if kind == "gripper" else None
     return SkillPlan(skill_index, label, kind, tt, p, wrench, gripper, allowed, slowed)
+
+
+def along_push(p: np.ndarray, f: np.ndarray, threshold: float = PUSH_N) -> np.ndarray:
+    """A Press's positions (m, 3) with what moved across its push removed where it pushes (contact force f,
+    (m, 3)): a Press pushes along one line; the tool's drift across it in the demonstration was the
+    compliance of the part and the hand, which the same push reproduces by itself (following the recorded
+    drift too made the executed Press drift further, 8.5 instead of 6 mm, and read as a Slide). The
+    correction is weighted by the push (full above `threshold`), so it comes and goes as smoothly as the
+    force does and the plan still starts and ends where the demonstration did."""
+    norm = np.linalg.norm(f, axis=1)
+    pushing = np.flatnonzero(norm > threshold)
+    if len(pushing) < 2:
+        return p
+    n = -f[pushing].sum(0)
+    n /= np.linalg.norm(n)
+    origin = p[pushing[0]]
+    line = origin + ((p - origin) @ n)[:, None] * n
+    w = np.clip(norm / threshold, 0.0, 1.0)[:, None]
+    return p + w * (line - p)
 
 
 def plan_skill(skill_index: int, skill: LearnedSkill, limits: Limits) -> SkillPlan:
