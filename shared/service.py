@@ -8,6 +8,11 @@ losing samples; only a worker stalled for longer drops (counted as `dropped.queu
 backlog once a second; the health's `queue_max` is the longest backlog seen). So handlers never run on
 Zenoh's threads, need no locks, and bad input is counted, logged and dropped in one place. SIGINT/SIGTERM
 stop the loop; the session is always closed.
+
+CPU on a shared machine (issue 10, ten cells on 2 cores): while it serves in its own process (its main thread),
+a service's native thread pools (OpenBLAS, OpenMP) are limited to `native_threads` (1): their idle workers spin,
+and on a 2-core box shared by 20 processes that spinning cost p99 latency (10 cells: 58-185 ms with 2 BLAS
+threads per process, 36-73 ms with 1).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import zenoh
+from threadpoolctl import threadpool_limits
 
 from shared import keys, schema
 from shared.session import SessionSettings, open_session
@@ -97,6 +103,9 @@ class Service:
     #: is about 0.2 kB: some 12 MB when full); 10 000 overflowed under load (a 3 s gap in a demonstration)
     queue_size = 60_000
     tick_period: float | None = None  # seconds between `on_tick()` calls, None for no ticks
+    #: threads of native pools (BLAS, OpenMP) while serving: small matrices gain nothing from more, and their
+    #: idle workers spin on a machine shared with other services
+    native_threads: int | None = 1
 
     def __init__(self, settings: SessionSettings | None = None) -> None:
         self.settings = (settings or SessionSettings.from_env()).resolved()
@@ -212,6 +221,9 @@ class Service:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: self._stop.set())
         self.session = open_session(self.settings)
+        # a process-wide setting: only for a service that owns its process (not one of several in a test's threads)
+        own_process = threading.current_thread() is threading.main_thread()
+        limits = threadpool_limits(self.native_threads) if self.native_threads and own_process else None
         try:
             self._declared.append(self.session.liveliness().declare_token(keys.service_token(self.name)))
             self.queryable(keys.service_health(self.name), lambda args, key: self.health())
@@ -220,6 +232,8 @@ class Service:
             self._ready.set()
             self._loop()
         finally:
+            if limits is not None:
+                limits.restore_original_limits()
             try:
                 self.teardown()
             finally:
