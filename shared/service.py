@@ -22,7 +22,7 @@ import queue
 import signal
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -87,6 +87,57 @@ class Responder:
         query.drop()
 
 
+class _WorkQueue:
+    """The worker's bounded FIFO (the `queue.Queue` calls the base uses): putting is a deque append that signals
+    only a worker that sleeps.
+
+    `queue.Queue` takes a lock and notifies on every put, so each of the ~850 samples a second a segmenter gets
+    woke its worker on its own; here the samples that arrive while the worker is busy cost no lock and no wake-up.
+    Any thread may put; one thread takes.
+    """
+
+    def __init__(self, maxsize: int) -> None:
+        self.maxsize = maxsize
+        self._items: deque[Any] = deque()
+        self._wake = threading.Event()
+
+    def put_nowait(self, item: Any) -> None:
+        if len(self._items) >= self.maxsize:
+            raise queue.Full
+        self._items.append(item)
+        if not self._wake.is_set():
+            self._wake.set()
+
+    def get_nowait(self) -> Any:
+        try:
+            return self._items.popleft()
+        except IndexError:
+            raise queue.Empty from None
+
+    def get(self, timeout: float) -> Any:
+        """The next item, waiting up to `timeout` seconds for one; queue.Empty if none came."""
+        try:
+            return self._items.popleft()
+        except IndexError:
+            pass
+        self._wake.clear()
+        try:  # an item put before the clear found the flag set and did not set it: look once more
+            return self._items.popleft()
+        except IndexError:
+            pass
+        self._wake.wait(timeout)
+        return self.get_nowait()
+
+    def qsize(self) -> int:
+        return len(self._items)
+
+    def empty(self) -> bool:
+        return not self._items
+
+    def full(self) -> bool:
+        return len(self._items) >= self.maxsize
+
+
 @dataclass
 class _Sub:
     key: str
@@ -112,7 +163,7 @@ class Service:
         self.counters: Counter[str] = Counter()
         self.log = logging.getLogger(f"intap.{self.name}")
         self.session: zenoh.Session | None = None
-        self._queue: queue.Queue[tuple[str, Any, Any]] = queue.Queue(self.queue_size)
+        self._queue = _WorkQueue(self.queue_size)
         self._queue_max = 0
         self._dropped_logged = (0, 0.0)  # (drops reported, monotonic time of the report)
         self._subs: dict[str, _Sub] = {}
