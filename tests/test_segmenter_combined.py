@@ -111,3 +111,21 @@ def test_best_tiling_maximises_the_summed_per_sample_score() -> None:
     with pytest.raises(ValueError, match="unknown selection"):
         combine_interval([Segment(0, 30, MOVE)], [Segment(0, 30, MOVE)], 0, 30, lambda s: np.zeros((len(s), 4)),
                          CLASSES, 20, selection="best")
+
+
+def test_the_contact_gate_keeps_move_off_a_wrench_above_the_thresholds() -> None:
+    """Free motion, a contact of 30 % of the interval, free motion; the SVM scores the whole interval best as
+    one Move (a real recording it has never seen). The gate forbids Move over more than 20 % in contact,
+    so the contact keeps its own segment (at "mostly", half, the one Move swallowed it)."""
+    sem = [Segment(0, 35, MOVE), Segment(35, 65, CONTACT), Segment(65, 100, MOVE)]
+    dd = [Segment(0, 100, MOVE)]
+    contact = np.zeros(100, bool)
+    contact[35:65] = True
+    table = {(0, 35): [0.5, 0.1, 0.1, 0.1], (35, 65): [0.1, 0.4, 0.2, 0.2], (65, 100): [0.5, 0.1, 0.1, 0.1],
+             (0, 100): [0.9, 0.1, 0.1, 0.1], (0, 65): [0.6, 0.2, 0.1, 0.1], (35, 100): [0.6, 0.2, 0.1, 0.1]}
+    gated = combine_interval(sem, dd, 0, 100, _scorer(table), CLASSES, 20, contact, gate="contact",
+                             selection="tiling", segment_cost=5.0)
+    assert gated == [Segment(0, 35, MOVE), Segment(35, 65, PRESS), Segment(65, 100, MOVE)]
+    free = combine_interval(sem, dd, 0, 100, _scorer(table), CLASSES, 20, contact, gate="none",
+                            selection="tiling", segment_cost=5.0)
+    assert free == [Segment(0, 100, MOVE)]

@@ -17,6 +17,14 @@ from services.segmenter.semantic import Segment
 from shared.skills import CONTACT, GRIPPER_SKILLS, MOVE, is_contact
 
 GATES = ("none", "contact", "both")
+#: the gate's Move may cover at most this share of samples in semantic contact (a wrench above the thresholds
+#: is never free motion)
+MOVE_MAX_CONTACT = 0.2
+#: the gate's contact skills hold no stretch of semantic free motion longer than this (samples; 1.5 s at
+#: 50 Hz): measured inside the true contact skills of 80 simulated demonstrations, held-out and outside the
+#: training ranges, the longest is 0.86 s (a Peg-in-hole's insertion), p95 0.16 s; on a real recording the
+#: SVMs called everything User Interaction and one contact skill swallowed 13 strokes and the motion between
+CONTACT_MAX_FREE = 75
 SELECTIONS = ("greedy", "tiling")
 #: scores (n_segments, n_classes) of [start, end) index pairs
 Scorer = Callable[[list[tuple[int, int]]], np.ndarray]
@@ -192,9 +200,11 @@ def combine_interval(sem: Sequence[Segment], dd: Sequence[Segment], a: int, b: i
     data-driven segments that cover it.
 
     `gate` uses the per-sample semantic Contact flag `contact` (whole recording): "none" (the thesis) lets
-    any label win; "contact" forbids Move for a segment that is mostly in contact (a wrench above the
-    thresholds is never free motion, while the SVMs may see a light contact the flag misses); "both"
-    also forbids contact labels for a segment that is mostly not in contact.
+    any label win; "contact" forbids Move for a segment more than `MOVE_MAX_CONTACT` in contact (a wrench
+    above the thresholds is never free motion, while the SVMs may see a light contact the flag misses; at
+    "mostly", half, a Move spanning a whole real recording swallowed a third of it in contact) and contact
+    skills for a segment holding more than `CONTACT_MAX_FREE` samples of free motion in a row; "both" also
+    forbids contact labels for a segment that is mostly not in contact.
 
     `selection`: "greedy" (the thesis) takes the best-scoring segments one by one without overlap and scores
     the parts left uncovered as segments of their own; "tiling" takes the tiling of the interval with the
@@ -211,12 +221,20 @@ def combine_interval(sem: Sequence[Segment], dd: Sequence[Segment], a: int, b: i
     if gate != "none" and contact is not None:
         contact_cls = np.array([is_contact(c) for c in classes])
         csum = np.concatenate([[0], np.cumsum(contact)])
+        edges = np.diff(np.concatenate([[0], (~np.asarray(contact[a:b], bool)).astype(np.int8), [0]]))
+        free_a, free_b = a + np.flatnonzero(edges == 1), a + np.flatnonzero(edges == -1)  # runs of free motion
 
         def allowed(s: int, e: int) -> np.ndarray:
-            in_contact = (csum[e] - csum[s]) * 2 > (e - s)
-            if in_contact:
-                return contact_cls
-            return ~contact_cls if gate == "both" else np.ones(len(classes), bool)
+            share = (csum[e] - csum[s]) / max(1, e - s)
+            ok = np.ones(len(classes), bool)
+            if share > MOVE_MAX_CONTACT:
+                ok &= contact_cls
+            longest_free = int(np.max(np.minimum(free_b, e) - np.maximum(free_a, s), initial=0))
+            if longest_free > CONTACT_MAX_FREE:
+                ok &= ~contact_cls
+            if gate == "both" and share <= 0.5:
+                ok &= ~contact_cls
+            return ok
 
         mask = np.stack([allowed(s, e) for s, e in spans])
         scores = np.where(mask, scores, -np.inf)
