@@ -1,10 +1,11 @@
 """`intap segmenter`: the online segmenter (thesis 3.1.4) as a Zenoh service, around `OnlineSegmenter`.
 
 While `teach/state` says a demonstration is recorded, every robot sample is pushed into the same core the
-offline `intap segment` uses; each change of the skill list is published on `graph/preliminary`, and when
-the recording ends the whole demonstration is solved by the combined method and published once on
-`graph/final`. Zenoh keeps the order of samples within a key, not across keys, so the start and the end
-of a demonstration are decided by the times in `teach/state`, not by arrival: samples are kept for a
+offline `intap segment` uses; each change of the skill list is published on `graph/preliminary` (while more
+samples are queued, only the newest list: a worker catching up after a stall publishes where it got to, and at
+least once per tick), and when the recording ends the whole demonstration is solved by the combined method
+and published once on `graph/final`. Zenoh keeps the order of samples within a key, not across keys, so the
+start and the end of a demonstration are decided by the times in `teach/state`, not by arrival: samples are kept for a
 short pre-roll before the start is heard of, and the end waits until every stream has passed it.
 
 A demonstration is never lost silently:
@@ -40,7 +41,7 @@ from typing import Any
 from services.segmenter.active import SpanLabel, learn
 from services.segmenter.core import segment_signals
 from services.segmenter.model import SegmentationModel, load_model, save_model
-from services.segmenter.online import OnlineSegmenter
+from services.segmenter.online import OnlineSegmenter, OnlineUpdate
 from services.segmenter.resample import prepare
 from shared import keys
 from shared.recording import Recording
@@ -104,6 +105,8 @@ class SegmenterService(Service):
         self._finished: set[str] = set()
         self._recent: OrderedDict[str, Recording] = OrderedDict()
         self._learnt: deque[str] = deque(maxlen=1000)  # question ids already learnt from (republished answers)
+        #: the newest skill list not published yet (demonstration, update, t_data): waits while samples are queued
+        self._update: tuple[_Demo, OnlineUpdate, float] | None = None
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -246,12 +249,22 @@ class SegmenterService(Service):
                                  d.demo_id, name, gap, before)
             d.gaps_reported = len(d.online.gaps)
         if update is not None:
-            self.publish(keys.GRAPH_PRELIMINARY, {"demo_id": d.demo_id, "rev": update.rev,
-                                                  "skills": wire_skills(update.skills, d.demo_id),
-                                                  "t_data": max(d.last_t.values(), default=d.t0)})
+            self._update = (d, update, max(d.last_t.values(), default=d.t0))
+        if self._update is not None and self._queue.empty():
+            self._publish_update()
+
+    def _publish_update(self) -> None:
+        """Publish the newest skill list on `graph/preliminary` (those it superseded while samples were queued
+        never go out: after a stall the worker catches up and publishes where it got to, not every step)."""
+        if self._update is None:
+            return
+        (d, update, t_data), self._update = self._update, None
+        self.publish(keys.GRAPH_PRELIMINARY, {"demo_id": d.demo_id, "rev": update.rev,
+                                              "skills": wire_skills(update.skills, d.demo_id), "t_data": t_data})
 
     # ---- the end of a demonstration ----------------------------------------------------------------------
     def on_tick(self) -> None:
+        self._publish_update()  # a backlog that lasts: the newest list at least every tick
         d = self.demo
         if d is None:
             return
@@ -276,6 +289,7 @@ class SegmenterService(Service):
         self._finish(d)
 
     def _finish(self, d: _Demo) -> None:
+        self._publish_update()
         self.demo = None
         self._finished.add(d.demo_id)
         try:
