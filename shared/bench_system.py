@@ -9,7 +9,8 @@
   of sample times as a subscriber of the router sees them) or misrouted (a time that does not follow the
   cell's own sequence), and the latency from a sample reaching the router's subscribers to the
   `graph/preliminary` that reflects it (its `t_data`), p99; a cell is held when nothing was lost or
-  misrouted (nor dropped by its segmenter's queue) and its p99 is within the 25 ms target.
+  misrouted (nor dropped by its segmenter's queue) and its p99 is within the 25 ms target. Also the CPU of
+  every process (utime + stime, % of one core) while the cells taught.
 """
 
 from __future__ import annotations
@@ -42,6 +43,15 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process `pid` so far (/proc/<pid>/stat), 0 if it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _peak_rss_mb(pid: int) -> float:
@@ -149,6 +159,7 @@ def _load_run(cells: int, scenario: str = "stamping-incorrect", timeout_s: float
                     (time.perf_counter(), str(x.key_expr), x.payload.to_bytes())))
                     for key in (keys.ROBOT_FT, keys.GRAPH_PRELIMINARY)]
                 before = {ns: _counters(s, ns) for ns in names}
+                cpu0 = [_cpu_s(p.pid) for p in procs] + [_cpu_s(os.getpid())]
                 replies: dict[str, str] = {}
 
                 def teach(ns: str, seed: int) -> None:
@@ -167,6 +178,8 @@ def _load_run(cells: int, scenario: str = "stamping-incorrect", timeout_s: float
                     th.join(timeout_s + 10)
                 time.sleep(2.0)
                 wall = time.perf_counter() - t0
+                cpu1 = [_cpu_s(p.pid) for p in procs] + [_cpu_s(os.getpid())]
+                cpu = [(b - a) / wall * 100.0 for a, b in zip(cpu0, cpu1, strict=True)]
                 after = {ns: _counters(s, ns) for ns in names}
                 for sub in subs:
                     sub.undeclare()
@@ -178,7 +191,9 @@ def _load_run(cells: int, scenario: str = "stamping-incorrect", timeout_s: float
                     p.wait(15)
                 except subprocess.TimeoutExpired:
                     p.kill()
-    return {"cells": _per_cell(names, samples, before, after, replies), "wall_s": wall}
+    # per process, % of one core while the cells taught: sim and segmenter of each cell in turn, then this one
+    return {"cells": _per_cell(names, samples, before, after, replies), "wall_s": wall,
+            "cpu": {"sim": cpu[0:-1:2], "segmenter": cpu[1:-1:2], "router_bench": cpu[-1]}}
 
 
 def _counters(s: Any, ns: str) -> dict[str, Any]:
@@ -244,7 +259,7 @@ def bench_load() -> Result:
     if cells < 1:
         raise ValueError(f"INTAP_BENCH_CELLS must be at least 1, got {cells}")
     run = _load_run(cells)
-    rows = run["cells"]
+    rows, cpu = run["cells"], run["cpu"]
     held = sum(r["held"] for r in rows)
     for r in rows:
         log.info("load %s", r)
@@ -254,7 +269,10 @@ def bench_load() -> Result:
               f"{sum(r['ft_received'] for r in rows)} robot/ft; p99 per cell "
               + " ".join(f"{v:.0f}" for v in p99) + " ms; segmenter queue drops "
               f"{sum(r['segmenter_dropped'] for r in rows)}; sim clock jumps {sum(r['sim_clock_jumps'] for r in rows)};"
-              f" demos failed {sum(r['demo'].startswith(('error', 'no reply')) for r in rows)}")
+              f" demos failed {sum(r['demo'].startswith(('error', 'no reply')) for r in rows)}; CPU while teaching "
+              f"{sum(cpu['sim']) + sum(cpu['segmenter']) + cpu['router_bench']:.0f} % of one core (sim "
+              f"{np.mean(cpu['sim']):.1f} %, segmenter {np.mean(cpu['segmenter']):.1f} % each, router + this "
+              f"process {cpu['router_bench']:.1f} %; {os.cpu_count()} cores)")
     return Result(f"load_{cells}_cells", float(held), "cells", f"= {cells} held", held == cells, detail)
 
 
