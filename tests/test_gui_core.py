@@ -254,3 +254,21 @@ def test_an_answer_must_be_one_of_the_choices_of_an_open_question():
         core.check_command(st, core.Command("answer", {"question": "q1", "choice": "press", "id": "k2"}))
     assert core.say("already_answered", "q1 was answered", "graph-store") == "This question was already answered."
     assert core.say("bad_choice", "press is not offered", "graph-store").endswith("press is not offered")
+
+
+def test_a_demonstrations_warnings_are_shown_until_the_next_one_is_taught():
+    st = core.GuiState()
+    st.on_current({"rev": 0, "skills": []})
+    gap = "robot/ft had a gap of 0.300 s after t=12.000 s, bridged by linear interpolation"
+    assert st.on_final({"demo_id": "d1", "skills": [skill(0, "move", "final", "d1")], "warnings": [gap]})
+    assert st.snapshot()["demo_warnings"] == {"demo_id": "d1", "warnings": [gap]}
+    # stored: the preview goes, the warning stays; a repeated final of the same demonstration changes nothing
+    assert st.on_current({"rev": 1, "skills": [skill(0, "move", demo="d1")]})
+    assert not st.on_final({"demo_id": "d1", "skills": [skill(0, "move", "final", "d1")], "warnings": [gap]})
+    assert st.snapshot()["demo_warnings"]["warnings"] == [gap]
+    st.on_teach_state({"recording": False, "demo_id": "d1"})
+    assert st.demo_warnings is not None, "the teaching of the same demonstration ending keeps them"
+    assert st.on_teach_state({"recording": True, "demo_id": "d2"})
+    assert st.snapshot()["demo_warnings"] is None, "the next demonstration clears them"
+    assert st.on_final({"demo_id": "d2", "skills": [skill(0, "move", "final", "d2")]})
+    assert st.demo_warnings is None

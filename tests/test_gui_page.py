@@ -336,3 +336,19 @@ def test_missing_services_are_said_in_words(guarded_gui, browser):
     assert page.is_disabled("#btn-edit") and page.is_disabled("#btn-delete")
     page.click("#btn-reload")
     page.wait_for_selector(".toast.error:has-text('The task store is not running')")
+
+
+def test_what_the_segmenter_worked_around_is_said_until_the_next_demonstration(store_and_gui, browser, zsettings):
+    gui: GuiService = store_and_gui["gui"]
+    gap = "robot/ft had a gap of 0.300 s after t=1.000 s, bridged by linear interpolation"
+    with open_session(zsettings) as s:
+        s.put(keys.GRAPH_FINAL, schema.encode(keys.GRAPH_FINAL, {
+            "demo_id": "d1", "skills": skills_msg("d1", 0.0, 3.0, [("move", "final"), ("press", "final")]),
+            "warnings": [gap]}))
+        page = open_page(browser, gui.web.url)
+        wait_state(page, "s.stored === 2 && s.demo_warnings !== null")
+        assert f"The last demonstration: {gap}" in page.inner_text("#warnings")
+        s.put(keys.TEACH_STATE, schema.encode(keys.TEACH_STATE, {"t": 5.0, "recording": True, "demo_id": "d2"}))
+        wait_state(page, "s.demo_warnings === null")
+        assert "The last demonstration" not in page.inner_text("#warnings")
+        assert page.errors == []

@@ -122,6 +122,9 @@ class GuiState:
     services: dict[str, bool] = field(default_factory=lambda: dict.fromkeys(SERVICE_NAMES, False))
     scenarios: list[dict[str, str]] = field(default_factory=list)  # [{name, description}] in simulation
     questions: dict[str, dict[str, Any]] = field(default_factory=dict)  # the open questions by id
+    #: {demo_id, warnings} of the last finished demonstration whose segmentation worked around something (a
+    #: bridged gap, a stream that stopped: graph/final `warnings`), shown until the next one is taught
+    demo_warnings: dict[str, Any] | None = None
     _closed: dict[str, None] = field(default_factory=dict, repr=False)  # answered/withdrawn ids, oldest first
 
     def _stored_demos(self) -> set[str]:
@@ -150,20 +153,32 @@ class GuiState:
         return True
 
     def on_final(self, msg: dict[str, Any]) -> bool:
-        """The demonstration's final skills, shown until the store has appended them."""
+        """The demonstration's final skills, shown until the store has appended them (and its warnings until
+        the next demonstration)."""
         demo = msg["demo_id"]
+        warned = self._warn(demo, list(msg.get("warnings", [])))
         if demo in self._stored_demos() or not msg["skills"]:
             changed = self.preliminary is not None and self.preliminary["demo_id"] == demo
             if changed:
                 self.preliminary = None
-            return changed
+            return changed or warned
         rev = self.preliminary["rev"] if self.preliminary and self.preliminary["demo_id"] == demo else 0
         self.preliminary = {"demo_id": demo, "rev": rev, "skills": list(msg["skills"]), "final": True}
         return True
 
+    def _warn(self, demo: str, warnings: list[str]) -> bool:
+        new = {"demo_id": demo, "warnings": warnings} if warnings else None
+        if new is None and (self.demo_warnings is None or self.demo_warnings["demo_id"] != demo):
+            return False
+        changed = new != self.demo_warnings
+        self.demo_warnings = new
+        return changed
+
     def on_teach_state(self, msg: dict[str, Any]) -> bool:
         changed = (msg["recording"], msg["demo_id"]) != (self.recording, self.demo_id)
         self.recording, self.demo_id = msg["recording"], msg["demo_id"]
+        if self.recording and self.demo_warnings is not None and self.demo_warnings["demo_id"] != self.demo_id:
+            self.demo_warnings, changed = None, True  # a new demonstration: the last one's warnings go
         return changed
 
     def on_executor(self, msg: dict[str, Any]) -> bool:
@@ -258,6 +273,7 @@ class GuiState:
             "teaching": self.teaching,
             "services": dict(self.services),
             "scenarios": self.scenarios if self.services.get("sim") else [],
+            "demo_warnings": None if self.demo_warnings is None else dict(self.demo_warnings),
         }
 
 

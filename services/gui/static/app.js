@@ -309,6 +309,7 @@ function renderWarnings() {
     if (!sv["graph-store"]) w.push("The task store is not running: the task cannot be loaded, changed or saved.");
     if (mode === "teach" && !sv.segmenter) w.push("Skill recognition is not running: a demonstration will not show up as skills.");
     if ((mode === "execute" || (mode === "menu" && st.stored > 0)) && !sv.executor) w.push("The robot program runner is not running: the robot cannot execute the task.");
+    if (st.demo_warnings) for (const t of st.demo_warnings.warnings) w.push("The last demonstration: " + t);
   }
   $("warnings").replaceChildren(...w.map((t) => el("div", { text: "⚠ " + t })));
 }
