@@ -57,11 +57,12 @@ def _truth_of(rec: Recording, start: float, end: float) -> str:
 
 
 def answer_questions(rec: Recording, graph: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], int]:
-    """The graph after the person answered the graph store's questions about it truthfully (as in `intap
-    demo`): a label question relabels the skill when the truth is among its options, a merge question
-    absorbs the short Press into its neighbour unless the truth there is a Press. The graph and the number
-    of questions asked."""
+    """The graph after the person answered the graph store's questions about it truthfully
+    (`active.truthful_choice`, as `intap active-curve`'s teacher does): a label question relabels the skill
+    when the truth is among its options, a merge question absorbs the short Press into its neighbour unless
+    it really is a Press. The graph and the number of questions asked."""
     from services.graph_store.questions import ask
+    from services.segmenter.active import truthful_choice
     skills = [{"id": str(i), "label": s["label"], "t_start": s["start"], "t_end": s["end"],
                **({"scores": s["scores"]} if "scores" in s else {})} for i, s in enumerate(graph)]
     questions = ask(skills, str(rec.meta.get("demo_id", "demo")))
@@ -70,10 +71,10 @@ def answer_questions(rec: Recording, graph: list[dict[str, Any]]) -> tuple[list[
         s = out.get(q.skill_id)
         if s is None:
             continue
-        truth = _truth_of(rec, s["start"], s["end"])
-        if q.kind == "label" and truth in q.options:
-            s["label"] = truth
-        elif q.kind == "merge" and truth != sk.PRESS and q.into in out:
+        choice = truthful_choice(q.kind, q.options, _truth_of(rec, s["start"], s["end"]))
+        if q.kind == "label" and choice is not None:
+            s["label"] = choice
+        elif choice == "merge" and q.into in out:
             other = out[q.into]
             other["start"], other["end"] = min(s["start"], other["start"]), max(s["end"], other["end"])
             del out[q.skill_id]

@@ -300,20 +300,29 @@ def margin_questions(rec: Recording, seg: Segmentation, ask_margin: float = ASK_
     return out
 
 
+def truthful_choice(kind: str, options: Sequence[str], truth: str) -> str | None:
+    """A truthful teacher's answer to a question about a skill whose ground truth is `truth`: a label
+    question's option that is the truth (None when it is not offered); for a merge question "keep" when the
+    skill really is a Press, else "merge"."""
+    from shared.skills import PRESS
+    if kind == "label":
+        return truth if truth in options else None
+    return "keep" if truth == PRESS else "merge"
+
+
 def teacher_answer(d: _Demo, q: Asked) -> SpanLabel | None:
-    """What a truthful teacher answers, as the graph store turns it into a labelled span: a label question
-    with the truth among its options relabels the skill (None if the truth is not offered); a merge
-    question is answered "merge" when the truth of most of the short skill is not a Press, and the merged
-    span takes the label of the skill it joins, else "keep" confirms the Press."""
+    """What a truthful teacher answers (`truthful_choice`, the truth being what covers most of the skill), as
+    the graph store turns it into a labelled span: a relabelled skill, a confirmed Press ("keep"), or the
+    merged span with the label of the skill it joins."""
     from shared.skills import PRESS
     seg, rec = d.seg, d.rec
     s = seg.combined[q.index]
-    truth = _majority_truth(rec, seg, s.start, s.end)
+    choice = truthful_choice(q.kind, q.options, _majority_truth(rec, seg, s.start, s.end))
     demo = str(rec.meta.get("demo_id", ""))
-    if q.kind == "label":
-        return SpanLabel(demo, truth, seg.time(s.start), seg.time(s.end), rec) if truth in q.options else None
-    if truth == PRESS:
-        return SpanLabel(demo, PRESS, seg.time(s.start), seg.time(s.end), rec)
+    if choice is None:
+        return None
+    if q.kind == "label" or choice == "keep":
+        return SpanLabel(demo, choice if q.kind == "label" else PRESS, seg.time(s.start), seg.time(s.end), rec)
     other = seg.combined[q.into]
     return SpanLabel(demo, other.label, seg.time(min(s.start, other.start)), seg.time(max(s.end, other.end)), rec)
 
