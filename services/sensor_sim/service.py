@@ -41,8 +41,8 @@ class SimService(Service):
     name = "sim"
     #: the simulated person's control period (`teacher.TICK`): the cell computes 20 ms at a time and applies the
     #: `robot/cmd` that came meanwhile at each tick. At 10 ms each wake-up (cold caches) cost 3x the work
-    #: itself; at 20 ms the ten-cell load took 157-160 % of a core instead of 184-189 % (10/10, 10/10, 8/10
-    #: cells held against 0/10 twice, 6/10, 10/10 three times)
+    #: itself; at 20 ms the ten-cell load took 157-160 % of a core instead of 184-189 % (p99 13-35 ms instead
+    #: of 14-48 ms; docs/contract-extensions.md "Load")
     tick_period = 0.02
 
     def __init__(self, settings: SessionSettings | None = None, speed: float = 1.0, seed: int = 0,
