@@ -21,7 +21,7 @@ import numpy as np
 from services.sensor_sim import model as mdl
 from services.sensor_sim.runner import CellRunner
 from services.sensor_sim.scenarios import CALIBRATE, SCENARIOS
-from services.sensor_sim.teacher import TeacherKnobs
+from services.sensor_sim.teacher import TICK, TeacherKnobs
 from shared import keys
 from shared.service import QueryError, Responder, Service
 from shared.session import SessionSettings, settings_from_args
@@ -43,7 +43,7 @@ class SimService(Service):
     #: `robot/cmd` that came meanwhile at each tick. At 10 ms each wake-up (cold caches) cost 3x the work
     #: itself; at 20 ms the ten-cell load took 157-160 % of a core instead of 184-189 % (p99 13-35 ms instead
     #: of 14-48 ms; docs/contract-extensions.md "Load")
-    tick_period = 0.02
+    tick_period = TICK
 
     def __init__(self, settings: SessionSettings | None = None, speed: float = 1.0, seed: int = 0,
                  tool_info: bool = True) -> None:

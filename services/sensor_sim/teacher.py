@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from services.sensor_sim import model as mdl
+from services.sensor_sim.cell import CellConfig
 from shared import skills
 
 TICK = 0.02  # s, the teacher's control period
@@ -33,9 +34,10 @@ CALIBRATION_POSE = "calibration_pose"
 MAX_LEAD = 0.01
 #: the friction a person pushes against along a surface, as a share of the push into it: the stickiest surface
 #: of the simulated cells (`scenarios._friction`, 0.35-0.9); the hand runs that much further ahead (at the
-#: hand's 800 N/m) so that the tool slides on any of them, and comes back as the push ends
+#: hand's stiffness, the cell's usual coupling) so that the tool slides on any of them, and comes back as the
+#: push ends
 FRICTION_FELT = 0.9
-HAND_STIFFNESS = 800.0
+HAND_STIFFNESS = CellConfig().stiffness[0]
 Script = Generator[None, None, None]
 
 
