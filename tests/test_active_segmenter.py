@@ -75,6 +75,23 @@ def test_every_contact_skill_has_normalised_scores_offline_and_online(model, dem
     assert final.skills() == offline.skills()
 
 
+def test_an_empty_gripper_scores_no_peg_in_hole(model, demos) -> None:
+    """The assembly's Slide is done holding the glue stick, its last Press with the gripper empty (after
+    the part's Place): Peg-in-hole inserts a held object, so the Press scores it 0, offline and online."""
+    rec = demos[0]
+    offline = segment_recording(rec, model)
+    online = OnlineSegmenter(model, has_gripper=rec.has_gripper)
+    for key, t, msg in rec.messages():
+        online.push(key, msg, t)
+    final = online.finish()
+    for seg in (offline, final):
+        contact = _contact_skills(seg)
+        assert [s.label for s, _ in contact][-1] == "press", seg.skills()
+        held, empty = contact[0][1], contact[-1][1]
+        assert held["peg_in_hole"] > 0.0 and empty["peg_in_hole"] == 0.0, (held, empty)
+        assert sum(empty.values()) == pytest.approx(1.0, abs=1e-9)
+
+
 def test_calibration_and_margin_rule() -> None:
     classes = ("contour", "move", "press", "slide")
     n_pairs = 6

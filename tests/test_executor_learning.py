@@ -8,7 +8,7 @@ import pytest
 from scipy.stats import multivariate_normal
 
 from services.executor.execution import Execution, Observation
-from services.executor.learning import Demo, Mixture, fit_bic, gmr, learn_skill
+from services.executor.learning import Demo, Mixture, fit_bic, gmr, learn_skill, pushed_as_shown
 from services.executor.offline import TaughtSkill, execute_plans, learn_skills, learned_plans
 from services.executor.plan import plan_graph, plan_skill, transition
 from services.executor.safety import Limits, SafetyError, check_speeds, check_step, check_workspace
@@ -80,6 +80,30 @@ def test_several_demonstrations_are_time_normalised_and_averaged():
     assert skill.n_demos == 2 and skill.duration == pytest.approx(1.5)
     pose, _ = skill.reference(np.array([0.5]))
     assert pose[0, 0] == pytest.approx(0.4, abs=2e-3) and pose[0, 1] == pytest.approx(0.01, abs=3e-3)
+
+
+def test_a_replay_pushes_where_the_demonstrations_did():
+    """Two Press demonstrations push straight down (one of them twice as long), the replay as hard but
+    leaning 30 degrees: the replay keeps its magnitude, points down, and is left as it is where either
+    hardly pushes."""
+    def press(duration: float, f: np.ndarray) -> Demo:
+        t = np.arange(len(f)) * duration / (len(f) - 1)
+        return Demo(t, np.tile([0.5, 0.0, 0.1, 1, 0, 0, 0], (len(f), 1)), f, np.ones(len(f)))
+
+    n = 50
+    ramp = np.concatenate([np.linspace(0, 10, 10), np.full(n - 20, 10.0), np.linspace(10, 0, 10)])
+    down = np.column_stack([0 * ramp, 0 * ramp, ramp])
+    lean = np.column_stack([ramp * np.sin(np.pi / 6), 0 * ramp, ramp * np.cos(np.pi / 6)]) * 1.2
+    demos = [press(1.0, down), press(2.0, down[np.linspace(0, n - 1, 2 * n).astype(int)])]
+    replay = press(1.5, lean)
+    out = pushed_as_shown(replay, demos)
+    norm = np.linalg.norm(out.force, axis=1)
+    assert np.allclose(norm, np.linalg.norm(lean, axis=1))
+    strong = norm > 3.0
+    assert np.allclose(out.force[strong, :2], 0.0, atol=1e-9) and np.all(out.force[strong, 2] > 0)
+    weak = np.linalg.norm(lean, axis=1) <= 2.0
+    assert weak.any() and np.array_equal(out.force[weak], lean[weak])
+    assert np.array_equal(out.pose, replay.pose) and np.array_equal(out.t, replay.t)
 
 
 def test_safety_refuses_outside_workspace_and_too_fast():

@@ -129,3 +129,24 @@ def test_the_contact_gate_keeps_move_off_a_wrench_above_the_thresholds() -> None
     free = combine_interval(sem, dd, 0, 100, _scorer(table), CLASSES, 20, contact, gate="none",
                             selection="tiling", segment_cost=5.0)
     assert free == [Segment(0, 100, MOVE)]
+
+
+@pytest.mark.parametrize("selection", ["tiling", "greedy"])
+def test_no_peg_in_hole_without_an_object_in_the_gripper(selection: str) -> None:
+    """A contact the SVM scores as Peg-in-hole (narrowly ahead of Press): with an object held it stays one;
+    in an interval where the gripper holds nothing the gate takes the best skill that needs no object
+    (a Press on the part just placed, the assembly round trip's misread), and the thesis's rules keep it."""
+    sem = [Segment(0, 30, MOVE), Segment(30, 70, CONTACT), Segment(70, 100, MOVE)]
+    dd = [Segment(0, 30, MOVE), Segment(30, 70, PEG_IN_HOLE), Segment(70, 100, MOVE)]
+    contact = np.zeros(100, bool)
+    contact[30:70] = True
+    table = {(0, 30): [0.9, 0.1, 0.1, 0.1], (30, 70): [0.1, 0.6, 0.2, 0.65], (70, 100): [0.9, 0.1, 0.1, 0.1]}
+    expect = [Segment(0, 30, MOVE), Segment(30, 70, PRESS), Segment(70, 100, MOVE)]
+
+    def solve(gate: str, holding: bool) -> list[Segment]:
+        return combine_interval(sem, dd, 0, 100, _scorer(table), CLASSES, 20, contact, gate=gate,
+                                selection=selection, holding=holding)
+
+    assert solve("contact", holding=False) == expect
+    assert solve("contact", holding=True)[1] == Segment(30, 70, PEG_IN_HOLE)
+    assert solve("none", holding=False)[1] == Segment(30, 70, PEG_IN_HOLE)

@@ -5,8 +5,9 @@ The samples a stored skill carries (`skills/<index>`: raw ft, pose, gripper and 
 demonstrations at time gaps (a merged skill holds several), each resampled to 50 Hz, its time normalised to
 s in [0, 1], the tool weight removed from the wrench and the force turned into the base frame. One
 `sklearn.mixture.GaussianMixture` is fitted to all of them together (demonstrations and the robot's replays
-alike) in standardised coordinates, one mixture per group of dimensions (position, orientation, force), its
-number of components chosen by BIC. GMR conditions the mixtures on s and gives the reference pose (and, for
+alike; a contact skill's replay pushing where the demonstrations did, `pushed_as_shown`) in standardised
+coordinates, one mixture per group of dimensions (position, orientation, force), its number of components
+chosen by BIC. GMR conditions the mixtures on s and gives the reference pose (and, for
 contact skills, the force the environment exerts on the tool).
 
 The reference is anchored at its ends: a mixture's regression is smoothest, and least faithful, at the ends
@@ -19,7 +20,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -311,6 +312,27 @@ def learn_skill(label: str, demos: Sequence[Demo], seed: int = 0,
         label=label, kind=kind, duration=duration, models=models,
         n_demos=len(demos), force_mean=float(touching.mean()) if len(touching) else 0.0,
         force_peak=float(force.max()), gripper=GRIPPER_COMMAND.get(label), ends=ends)
+
+
+def pushed_as_shown(replay: Demo, demos: Sequence[Demo], floor: float = CONTACT_FORCE_N) -> Demo:
+    """A replay of a contact skill with its contact force turned to point where the demonstrations' mean force
+    pointed at the same share of the skill (its magnitude kept), where both push harder than `floor`.
+
+    The replay teaches how hard the robot must push to press as the person did; the direction is the
+    person's. The force the sensor reads across the push is mostly the reaction of whatever holds the tool
+    there (the person's hand, then the robot's stiffness and its feed-forward of that very reading): learned
+    from demonstration and replay as read, it grew with each pass (a Press on a loose part: 2 N across the
+    push shown, 5 N in the replay, 3.5 N fed forward, read as a Slide in the execution)."""
+    s_r = (replay.t - replay.t[0]) / max(replay.duration, 1e-9)
+    mean = np.zeros((len(s_r), 3))
+    for d in demos:
+        s_d = (d.t - d.t[0]) / max(d.duration, 1e-9)
+        mean += np.column_stack([np.interp(s_r, s_d, d.force[:, k]) for k in range(3)]) / len(demos)
+    norm_d, norm_r = np.linalg.norm(mean, axis=1), np.linalg.norm(replay.force, axis=1)
+    ok = (norm_d > floor) & (norm_r > floor)
+    force = replay.force.copy()
+    force[ok] = mean[ok] / norm_d[ok, None] * norm_r[ok, None]
+    return replace(replay, force=force)
 
 
 def learn_from_samples(label: str, samples: Sequence[Recording], seed: int = 0) -> LearnedSkill:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.executor.execution import Execution, RobotState
-from services.executor.learning import LearnedSkill, demos_from_samples, learn_skill
+from services.executor.learning import LearnedSkill, demos_from_samples, learn_skill, pushed_as_shown, skill_kind
 from services.executor.plan import RATE_HZ, SkillPlan, plan_demo, plan_graph, plan_skill
 from services.executor.safety import Limits
 from services.graph_store.samples import slice_samples
@@ -86,12 +86,16 @@ def execute_plans(runner: CellRunner, plans: Sequence[tuple[int, str, SkillPlan]
 
 def learn_skills(skills: Sequence[TaughtSkill], replays: dict[int, Recording] | None = None,
                  seed: int = 0) -> dict[int, LearnedSkill]:
-    """Learn each skill from all its sample sets (and its replay, if any)."""
+    """Learn each skill from all its sample sets and its replay, if any (a contact skill's replay pushing
+    where the demonstrations did: `pushed_as_shown`)."""
     replays = replays or {}
     out = {}
     for s in skills:
-        sets = [*s.samples, *([replays[s.index]] if s.index in replays else [])]
-        out[s.index] = learn_skill(s.label, [d for rec in sets for d in demos_from_samples(rec)], seed)
+        demos = [d for rec in s.samples for d in demos_from_samples(rec)]
+        again = demos_from_samples(replays[s.index]) if s.index in replays else []
+        if skill_kind(s.label) == "contact":
+            again = [pushed_as_shown(r, demos) for r in again]
+        out[s.index] = learn_skill(s.label, [*demos, *again], seed)
     return out
 
 

@@ -14,7 +14,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from services.segmenter.semantic import Segment
-from shared.skills import CONTACT, GRIPPER_SKILLS, MOVE, is_contact
+from shared.skills import CONTACT, GRIPPER_SKILLS, MOVE, PEG_IN_HOLE, is_contact
 
 GATES = ("none", "contact", "both")
 #: the gate's Move may cover at most this share of samples in semantic contact (a wrench above the thresholds
@@ -25,6 +25,10 @@ MOVE_MAX_CONTACT = 0.2
 #: training ranges, the longest is 0.86 s (a Peg-in-hole's insertion), p95 0.16 s; on a real recording the
 #: SVMs called everything User Interaction and one contact skill swallowed 13 strokes and the motion between
 CONTACT_MAX_FREE = 75
+#: skills that act on an object the gripper holds (thesis table 3.1: "the robot inserts an object into a
+#: hole"): the gate forbids them in an interval where the gripper holds nothing (a recording without gripper
+#: data is taken as holding, `resample.prepare`)
+NEEDS_OBJECT = frozenset({PEG_IN_HOLE})
 SELECTIONS = ("greedy", "tiling")
 #: scores (n_segments, n_classes) of [start, end) index pairs
 Scorer = Callable[[list[tuple[int, int]]], np.ndarray]
@@ -195,7 +199,8 @@ def fill_uncovered(taken: Sequence[Segment], a: int, b: int, score: Scorer,
 
 def combine_interval(sem: Sequence[Segment], dd: Sequence[Segment], a: int, b: int, score: Scorer,
                      classes: Sequence[str], min_len: int, contact: np.ndarray | None = None,
-                     gate: str = "none", selection: str = "greedy", segment_cost: float = 0.0) -> list[Segment]:
+                     gate: str = "none", selection: str = "greedy", segment_cost: float = 0.0,
+                     holding: bool = True) -> list[Segment]:
     """Move/contact skills of the interval [a, b) between gripper skills, from the semantic and the
     data-driven segments that cover it.
 
@@ -204,7 +209,8 @@ def combine_interval(sem: Sequence[Segment], dd: Sequence[Segment], a: int, b: i
     above the thresholds is never free motion, while the SVMs may see a light contact the flag misses; at
     "mostly", half, a Move spanning a whole real recording swallowed a third of it in contact) and contact
     skills for a segment holding more than `CONTACT_MAX_FREE` samples of free motion in a row; "both" also
-    forbids contact labels for a segment that is mostly not in contact.
+    forbids contact labels for a segment that is mostly not in contact. Any gate forbids the `NEEDS_OBJECT`
+    skills where the gripper holds nothing (`holding` False: the interval's HoldingObject flag).
 
     `selection`: "greedy" (the thesis) takes the best-scoring segments one by one without overlap and scores
     the parts left uncovered as segments of their own; "tiling" takes the tiling of the interval with the
@@ -220,13 +226,14 @@ def combine_interval(sem: Sequence[Segment], dd: Sequence[Segment], a: int, b: i
         raise ValueError(f"unknown selection {selection!r}; expected one of {', '.join(SELECTIONS)}")
     if gate != "none" and contact is not None:
         contact_cls = np.array([is_contact(c) for c in classes])
+        object_ok = np.array([holding or c not in NEEDS_OBJECT for c in classes])
         csum = np.concatenate([[0], np.cumsum(contact)])
         edges = np.diff(np.concatenate([[0], (~np.asarray(contact[a:b], bool)).astype(np.int8), [0]]))
         free_a, free_b = a + np.flatnonzero(edges == 1), a + np.flatnonzero(edges == -1)  # runs of free motion
 
         def allowed(s: int, e: int) -> np.ndarray:
             share = (csum[e] - csum[s]) / max(1, e - s)
-            ok = np.ones(len(classes), bool)
+            ok = object_ok.copy()
             if share > MOVE_MAX_CONTACT:
                 ok &= contact_cls
             longest_free = int(np.max(np.minimum(free_b, e) - np.maximum(free_a, s), initial=0))

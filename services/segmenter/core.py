@@ -107,10 +107,12 @@ def segment_scorer(model: SegmentationModel, channels: np.ndarray, window_scores
     return score
 
 
-def contact_scores(model: SegmentationModel, channels: np.ndarray,
-                   segments: list[Segment]) -> list[dict[str, float] | None]:
+def contact_scores(model: SegmentationModel, channels: np.ndarray, segments: list[Segment],
+                   holding: np.ndarray | None = None) -> list[dict[str, float] | None]:
     """Per segment: for a contact skill, the segment SVM's one-vs-one decisions on it turned into scores of
-    the contact skills (`active.calibrated`: in [0, 1], summing to 1); None for other skills."""
+    the contact skills (`active.calibrated`: in [0, 1], summing to 1); None for other skills. With the
+    HoldingObject flags `holding`, a segment where the gripper holds nothing scores the skills that need an
+    object (`combined.NEEDS_OBJECT`) 0, the others renormalised."""
     idx = [k for k, s in enumerate(segments) if is_contact(s.label)]
     out: list[dict[str, float] | None] = [None] * len(segments)
     if not idx:
@@ -118,19 +120,30 @@ def contact_scores(model: SegmentationModel, channels: np.ndarray,
     dec = model.segment.ovo(segment_features(channels, [(segments[k].start, segments[k].end) for k in idx],
                                              model.variant))
     names, prob = calibrated(dec, model.segment.classes)
+    needs = np.array([c in cb.NEEDS_OBJECT for c in names])
     for k, row in zip(idx, prob, strict=True):
+        if holding is not None and needs.any() and not holds_object(holding, segments[k].start, segments[k].end):
+            row = np.where(needs, 0.0, row)
+            row = row / max(float(row.sum()), 1e-12)
         out[k] = {c: float(v) for c, v in zip(names, row, strict=True)}
     return out
 
 
 def combine_range(model: SegmentationModel, config: SegmenterConfig, channels: np.ndarray,
                   sem: list[Segment], dd: list[Segment], window_scores: np.ndarray, contact: np.ndarray,
-                  a: int, b: int) -> list[Segment]:
+                  a: int, b: int, holding: np.ndarray) -> list[Segment]:
     """The combined segmentation of [a, b), an interval between semantic gripper skills
-    (`window_scores`: the window SVM's scores of its samples)."""
+    (`window_scores`: the window SVM's scores of its samples; `contact`, `holding`: the semantic flags of
+    the recording's samples from 0)."""
     scorer = segment_scorer(model, channels, window_scores if config.window_evidence else None, a)
     return cb.combine_interval(sem, dd, a, b, scorer, model.segment.classes, config.min_segment, contact,
-                               config.semantic_gate, config.selection, config.segment_cost)
+                               config.semantic_gate, config.selection, config.segment_cost,
+                               holds_object(holding, a, b))
+
+
+def holds_object(holding: np.ndarray, a: int, b: int) -> bool:
+    """Whether the gripper holds an object over most of the samples [a, b) (HoldingObject flags)."""
+    return bool(np.mean(holding[a:b]) > 0.5) if b > a else True
 
 
 def assemble(sem: list[Segment], parts: list[list[Segment]]) -> list[Segment]:
@@ -151,11 +164,13 @@ def segment_signals(sig: Signals, model: SegmentationModel,
     channels = sample_channels(sig)
     labels, window_scores = data_driven(model, channels)
     dd = cb.runs(labels)
-    parts = [combine_range(model, config, channels, sem, dd, window_scores[a:b], flags.contact, a, b)
+    parts = [combine_range(model, config, channels, sem, dd, window_scores[a:b], flags.contact, a, b,
+                           flags.holding)
              for a, b in cb.gripper_intervals(sem, n)]
     final = assemble(sem, parts)
     return Segmentation(float(sig.t[0]), n, sem, dd, final, {"bias": sig.bias.tolist()},
-                        contact_scores(model, channels, final))
+                        contact_scores(model, channels, final, flags.holding if config.semantic_gate != "none"
+                                       else None))
 
 
 def segment_recording(rec: Recording, model: SegmentationModel,

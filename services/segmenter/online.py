@@ -44,6 +44,7 @@ from services.segmenter.core import (
     combine_range,
     contact_scores,
     data_driven,
+    holds_object,
 )
 from services.segmenter.features import HALF, N_CHANNELS, sample_channels, window_feature_blocks
 from services.segmenter.model import SegmentationModel, SvmArrays
@@ -154,6 +155,7 @@ class OnlineSegmenter:
         self._levels = _Rows(2)  # per grid sample: above the contact thresholds, above the release levels
         self._run_from = 0  # the run of samples above the release levels that sample `_flagged` is in starts here
         self._contact: list[bool] = []
+        self._holding: list[bool] = []
         self._channels = _Rows(N_CHANNELS)  # the feature inputs of the grid samples, filled when needed
         self._sem: list[Segment] = []
         self._guesses: dict[int, tuple[int, str]] = {}  # contact start -> (sample of the guess, label)
@@ -272,6 +274,7 @@ class OnlineSegmenter:
         flags = compute_flags(g[:, 14], g[:, 15], contact, self._prev_holding)
         self._prev_holding = bool(flags.holding[-1])
         self._contact.extend(flags.contact.tolist())
+        self._holding.extend(flags.holding.tolist())
         for i, row in enumerate(zip(*flags, strict=True)):
             seg = self._machine.step(a + i, tuple(bool(x) for x in row))
             if seg is None:
@@ -318,7 +321,7 @@ class OnlineSegmenter:
         sem = fill_gaps(self._sem, b)
         contact = np.asarray(self._contact[:upto], bool)
         return combine_range(self.model, self.config, channels, sem, cb.runs(labels, offset=a), scores, contact,
-                             a, b)
+                             a, b, np.asarray(self._holding[:upto], bool))
 
     # -------------------------------------------------------------------------------------- output
     def _guess(self, start: int) -> Iterator[None]:
@@ -345,7 +348,11 @@ class OnlineSegmenter:
                 parts.append(block(win))
                 yield
             scores = self._ovr(np.concatenate([*parts, last(win)], axis=1))[0]
-            label = self.model.segment.classes[max(self._ovr.contact, key=lambda i: scores[i])]
+            classes = self.model.segment.classes
+            held = np.asarray(self._holding[first:end], bool)
+            empty = self.config.semantic_gate != "none" and not holds_object(held, 0, len(held))
+            cands = [i for i in self._ovr.contact if not (empty and classes[i] in cb.NEEDS_OBJECT)]
+            label = classes[max(cands or self._ovr.contact, key=lambda i: scores[i])]
         self._guesses[start] = (due, label)
 
     def _step_guess(self) -> None:
@@ -425,4 +432,6 @@ class OnlineSegmenter:
         dd = cb.runs(data_driven(self.model, channels)[0])
         assert self._t0 is not None
         return Segmentation(float(self._t0), n, sem, dd, assemble(sem, self._final), {"bias": sig.bias.tolist()},
-                            contact_scores(self.model, channels, assemble(sem, self._final)))
+                            contact_scores(self.model, channels, assemble(sem, self._final),
+                                           np.asarray(self._holding, bool)
+                                           if self.config.semantic_gate != "none" else None))
