@@ -6,11 +6,12 @@
 - `load` (optional, `intap bench --only load`; cells from `INTAP_BENCH_CELLS`, default 10): that many cells
   (namespaces `intap/cell0..N-1`) through one router, each a sim process streaming at 500 Hz and a segmenter
   process, every simulated person teaching at once. Per cell: `robot/ft` samples lost (gaps in the 2 ms grid
-  of sample times as a subscriber of the router sees them) or misrouted (a time that does not follow the
-  cell's own sequence), and the latency from a sample reaching the router's subscribers to the
-  `graph/preliminary` that reflects it (its `t_data`), p99; a cell is held when nothing was lost or
-  misrouted (nor dropped by its segmenter's queue) and its p99 is within the 25 ms target. Also the CPU of
-  every process (utime + stime, % of one core) while the cells taught.
+  of sample times as a subscriber on the router sees them) or misrouted (a time that does not follow the
+  cell's own sequence), and the latency from a sample's publication (its Zenoh timestamp, which the sim's
+  session gives it on this same machine's clock: ARCHITECTURE.md section 8's "sensor sample published") to
+  the arrival there of the `graph/preliminary` that reflects it (its `t_data`), p99; a cell is held when
+  nothing was lost or misrouted (nor dropped by its segmenter's queue) and its p99 is within the 25 ms target.
+  Also the CPU of every process (utime + stime, % of one core) while the cells taught.
 """
 
 from __future__ import annotations
@@ -130,10 +131,13 @@ def _load_run(cells: int, scenario: str = "stamping-incorrect", timeout_s: float
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     names = [f"intap/cell{i}" for i in range(cells)]
     procs: list[subprocess.Popen[bytes]] = []
-    # the subscriber callbacks only store what came (decoding later): a slow subscriber would make the
-    # router drop samples to it (the sims publish with congestion control DROP) and count as lost
+    # the observer's subscribers sit on the router's own session (no hop of their own) and only store what
+    # came, decoding later: a slow subscriber would make the router drop samples to it (the sims publish
+    # with congestion control DROP) and count as lost. robot/ft: (publication timestamp, key, payload);
+    # graph/preliminary: (arrival in seconds since the epoch, key, payload)
+    sent: list[tuple[Any, str, bytes]] = []
     samples: list[tuple[float, str, bytes]] = []
-    with open_session(router_settings([endpoint])), tempfile.TemporaryFile() as logs:
+    with open_session(router_settings([endpoint])) as hub, tempfile.TemporaryFile() as logs:
         try:
             for i, ns in enumerate(names):
                 for service in (["sim", "--seed", str(i)], ["segmenter"]):
@@ -154,10 +158,11 @@ def _load_run(cells: int, scenario: str = "stamping-incorrect", timeout_s: float
                         raise RuntimeError(f"load: {len(want - up)} of {len(want)} services did not start "
                                            f"({', '.join(sorted(want - up)[:4])}...); last log lines: {tail}")
                     time.sleep(0.5)
-                put = samples.append
-                subs = [s.declare_subscriber(f"intap/*/{key}", lambda x: put(
-                    (time.perf_counter(), str(x.key_expr), x.payload.to_bytes())))
-                    for key in (keys.ROBOT_FT, keys.GRAPH_PRELIMINARY)]
+                put, put_ft = samples.append, sent.append
+                subs = [hub.declare_subscriber(f"intap/*/{keys.ROBOT_FT}", lambda x: put_ft(
+                            (x.timestamp, str(x.key_expr), x.payload.to_bytes()))),
+                        hub.declare_subscriber(f"intap/*/{keys.GRAPH_PRELIMINARY}", lambda x: put(
+                            (time.time(), str(x.key_expr), x.payload.to_bytes())))]
                 before = {ns: _counters(s, ns) for ns in names}
                 cpu0 = [_cpu_s(p.pid) for p in procs] + [_cpu_s(os.getpid())]
                 replies: dict[str, str] = {}
@@ -191,6 +196,8 @@ def _load_run(cells: int, scenario: str = "stamping-incorrect", timeout_s: float
                     p.wait(15)
                 except subprocess.TimeoutExpired:
                     p.kill()
+    # (a sample without a timestamp has no latency: its cell is not held)
+    samples += [(ts.get_time().timestamp() if ts is not None else float("nan"), key, data) for ts, key, data in sent]
     # per process, % of one core while the cells taught: sim and segmenter of each cell in turn, then this one
     return {"cells": _per_cell(names, samples, before, after, replies), "wall_s": wall,
             "cpu": {"sim": cpu[0:-1:2], "segmenter": cpu[1:-1:2], "router_bench": cpu[-1]}}
@@ -214,7 +221,7 @@ def _delta(before: dict[str, Any], after: dict[str, Any], svc: str, name: str) -
 
 def _per_cell(names: list[str], samples: list[tuple[float, str, bytes]], before: dict[str, Any],
               after: dict[str, Any], replies: dict[str, str]) -> list[dict[str, Any]]:
-    ft: dict[str, list[tuple[float, float]]] = {ns: [] for ns in names}  # ns -> [(t, arrival)]
+    ft: dict[str, list[tuple[float, float]]] = {ns: [] for ns in names}  # ns -> [(t, publication)]
     prelim: dict[str, list[tuple[float, float]]] = {ns: [] for ns in names}  # ns -> [(t_data, arrival)]
     for arrival, key, data in samples:
         ns, _, rel = key.partition("/")
