@@ -11,7 +11,8 @@ if [ ! -f "$_stamp" ]; then
         echo "intap: needs Python 3.11 (python3.11 on PATH); found: ${_py:-none}" >&2
         exit 1
     fi
-    echo "intap: setting up the environment in $INTAP_VENV (first run, a minute or two)..." >&2
+    if [ -d "$INTAP_VENV" ]; then _why="requirements.lock or pyproject.toml changed"; else _why="first run"; fi
+    echo "intap: setting up the environment in $INTAP_VENV ($_why; a minute or two)..." >&2
     _log="$INTAP_ROOT/.venv-setup.log"
     _pip() { "$INTAP_VENV/bin/python" -m pip --disable-pip-version-check "$@" >>"$_log" 2>&1; }
     : >"$_log"
