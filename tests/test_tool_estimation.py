@@ -15,6 +15,7 @@ from services.segmenter.tool_estimation import (
     LoadEstimate,
     NotIdentifiable,
     StillWindows,
+    _weight_consensus,
     estimate_tool_spans,
     fit_static,
 )
@@ -183,3 +184,22 @@ def test_change_of_tool_in_a_stamping_demo() -> None:
     for s, (_, tool) in zip(spans, truth, strict=True):
         assert abs(s.load.mass / tool["mass"] - 1) < 0.03
     assert [m["name"] for _, m in msgs] == ["gripper", UNKNOWN, "gripper"]
+
+
+def test_the_consensus_settles_on_the_free_still_moments():
+    """A held payload of 1.02 kg: the first still moment comes before the object has left the table (0.97
+    kg), one set-down moment reads 1.004, two presses push the force through zero, the other moments agree
+    on 1.02. The free moments are kept (the set-down close to them too), the first one and the presses not;
+    the first moment of a span is still the reference when it is free and most windows are a contact."""
+    def windows(masses: list[float]) -> StillWindows:
+        n = len(masses)
+        g = np.tile([0.0, 0.0, -9.81], (n, 1))
+        w = np.zeros((n, 6))
+        w[:, 2] = -9.81 * np.asarray(masses)
+        return StillWindows(np.arange(n, dtype=float), g, w, np.zeros(n, int))
+
+    masses = [0.969, 1.022, 1.024, -0.71, -0.76, 1.021, 1.023, 1.004, 1.025]
+    assert _weight_consensus(windows(masses)).tolist() == [m > 1.0 for m in masses]
+    # a Peg-in-hole held down: most still moments in contact (0.6 kg apparent), the free one first
+    peg = [1.02, 1.021, 0.61, 0.6, 0.62, 0.6, 0.61]
+    assert _weight_consensus(windows(peg)).tolist() == [m > 1.0 for m in peg]

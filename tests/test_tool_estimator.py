@@ -147,11 +147,6 @@ def registry_path(tmp_path):
     return save_registry(REGISTRY, tmp_path / "tools.json")
 
 
-# KNOWN WEAKNESS (found at the end of session 3, already there at its start: 1 of 6 runs failed at 1c71939):
-# the estimator's last refinement of the held stamp sometimes takes a still moment in contact (a Press or the
-# set-down before the Place reads as a lighter payload: 0.984-0.993 kg instead of 1.01-1.02); which moments
-# qualify depends on how the live samples arrive. One visible rerun until the estimator leaves contact out.
-@pytest.mark.flaky(reruns=1)
 def test_change_of_tool_in_the_cell(zsettings, registry_path):
     """gripper -> unknown (the stamp picked) -> gripper (placed back), on robot/tool from the estimator only."""
     sim = SimService(zsettings, speed=4.0, tool_info=False)

@@ -203,7 +203,10 @@ def _weight_consensus(windows: StillWindows) -> np.ndarray:
     Per span, the windows within `CONSENSUS_KG` of the first window's apparent mass (the person lifts after
     a Pick and moves away after a Place before any contact) if at least two are, else of the most common
     apparent mass; a window whose apparent mass is negative is a press, never the reference (a payload
-    weighs something)."""
+    weighs something). From there the centre moves to the median of the windows within reach until it
+    settles (a mean shift to the nearby mode): the first still moment after a Pick may come before the
+    object has quite left the table (0.97 kg for a 1.02 kg payload), and with one set-down moment near it
+    that pair alone was the estimate."""
     apparent = np.sum(windows.wrench[:, :3] * windows.gravity, axis=1) / np.sum(windows.gravity**2, axis=1)
     keep = np.zeros(len(windows), bool)
     for k in np.unique(windows.span):
@@ -214,7 +217,14 @@ def _weight_consensus(windows: StillWindows) -> np.ndarray:
             idx = plausible
         close = np.abs(apparent[idx][:, None] - apparent[idx][None, :]) < CONSENSUS_KG
         ref = 0 if close[0].sum() >= 2 else int(np.argmax(close.sum(axis=1)))
-        keep[idx[close[ref]]] = True
+        members = close[ref]
+        for _ in range(10):
+            centre = float(np.median(apparent[idx][members]))
+            moved = np.abs(apparent[idx] - centre) < CONSENSUS_KG
+            if np.array_equal(moved, members) or not moved.any():
+                break
+            members = moved
+        keep[idx[members]] = True
     return keep
 
 
