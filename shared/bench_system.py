@@ -4,14 +4,16 @@
   (its `t_data` is that sample's time or later), p99, with the segmenter service as its own process;
 - `segmenter_memory`: that process's peak resident memory (VmHWM) after segmenting the demonstration.
 - `load` (optional, `intap bench --only load`; cells from `INTAP_BENCH_CELLS`, default 10): that many cells
-  (namespaces `intap/cell0..N-1`) through one router, each a sim process streaming at 500 Hz and a segmenter
-  process, every simulated person teaching at once. Per cell: `robot/ft` samples lost (gaps in the 2 ms grid
-  of sample times as a subscriber on the router sees them) or misrouted (a time that does not follow the
-  cell's own sequence), and the latency from a sample's publication (its Zenoh timestamp, which the sim's
-  session gives it on this same machine's clock: ARCHITECTURE.md section 8's "sensor sample published") to
-  the arrival there of the `graph/preliminary` that reflects it (its `t_data`), p99; a cell is held when
-  nothing was lost or misrouted (nor dropped by its segmenter's queue) and its p99 is within the 25 ms target.
-  Also the CPU of every process (utime + stime, % of one core) while the cells taught.
+  (namespaces `intap/cell0..N-1`) through one router, each streaming at 500 Hz from the simulator (all cells
+  in one `intap sim --cells N` process; `INTAP_BENCH_SIM_PROCESSES=1`: a sim process per cell) with a
+  segmenter process of its own, every simulated person teaching at once. Per cell: `robot/ft` samples lost
+  (gaps in the 2 ms grid of sample times as a subscriber on the router sees them) or misrouted (a time that
+  does not follow the cell's own sequence), and the latency from a sample's publication (its Zenoh
+  timestamp, which the sim's session gives it on this same machine's clock: ARCHITECTURE.md section 8's
+  "sensor sample published") to the arrival there of the `graph/preliminary` that reflects it (its `t_data`),
+  p99; a cell is held when nothing was lost or misrouted (nor dropped by its segmenter's queue) and its p99
+  is within the 25 ms target. Also the CPU of every process (utime + stime, % of one core) while the cells
+  taught.
 """
 
 from __future__ import annotations
@@ -139,10 +141,14 @@ def _load_run(cells: int, scenario: str = "stamping-incorrect", timeout_s: float
     samples: list[tuple[float, str, bytes]] = []
     with open_session(router_settings([endpoint])) as hub, tempfile.TemporaryFile() as logs:
         try:
-            for i, ns in enumerate(names):
-                for service in (["sim", "--seed", str(i)], ["segmenter"]):
-                    procs.append(subprocess.Popen([*SERVICE_CMD, *service, "--connect", endpoint, "--namespace", ns],
-                                                  stdout=subprocess.DEVNULL, stderr=logs))
+            # the cells' simulators in one process (`intap sim --cells N`: one wake-up a tick for all of them),
+            # or (INTAP_BENCH_SIM_PROCESSES=1) one process per cell
+            apart = os.environ.get("INTAP_BENCH_SIM_PROCESSES") == "1"
+            sims = [["sim", "--seed", str(i), "--namespace", ns] for i, ns in enumerate(names)] if apart else [
+                ["sim", "--cells", str(cells), "--seed", "0", "--namespace", names[0]]]
+            for service in [*sims, *(["segmenter", "--namespace", ns] for ns in names)]:
+                procs.append(subprocess.Popen([*SERVICE_CMD, *service, "--connect", endpoint],
+                                              stdout=subprocess.DEVNULL, stderr=logs))
             settings = SessionSettings(mode="client", connect=[endpoint], namespace="")
             with open_session(settings) as s:
                 want = {f"{ns}/service/{svc}" for ns in names for svc in ("sim", "segmenter")}
@@ -198,9 +204,9 @@ def _load_run(cells: int, scenario: str = "stamping-incorrect", timeout_s: float
                     p.kill()
     # (a sample without a timestamp has no latency: its cell is not held)
     samples += [(ts.get_time().timestamp() if ts is not None else float("nan"), key, data) for ts, key, data in sent]
-    # per process, % of one core while the cells taught: sim and segmenter of each cell in turn, then this one
+    # per process, % of one core while the cells taught: the sim process(es), the segmenters, then this one
     return {"cells": _per_cell(names, samples, before, after, replies), "wall_s": wall,
-            "cpu": {"sim": cpu[0:-1:2], "segmenter": cpu[1:-1:2], "router_bench": cpu[-1]}}
+            "cpu": {"sim": cpu[:len(sims)], "segmenter": cpu[len(sims):-1], "router_bench": cpu[-1]}}
 
 
 def _counters(s: Any, ns: str) -> dict[str, Any]:
@@ -277,8 +283,10 @@ def bench_load() -> Result:
               + " ".join(f"{v:.0f}" for v in p99) + " ms; segmenter queue drops "
               f"{sum(r['segmenter_dropped'] for r in rows)}; sim clock jumps {sum(r['sim_clock_jumps'] for r in rows)};"
               f" demos failed {sum(r['demo'].startswith(('error', 'no reply')) for r in rows)}; CPU while teaching "
-              f"{sum(cpu['sim']) + sum(cpu['segmenter']) + cpu['router_bench']:.0f} % of one core (sim "
-              f"{np.mean(cpu['sim']):.1f} %, segmenter {np.mean(cpu['segmenter']):.1f} % each, router + this "
+              f"{sum(cpu['sim']) + sum(cpu['segmenter']) + cpu['router_bench']:.0f} % of one core ("
+              + (f"sim {np.mean(cpu['sim']):.1f} % each" if len(cpu['sim']) > 1 else
+                 f"the {cells} sims in one process {cpu['sim'][0]:.1f} %")
+              + f", segmenter {np.mean(cpu['segmenter']):.1f} % each, router + this "
               f"process {cpu['router_bench']:.1f} %; {os.cpu_count()} cores)")
     return Result(f"load_{cells}_cells", float(held), "cells", f"= {cells} held", held == cells, detail)
 

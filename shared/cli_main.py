@@ -16,8 +16,8 @@ from typing import Any
 
 from shared import keys, schema
 from shared.cli import CliError
-from shared.service import RemoteError, Service, alive_services, call, subscribe_valid
-from shared.session import add_zenoh_args, open_session, router_settings, settings_from_args
+from shared.service import RemoteError, Service, alive_services, call, serve_together, subscribe_valid
+from shared.session import add_zenoh_args, open_session, router_settings
 
 log = logging.getLogger("intap")
 
@@ -103,8 +103,11 @@ def service_parser(command: str) -> tuple[type[Service], argparse.ArgumentParser
 def _run_service(args: argparse.Namespace) -> int:
     cls, parser = service_parser(args.service_command)
     sargs = parser.parse_args(args.rest)
-    svc = cls.from_args(sargs) if hasattr(cls, "from_args") else cls(settings_from_args(sargs))
-    svc.run()
+    services = cls.instances_from_args(sargs)
+    if len(services) == 1:
+        services[0].run()
+    else:
+        serve_together(services)
     return 0
 
 

@@ -23,7 +23,7 @@ import signal
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,7 +31,7 @@ import zenoh
 from threadpoolctl import threadpool_limits
 
 from shared import keys, schema
-from shared.session import SessionSettings, open_session
+from shared.session import SessionSettings, open_session, settings_from_args
 
 log = logging.getLogger(__name__)
 
@@ -271,30 +271,48 @@ class Service:
         if install_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: self._stop.set())
+        limits = self._open()
+        try:
+            self._begin()
+            self._loop()
+        finally:
+            self._end(limits)
+
+    @classmethod
+    def instances_from_args(cls, args: Any) -> list[Service]:
+        """The services one `intap <name>` process runs (one; `intap sim --cells N`: N)."""
+        from_args = getattr(cls, "from_args", None)
+        return [from_args(args) if from_args else cls(settings_from_args(args))]
+
+    def _open(self) -> Any:
+        """Open the session; the native pools' limit while serving (None where the process is not the service's)."""
         self.session = open_session(self.settings)
         # a process-wide setting: only for a service that owns its process (not one of several in a test's threads)
         own_process = threading.current_thread() is threading.main_thread()
-        limits = threadpool_limits(self.native_threads) if self.native_threads and own_process else None
+        return threadpool_limits(self.native_threads) if self.native_threads and own_process else None
+
+    def _begin(self) -> None:
+        assert self.session is not None
+        self._declared.append(self.session.liveliness().declare_token(keys.service_token(self.name)))
+        self.queryable(keys.service_health(self.name), lambda args, key: self.health())
+        self.setup()
+        self.log.info("%s up (namespace %s)", self.name, self.settings.namespace or "-")
+        self._ready.set()
+
+    def _end(self, limits: Any) -> None:
+        if limits is not None:
+            limits.restore_original_limits()
         try:
-            self._declared.append(self.session.liveliness().declare_token(keys.service_token(self.name)))
-            self.queryable(keys.service_health(self.name), lambda args, key: self.health())
-            self.setup()
-            self.log.info("%s up (namespace %s)", self.name, self.settings.namespace or "-")
-            self._ready.set()
-            self._loop()
+            self.teardown()
         finally:
-            if limits is not None:
-                limits.restore_original_limits()
-            try:
-                self.teardown()
-            finally:
-                for d in reversed(self._declared):
-                    try:
-                        d.undeclare()
-                    except Exception:  # already gone with a closing session
-                        pass
+            for d in reversed(self._declared):
+                try:
+                    d.undeclare()
+                except Exception:  # already gone with a closing session
+                    pass
+            if self.session is not None:
                 self.session.close()
-                self.log.info("%s stopped", self.name)
+            self.log.info("%s stopped", self.name)
 
     def health(self) -> dict[str, Any]:
         return {
@@ -327,9 +345,7 @@ class Service:
                 self._guard("dispatch", self._dispatch, item)
                 self._watch_queue()
             if self.tick_period is not None and time.monotonic() >= next_tick:
-                next_tick += self.tick_period
-                if next_tick < time.monotonic() - 1.0:  # fell far behind: don't try to catch up
-                    next_tick = time.monotonic() + self.tick_period
+                next_tick = _following_tick(next_tick, self.tick_period)
                 self._guard("tick", self.on_tick)
 
     def _watch_queue(self) -> None:
@@ -471,3 +487,42 @@ def alive_services(session: zenoh.Session, timeout: float = 1.0) -> list[str]:
         if reply.ok is not None:
             names.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
     return sorted(set(names))
+
+
+def _following_tick(due: float, period: float) -> float:
+    """The tick after the one `due` now; a loop that fell more than a second behind does not catch up."""
+    due += period
+    return time.monotonic() + period if due < time.monotonic() - 1.0 else due
+
+
+def serve_together(services: Sequence[Service], install_signals: bool = True) -> None:
+    """Serve several services from this thread with one loop, until SIGINT/SIGTERM or any one's `stop()`.
+
+    Each keeps its own session, namespace, inputs, ticks and health; one wake-up serves them all: their
+    queued inputs are handled, then the ticks that are due run. Inputs wait for the group's next wake-up (at
+    most the shortest tick period, 0.1 s without ticks). For many services that are light each (`intap sim
+    --cells N`): ten simulated cells in one process took 131-138 % of a core with the ten segmenters (all ten
+    held the latency target), in ten processes 162-180 % (none held; docs/contract-extensions.md "Load")."""
+    stop = threading.Event()
+    if install_signals and threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    opened: list[tuple[Service, Any]] = []
+    try:
+        for svc in services:
+            opened.append((svc, svc._open()))
+            svc._begin()
+        due = {id(s): time.monotonic() + s.tick_period for s in services if s.tick_period is not None}
+        while not stop.is_set() and not any(s._stop.is_set() for s in services):
+            for svc in services:
+                if svc.drain():
+                    svc._watch_queue()
+            for svc in services:
+                if svc.tick_period is not None and time.monotonic() >= due[id(svc)]:
+                    due[id(svc)] = _following_tick(due[id(svc)], svc.tick_period)
+                    svc._guard("tick", svc.on_tick)
+            wake = min(due.values(), default=time.monotonic() + 0.1)
+            stop.wait(max(0.0, min(0.1, wake - time.monotonic())))
+    finally:
+        for svc, limits in reversed(opened):
+            svc._end(limits)

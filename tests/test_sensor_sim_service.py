@@ -128,3 +128,48 @@ def test_every_pedal_recording_gets_its_own_demo_id(sim, zsettings):
             time.sleep(0.3)
         ids = [m["demo_id"] for m in c.got[keys.TEACH_STATE] if m["recording"]]
         assert len(set(ids)) == 2, ids
+
+
+def test_several_cells_in_one_process(router):
+    """`intap sim --cells 3`: three cells, each in its own namespace with its own stream, health and teacher
+    (the third demonstrates while the others stream on), served by one loop; SIGTERM stops all three."""
+    from shared.session import SessionSettings
+    p = subprocess.Popen([*SERVICE_CMD, "sim", "--cells", "3", "--speed", "4", "--connect", router,
+                          "--namespace", "intap/multi4"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    names = ["intap/multi4", "intap/multi5", "intap/multi6"]
+    try:
+        with open_session(SessionSettings(connect=[router], namespace="")) as s:
+            end = time.monotonic() + 30
+            while not all(f"{ns}/service/sim" in {str(r.ok.key_expr) for r in s.liveliness().get(
+                    "intap/*/service/*", timeout=1.0) if r.ok is not None} for ns in names):
+                assert time.monotonic() < end and p.poll() is None, p.stderr.read().decode()
+                time.sleep(0.3)
+            got: dict[str, list[float]] = {ns: [] for ns in names}
+            subs = [s.declare_subscriber(f"{ns}/{keys.ROBOT_FT}", lambda x, ns=ns: got[ns].append(
+                schema.decode(keys.ROBOT_FT, x.payload.to_bytes())["t"])) for ns in names]
+            reply = call(s, f"{names[2]}/{keys.SIM_TEACHER}", {"scenario": "stamping", "seed": 3}, timeout=120)
+            assert reply["scenario"] == "stamping" and reply["truth"]
+            healths = [call(s, f"{ns}/{keys.service_health('sim')}") for ns in names]
+            for sub in subs:
+                sub.undeclare()
+            for ns in names:  # each cell its own 500 Hz stream, in order, nothing from another cell
+                t = got[ns]
+                assert len(t) > 1000 and all(b > a for a, b in zip(t, t[1:], strict=False)), ns
+            assert [h["demo_id"] != "" for h in healths] == [False, False, True]
+            assert not healths[0]["teaching"] and healths[0]["counters"]["published.robot/ft"] > 1000
+            p.send_signal(signal.SIGTERM)
+            assert p.wait(10) == 0
+            time.sleep(0.3)
+            left = {str(r.ok.key_expr) for r in s.liveliness().get("intap/*/service/*", timeout=1.0) if r.ok}
+            assert not any(ns in k for ns in names for k in left), left
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
+def test_cells_out_of_range_is_one_clear_error(router):
+    out = subprocess.run([*SERVICE_CMD, "sim", "--cells", "0", "--connect", router], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode != 0 and "--cells must be between 1 and 64, got 0" in out.stderr
+    assert "Traceback" not in out.stderr

@@ -11,9 +11,10 @@ not announce its tool on `robot/tool` (as most real robots: the tool estimator f
 from __future__ import annotations
 
 import argparse
+import re
 import secrets
 import time
-from dataclasses import fields
+from dataclasses import fields, replace
 from typing import Any
 
 import numpy as np
@@ -35,6 +36,20 @@ STREAMS = {keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER}
 MAX_CATCH_UP_S = 0.04
 CATCH_UP_TICKS = 2.5
 TOOL_EVERY_S = 1.0
+
+
+#: cells one `intap sim --cells N` process may simulate
+MAX_CELLS = 64
+
+
+def cell_namespaces(first: str, n: int) -> list[str]:
+    """The namespaces of n cells from `first`: its trailing number counts up (intap/cell0 -> intap/cell0,
+    intap/cell1, ...); without one, 0, 1, ... are appended (lab/robot -> lab/robot0, lab/robot1, ...)."""
+    m = re.search(r"\d+$", first)
+    if m is None:
+        return [first] if n == 1 else [f"{first}{i}" for i in range(n)]
+    stem, digits = first[:m.start()], m.group()
+    return [f"{stem}{int(digits) + i:0{len(digits)}d}" for i in range(n)]
 
 
 class SimService(Service):
@@ -64,10 +79,25 @@ class SimService(Service):
         parser.add_argument("--seed", type=int, default=0, help="seed of the idle cell's layout and noise")
         parser.add_argument("--no-tool-info", action="store_true",
                             help="do not announce the tool on robot/tool (the tool estimator finds it)")
+        parser.add_argument("--cells", type=int, default=1, metavar="N",
+                            help="simulate N cells in this one process, namespaces counting up from --namespace's "
+                                 "(intap/cell0: intap/cell0 .. cell<N-1>), seeds from --seed (default 1)")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> SimService:
         return cls(settings_from_args(args), speed=args.speed, seed=args.seed, tool_info=not args.no_tool_info)
+
+    @classmethod
+    def instances_from_args(cls, args: argparse.Namespace) -> list[Service]:
+        """`--cells N`: N cells served by one loop (`serve_together`: one wake-up a tick for all of them)."""
+        if not 1 <= args.cells <= MAX_CELLS:
+            raise ValueError(f"--cells must be between 1 and {MAX_CELLS}, got {args.cells}")
+        if args.cells == 1:
+            return [cls.from_args(args)]
+        base = settings_from_args(args)
+        names = cell_namespaces(base.resolved().namespace or keys.DEFAULT_NAMESPACE, args.cells)
+        return [cls(replace(base, namespace=ns), speed=args.speed, seed=args.seed + i, tool_info=not args.no_tool_info)
+                for i, ns in enumerate(names)]
 
     def setup(self) -> None:
         self.runner = CellRunner(seed=self.seed, run_id=secrets.token_hex(3))
