@@ -134,6 +134,33 @@ def test_compensated_wrench_has_the_tool_weight_removed(tmp_path):
     np.testing.assert_allclose(fz[push], -10.0, atol=1e-4)
 
 
+def test_wrench_that_comes_before_any_pose_is_compensated_too(tmp_path):
+    """Zenoh keeps no order across keys: 0.2 s of wrench arrives and is flushed before the first pose. It
+    waits for that pose and is compensated with it; without any pose the last flush logs the raw wrench."""
+    tool = {"name": "g", "mass": 0.5, "com": [0.0, 0.0, 0.0]}
+
+    def log(with_pose: bool):
+        def run(rec):
+            bridge = core.ViewerBridge(rec, compensate=core.tool_weight_compensation)
+            bridge.handle(keys.ROBOT_TOOL, tool)
+            for i in range(100):
+                bridge.handle(keys.ROBOT_FT, {"t": i * 0.002, "f": [0.0, 0.0, -4.905], "tau": [0.0, 0.0, 0.0]})
+            bridge.flush()  # (the service's tick)
+            if with_pose:
+                for i in range(50):
+                    bridge.handle(keys.ROBOT_POSE, {"t": i * 0.004, "p": [0.4, 0.0, 0.3], "q": [1.0, 0.0, 0.0, 0.0]})
+            bridge.flush(final=True)
+        return run
+
+    rrd = save(tmp_path, log(True), "posed.rrd")
+    t, comp = rrd.column(core.FORCE_COMP, "Scalars:scalars")
+    assert len(t) == 100 and max(abs(f[2]) for f in comp) < 1e-4
+    assert len(rrd.column(core.FORCE_RAW, "Scalars:scalars")[0]) == 100
+    rrd = save(tmp_path, log(False), "unposed.rrd")
+    assert len(rrd.column(core.FORCE_RAW, "Scalars:scalars")[0]) == 100
+    assert "/" + core.FORCE_COMP not in rrd.rows
+
+
 def test_without_a_compensation_function_only_the_raw_wrench_is_logged(tmp_path):
     rrd = save(tmp_path, lambda rec: core.log_recording(rec, synthetic()))
     assert "/" + core.FORCE_RAW in rrd.rows

@@ -44,6 +44,8 @@ from shared.skills import COLOURS, CONTACT, DISPLAY_NAMES, SKILLS, STATUS_COLOUR
 log = logging.getLogger(__name__)
 
 TIMELINE = "robot_time"
+#: wrench samples wait at most this long (robot time) for the first pose to compensate them with (s)
+POSE_WAIT_S = 0.5
 
 FORCE_RAW = "robot/force/raw"
 FORCE_COMP = "robot/force/compensated"
@@ -455,8 +457,20 @@ class ViewerBridge:
         log_event(self.rec, float(m.get("t", self.now)),
                   f"tool {m['name']}: {float(m['mass']):.3f} kg, centre of mass {list(m['com'])} m")
 
-    def flush(self) -> None:
-        """Log the buffered robot samples; re-log the coloured path if it is due."""
+    def flush(self, final: bool = False) -> None:
+        """Log the buffered robot samples; re-log the coloured path if it is due. Zenoh keeps no order across
+        keys: wrench samples that came before any pose stay buffered (at most `POSE_WAIT_S` of them, and not
+        in the `final` flush) until one comes, so that they are compensated too."""
+        wait_for_pose = (not final and self.compensate is not None and self.tool is not None
+                         and self._last_quat is None and not self._pose_t and bool(self._ft_t)
+                         and self._ft_t[-1] - self._ft_t[0] < POSE_WAIT_S)
+        if wait_for_pose:
+            if self._grip_t:
+                self._last_status = log_gripper(self.rec, np.asarray(self._grip_t), np.asarray(self._grip, float),
+                                                self._last_status)
+                self._grip_t.clear()
+                self._grip.clear()
+            return
         if self._pose_t:
             pose_t, pose = np.asarray(self._pose_t), np.asarray(self._pose, float)
             log_pose(self.rec, pose_t, pose)
@@ -489,11 +503,10 @@ class ViewerBridge:
             return
         # the sensor orientation of each wrench sample: the latest pose at or before it
         j = np.searchsorted(pose_t, ft_t, side="right") - 1
-        if self._last_quat is None:
-            keep = j >= 0
-            if not keep.any():
+        if self._last_quat is None:  # before the first pose: the first one (`flush` waited for it)
+            if not len(pose_t):
                 return
-            ft_t, ft, j = ft_t[keep], ft[keep], j[keep]
+            j = np.maximum(j, 0)
         quat = np.vstack([pose[:, 3:], [self._last_quat or [1.0, 0.0, 0.0, 0.0]]])[j]  # j == -1: the last one
         quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
         log_wrench(self.rec, ft_t, self.compensate(ft, quat, self.tool), compensated=True)
@@ -615,7 +628,7 @@ def log_recording(rec: rr.RecordingStream, recording: Recording, *, compensate: 
     for key, _t, msg in recording.messages():
         if key in bridge.keys:
             bridge.handle(key, msg)
-    bridge.flush()
+    bridge.flush(final=True)
     for lane, skills in (segmentations or {}).items():
         bridge.show_segmentation(lane, skills)
     return bridge

@@ -114,7 +114,7 @@ class ViewerService(Service):
 
     def teardown(self) -> None:
         if self.bridge is not None:
-            self.bridge.flush()
+            self.bridge.flush(final=True)
         if self.outputs is not None:
             self.outputs.close()
 
