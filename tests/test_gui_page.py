@@ -130,6 +130,18 @@ def node_colour(page: Any, index: int) -> str:
     return page.eval_on_selector(f".node[data-index='{index}']", "e => getComputedStyle(e).backgroundColor")
 
 
+def node_colours(page: Any, expected: list[str], timeout: float = 5_000) -> list[str]:
+    """The colours of nodes 0..len(expected)-1 once they are `expected` (the page re-renders the graph on every
+    state message: a node read in the middle of that has no colour yet), or as they are after `timeout` ms."""
+    try:
+        page.wait_for_function(
+            "want => want.every((c, i) => { const e = document.querySelector(`.node[data-index='${i}']`);"
+            " return e !== null && getComputedStyle(e).backgroundColor === c; })", arg=expected, timeout=timeout)
+    except playwright_api.TimeoutError:
+        pass
+    return [node_colour(page, i) for i in range(len(expected))]
+
+
 def shot(page: Any, name: str) -> None:
     if SHOTS:
         time.sleep(0.4)  # let colour transitions end
@@ -173,7 +185,7 @@ def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsett
         labels = [n["label"] for n in call(s, keys.GRAPH_CURRENT)["skills"]]
         n = len(labels)
         assert page.evaluate("window.intap.state.stored") == n
-        assert [node_colour(page, i) for i in range(n)] == [rgb("final")] * n
+        assert node_colours(page, [rgb("final")] * n) == [rgb("final")] * n
         seen = page.evaluate("window.seenNodes")
         first = seen["0"]  # the first skill went through the stages, each in its colour
         assert first[0][0] in ("predicting", "preliminary") and first[-1][0] == "final", first
