@@ -268,9 +268,8 @@ class Service:
 
     def run(self, install_signals: bool = True) -> None:
         """Open the session, serve until stopped (SIGINT/SIGTERM or `stop()`), then close everything."""
-        if install_signals and threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: self._stop.set())
+        if install_signals:
+            _stop_on_signals(self._stop)
         limits = self._open()
         try:
             self._begin()
@@ -489,6 +488,13 @@ def alive_services(session: zenoh.Session, timeout: float = 1.0) -> list[str]:
     return sorted(set(names))
 
 
+def _stop_on_signals(stop: threading.Event) -> None:
+    """SIGINT and SIGTERM set `stop` (only the main thread may install handlers; elsewhere nothing happens)."""
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+
+
 def _following_tick(due: float, period: float) -> float:
     """The tick after the one `due` now; a loop that fell more than a second behind does not catch up."""
     due += period
@@ -501,12 +507,12 @@ def serve_together(services: Sequence[Service], install_signals: bool = True) ->
     Each keeps its own session, namespace, inputs, ticks and health; one wake-up serves them all: their
     queued inputs are handled, then the ticks that are due run. Inputs wait for the group's next wake-up (at
     most the shortest tick period, 0.1 s without ticks). For many services that are light each (`intap sim
-    --cells N`): ten simulated cells in one process took 131-138 % of a core with the ten segmenters (all ten
-    held the latency target), in ten processes 162-180 % (none held; docs/contract-extensions.md "Load")."""
+    --cells N`): with ten simulated cells in one process the ten-cell load took 120-161 % of a core and held
+    the latency target in 8 of 10 runs, with ten sim processes 162-180 % and 0 of 6
+    (docs/contract-extensions.md "Load")."""
     stop = threading.Event()
-    if install_signals and threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+    if install_signals:
+        _stop_on_signals(stop)
     opened: list[tuple[Service, Any]] = []
     try:
         for svc in services:

@@ -46,6 +46,12 @@ class SegmenterConfig:
     selection: str = "tiling"  # combined: the best-scoring tiling, not greedy best-first (combined.SELECTIONS)
     segment_cost: float = SEGMENT_COST  # combined, tiling: what each segment of the tiling costs
 
+    @property
+    def object_rule(self) -> bool:
+        """Whether skills that need a held object (`combined.NEEDS_OBJECT`) are ruled out where the gripper
+        holds nothing: with any gate (the thesis's rules have none)."""
+        return self.semantic_gate != "none"
+
     @classmethod
     def thesis(cls) -> SegmenterConfig:
         return cls(contact=ContactRule.thesis(), contact_ends_on_gripper=False, semantic_gate="none",
@@ -169,8 +175,7 @@ def segment_signals(sig: Signals, model: SegmentationModel,
              for a, b in cb.gripper_intervals(sem, n)]
     final = assemble(sem, parts)
     return Segmentation(float(sig.t[0]), n, sem, dd, final, {"bias": sig.bias.tolist()},
-                        contact_scores(model, channels, final, flags.holding if config.semantic_gate != "none"
-                                       else None))
+                        contact_scores(model, channels, final, flags.holding if config.object_rule else None))
 
 
 def segment_recording(rec: Recording, model: SegmentationModel,

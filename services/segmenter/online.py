@@ -350,7 +350,7 @@ class OnlineSegmenter:
             scores = self._ovr(np.concatenate([*parts, last(win)], axis=1))[0]
             classes = self.model.segment.classes
             held = np.asarray(self._holding[first:end], bool)
-            empty = self.config.semantic_gate != "none" and not holds_object(held, 0, len(held))
+            empty = self.config.object_rule and not holds_object(held, 0, len(held))
             cands = [i for i in self._ovr.contact if not (empty and classes[i] in cb.NEEDS_OBJECT)]
             label = classes[max(cands or self._ovr.contact, key=lambda i: scores[i])]
         self._guesses[start] = (due, label)
@@ -433,5 +433,4 @@ class OnlineSegmenter:
         assert self._t0 is not None
         return Segmentation(float(self._t0), n, sem, dd, assemble(sem, self._final), {"bias": sig.bias.tolist()},
                             contact_scores(self.model, channels, assemble(sem, self._final),
-                                           np.asarray(self._holding, bool)
-                                           if self.config.semantic_gate != "none" else None))
+                                           np.asarray(self._holding, bool) if self.config.object_rule else None))

@@ -461,15 +461,15 @@ class ViewerBridge:
         """Log the buffered robot samples; re-log the coloured path if it is due. Zenoh keeps no order across
         keys: wrench samples that came before any pose stay buffered (at most `POSE_WAIT_S` of them, and not
         in the `final` flush) until one comes, so that they are compensated too."""
+        if self._grip_t:
+            self._last_status = log_gripper(self.rec, np.asarray(self._grip_t), np.asarray(self._grip, float),
+                                            self._last_status)
+            self._grip_t.clear()
+            self._grip.clear()
         wait_for_pose = (not final and self.compensate is not None and self.tool is not None
                          and self._last_quat is None and not self._pose_t and bool(self._ft_t)
                          and self._ft_t[-1] - self._ft_t[0] < POSE_WAIT_S)
         if wait_for_pose:
-            if self._grip_t:
-                self._last_status = log_gripper(self.rec, np.asarray(self._grip_t), np.asarray(self._grip, float),
-                                                self._last_status)
-                self._grip_t.clear()
-                self._grip.clear()
             return
         if self._pose_t:
             pose_t, pose = np.asarray(self._pose_t), np.asarray(self._pose, float)
@@ -480,12 +480,9 @@ class ViewerBridge:
             ft_t, ft = np.asarray(self._ft_t), np.asarray(self._ft, float)
             log_wrench(self.rec, ft_t, ft)
             self._log_compensated(ft_t, ft, pose_t, pose)
-        if self._grip_t:
-            self._last_status = log_gripper(self.rec, np.asarray(self._grip_t), np.asarray(self._grip, float),
-                                            self._last_status)
         if len(pose):
             self._last_quat = pose[-1, 3:].tolist()
-        for buf in (self._ft_t, self._ft, self._pose_t, self._pose, self._grip_t, self._grip):
+        for buf in (self._ft_t, self._ft, self._pose_t, self._pose):
             buf.clear()
         if self._path_due():
             self._log_path()
