@@ -16,6 +16,7 @@ from typing import Any
 
 from shared import keys, schema
 from shared.cli import CliError
+from shared.losses import describe_losses, loss_counts
 from shared.service import RemoteError, Service, alive_services, call, serve_together, subscribe_valid
 from shared.session import add_zenoh_args, open_session, router_settings
 
@@ -32,6 +33,14 @@ SERVICES: dict[str, str] = {
     "tool-estimator": "services.tool_estimator.service:ToolEstimatorService",
 }
 
+
+#: the services whose losses `intap teach` reports (what they rejected, cut or bridged during the demonstration)
+LOSS_REPORTERS = ("segmenter", "graph-store", "viewer", "tool-estimator")
+#: how long `intap teach` waits for the demonstration's graph/final, and then for the store to append it (s)
+FINAL_WAIT_S = 60.0
+STORED_WAIT_S = 20.0
+#: how long a service's health may take to answer (a viewer catching up with its backlog answers late)
+HEALTH_WAIT_S = 10.0
 
 #: how `intap up` starts a service: this interpreter running the `intap` entry point
 SERVICE_CMD = (sys.executable, "-c", "import sys; from shared.cli import main; sys.exit(main())")
@@ -206,13 +215,23 @@ def _teach(args: argparse.Namespace) -> int:
     with open_session(args) as s:
         if args.scenario:
             request = {"scenario": args.scenario, "seed": args.seed, **_parse_knobs(args.knob)}
-            print(f"intap: the simulated person demonstrates '{args.scenario}' (seed {args.seed})...", flush=True)
+            finals: list[dict[str, Any]] = []
+            sub = subscribe_valid(s, keys.GRAPH_FINAL, finals.append)
             try:
-                reply = call(s, keys.SIM_TEACHER, request, timeout=args.timeout)
-            except RemoteError as e:
-                raise CliError(f"teach: {e.message}") from None
-            print(f"intap: demonstration {reply.get('demo_id')} done: {reply.get('duration_s', 0):.1f} s, "
-                  f"{len(reply.get('truth', []))} skills")
+                before = _health_counters(s)
+                print(f"intap: the simulated person demonstrates '{args.scenario}' (seed {args.seed})...",
+                      flush=True)
+                try:
+                    reply = call(s, keys.SIM_TEACHER, request, timeout=args.timeout)
+                except RemoteError as e:
+                    raise CliError(f"teach: {e.message}") from None
+                demo = str(reply.get("demo_id", ""))
+                print(f"intap: demonstration {demo} done: {reply.get('duration_s', 0):.1f} s, "
+                      f"{len(reply.get('truth', []))} skills performed", flush=True)
+                if args.scenario != "calibrate":
+                    _report_demonstration(s, demo, finals, before)
+            finally:
+                sub.undeclare()
             return 0
         state = _latest_teach_state(s)
         recording = bool(state and state["recording"])
@@ -222,6 +241,64 @@ def _teach(args: argparse.Namespace) -> int:
         s.put(keys.TEACH_PEDAL, schema.encode(keys.TEACH_PEDAL, {"t": time.time(), "pedal": "teach"}))
         print(f"intap: teach pedal pressed ({'start' if args.action == 'start' else 'stop'} recording)")
     return 0
+
+
+def _health_counters(session: Any) -> dict[str, dict[str, int]]:
+    """The health counters of the running services that report losses, by service."""
+    out = {}
+    for name in set(LOSS_REPORTERS) & set(alive_services(session)):
+        try:
+            out[name] = dict(call(session, keys.service_health(name), timeout=HEALTH_WAIT_S).get("counters", {}))
+        except RemoteError:
+            continue
+    return out
+
+
+def _wait(cond: Any, timeout: float) -> Any:
+    end = time.monotonic() + timeout
+    while True:
+        got = cond()
+        if got or time.monotonic() > end:
+            return got
+        time.sleep(0.2)
+
+
+def _report_demonstration(session: Any, demo: str, finals: list[dict[str, Any]],
+                          before: dict[str, dict[str, int]]) -> None:
+    """Print what was segmented and stored of demonstration `demo`, and everything lost on the way (the
+    services' loss counters that grew meanwhile, graph/final's warnings)."""
+    alive = set(alive_services(session))
+    final = None
+    if "segmenter" in alive:
+        final = _wait(lambda: next((f for f in finals if f["demo_id"] == demo), None), FINAL_WAIT_S)
+        if final is None:
+            print(f"intap: no final graph of {demo} came within {FINAL_WAIT_S:g} s (see `intap status`)")
+    else:
+        print("intap: no segmenter is running: the demonstration was not segmented")
+    if final is not None and "graph-store" in alive:
+        def stored() -> list[dict[str, Any]]:
+            try:
+                return [x for x in call(session, keys.GRAPH_CURRENT)["skills"] if x["demo_id"] == demo]
+            except RemoteError:
+                return []
+        kept = _wait(lambda: len(stored()) >= len(final["skills"]) and stored(), STORED_WAIT_S) or stored()
+        found = len(final["skills"])
+        print(f"intap: {len(kept)} skill{'s' if len(kept) != 1 else ''} stored in the task graph"
+              + ("" if len(kept) == found else f" (the segmenter found {found})"))
+    elif final is not None:
+        print(f"intap: {len(final['skills'])} skills segmented; no graph store is running: none stored")
+    after = _health_counters(session)
+    lines = [f"{name}: {text}" for name in LOSS_REPORTERS if name in after and name in before
+             for text in describe_losses(loss_counts(before[name], after[name]))]
+    lines += [f"{name}: its health did not answer within {HEALTH_WAIT_S:g} s: what it lost is not known"
+              for name in LOSS_REPORTERS if (name in before) != (name in after)]
+    lines += [f"segmenter: {w}" for w in (final or {}).get("warnings", []) if f"segmenter: {w}" not in lines]
+    if lines:
+        print(f"intap: lost or worked around during demonstration {demo}:")
+        for line in lines:
+            print(f"intap:   {line}")
+    else:
+        print("intap: nothing was lost: every sample was taken")
 
 
 def _latest_teach_state(session: Any, wait: float = 1.5) -> dict[str, Any] | None:

@@ -23,7 +23,7 @@ from services.graph_store import ask
 from shared import keys
 from shared.cli import CliError
 from shared.cli_main import SERVICE_CMD
-from shared.service import RemoteError, alive_services, call, subscribe_valid
+from shared.service import RemoteError, alive_services, call, hold_operator_token, subscribe_valid
 from shared.session import SessionSettings, open_session, router_settings
 from shared.skills import DISPLAY_NAMES
 
@@ -203,6 +203,12 @@ def _correct(demo: Demo, s: Any, demo_id: str) -> dict[str, Any]:
 
 
 def _execute(demo: Demo, s: Any) -> dict[str, Any]:
+    """Execute the task graph, the demo itself its operator (it holds the run's operator token)."""
+    with hold_operator_token(s, "intap-demo") as operator:
+        return _execute_as(demo, s, operator)
+
+
+def _execute_as(demo: Demo, s: Any, operator: str) -> dict[str, Any]:
     statuses: list[dict[str, Any]] = []
 
     demo.start("record-exec", "record", "--out", str(demo.out / "execution.mcap"), "--connect", demo.endpoint,
@@ -210,7 +216,7 @@ def _execute(demo: Demo, s: Any) -> dict[str, Any]:
     sub = subscribe_valid(s, keys.EXECUTOR_STATUS, statuses.append)
     time.sleep(1.0)
     try:
-        call(s, keys.EXECUTOR_RUN, {"from_index": 0}, timeout=10)
+        call(s, keys.EXECUTOR_RUN, {"from_index": 0, "operator": operator}, timeout=10)
     except RemoteError as e:
         sub.undeclare()
         demo.say(f"execution refused: {e.message}")
@@ -218,6 +224,7 @@ def _execute(demo: Demo, s: Any) -> dict[str, Any]:
     demo.say("executing the task graph...")
     seen = 0
     last = ""
+    warnings: list[str] = []
     end = time.monotonic() + 300
     state = "running"
     while time.monotonic() < end:
@@ -229,6 +236,10 @@ def _execute(demo: Demo, s: Any) -> dict[str, Any]:
                 demo.say(f"executor: {st['state']}" + (f", skill {st['skill_index']} {label}"
                                                        if st.get("skill_index", -1) >= 0 else "")
                          + (f" — {st['message']}" if st.get("message") else ""))
+            for w in st.get("warnings", []):
+                if w not in warnings:
+                    warnings.append(w)
+                    demo.say(f"executor warning: {w}")
             state = st["state"]
         seen = len(statuses)
         if state in ("done", "error"):
@@ -239,7 +250,7 @@ def _execute(demo: Demo, s: Any) -> dict[str, Any]:
     proc.send_signal(signal.SIGINT)
     proc.wait(20)
     message = next((st.get("message", "") for st in reversed(statuses) if st["state"] == state), "")
-    return {"execution": state, "execution_message": message}
+    return {"execution": state, "execution_message": message, "execution_warnings": warnings}
 
 
 def _print_summary(summary: dict[str, Any], out: Path) -> None:

@@ -29,6 +29,9 @@ TOOL_CURRENT = "tool/current"  # the tool estimator's queryables
 TOOL_CALIBRATE = "tool/calibrate"
 TOOL_NAME = "tool/name"
 SERVICE = "service"  # service/<name> liveliness, service/<name>/health queryable
+#: operator/<id> liveliness: the client (intap run, the page) that commands a run holds it; when it goes, the
+#: robot holds (the dead-man of ARCHITECTURE.md section 9)
+OPERATOR = "operator"
 
 #: the streams a recording holds, in the order they are written
 RECORDED_KEYS: tuple[str, ...] = (
@@ -55,3 +58,7 @@ def service_token(name: str) -> str:
 
 def service_health(name: str) -> str:
     return f"{SERVICE}/{name}/health"
+
+
+def operator_token(operator_id: str) -> str:
+    return f"{OPERATOR}/{operator_id}"

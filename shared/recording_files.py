@@ -35,6 +35,7 @@ from mcap.writer import CompressionType, Writer
 from scipy.spatial.transform import Rotation, Slerp
 
 from shared import keys, schema
+from shared.clock import ClockSettings, SampleClock
 from shared.recording import Recording
 
 log = logging.getLogger(__name__)
@@ -46,8 +47,11 @@ META_NAME = "intap"
 READ_META = ("truncated", "rejected")
 #: the largest uncompressed chunk read (this project writes 1 MiB chunks; a larger claim is a corrupt size)
 MAX_CHUNK_BYTES = 1 << 30
-#: streams whose samples must have strictly increasing times
+#: streams whose samples are judged by their times (`shared.clock`: in order, outliers skipped)
 SAMPLED_KEYS = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER)
+#: a file is read in the order of its log times (the samples' `t`) and may hold slow streams: a step of up to 1 s
+#: continues a stream (a repeated time, or one far off at the very end, is still skipped)
+FILE_CLOCK = ClockSettings(max_step_s=1.0)
 
 FT_COLUMNS = ("fx", "fy", "fz", "tx", "ty", "tz")
 POSE_COLUMNS = ("x", "y", "z", "qw", "qx", "qy", "qz")
@@ -302,19 +306,26 @@ def read_mcap_messages(path: str | os.PathLike[str]) -> McapContents:
 
     raw.sort()
     messages: list[tuple[str, float, dict[str, Any]]] = []
-    guard = schema.TimeGuard()
+    timeline: SampleClock[tuple[str, float, dict[str, Any]]] = SampleClock(SAMPLED_KEYS, FILE_CLOCK)
     rejected = 0
     first_error = ""
     for log_time, _, key, data in raw:
         try:
             msg = decode_sample(key, data)
-            if key in SAMPLED_KEYS:
-                guard.check(key, msg["t"])
         except schema.SchemaError as e:
             rejected += 1
             first_error = first_error or f"{key}: {e}"
             continue
-        messages.append((key, log_time / 1e9, msg))
+        if key not in SAMPLED_KEYS:
+            messages.append((key, log_time / 1e9, msg))
+            continue
+        judged = timeline.offer(key, msg["t"], (key, log_time / 1e9, msg))
+        rejected += len(judged.rejected)
+        first_error = first_error or next((r.describe() for r in judged.rejected), "")
+        messages.extend(item for _, item in judged.accepted)
+    if timeline.held():  # samples off their stream's time line at the very end: nothing confirms them
+        rejected += timeline.held()
+        first_error = first_error or f"{timeline.held()} sample(s) at the end off their stream's time line"
     if truncated:
         log.warning("%s: truncated MCAP file; read the %d messages of its complete chunks", path, len(raw))
     if rejected:

@@ -14,6 +14,7 @@ fast path never decides on its own (tests/test_schema_fast_paths.py fuzzes both 
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -33,13 +34,43 @@ LARGE = 64 * 1024 * 1024  # query replies with a skill's samples
 class SchemaError(ValueError):
     """A payload that does not fit its key's schema; the message says which field and why."""
 
+    #: the code of the error reply when a query's arguments are refused
+    code = "bad_request"
+
+
+class UnknownOpError(SchemaError):
+    """A query on `<prefix>/<op>` whose op is not one of the queryable's."""
+
+    code = "unknown_op"
+
 
 Check = Callable[[Any, str], Any]
+_INTEGER_TEXT = re.compile(r"[+-]?[0-9]{1,20}")
+
+
+def _got(v: Any) -> str:
+    """A value as an error message shows it: a short scalar as it is with its type, anything else by its type."""
+    if v is None or isinstance(v, bool | int | float) or (isinstance(v, str) and len(v) <= 40):
+        return f"{v!r} ({type(v).__name__})"
+    return type(v).__name__
+
+
+def _integer_from_text(text: str) -> Any:
+    """A selector parameter's text as an integer field takes it ("3" -> 3); other text stays text (refused)."""
+    return int(text) if _INTEGER_TEXT.fullmatch(text.strip()) else text
+
+
+def _number_from_text(text: str) -> Any:
+    """A selector parameter's text as a number field takes it ("2.5" -> 2.5, "inf" -> inf: refused)."""
+    try:
+        return float(text)
+    except ValueError:
+        return text
 
 
 def _finite(v: Any, where: str) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float):
-        raise SchemaError(f"{where}: expected a number, got {type(v).__name__}")
+        raise SchemaError(f"{where}: expected a number, got {_got(v)}")
     f = float(v)
     if not math.isfinite(f):
         raise SchemaError(f"{where}: must be finite, got {v!r}")
@@ -52,16 +83,18 @@ def number(lo: float = -math.inf, hi: float = math.inf) -> Check:
         if not lo <= f <= hi:
             raise SchemaError(f"{where}: {f:g} is outside [{lo:g}, {hi:g}]")
         return f
+    check.from_text = _number_from_text
     return check
 
 
 def integer(lo: int = -(2**62), hi: int = 2**62) -> Check:
     def check(v: Any, where: str) -> int:
         if isinstance(v, bool) or not isinstance(v, int):
-            raise SchemaError(f"{where}: expected an integer, got {type(v).__name__}")
+            raise SchemaError(f"{where}: expected an integer, got {_got(v)}")
         if not lo <= v <= hi:
             raise SchemaError(f"{where}: {v} is outside [{lo}, {hi}]")
         return v
+    check.from_text = _integer_from_text
     return check
 
 
@@ -87,6 +120,16 @@ def text(max_len: int = 256) -> Check:
             raise SchemaError(f"{where}: expected a string of at most {max_len} characters")
         return v
     return check
+
+
+_KEY_CHUNK = re.compile(r"[A-Za-z0-9_.~-]{1,128}")
+
+
+def key_chunk(v: Any, where: str) -> str:
+    """One chunk of a key expression (an id that names a key such as operator/<id>): no wildcard, no '/'."""
+    if not isinstance(v, str) or not _KEY_CHUNK.fullmatch(v):
+        raise SchemaError(f"{where}: expected 1-128 letters, digits or '_.~-' (one chunk of a key), got {_got(v)}")
+    return v
 
 
 def boolean(v: Any, where: str) -> bool:
@@ -129,10 +172,25 @@ class Schema:
                 out[name] = check(v[name], f"{where}.{name}")
         unknown = set(v) - set(self.required) - set(self.optional) - {"v"}
         if unknown and not self.extra:
-            raise SchemaError(f"{where}: unknown field(s) {', '.join(sorted(map(str, unknown)))}")
+            accepted = [*self.required, *self.optional]
+            raise SchemaError(f"{where}: unknown field(s) {_names(unknown)}; "
+                              + (f"accepted: {', '.join(accepted)}" if accepted else "it takes no fields"))
         for name in unknown if self.extra else ():
             out[name] = v[name]
         return out
+
+    def from_text(self, name: str, text: str) -> Any:
+        """A selector parameter (text) as field `name` takes it: numbers parsed for number and integer fields."""
+        check = self.required.get(name) or self.optional.get(name)
+        parse = getattr(check, "from_text", None)
+        return text if parse is None else parse(text)
+
+
+def _names(names: set[Any], most: int = 8) -> str:
+    """Field names for a message: sorted, each cut to 40 characters, at most `most` of them."""
+    shown = sorted(str(n)[:40] for n in names)
+    more = f" and {len(shown) - most} more" if len(shown) > most else ""
+    return ", ".join(shown[:most]) + more
 
 
 def scores_map(max_len: int = 32) -> Check:
@@ -209,7 +267,9 @@ SCHEMAS: dict[str, Schema] = {
     keys.GRAPH_CURRENT: Schema({"rev": integer(0), "skills": SKILL_LIST}, max_bytes=GRAPH),
     keys.EXECUTOR_STATUS: Schema(
         {"t": TIME, "state": one_of("idle", "learning", "running", "done", "error")},
-        optional={"skill_index": integer(-1), "label": text(), "message": text(1024)},
+        # warnings: what the run changed from what was taught (a force clamped to a limit), in words
+        optional={"skill_index": integer(-1), "label": text(), "message": text(1024),
+                  "warnings": list_of(text(300), 32)},
     ),
     keys.GRAPH_QUESTIONS: QUESTION,
     # the arguments of the queryable graph/answer/<id> (`id`: the optional idempotency key)
@@ -223,6 +283,99 @@ SCHEMAS: dict[str, Schema] = {
     keys.SIM_TRUTH: Schema({"label": one_of(*SKILLS), "t_start": TIME, "t_end": TIME}),
     keys.SIM_TEACHER: Schema({"scenario": text()}, optional={"seed": integer(0, 2**32 - 1)}, extra=True),
 }
+
+
+# ---- query arguments -----------------------------------------------------------------------------------------
+#: query payload caps (bytes): the service checks a query's payload length against its key's cap before a byte
+#: of it is copied or decoded, so a huge query costs the worker (which also runs the command loops) nothing
+NO_PAYLOAD = 0  # a health query: it takes no argument at all
+QUERY_ARGS_BYTES = 4 * 1024  # every other query: a few small fields (the largest, sim/teacher with knobs, ~200 B)
+#: the longest selector parameters text (`?from_index=1;...`) taken, checked before it is parsed. Unlike a payload's
+#: length, the text's is not known without a copy of it (zenoh-python copies it whenever it is read): a huge
+#: selector still costs the worker that copy
+SELECTOR_BYTES = 4 * 1024
+
+_EDIT_KEY = {"id": text(128)}  # the optional idempotency key of an edit (the store checks its length)
+#: the one skill of graph/edit/insert: a label (the store names an unknown one), optional times and demo; the
+#: other fields of a full Skill map (as graph/current gives it) are accepted and ignored
+_INSERTED_SKILL = Schema({"label": any_value}, optional={
+    "t_start": TIME, "t_end": TIME, "demo_id": text(), "index": any_value, "id": any_value, "status": any_value,
+    "score": any_value, "scores": any_value, "truth": any_value})
+_INDEX = integer(0)
+#: a relabel's label: any value, the store names one it does not know (error `unknown_label`)
+_LABEL = any_value
+
+
+def _query(required: Mapping[str, Check] | None = None, optional: Mapping[str, Check] | None = None, *,
+           extra: bool = False, max_bytes: int = QUERY_ARGS_BYTES) -> Schema:
+    return Schema(dict(required or {}), dict(optional or {}), extra=extra, max_bytes=max_bytes)
+
+
+#: the arguments of each queryable (keys relative to the cell namespace, "*" one chunk): the query's payload map
+#: merged with its selector parameters, checked (unknown fields refused, payload capped at `max_bytes`) by the
+#: service base before the handler runs. A map of schemas is per op: the last chunk of `graph/edit/<op>`.
+QUERY_ARGS: dict[str, Schema | Mapping[str, Schema]] = {
+    keys.service_health("*"): _query(max_bytes=NO_PAYLOAD),
+    # from_index: the skill to start from; operator: the id of the operator/<id> liveliness token of the client
+    # that commands the run (the executor requires it)
+    keys.EXECUTOR_RUN: _query(optional={"from_index": _INDEX, "operator": key_chunk}),
+    keys.EXECUTOR_STOP: _query(),
+    keys.GRAPH_CURRENT: _query(),
+    keys.GRAPH_QUESTIONS: _query(),
+    keys.skill("*"): _query(optional={"rev": integer(0)}),
+    keys.edit("*"): {
+        "relabel": _query({"index": _INDEX, "label": _LABEL}, _EDIT_KEY),
+        "delete_from": _query({"index": _INDEX}, _EDIT_KEY),
+        "remove": _query({"index": _INDEX}, _EDIT_KEY),
+        "insert": _query({"index": _INDEX, "skill": _INSERTED_SKILL}, _EDIT_KEY),
+        "merge": _query(optional=_EDIT_KEY),
+        "clear": _query(optional=_EDIT_KEY),
+        "undo": _query(optional=_EDIT_KEY),
+        "redo": _query(optional=_EDIT_KEY),
+    },
+    keys.answer("*"): _query({"choice": text(64)}, {"id": text(128)}),
+    # scenario: checked by the sim (which names its scenarios); the simulated person's knobs are further fields
+    # (the sim names the ones it knows)
+    keys.SIM_TEACHER: _query(optional={"scenario": any_value, "seed": integer(0, 2**32 - 1), "teacher": text(),
+                                       "tool": text()}, extra=True),
+    keys.TOOL_CURRENT: _query(),
+    keys.TOOL_CALIBRATE: _query(optional={"timeout_s": number(0.1, 600.0)}),
+    keys.TOOL_NAME: _query({"name": text(64)}),
+}
+
+
+def query_args(registered: str) -> Schema | Mapping[str, Schema]:
+    """The argument schema(s) of the queryable declared on `registered` (its key expression, relative)."""
+    found = QUERY_ARGS.get(registered)
+    if found is None:
+        chunks = registered.split("/")
+        found = next((args for pattern, args in QUERY_ARGS.items()
+                      if _same_chunks(pattern.split("/"), chunks)), None)
+    if found is None:
+        raise SchemaError(f"no argument schema for the queryable '{registered}': add it to schema.QUERY_ARGS")
+    return found
+
+
+def _same_chunks(pattern: list[str], chunks: list[str]) -> bool:
+    return len(pattern) == len(chunks) and all(p in ("*", c) for p, c in zip(pattern, chunks, strict=True))
+
+
+def args_schema(args: Schema | Mapping[str, Schema], key: str) -> Schema:
+    """The schema of a query on the concrete `key` (relative): `args` itself, or its op's schema."""
+    if isinstance(args, Schema):
+        return args
+    prefix, _, op = key.rpartition("/")
+    found = args.get(op)
+    if found is None:
+        raise UnknownOpError(f"{key}: unknown op {op[:40]!r} of {prefix}/<op>; expected one of: {', '.join(args)}")
+    return found
+
+
+def query_map(data: bytes, max_bytes: int) -> dict[str, Any]:
+    """A query's payload as a map (empty for no payload); the version field dropped."""
+    args = unpack(data, max_bytes) if data else {}
+    args.pop("v", None)
+    return args
 
 
 def _schema(key: str) -> Schema:
@@ -320,19 +473,3 @@ def _fast_gripper(m: dict[str, Any]) -> dict[str, Any] | None:
 #: the fast paths of the high-rate streams (see the module docstring)
 _FAST: dict[str, Callable[[dict[str, Any]], dict[str, Any] | None]] = {
     keys.ROBOT_FT: _fast_ft, keys.ROBOT_POSE: _fast_pose, keys.ROBOT_GRIPPER: _fast_gripper}
-
-
-class TimeGuard:
-    """Refuses samples whose time `t` does not increase (out of order or duplicate), per stream."""
-
-    def __init__(self) -> None:
-        self.last: dict[str, float] = {}
-
-    def check(self, key: str, t: float) -> None:
-        last = self.last.get(key)
-        if last is not None and t <= last:
-            raise SchemaError(f"{key}: time {t:.6f} is not after the previous sample's {last:.6f}")
-        self.last[key] = t
-
-    def reset(self) -> None:
-        self.last.clear()

@@ -17,20 +17,24 @@ threads per process, 36-73 ms with 1).
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import queue
+import re
+import secrets
 import signal
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, replace
 from typing import Any
 
 import zenoh
 from threadpoolctl import threadpool_limits
 
-from shared import keys, schema
+from shared import clock, keys, schema
 from shared.session import SessionSettings, open_session, settings_from_args
 
 log = logging.getLogger(__name__)
@@ -61,10 +65,11 @@ class RemoteError(Exception):
 class Responder:
     """A query answered later (by a deferred queryable): call `reply(map)` or `fail(code, message)` once."""
 
-    def __init__(self, query: zenoh.Query, counters: Counter[str], key: str) -> None:
+    def __init__(self, query: zenoh.Query, counters: Counter[str], key: str, reply_key: str) -> None:
         self._query: zenoh.Query | None = query
         self._counters = counters
         self._key = key
+        self._reply_key = reply_key
 
     @property
     def pending(self) -> bool:
@@ -72,7 +77,7 @@ class Responder:
 
     def reply(self, msg: dict[str, Any]) -> None:
         if self._query is not None:
-            self._query.reply(self._query.key_expr, schema.pack(msg), encoding=MSGPACK)
+            self._query.reply(self._reply_key, schema.pack(msg), encoding=MSGPACK)
             self._counters[f"queries.{self._key}"] += 1
             self._close()
 
@@ -146,6 +151,15 @@ class _Sub:
     time_checked: bool
 
 
+@dataclass
+class _Queryable:
+    key: str  # the key expression it is declared on (relative; may hold a "*" chunk)
+    handler: Callable[..., Any]
+    deferred: bool
+    acts: bool  # answers only a query on a concrete key of its own
+    args: schema.Schema | Mapping[str, schema.Schema]  # its arguments (per op: by the key's last chunk)
+
+
 class Service:
     """Base of a service: subclass, declare subscriptions and queryables in `setup()`, run with `run()`."""
 
@@ -163,19 +177,23 @@ class Service:
         self.counters: Counter[str] = Counter()
         self.log = logging.getLogger(f"intap.{self.name}")
         self.session: zenoh.Session | None = None
+        #: the session of the acting queryables: without Zenoh's namespace, which hides a wildcard in the
+        #: namespace's part of a query's key (`intap/*/executor/run` arrives as `executor/run`)
+        self._keys_session: zenoh.Session | None = None
         self._queue = _WorkQueue(self.queue_size)
         self._queue_max = 0
         self._dropped_logged = (0, 0.0)  # (drops reported, monotonic time of the report)
         self._subs: dict[str, _Sub] = {}
-        self._query_handlers: dict[str, Callable[..., Any]] = {}
-        self._deferred: set[str] = set()
+        self._queryables: dict[str, _Queryable] = {}
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list[Any] = []
         self._stop = threading.Event()
         self._ready = threading.Event()
-        self._time_guard = schema.TimeGuard()
+        #: judges the times of `time_checked` samples; the items are (subscription, message)
+        self._clock: clock.SampleClock[tuple[_Sub, dict[str, Any]]] = clock.SampleClock()
         self._alive: dict[str, bool] = {}
         self._missing_since: dict[str, float] = {}
+        self._token_handlers: dict[str, Callable[[str, bool], None]] = {}
         self.started = time.time()
 
     # ---- to override -------------------------------------------------------------------------
@@ -192,13 +210,19 @@ class Service:
         """Service-specific fields of the health reply."""
         return {}
 
+    def on_clock_restart(self) -> None:
+        """The robot's clock restarted (`shared.clock`): drop what belongs to the old time line. Runs on the
+        worker thread, before the first sample of the new line is delivered."""
+
     # ---- declarations (call from setup) ------------------------------------------------------
     def subscribe(self, key: str, handler: Callable[[dict[str, Any]], None], *, validate: bool = True,
                   time_checked: bool = False, remote_only: bool = False) -> None:
         """Deliver each valid payload on `key` (wildcards allowed) to `handler(msg)` on the worker thread.
 
-        With `time_checked`, samples whose `t` does not increase (per key) are rejected too (see
-        `reset_time_guard`); with `remote_only`, this service's own publications are not delivered.
+        With `time_checked`, samples are judged by their time `t` (`shared.clock`): delivered in time order per
+        key, an outlier (back in time, or far ahead) rejected and counted (`rejected.<key>.time_behind|ahead`),
+        a restart of the robot's clock announced to `on_clock_restart()` (counted as `clock_restarts`) before
+        the new line's samples. With `remote_only`, this service's own publications are not delivered.
         """
         self._subs[key] = _Sub(key, handler, validate, time_checked)
         put = self._enqueue
@@ -212,24 +236,37 @@ class Service:
 
     def queried_keys(self) -> list[str]:
         """The key expressions this service answers queries on (its health queryable included)."""
-        return sorted(self._query_handlers)
+        return sorted(self._queryables)
 
-    def reset_time_guard(self) -> None:
-        """Forget the last times seen (e.g. when a robot's clock restarts with a new demonstration)."""
-        self._time_guard.reset()
-
-    def queryable(self, key: str, handler: Callable[..., Any], *, deferred: bool = False) -> None:
+    def queryable(self, key: str, handler: Callable[..., Any], *, deferred: bool = False, acts: bool = False,
+                  args: schema.Schema | Mapping[str, schema.Schema] | None = None) -> None:
         """Answer queries on `key` with `handler(args, key) -> reply map`; raise QueryError for an error reply.
 
-        `args` is the msgpack map of the query's payload merged with its selector parameters. A `deferred`
-        handler is called as `handler(args, key, responder)` and answers later through the `Responder`
-        (raising QueryError still answers at once).
+        `args` is the msgpack map of the query's payload merged with its selector parameters (the payload's
+        field wins; a parameter's text becomes a number for a number field), checked against the key's argument
+        schema (`schema.QUERY_ARGS`, unless given here) before the handler runs: a payload longer than the
+        schema's `max_bytes` is refused before any of it is read (`too_large`), unknown fields and bad values
+        with `bad_request`. A queryable that `acts` (moves the robot, starts a motion, changes the stored graph)
+        answers only a query on a concrete key of its own: a query with a wildcard (`*`, `**`, `$*`) that
+        reaches it is refused (`wildcard`, naming the key to query instead). Refusals count in `refused.<code>`
+        and `query_errors.<key>`. Replies go out on the queryable's own concrete key. A `deferred` handler is
+        called as `handler(args, key, responder)` and answers later through the `Responder` (raising
+        QueryError still answers at once).
         """
-        self._query_handlers[key] = handler
-        if deferred:
-            self._deferred.add(key)
+        self._queryables[key] = _Queryable(key, handler, deferred, acts, schema.query_args(key) if args is None
+                                           else args)
         put = self._enqueue
-        self._declared.append(self.session.declare_queryable(key, lambda q, k=key: put(("query", k, q))))
+        session = self._full_keys_session() if acts else self.session
+        self._declared.append(session.declare_queryable(self._full_key(key) if acts else key,
+                                                        lambda q, k=key: put(("query", k, q))))
+
+    def _full_keys_session(self) -> zenoh.Session:
+        """A session of this service's identity without the namespace (the same session if there is none)."""
+        if not self.settings.namespace:
+            return self.session
+        if self._keys_session is None:
+            self._keys_session = open_session(replace(self.settings, namespace=""))
+        return self._keys_session
 
     def watch_services(self, names: Iterable[str]) -> None:
         """Track the liveliness of services this one needs (see `missing()`)."""
@@ -239,6 +276,14 @@ class Service:
         put = self._enqueue
         self._declared.append(self.session.liveliness().declare_subscriber(
             f"{keys.SERVICE}/*", lambda s: put(("alive", str(s.key_expr), s.kind)), history=True))
+
+    def watch_tokens(self, key: str, handler: Callable[[str, bool], None]) -> None:
+        """Deliver each liveliness change under `key` (wildcards allowed; the tokens present now first) to
+        `handler(token_key, alive)` on the worker thread, in order with the samples and queries."""
+        self._token_handlers[key] = handler
+        put = self._enqueue
+        self._declared.append(self.session.liveliness().declare_subscriber(
+            key, lambda s, k=key: put(("token", k, (str(s.key_expr), s.kind))), history=True))
 
     def publish(self, key: str, msg: dict[str, Any], *, drop: bool = False, check: bool = True) -> None:
         """Validate and publish `msg` on `key`; sensor-like streams pass `drop=True` (never stall)."""
@@ -309,8 +354,9 @@ class Service:
                     d.undeclare()
                 except Exception:  # already gone with a closing session
                     pass
-            if self.session is not None:
-                self.session.close()
+            for session in (self._keys_session, self.session):
+                if session is not None:
+                    session.close()
             self.log.info("%s stopped", self.name)
 
     def health(self) -> dict[str, Any]:
@@ -384,6 +430,10 @@ class Service:
             self._deliver_sample(self._subs[key], *data)
         elif kind == "query":
             self._answer_query(key, data)
+        elif kind == "token":
+            token, sample_kind = data
+            self._guard(f"handler.{key}", self._token_handlers[key], _relative(token, self.settings.namespace),
+                        sample_kind == zenoh.SampleKind.PUT)
         elif kind == "alive":
             name = key.removeprefix(f"{keys.SERVICE}/")
             if name in self._alive:
@@ -398,36 +448,55 @@ class Service:
         rel = _relative(key, self.settings.namespace)
         try:
             msg = schema.decode(rel, payload) if sub.decode else schema.unpack(payload, schema.LARGE)
-            if sub.time_checked:
-                self._time_guard.check(rel, msg["t"])
         except schema.SchemaError as e:
-            self.counters[f"rejected.{rel}"] += 1
-            if self.counters[f"rejected.{rel}"] <= 10 or self.counters[f"rejected.{rel}"] % 1000 == 0:
-                self.log.warning("rejected a payload on %s: %s", rel, e)
+            self._rejected(f"rejected.{rel}", f"rejected a payload on {rel}: {e}")
             return
+        if sub.time_checked:
+            self._clock_outcome(self._clock.offer(rel, msg["t"], (sub, msg)))
+        else:
+            self._handle_sample(sub, rel, msg)
+
+    def _clock_outcome(self, out: clock.Outcome[tuple[_Sub, dict[str, Any]]]) -> None:
+        """Count the clock's rejections, announce a restart, deliver the samples it took."""
+        for r in out.rejected:
+            self._rejected(f"rejected.{r.key}.time_{r.reason}", r.describe())
+        for key, before, after in out.jumps:
+            self.counters[f"time_jumps.{key}"] += 1
+            self.log.info("%s: its time line moved from t=%.6g s to t=%.6g s (samples lost on the way, or the "
+                          "earlier ones were off)", key, before, after)
+        if out.restarted:
+            self.counters["clock_restarts"] += 1
+            self.log.warning("the robot's clock restarted (every robot stream went on from another time): what "
+                             "belongs to the old time line is dropped")
+            self._guard("clock_restart", self.on_clock_restart)
+        for rel, (sub, msg) in out.accepted:
+            self._handle_sample(sub, rel, msg)
+
+    def _rejected(self, counter: str, text: str) -> None:
+        self.counters[counter] += 1
+        if self.counters[counter] <= 10 or self.counters[counter] % 1000 == 0:
+            self.log.warning("%s", text)
+
+    def _handle_sample(self, sub: _Sub, rel: str, msg: dict[str, Any]) -> None:
         self.counters[f"received.{rel}"] += 1
         msg["_key"] = rel
         self._guard(f"handler.{sub.key}", sub.handler, msg)
 
     def _answer_query(self, key: str, query: zenoh.Query) -> None:
+        q = self._queryables[key]
         rel = _relative(str(query.key_expr), self.settings.namespace)
         keep = False
         try:
-            args: dict[str, Any] = {}
-            if query.payload is not None and len(query.payload.to_bytes()):
-                args.update(schema.unpack(query.payload.to_bytes(), schema.LARGE))
-                args.pop("v", None)
-            for k, v in query.parameters:
-                args.setdefault(k, v)
-            if key in self._deferred:
-                self._query_handlers[key](args, rel, Responder(query, self.counters, key))
+            args, reply_key = self._checked_args(q, rel, query)
+            if q.deferred:
+                q.handler(args, rel, Responder(query, self.counters, key, reply_key))
                 keep = True
                 return
-            reply = self._query_handlers[key](args, rel)
-            query.reply(query.key_expr, schema.pack(reply), encoding=MSGPACK)
+            reply = q.handler(args, rel)
+            query.reply(reply_key, schema.pack(reply), encoding=MSGPACK)
             self.counters[f"queries.{key}"] += 1
         except (QueryError, schema.SchemaError) as e:
-            code = e.code if isinstance(e, QueryError) else "bad_request"
+            code = e.code
             self.counters[f"query_errors.{key}"] += 1
             self.log.info("query %s refused: %s", rel, e)
             query.reply_err(schema.pack({"error": code, "message": str(e)}), encoding=MSGPACK)
@@ -440,6 +509,56 @@ class Service:
             if not keep:
                 query.drop()
 
+    def _checked_args(self, q: _Queryable, rel: str, query: zenoh.Query) -> tuple[dict[str, Any], str]:
+        """The query's arguments as its schema has checked them, and the concrete key to reply on; QueryError
+        (counted in `refused.<code>`) for a wildcard it must not answer, a payload over its cap, bad arguments.
+
+        The payload's length is all that is read of it before the cap is passed: the worker runs the command
+        loops of the services too, and copying or decoding a large payload would hold it (and the GIL)."""
+        try:
+            wild = "*" in rel
+            if wild and (q.acts or "*" in q.key):
+                # an acting queryable's session has no namespace: its query's key is the one the client sent
+                sent = str(query.key_expr) if q.acts else self._full_key(rel)
+                why = "acts, so it answers only a query on its exact key" if q.acts else "answers one key at a time"
+                raise QueryError("wildcard", f"{q.key} {why}, not the wildcard '{sent}': query {self._exact(q)}")
+            name = q.key if wild else rel
+            checks = schema.args_schema(q.args, name)
+            size = len(query.payload) if query.payload is not None else 0
+            if size > checks.max_bytes:
+                raise QueryError("too_large", f"{name} takes no payload; got {size} bytes" if not checks.max_bytes
+                                 else f"{name}: a payload of {size} bytes is over its limit of {checks.max_bytes}")
+            args = schema.query_map(query.payload.to_bytes(), checks.max_bytes) if size else {}
+            params = query.parameters
+            if params:
+                text = str(params)
+                if len(text) > schema.SELECTOR_BYTES:
+                    raise QueryError("too_large", f"{name}: selector parameters of {len(text)} characters are over "
+                                                  f"the limit of {schema.SELECTOR_BYTES}")
+                for k, v in params:
+                    if k not in args:
+                        args[k] = checks.from_text(k, v)
+            args = checks(args, name)
+        except (QueryError, schema.SchemaError) as e:
+            self.counters[f"refused.{e.code}"] += 1
+            raise
+        concrete = q.key if "*" not in q.key else rel
+        return args, self._full_key(concrete) if q.acts else concrete
+
+    def _full_key(self, key: str) -> str:
+        """`key` as a client outside the namespace writes it."""
+        ns = self.settings.namespace.strip("/")
+        return f"{ns}/{key}" if ns and not key.startswith(ns + "/") else key
+
+    def _exact(self, q: _Queryable) -> str:
+        """What to query instead of a wildcard, in words."""
+        if "*" not in q.key:
+            return f"'{self._full_key(q.key)}'"
+        if isinstance(q.args, Mapping):
+            prefix = self._full_key(q.key).rsplit("/", 1)[0]
+            return f"'{prefix}/<op>', <op> one of {', '.join(q.args)}"
+        return f"'{self._full_key(q.key)}' with a name in place of the *"
+
 
 def _relative(key: str, namespace: str) -> str:
     ns = namespace.strip("/")
@@ -448,8 +567,9 @@ def _relative(key: str, namespace: str) -> str:
 
 def call(session: zenoh.Session, key: str, args: dict[str, Any] | None = None,
          timeout: float = 5.0) -> dict[str, Any]:
-    """Query `key` with a msgpack map and return the first reply's map; RemoteError on error/no reply."""
-    replies = session.get(key, payload=schema.pack(args or {}), timeout=timeout)
+    """Query `key` with a msgpack map (no payload for no arguments) and return the first reply's map; RemoteError
+    on error/no reply."""
+    replies = session.get(key, payload=schema.pack(args) if args else None, timeout=timeout)
     for reply in replies:
         if reply.ok is not None:
             out = schema.unpack(reply.ok.payload.to_bytes(), schema.LARGE)
@@ -477,6 +597,22 @@ def subscribe_valid(session: zenoh.Session, key: str, on_msg: Callable[[dict[str
             return
         on_msg(msg)
     return session.declare_subscriber(key, on_sample)
+
+
+@contextlib.contextmanager
+def hold_operator_token(session: zenoh.Session, who: str = "client") -> Iterator[str]:
+    """Hold a fresh operator token `operator/<id>` on `session` while the block lasts; yields the id to pass as
+    `executor/run`'s `operator`. The run's robot holds when the token goes (the block ends, the process dies
+    or its link is lost)."""
+    operator = f"{re.sub(r'[^A-Za-z0-9_.~-]', '-', who)[:48]}-{os.getpid()}-{secrets.token_hex(4)}"
+    token = session.liveliness().declare_token(keys.operator_token(operator))
+    try:
+        yield operator
+    finally:
+        try:
+            token.undeclare()
+        except Exception:  # already gone with a closed session
+            pass
 
 
 def alive_services(session: zenoh.Session, timeout: float = 1.0) -> list[str]:

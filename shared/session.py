@@ -149,6 +149,8 @@ def build_config(settings: SessionSettings) -> zenoh.Config:
         _insert(conf, "listen/endpoints", s.listen)
     if s.namespace:
         _insert(conf, "namespace", s.namespace)
+    elif s.config_file:  # "": no namespace, whatever the file says
+        _insert(conf, "namespace", None)
     if s.user or s.secrets:
         _apply_identity(conf, s)
     return conf

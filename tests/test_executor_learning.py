@@ -10,7 +10,7 @@ from scipy.stats import multivariate_normal
 from services.executor.execution import Execution, Observation
 from services.executor.learning import Demo, Mixture, fit_bic, gmr, learn_skill, pushed_as_shown
 from services.executor.offline import TaughtSkill, execute_plans, learn_skills, learned_plans
-from services.executor.plan import plan_graph, plan_skill, transition
+from services.executor.plan import RATE_HZ, SkillPlan, lead_targets, plan_graph, plan_skill, transition
 from services.executor.safety import Limits, SafetyError, check_speeds, check_step, check_workspace
 from services.graph_store.samples import slice_samples
 from services.sensor_sim.runner import CellRunner
@@ -128,6 +128,11 @@ def test_plans_respect_the_speed_limit_and_transitions_lift():
     plan = plan_skill(0, fast, reduced)
     assert plan.slowed > 3
     check_speeds(plan.t, plan.pose, reduced)
+    # the slow-down is said, with the taught speed and the limit
+    assert len(plan.warnings) == 1 and plan.warnings[0].startswith(f"skill 0 (move): runs {plan.slowed:.2f}x "
+                                                                    "slower than taught (the taught ")
+    assert "m/s is above 90% of the reduced-mode speed limit 0.25 m/s" in plan.warnings[0]
+    assert plan_skill(0, fast, Limits()).warnings == (), "within the normal-mode limit: nothing changed"
     start = np.array([0.4, 0.2, 0.05, 0.0, 1.0, 0.0, 0.0])
     move = transition(0, "move", start, plan.pose[0], reduced)
     assert move.pose[:, 2].max() > 0.05 + 0.04, "a far transition goes over, not through, the table"
@@ -192,3 +197,45 @@ def test_a_press_pushes_along_one_line_where_it_pushes():
     assert np.array_equal(along_push(pose[:, :3], np.zeros_like(force)), pose[:, :3]), "no push: unchanged"
     slide = plan_reference(0, "slide", "contact", t, pose, force, Limits())
     assert np.ptp(slide.pose[:, 0]) > 0.005, "a Slide keeps its motion along the surface"
+
+
+def test_a_push_above_the_force_limit_is_limited_and_said():
+    """A 200 N demonstrated Press is executed with at most 80 % of the 60 N contact-force stop, and the plan
+    says so (the executor puts it on executor/status; before, the clamp was silent)."""
+    t = np.linspace(0.0, 1.5, 151)
+    pose = np.tile([0.45, 0.0, 0.10, 0.0, 1.0, 0.0, 0.0], (len(t), 1))
+    force = np.zeros((len(t), 3))
+    force[:, 2] = 200.0 * np.clip(np.minimum(t - 0.3, 1.2 - t) / 0.2, 0.0, 1.0)
+    press = learn_skill("press", [Demo(t, pose, force, np.full(len(t), -1))])
+    lim = Limits()
+    plan = plan_skill(3, press, lim)
+    pushed = np.linalg.norm(plan.wrench[:, :3], axis=1).max()
+    assert pushed == pytest.approx(0.8 * lim.max_contact_force, rel=1e-6)
+    assert len(plan.warnings) == 1, plan.warnings
+    w = plan.warnings[0]
+    assert w.startswith("skill 3 (press): the taught 2") and "N push is limited to 48 N" in w, w
+    assert "60 N" in w and len(w) <= 300
+    chained = plan_graph([(3, "press", plan)], plan.pose[0], lim)
+    assert [x for p in chained for x in p.warnings] == [w], "the chained plans keep the warning once"
+    gentle = plan_skill(3, learn_skill("press", [Demo(t, pose, force * 0.1, np.full(len(t), -1))]), lim)
+    assert gentle.warnings == (), "a 20 N push is executed as taught"
+
+
+def test_a_plan_whose_lead_would_pass_the_speed_limit_is_slowed_not_refused():
+    """The targets lead the tool by its impedance lag (`lead_targets`); where the reference speeds up sharply
+    that lead makes them faster than the reference, which itself keeps to 90 % of the limit. The chained plan
+    is slowed further (and says so) instead of being refused for the executor's own compensation."""
+    reduced = Limits(reduced=True)
+    t = np.arange(0, 1.5, 1 / RATE_HZ)
+    x = 0.3 + 0.85 * reduced.speed * np.clip(t - 0.2, 0.0, None)  # at rest, then at once at 85 % of the limit
+    q = np.array([0.0, 1.0, 0.0, 0.0])
+    pose = np.column_stack([x, 0 * t, 0.2 + 0 * t, np.tile(q, (len(t), 1))])
+    plan = SkillPlan(0, "move", "motion", t, pose, None, None, 20.0)
+    check_speeds(plan.t, plan.pose, reduced)  # the reference itself is within the limit
+    with pytest.raises(SafetyError):
+        check_speeds(plan.t, lead_targets(plan).pose, reduced)  # its led targets are not
+    (chained,) = plan_graph([(0, "move", plan)], pose[0], reduced)
+    check_speeds(chained.t, chained.pose, reduced)
+    assert chained.slowed > 1.0 and chained.duration > plan.duration
+    assert len(chained.warnings) >= 1 and "skill 0 (move): runs" in chained.warnings[0]
+    assert "led by the robot's impedance lag" in chained.warnings[0]

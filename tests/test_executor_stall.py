@@ -1,6 +1,8 @@
 """Executor: a stall of the command loop (no update for a while, as on a loaded machine) must not make the
 impedance target jump ahead along the plan; on the real MuJoCo cell the jump caused an inertial force spike
-of ~28 N on the FT sensor (a 6 cm target step after a 0.22 s stall), which the 20 N stop sometimes caught."""
+of ~28 N on the FT sensor (a 6 cm target step after a 0.22 s stall), which the 20 N stop sometimes caught.
+Nor may it count as the robot's silence (`RobotPresence`, the watchdog): a stalled executor is not a robot
+gone, while a robot whose stream stops or whose token goes still stops the run."""
 
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ from services.executor.execution import MAX_PLAN_STEP_S, MAX_TARGET_STEP_M, Exec
 from services.executor.learning import contact_force
 from services.executor.offline import CONTROL_STEPS
 from services.executor.plan import plan_graph, plan_reference
-from services.executor.safety import Limits
+from services.executor.safety import Limits, RobotPresence
 from services.sensor_sim.runner import CellRunner
 from shared import keys
 
@@ -109,3 +111,84 @@ def test_a_stalled_command_loop_does_not_jerk_the_robot_on_the_cell():
     # the measured contact force stays far below the 20 N stop, as without the stall
     assert forces.max() < 8.0, f"contact force peaked at {forces.max():.1f} N after the stall"
     assert forces.max() < ref_forces.max() + 4.0
+
+
+TICK = 0.01
+
+
+def _presence(limit: float = 0.5) -> RobotPresence:
+    p = RobotPresence(limit, 2 * TICK, keys.ROBOT_FT, "service/sim", token_alive=True)
+    return p
+
+
+def _stream(p: RobotPresence, t0: float, wall0: float, seconds: float) -> tuple[float, float]:
+    """The robot streams (500 Hz, handled as they come) while the loop ticks every TICK; the times reached."""
+    t, wall = t0, wall0
+    for _ in range(round(seconds / TICK)):
+        wall += TICK
+        for _ in range(5):  # drained at the tick
+            t += 0.002
+            p.sample(t, wall)
+        p.tick(wall)
+        assert p.problem(wall) is None
+    return t, wall
+
+
+def test_a_stalled_executor_is_not_a_silent_robot():
+    """This process descheduled for 1 s while the robot streams on: its samples wait in the queue (or are not
+    even handed over yet on the first tick after the stall); the silence counted stays one capped tick."""
+    p = _presence()
+    t, wall = _stream(p, 0.0, 100.0, 0.5)
+    wall += 1.0  # no tick, no sample handled for 1 s of wall time
+    p.tick(wall)  # the first tick after the stall sees no sample yet (Zenoh's thread has not delivered them)
+    assert p.problem(wall) is None and p.silence_s <= 2 * TICK
+    for _ in range(500):  # then the burst of queued samples, with the robot's own times
+        t += 0.002
+        p.sample(t, wall)
+    _stream(p, t, wall, 0.5)
+    assert p.longest_silence_s <= 2 * TICK + 1e-9, "(the time since the latest sample was handled: 1 s)"
+
+
+def test_a_robot_whose_stream_stops_is_gone_after_the_limit():
+    p = _presence(limit=0.5)
+    t, wall = _stream(p, 10.0, 0.0, 0.3)
+    ticks = 0
+    while p.problem(wall) is None:
+        wall += TICK
+        p.tick(wall)
+        ticks += 1
+    assert ticks == pytest.approx(0.5 / TICK, abs=1.5), "stopped after the limit, counted tick by tick"
+    msg = p.problem(wall)
+    assert msg.startswith("no new robot/ft for 0.5") and "executor's running time" in msg, msg
+    assert f"the last robot/ft at robot time {t:.3f} s" in msg and "received 0.5" in msg, msg
+    assert "the robot's liveliness token service/sim is present" in msg, msg
+
+
+def test_a_loaded_executor_still_sees_a_stopped_stream():
+    """Ticks every 50 ms (a loaded executor) while the stream is stopped: each counts at most two periods, so
+    the silence still grows to the limit (in more wall time)."""
+    p = _presence(limit=0.5)
+    _, wall = _stream(p, 0.0, 0.0, 0.1)
+    start = wall
+    while p.problem(wall) is None:
+        wall += 0.05
+        p.tick(wall)
+    assert 1.2 <= wall - start <= 1.4
+
+
+def test_the_robot_token_going_is_at_once_and_a_repeated_sample_is_no_sign_of_life():
+    p = _presence()
+    t, wall = _stream(p, 5.0, 0.0, 0.1)
+    p.token_alive = False
+    msg = p.problem(wall)
+    assert msg is not None and msg.startswith("the robot's liveliness token service/sim is absent"), msg
+    p.token_alive = True
+    for _ in range(60):  # the same sample again and again (a replay of an old one): its robot time stands still
+        wall += TICK
+        p.sample(t, wall)
+        p.tick(wall)
+    assert p.problem(wall) is not None and "no new robot/ft" in p.problem(wall)
+    p.sample(t + 0.002, wall)
+    assert p.problem(wall) is None
+    fresh = _presence()
+    assert fresh.problem(0.0) == "no robot/ft from the robot yet (the robot's liveliness token service/sim is present)"

@@ -3,6 +3,7 @@
 - each service killed with SIGKILL while the simulated person teaches, and restarted: the others notice
   through liveliness (their health's `missing`), the system goes on teaching, and no acknowledged edit or
   stored skill is lost;
+- a run under CPU load (two burners) is not stopped by the executor's watchdog (the robot is there);
 - the sensor stream stopping (the sim frozen with SIGSTOP) during execution: the executor stops the robot
   (its watchdog); the delay from the last `robot/ft` to the stop is measured and reported, not asserted;
 - the sim killed in the middle of a demonstration: the segmenter closes that demonstration;
@@ -17,6 +18,7 @@ import os
 import signal
 import socket
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -28,7 +30,7 @@ import pytest
 from services.segmenter.service import DEFAULT_MODEL
 from shared import keys
 from shared.cli_main import SERVICE_CMD
-from shared.service import RemoteError, alive_services, call, subscribe_valid
+from shared.service import RemoteError, alive_services, call, hold_operator_token, subscribe_valid
 from shared.session import SessionSettings, open_session
 from tests.conftest import free_port
 
@@ -252,11 +254,44 @@ def remove_skills_without_data(cell: Cell) -> list[str]:
     return removed
 
 
-def test_sensor_stream_stops_during_execution(cell: Cell, record_property: Any) -> None:
-    """The sim frozen mid-execution: the executor must stop the robot (hold) after its 100 ms watchdog.
+def test_a_run_under_cpu_load_is_not_stopped_by_the_watchdog(cell: Cell, record_property: Any) -> None:
+    """The last demonstration's skills executed while two CPU burners load the machine: the robot is there,
+    so the watchdog never stops the run (it judges the robot by its stream over this process's running time
+    and by its token, not by how this process is scheduled); the longest silence it counted is reported."""
+    remove_skills_without_data(cell)
+    graph = stored(cell)
+    last_demo = graph["skills"][-1]["demo_id"]
+    first = next(s["index"] for s in graph["skills"] if s["demo_id"] == last_demo)
+    status: list[dict[str, Any]] = []
+    sub = subscribe_valid(cell.session, keys.EXECUTOR_STATUS, status.append)
+    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        wait(lambda: cell.health("executor")["state"] not in ("learning", "running"), 20, "the executor ready")
+        with hold_operator_token(cell.session, "faults") as operator:
+            call(cell.session, keys.EXECUTOR_RUN, {"from_index": first, "operator": operator}, timeout=10)
+            end = wait(lambda: next((m for m in status if m["state"] in ("done", "error", "idle")), None), 300,
+                       "the run to end")
+        load = os.getloadavg()[0]
+    finally:
+        for b in burners:
+            b.kill()
+            b.wait()
+        sub.undeclare()
+    silence = cell.health("executor")["robot_silence_max_s"]
+    record_property("load_run_end", end)
+    record_property("longest_robot_silence_s", silence)
+    print(f"\nrun of skills {first}.. under two CPU burners (load {load:.1f}): {end['state']} "
+          f"({end.get('message', '')}); longest robot silence counted {silence:.3f} s")
+    assert "stopped answering" not in end.get("message", ""), end
+    assert end["state"] == "done", end
 
-    On a loaded machine the watchdog may also trip by itself before the freeze (a late robot/ft): such a run
-    is counted and retried, up to three times.
+
+def test_sensor_stream_stops_during_execution(cell: Cell, record_property: Any) -> None:
+    """The sim frozen mid-execution (its process stopped, its token still there until the link's lease ends):
+    the executor must stop the robot (hold) after its watchdog's silence.
+
+    On a loaded machine another limit may also stop the run by itself before the freeze: such a run is counted
+    and retried, up to three times.
     """
     ft_times: list[float] = []
     cmds: list[tuple[float, dict[str, Any]]] = []
@@ -266,34 +301,39 @@ def test_sensor_stream_stops_during_execution(cell: Cell, record_property: Any) 
             subscribe_valid(cell.session, keys.EXECUTOR_STATUS, lambda m: status.append((time.monotonic(), m)))]
     spontaneous = 0
     without_data = remove_skills_without_data(cell)
-    try:
-        for _attempt in range(3):
-            wait(lambda: not cell.health("executor")["missing"] and cell.health("executor")["state"] not in
-                 ("learning", "running"), 20, "the executor ready")
-            t_run = time.monotonic()
-            call(cell.session, keys.EXECUTOR_RUN, {"from_index": 0}, timeout=10)
-            running = wait(lambda t0=t_run: next((t for t, m in status if t > t0 and m["state"] in STARTED), None),
-                           120, "the execution to start")
-            wait(lambda t0=running: sum(t > t0 for t, _ in cmds) > 20 or status[-1][1]["state"] == "error", 10,
-                 "commands to flow")
-            if status[-1][1]["state"] != "error":
-                cell.kill("sim", signal.SIGSTOP)
-                t_stop = time.monotonic()
-                try:
-                    stopped = wait(lambda t0=t_stop: next((t for t, m in status if t > t0 and m["state"] == "error"),
-                                                        None), 10, "the executor to stop on the missing stream")
-                finally:
-                    cell.kill("sim", signal.SIGCONT)
-                break
-            spontaneous += 1  # the watchdog (or another limit) tripped before the freeze
-        else:
-            pytest.fail(f"the execution never ran long enough to freeze the sim: {[m for _, m in status][-3:]}")
-    finally:
-        for sub in subs:
-            sub.undeclare()
+    with hold_operator_token(cell.session, "faults") as operator:
+        try:
+            for _attempt in range(3):
+                wait(lambda: not cell.health("executor")["missing"] and cell.health("executor")["state"] not in
+                     ("learning", "running"), 20, "the executor ready")
+                t_run = time.monotonic()
+                call(cell.session, keys.EXECUTOR_RUN, {"from_index": 0, "operator": operator}, timeout=10)
+                running = wait(lambda t0=t_run: next((t for t, m in status if t > t0 and m["state"] in STARTED), None),
+                               120, "the execution to start")
+                wait(lambda t0=running: sum(t > t0 for t, _ in cmds) > 20 or status[-1][1]["state"] == "error", 10,
+                     "commands to flow")
+                if status[-1][1]["state"] != "error":
+                    cell.kill("sim", signal.SIGSTOP)
+                    t_stop = time.monotonic()
+                    try:
+                        stopped = wait(lambda t0=t_stop: next(
+                            (t for t, m in status if t > t0 and m["state"] == "error"), None), 10,
+                            "the executor to stop on the missing stream")
+                    finally:
+                        cell.kill("sim", signal.SIGCONT)
+                    break
+                spontaneous += 1  # the watchdog (or another limit) tripped before the freeze
+            else:
+                pytest.fail(f"the execution never ran long enough to freeze the sim: {[m for _, m in status][-3:]}")
+        finally:
+            for sub in subs:
+                sub.undeclare()
     last_ft = max(t for t in ft_times if t <= stopped)
     message = next(m for t, m in status if t == stopped).get("message", "")
-    assert "stopped answering" in message, message
+    # the stream's silence, or (if this process's running time counts it more slowly than the link's 2 s lease)
+    # the token: both say what was seen of the stream
+    assert message.startswith("the robot stopped answering: "), message
+    assert "the last robot/ft at robot time " in message and "service/sim" in message, message
     after = [t for t, _ in cmds if t > stopped + 0.05]
     # the hold command is the last one: nothing moves the robot after the stop
     assert not after, f"{len(after)} robot/cmd after the stop"
@@ -304,7 +344,7 @@ def test_sensor_stream_stops_during_execution(cell: Cell, record_property: Any) 
     record_property("skills_stored_without_data", without_data)
     print(f"\nlast robot/ft -> executor stop (status error): {delay_ms:.1f} ms; last robot/ft -> last robot/cmd "
           f"(the hold): {(last_cmd - last_ft) * 1000:.1f} ms; spontaneous stops before the freeze: {spontaneous}; "
-          f"skills without samples removed first: {without_data}")
+          f"skills without samples removed first: {without_data}; the stop said: {message[:160]}")
     wait(lambda: cell.health("sim") and "sim" not in cell.health("executor")["missing"], 15, "the sim back")
 
 

@@ -214,7 +214,6 @@ def test_buffer_keeps_the_recorded_window_in_any_arrival_order():
     assert not buf.complete(2.0)
     assert [buf.offer(keys.ROBOT_FT, m) for m in ft[3:]] == [None, "outside", "outside"]
     assert buf.complete(2.0) and not buf.complete(3.5)
-    assert buf.offer(keys.ROBOT_FT, ft[2]) == "time"
     assert buf.recording().ft_t.tolist() == [1.0, 1.5, 2.0]
     full = smp.DemoBuffer("d2", 0.0, max_samples=2)
     assert [full.offer(keys.ROBOT_FT, m) for m in ft[:3]] == [None, None, "full"]
@@ -222,7 +221,6 @@ def test_buffer_keeps_the_recorded_window_in_any_arrival_order():
 
 def test_buffer_slices_and_tools():
     buf = demo_buffer()
-    assert buf.offer(keys.ROBOT_FT, {"t": 0.5, "f": [0, 0, 0], "tau": [0, 0, 0]}) == "time"
     rec = buf.recording()
     assert rec.ft.shape == (101, 6) and rec.pose.shape == (101, 7) and rec.grip.shape == (11, 2)
     a = smp.slice_samples(rec, 0.2, 0.5)

@@ -216,6 +216,29 @@ def test_demonstrations_append_with_their_samples(store, client):
     assert health(client)["counters"]["final_without_samples"] == 1
 
 
+def stream(session, t0: float, n: int) -> None:
+    """The robot's streams at 100 Hz, n samples from t0, outside any recording."""
+    for i in range(n):
+        t = t0 + i / 100
+        put(session, keys.ROBOT_FT, {"t": t, "f": [-1.0, 0, 1], "tau": [0, 0, 0]})
+        put(session, keys.ROBOT_POSE, {"t": t, "p": [t, 0, 0], "q": [1, 0, 0, 0]})
+        put(session, keys.ROBOT_GRIPPER, {"t": t, "width": 1.0, "status": -1})
+
+
+def test_a_demonstration_right_after_a_robot_clock_restart_has_its_samples(store, client):
+    stream(client, 500.0, 200)  # the robot idles, its recent samples kept in case a teach/state comes late
+    stream(client, 0.0, 50)  # it restarted: its clock from zero
+    demonstrate(client, "d1", 0.5)  # and the person teaches within a second
+    put(client, keys.GRAPH_FINAL, final("d1", [("move", 0.5, 1.0), ("pick", 1.0, 1.49)]))
+    assert wait_for(lambda: len(labels(client)) == 2)
+    move, pick = call(client, keys.skill(0)), call(client, keys.skill(1))
+    assert move["has_data"] and pick["has_data"]
+    assert move["ft_t"][0] == 0.5 and [row[0] for row in move["ft"]] == [float(i) for i in range(51)]
+    assert pick["ft_t"][-1] == pytest.approx(1.49) and len(pick["pose_t"]) == len(pick["grip_t"]) == 50
+    counters = health(client)["counters"]
+    assert counters["clock_restarts"] == 1 and not any(k.startswith("rejected") for k in counters), counters
+
+
 def test_restart_serves_the_same_graph(zsettings, tmp_path, client):
     db = tmp_path / "graph.db"
     with running(zsettings, db):

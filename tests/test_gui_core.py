@@ -207,7 +207,7 @@ def test_a_question_finds_its_skill_by_id_first_then_by_index_within_its_demonst
     assert st.snapshot()["questions"][0]["node"] is None  # drawn apart from the row: its skill is not shown
 
 
-def test_answered_and_withdrawn_questions_disappear_and_do_not_come_back():
+def test_answered_questions_disappear_for_good_and_withdrawn_ones_until_they_reopen():
     st = core.GuiState()
     q = question("q1", "label", 0, ["slide", "contour"])
     st.on_question(q)
@@ -216,6 +216,9 @@ def test_answered_and_withdrawn_questions_disappear_and_do_not_come_back():
     st.on_question(question("q2", "merge", 0, ["merge", "keep"]))
     assert st.on_question(question("q2", "merge", 0, ["merge", "keep"], state="withdrawn"))
     assert not st.on_question(question("q3", "merge", 0, ["merge", "keep"], state="withdrawn"))
+    # an undo of the edit that withdrew q2 opens it again: the page asks it again
+    assert st.on_question(question("q2", "merge", 0, ["merge", "keep"])) and list(st.questions) == ["q2"]
+    st.withdraw_question("q2")
     # the store's list of open questions replaces those shown (a page that starts late); bad items are skipped
     assert st.on_questions({"questions": [question("q4", "label", 0, ["press", "place"]), q, {"id": 3}]})
     assert list(st.questions) == ["q4"]
@@ -272,3 +275,46 @@ def test_a_demonstrations_warnings_are_shown_until_the_next_one_is_taught():
     assert st.snapshot()["demo_warnings"] is None, "the next demonstration clears them"
     assert st.on_final({"demo_id": "d2", "skills": [skill(0, "move", "final", "d2")]})
     assert st.demo_warnings is None
+
+
+def test_a_runs_warnings_gather_and_stay_after_it_until_the_next_run():
+    st = core.GuiState()
+    st.on_current({"rev": 1, "skills": [skill(0, "move"), skill(1, "press")]})
+    clamp = "skill 2 (press): the demonstrated 200 N is held to the 48 N contact limit"
+    assert st.on_executor({"t": 0.0, "state": "learning", "skill_index": 0, "warnings": [clamp]})
+    assert not st.on_executor({"t": 0.1, "state": "learning", "skill_index": 0, "warnings": [clamp]}), "once"
+    st.on_executor({"t": 1.0, "state": "running", "skill_index": 1, "warnings": ["another"]})
+    st.on_executor({"t": 2.0, "state": "error", "skill_index": 1, "message": "the robot stopped answering"})
+    snap = st.snapshot()
+    assert snap["run_warnings"] == [clamp, "another"], "kept after the run"
+    assert snap["executor"]["message"] == "the robot stopped answering"
+    assert st.on_executor({"t": 3.0, "state": "learning", "skill_index": 0})
+    assert st.snapshot()["run_warnings"] == [], "the next run starts without them"
+    many = [f"w{i}" for i in range(40)]
+    st.on_executor({"t": 4.0, "state": "running", "skill_index": 0, "warnings": many[:30]})
+    st.on_executor({"t": 4.5, "state": "running", "skill_index": 0, "warnings": many[30:]})
+    assert st.run_warnings == many[:core.MAX_RUN_WARNINGS]
+
+
+def test_a_run_whose_executor_vanished_is_shown_failed_not_running():
+    st = core.GuiState()
+    st.on_current({"rev": 1, "skills": [skill(0, "move"), skill(1, "press")]})
+    assert not st.executor_gone(), "nothing runs: nothing to say"
+    st.on_executor({"t": 1.0, "state": "running", "skill_index": 1})
+    assert st.executor_gone()
+    assert st.executor["state"] == "error" and "runner is gone" in st.executor["message"]
+    assert [n["status"] for n in st.nodes()] == ["final", "final"], "no skill shown as being done"
+    assert not st.executor_gone()
+
+
+def test_play_is_refused_while_a_run_is_under_way():
+    st = core.GuiState()
+    st.on_current({"rev": 2, "skills": [skill(0, "move"), skill(1, "press")]})
+    play = core.Command("play", {"rev": 2})
+    for state in ("learning", "running"):
+        st.on_executor({"t": 1.0, "state": state, "skill_index": 0})
+        with pytest.raises(core.CommandError, match="already running"):
+            core.check_command(st, play)
+    for state in ("done", "error", "idle"):
+        st.on_executor({"t": 2.0, "state": state, "skill_index": 0})
+        core.check_command(st, play)

@@ -25,6 +25,7 @@ from shared import keys, schema
 from shared.service import Service, call
 from shared.session import open_session
 from shared.skills import DISPLAY_NAMES, STATUS_COLOURS
+from tests.test_service_base import wait_for
 
 CHROMIUM = "/usr/bin/chromium"
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed "
@@ -39,9 +40,14 @@ SEED = 0
 #: six services and a browser share a busy 2-core machine: the executor watches for 0.5 s of robot silence
 #: instead of its 100 ms default (as in test_executor_service.py)
 WATCHDOG_S = 0.5
-#: records each node's (status, colour) as the page draws it, so the test sees colours change
+#: learning the skills before a run is CPU-bound: on a loaded 2-core machine (load 15) 8 skills took 46 s
+LEARN_TIMEOUT_MS = 180_000
+#: records each node's (status, colour) as the page draws it, and each headline of the panel and text of the
+#: mode badge, so the test sees every change, however short, instead of racing to read it while it is there
 WATCH_NODES = """() => {
   window.seenNodes = {};
+  window.seenPanels = [];
+  window.seenBadges = [];
   const record = () => {
     for (const n of document.querySelectorAll('#graph .node')) {
       const seen = (window.seenNodes[n.dataset.index] ||= []);
@@ -50,7 +56,12 @@ WATCH_NODES = """() => {
       if (!last || last[0] !== now[0]) seen.push(now);
     }
   };
+  const changed = (list, text) => { if (list[list.length - 1] !== text) list.push(text); };
   new MutationObserver(record).observe(document.getElementById('graph'), { childList: true });
+  new MutationObserver(() => changed(window.seenPanels, document.getElementById('panel-text').innerText))
+    .observe(document.getElementById('panel-text'), { childList: true, subtree: true, characterData: true });
+  new MutationObserver(() => changed(window.seenBadges, document.getElementById('mode-badge').textContent))
+    .observe(document.getElementById('mode-badge'), { childList: true, subtree: true, characterData: true });
 }"""
 
 
@@ -184,7 +195,7 @@ def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsett
                          f"&& s.demo_id.startsWith('sim-stamping-{SEED}')", timeout=20_000)
         labels = [n["label"] for n in call(s, keys.GRAPH_CURRENT)["skills"]]
         n = len(labels)
-        assert page.evaluate("window.intap.state.stored") == n
+        wait_state(page, f"s.stored === {n}")
         assert node_colours(page, [rgb("final")] * n) == [rgb("final")] * n
         seen = page.evaluate("window.seenNodes")
         first = seen["0"]  # the first skill went through the stages, each in its colour
@@ -221,20 +232,33 @@ def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsett
         # play from the second skill: the executor learns the skills from there, then runs; the one it
         # executes is red; on to the next, then STOP: the executor says why it stands still. (Not run to the
         # end: the Place merged with the forceful set-down's Press sometimes ends the run with "contact force
-        # above 20 N during the last Move" on this loaded machine.)
+        # above 20 N during the last Move" on this loaded machine.) The page is an operator while it is open,
+        # and PLAY names it (test_gui_run.py checks what executor/run gets).
+        assert len(operators(s)) == 1
         page.click(".node[data-index='1']")
         page.click("#btn-play")
-        page.wait_for_selector(".node[data-index='1'][data-status='executing']", timeout=30_000)
-        assert node_colour(page, 1) == rgb("executing") and node_colour(page, 0) == rgb("final")
-        assert page.inner_text("#mode-badge") == "RUNNING"
-        assert f"skill 2 of {n}: {DISPLAY_NAMES[merged[1]]}" in page.inner_text("#panel")
+        wait_state(page, "s.executor.state !== 'idle'")  # PLAY answered: learning (or already running)
+        # the run goes on to the third skill (or ends, which the assertion then shows with its reason)
+        wait_state(page, "(s.executor.state === 'running' && s.executor.skill_index >= 2) "
+                         "|| s.executor.state === 'done' || s.executor.state === 'error'", timeout=LEARN_TIMEOUT_MS)
+        ex = page.evaluate("window.intap.state.executor")
+        assert ex["state"] == "running", f"the run ended before STOP: {ex}"
         shot(page, "execute")
-        page.wait_for_selector(".node[data-index='2'][data-status='executing']", timeout=30_000)
-        assert node_colour(page, 1) == rgb("final"), "done with the second skill, on to the third"
         page.click("#stop-run")
         page.wait_for_selector("#panel:has-text('stopped on request')")
         assert page.locator(".node[data-status='executing']").count() == 0
-        assert [m["skill_index"] for m in status if m["state"] == "running"] == [1, 2]
+        ran = [m["skill_index"] for m in status if m["state"] == "running"]
+        assert ran[:2] == [1, 2] and ran == list(range(1, len(ran) + 1)), ran
+        # the page drew each: red while executed, then final again; the panel and the badge said what runs
+        seen = page.evaluate("window.seenNodes")
+        for i in (1, 2):
+            mine = seen[str(i)]
+            at = mine.index(["executing", rgb("executing")])
+            assert ["final", rgb("final")] in mine[at:], (i, mine)
+        assert ["executing", rgb("executing")] not in seen["0"], "skill 1 was not run"
+        assert f"skill 2 of {n}: {DISPLAY_NAMES[merged[1]]}" in "\n".join(page.evaluate("window.seenPanels"))
+        badges = page.evaluate("window.seenBadges")
+        assert "RUNNING" in badges and badges[-1] == "STOPPED", badges
         assert call(s, keys.service_health("executor"))["learned_skills"] == n - 1, "learned from the second on"
         page.click("#panel-actions >> text=MENU")
 
@@ -253,7 +277,14 @@ def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsett
         # EXIT saves: the task is there, and the page says so
         page.click("#btn-exit")
         page.wait_for_selector(f"#dialog:has-text('{n} skills')")
+        assert wait_for(lambda: not operators(s), 5), "the page closed its connection: no operator is left"
         assert page.errors == []
+
+
+def operators(s: Any) -> set[str]:
+    """The operator ids whose liveliness token is there now (operator/<id>)."""
+    return {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in s.liveliness().get(f"{keys.OPERATOR}/*", timeout=2.0)
+            if r.ok is not None}
 
 
 def skills_msg(demo: str, t0: float, t1: float, plan: list[tuple[str, str]]) -> list[dict[str, Any]]:

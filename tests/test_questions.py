@@ -245,8 +245,43 @@ def test_a_question_whose_skill_is_edited_is_withdrawn(store):
     with pytest.raises(g.EditError) as e:
         store.answer(q["merge"]["id"], {"choice": "merge"})
     assert e.value.code == "withdrawn"
-    store.edit("undo", {})  # withdrawn stays withdrawn
+
+
+def test_undo_reopens_the_questions_its_edit_withdrew_and_redo_withdraws_them_again(tmp_path):
+    path = tmp_path / "graph.db"
+    store = GraphStore(path)
+    add_demo(store)
+    q = {k: v["id"] for k, v in by_kind(store).items()}
+    store.take_changes()
+    store.edit("relabel", {"index": 4, "label": "contour"})  # withdraws the label question
+    store.edit("remove", {"index": 0})  # withdraws the merge question (its neighbour is gone)
+    store.take_changes()
+    store.edit("undo", {})  # the remove: its withdrawal is void, the relabel's stands
+    assert [(c["id"], c["state"], c["skill_index"]) for c in store.take_changes()] == [(q["merge"], "open", 1)]
+    assert list(store.open) == [q["merge"]]
+    store.edit("redo", {})
+    assert [(c["id"], c["state"]) for c in store.take_changes()] == [(q["merge"], "withdrawn")]
+    store.edit("undo", {})
+    store.edit("undo", {})
+    assert sorted((c["id"], c["state"]) for c in store.take_changes()) == sorted(
+        [(q["merge"], "open"), (q["label"], "open")])
+    store.close()
+    store = GraphStore(path)  # reopened questions are stored as open
+    assert set(store.open) == set(q.values())
+    reply, labelled = store.answer(q["label"], {"choice": "slide"})
+    assert reply["ok"] and labelled["label"] == "slide"
+    # undoing the append withdraws the demonstration's open question; redoing it brings the question back
+    store.edit("undo", {})  # the answer's (unchanged) edit is no history entry: this undoes the append
+    assert store.graph == () and store.open == {}
+    store.edit("redo", {})
+    assert list(store.open) == [q["merge"]]
+    # a new edit after an undo drops the redo branch, and with it what that branch's undo withdrew
+    store.edit("undo", {})
+    store.edit("insert", {"index": 0, "skill": {"label": "move", "t_start": 0.0, "t_end": 1.0}})
+    with pytest.raises(g.EditError):
+        store.edit("redo", {})
     assert store.open == {}
+    store.close()
 
 
 def test_open_questions_and_answers_survive_reopening_and_an_old_file_gains_the_tables(tmp_path):

@@ -156,6 +156,10 @@ def test_open_questions_survive_a_store_restart_and_an_edit_withdraws_one(zsetti
         with pytest.raises(RemoteError) as e:
             ask.answer(client, before[0]["id"], "slide")
         assert e.value.code == "withdrawn"
+        call(client, keys.edit("undo"), {})  # the edit undone: its question is asked again
+        assert wait_for(lambda: len(published) == 2)
+        assert (published[1]["id"], published[1]["state"]) == (before[0]["id"], "open")
+        assert ask.open_questions(client) == [before[1], before[0]]
         sub.undeclare()
 
 

@@ -23,7 +23,7 @@ import pytest
 import zenoh
 
 from shared import keys
-from shared.service import RemoteError, alive_services, call
+from shared.service import RemoteError, alive_services, call, hold_operator_token
 from shared.session import SessionSettings, build_config, open_session, router_settings
 from tests.conftest import REPO, free_port, serving
 
@@ -176,7 +176,8 @@ def test_every_identity_queries_only_what_it_may_and_no_one_else_answers(cell, s
     """Real servers answer their keys; viewer and operator also serve every key (spoofing) and must never be heard.
 
     Liveliness: each service declares its own token; the viewer also declares the token of a robot driver (which
-    is not running): no one may see it.
+    is not running): no one may see it. Every identity declares an operator token `operator/<identity>`: only
+    the operators' (gui, operator) are seen, so no one else can keep a run's dead-man alive.
     """
     _, endpoint = cell
     seen: list[tuple[str, str]] = []  # (key, querier) as seen by a server
@@ -198,12 +199,14 @@ def test_every_identity_queries_only_what_it_may_and_no_one_else_answers(cell, s
         n_spoofs = len(declared) - len(QUERIES)
         declared += [by_server[n].liveliness().declare_token(keys.service_token(n)) for n in servers]
         declared.append(spoofers["viewer"].liveliness().declare_token(keys.service_token("robot")))
+        declared += [s.liveliness().declare_token(keys.operator_token(who)) for who, s in queriers.items()]
         time.sleep(0.5)
         pending = [(who, key, s.get(key, payload=who, timeout=QUERY_TIMEOUT_S))
                    for who, s in queriers.items() for key in (*QUERIES, *WILD_QUERIES)]
         answers = {(who, key): sorted(r.ok.payload.to_bytes().decode() for r in replies if r.ok is not None)
                    for who, key, replies in pending}
         alive = eventually(lambda: alive_services(queriers["operator"]), servers)
+        operators = eventually(lambda: _alive_operators(by_server["executor"]), sorted(OPERATORS))
         for d in declared:
             d.undeclare()
     allowed = {(key, who) for key, (_, whos) in QUERIES.items() for who in whos}
@@ -219,6 +222,14 @@ def test_every_identity_queries_only_what_it_may_and_no_one_else_answers(cell, s
         want = [QUERIES[key][0]] if (key, who) in allowed else []
         assert got == want, (who, key)
     assert alive == servers, "only real services' own tokens are seen"
+    report(f"operator tokens of non-operators via {cell[0]}", len(set(operators) - OPERATORS),
+           len(IDENTITIES) - len(OPERATORS))
+    assert operators == sorted(OPERATORS), "only operators' operator tokens are seen"
+
+
+def _alive_operators(session: zenoh.Session) -> list[str]:
+    return sorted({str(r.ok.key_expr).rsplit("/", 1)[-1]
+                   for r in session.liveliness().get(f"{keys.OPERATOR}/*", timeout=1.0) if r.ok is not None})
 
 
 def test_the_access_control_sees_full_keys_so_another_cell_is_denied(secrets, tmp_path):
@@ -314,9 +325,20 @@ def test_real_services_work_for_operators_and_refuse_everyone_else(secrets, tmp_
             assert call(viewer, keys.service_health("executor"))["name"] == "executor"
             assert call(op, keys.edit("clear"), {"id": "sec-1"})["ok"] is True
             assert call(op, keys.EXECUTOR_STOP, timeout=3.0) is not None
+            # the operator's token reaches the executor (the run then fails for want of a robot, not of an
+            # operator); a viewer's token of the same form does not
+            with hold_operator_token(op, "sec") as operator:
+                with pytest.raises(RemoteError) as e:
+                    call(op, keys.EXECUTOR_RUN, {"from_index": 0, "operator": operator}, timeout=5.0)
+                assert e.value.code in ("service_missing", "no_robot"), e.value
+            viewer_token = viewer.liveliness().declare_token(keys.operator_token("from-viewer"))
+            with pytest.raises(RemoteError) as e:
+                call(op, keys.EXECUTOR_RUN, {"from_index": 0, "operator": "from-viewer"}, timeout=5.0)
+            viewer_token.undeclare()
+            assert e.value.code == "no_operator", e.value
             refused = 0
             for key, args in ((keys.edit("clear"), {"id": "sec-2"}), (keys.EXECUTOR_STOP, {}),
-                              (keys.EXECUTOR_RUN, {"from_index": 0})):
+                              (keys.EXECUTOR_RUN, {"from_index": 0, "operator": "from-viewer"})):
                 with pytest.raises(RemoteError) as e:
                     call(viewer, key, args, timeout=1.0)
                 refused += e.value.code == "no_reply"
@@ -366,7 +388,8 @@ def test_both_routers_carry_the_same_default_deny_access_control_over_every_cont
     rule_keys = [zenoh.KeyExpr(k) for r in a["rules"] for k in r["key_exprs"]]
     contract = [v for n, v in vars(keys).items() if n.isupper() and isinstance(v, str) and "/" in v
                 and not n.startswith("DEFAULT")]
-    contract += [keys.edit("x"), keys.answer("x"), keys.skill(1), keys.service_token("x"), keys.service_health("x")]
+    contract += [keys.edit("x"), keys.answer("x"), keys.skill(1), keys.service_token("x"), keys.service_health("x"),
+                 keys.operator_token("x")]
     uncovered = [k for k in contract if not any(r.includes(zenoh.KeyExpr(f"{keys.DEFAULT_NAMESPACE}/{k}"))
                                                 for r in rule_keys)]
     assert uncovered == [], "contract keys without any rule: add them to deploy/zenoh/router*.json5"

@@ -116,13 +116,13 @@ def test_gripper_status_is_decided_from_the_fingers() -> None:
 
 
 @pytest.mark.parametrize("bad, why", [
-    ({"t": 1.0, "p": [0.4, 0.0, math.nan], "q": [0, 1, 0, 0]}, "finite"),
-    ({"t": 1.0, "p": [2.0, 0.0, 0.2], "q": [0, 1, 0, 0]}, "workspace"),
-    ({"t": 1.0, "p": [0.4, 0.0, 0.2], "q": [0, 1, 0, 0], "gripper": "wiggle"}, "gripper"),
-    ({"t": 1.0, "p": [0.4, 0.0, 0.2]}, "missing"),
-    ({"t": 1.0, "p": [0.4, 0.0, 0.2], "q": [0, 0, 0, 0]}, "unit quaternion"),
-    ({"t": 1.0, "p": [0.4, 0.0, 0.2], "q": [0, 1, 0, 0], "wrench": [0, 0, -900, 0, 0, 0]}, "wrench"),
-    ({"t": 1.0, "p": [0.4, 0.0, 0.2], "q": [0, 1, 0, 0], "stiffness": [1, 1, 1, 1, 1, -1]}, "stiffness"),
+    ({"t": 0.0, "p": [0.4, 0.0, math.nan], "q": [0, 1, 0, 0]}, "finite"),
+    ({"t": 0.0, "p": [2.0, 0.0, 0.2], "q": [0, 1, 0, 0]}, "workspace"),
+    ({"t": 0.0, "p": [0.4, 0.0, 0.2], "q": [0, 1, 0, 0], "gripper": "wiggle"}, "gripper"),
+    ({"t": 0.0, "p": [0.4, 0.0, 0.2]}, "missing"),
+    ({"t": 0.0, "p": [0.4, 0.0, 0.2], "q": [0, 0, 0, 0]}, "unit quaternion"),
+    ({"t": 0.0, "p": [0.4, 0.0, 0.2], "q": [0, 1, 0, 0], "wrench": [0, 0, -900, 0, 0, 0]}, "feed-forward"),
+    ({"t": 0.0, "p": [0.4, 0.0, 0.2], "q": [0, 1, 0, 0], "stiffness": [1, 1, 1, 1, 1, -1]}, "stiffness"),
     ("not a map", "map"),
 ])
 def test_a_bad_robot_cmd_is_rejected_and_the_simulation_keeps_running(bad: object, why: str) -> None:
@@ -137,9 +137,9 @@ def test_a_bad_robot_cmd_is_rejected_and_the_simulation_keeps_running(bad: objec
 
 def test_a_good_robot_cmd_moves_the_tool_and_the_gripper() -> None:
     runner = CellRunner(seed=0)
-    runner.apply_cmd({"t": 0.1, "p": [0.45, 0.05, 0.2], "q": [0.0, 1.0, 0.0, 0.0], "gripper": "close",
+    runner.apply_cmd({"t": runner.t, "p": [0.43, 0.02, 0.22], "q": [0.0, 1.0, 0.0, 0.0], "gripper": "close",
                       "stiffness": [1500, 1500, 1500, 40, 40, 40]})
     runner.step(1000)
-    assert np.allclose(runner.cell.read().pose[:3], [0.45, 0.05, 0.2], atol=2e-3)
+    assert np.allclose(runner.cell.read().pose[:3], [0.43, 0.02, 0.22], atol=2e-3)
     assert runner.cell.status == -1 and runner.cell.width < 0.02
     assert parse_cmd({"t": 0.0, "p": [0.4, 0, 0.2], "q": [0, 1.05, 0, 0]}).q.tolist() == [0, 1, 0, 0]

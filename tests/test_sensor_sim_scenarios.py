@@ -9,7 +9,8 @@ from services.sensor_sim.simulate import SCENARIOS, demo_messages, simulate
 from services.sensor_sim.teacher import TeacherKnobs
 from shared import keys
 from shared import skills as sk
-from shared.schema import TimeGuard, validate
+from shared.clock import SampleClock
+from shared.schema import validate
 
 CALM = TeacherKnobs(forceful_setdown=0.0)
 
@@ -73,13 +74,13 @@ def test_simulation_is_deterministic_by_seed() -> None:
 
 def test_every_message_passes_its_schema_in_time_order() -> None:
     messages, meta = demo_messages("thesis-sequence", 2)
-    guard = TimeGuard()
+    clock: SampleClock[None] = SampleClock()  # teach/pedal: an event on the robot clock
     seen = set()
     for key, msg in messages:
         validate(key, msg)
         seen.add(key)
         if key in (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.TEACH_PEDAL):
-            guard.check(key, msg["t"])
+            assert clock.offer(key, msg["t"], None).accepted, (key, msg["t"])  # each in order, none held
     assert {keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.ROBOT_TOOL, keys.TEACH_PEDAL,
             keys.TEACH_STATE, keys.SIM_TRUTH} <= seen
     ft_t = np.array([m["t"] for k, m in messages if k == keys.ROBOT_FT])

@@ -62,13 +62,15 @@ def test_pedal_starts_and_stops_recording(sim, zsettings):
 def test_bad_robot_cmd_rejected_and_counted(sim, zsettings):
     with open_session(zsettings) as s:
         time.sleep(0.3)
-        s.put(keys.ROBOT_CMD, schema.pack({"t": 1.0, "p": [0.4, 0, float("nan")], "q": [1, 0, 0, 0]}))
-        s.put(keys.ROBOT_CMD, schema.pack({"t": 1.0, "p": [0.4, 0, 0.3], "q": [1, 0, 0, 0], "gripper": "wiggle"}))
-        s.put(keys.ROBOT_CMD, schema.encode(keys.ROBOT_CMD, {"t": 1.0, "p": [5.0, 0, 0.3], "q": [1, 0, 0, 0]}))
+        now = call(s, keys.service_health("sim"))["sim_time"]
+        s.put(keys.ROBOT_CMD, schema.pack({"t": now, "p": [0.4, 0, float("nan")], "q": [1, 0, 0, 0]}))
+        s.put(keys.ROBOT_CMD, schema.pack({"t": now, "p": [0.4, 0, 0.3], "q": [1, 0, 0, 0], "gripper": "wiggle"}))
+        s.put(keys.ROBOT_CMD, schema.encode(keys.ROBOT_CMD, {"t": now, "p": [5.0, 0, 0.3], "q": [1, 0, 0, 0]}))
         time.sleep(0.5)
         h = call(s, keys.service_health("sim"))
         assert h["counters"].get("rejected.robot/cmd", 0) == 2
-        assert h["counters"].get("rejected.robot/cmd.range", 0) == 1
+        assert h["counters"].get("refused.robot/cmd.workspace", 0) == 1
+        assert "outside the workspace" in h["last_refusal"]
         t0 = h["sim_time"]
         time.sleep(0.3)
         assert call(s, keys.service_health("sim"))["sim_time"] > t0, "the simulation keeps running"

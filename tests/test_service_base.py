@@ -20,7 +20,7 @@ class Echo(Service):
     def setup(self) -> None:
         self.got: list[dict[str, Any]] = []
         self.subscribe(keys.ROBOT_FT, self.got.append, time_checked=True)
-        self.queryable("test/double", self.double)
+        self.queryable("test/double", self.double, args=schema.Schema({}, {"x": schema.any_value}))
 
     def double(self, args: dict[str, Any], key: str) -> dict[str, Any]:
         if not isinstance(args.get("x"), int):
@@ -51,11 +51,12 @@ def test_valid_samples_delivered_bad_ones_counted(echo, zsettings):
         s.put(keys.ROBOT_FT, schema.pack({"t": 2.0, "f": [0, 0, float("nan")], "tau": [0, 0, 0]}))
         s.put(keys.ROBOT_FT, schema.pack({"t": 3.0, "f": [0, 0], "tau": [0, 0, 0]}))
         s.put(keys.ROBOT_FT, schema.encode(keys.ROBOT_FT, {"t": 0.5, "f": [0, 0, 1], "tau": [0, 0, 0]}))
-        s.put(keys.ROBOT_FT, schema.encode(keys.ROBOT_FT, {"t": 4.0, "f": [0, 0, 2], "tau": [0, 0, 0]}))
+        s.put(keys.ROBOT_FT, schema.encode(keys.ROBOT_FT, {"t": 1.002, "f": [0, 0, 2], "tau": [0, 0, 0]}))
         assert wait_for(lambda: len(echo.got) == 2)
-        assert [m["t"] for m in echo.got] == [1.0, 4.0]
+        assert [m["t"] for m in echo.got] == [1.0, 1.002]
         health = call(s, keys.service_health("echo"))
-        assert health["counters"]["rejected.robot/ft"] == 4
+        assert health["counters"]["rejected.robot/ft"] == 3
+        assert health["counters"]["rejected.robot/ft.time_behind"] == 1  # out of order (shared.clock)
         assert health["counters"]["received.robot/ft"] == 2
         assert "echo" in alive_services(s)
 
@@ -91,3 +92,17 @@ def test_namespaces_isolate_cells(echo, zsettings):
         time.sleep(0.3)
         assert echo.got == []
         assert "echo" not in alive_services(s, 0.3)
+
+
+class Undeclared(Service):
+    name = "undeclared"
+
+    def setup(self) -> None:
+        self.queryable("test/unknown", lambda args, key: {})
+
+
+def test_a_queryable_without_an_argument_schema_does_not_start(zsettings):
+    """Every queryable's arguments are checked: one that has none in schema.QUERY_ARGS (and gives none) fails."""
+    svc = Undeclared(zsettings)
+    with pytest.raises(schema.SchemaError, match="no argument schema for the queryable 'test/unknown'"):
+        svc.run(install_signals=False)

@@ -167,6 +167,31 @@ def test_change_of_tool_in_the_cell(zsettings, registry_path):
         assert h["mode"] == "publish" and h["tool"]["name"] == "gripper"
 
 
+def test_one_robot_ft_sample_at_t_1e9_is_rejected_and_the_estimate_goes_on(zsettings, registry_path):
+    """One outlier on robot/ft (t = 1e9) early in the demonstration: rejected and counted (`shared.clock`); the
+    estimator still finds the stamp picked up."""
+    sim = SimService(zsettings, speed=4.0, tool_info=False)
+    with serving(sim, ToolEstimatorService(zsettings, registry_path)), open_session(zsettings) as s:
+        tools = Tools(s)
+        seen: list[float] = []
+        sub = s.declare_subscriber(keys.ROBOT_FT, lambda x: seen.append(1.0))
+        publisher = s.declare_publisher(keys.ROBOT_FT)
+        teaching = threading.Thread(target=lambda: call(s, keys.SIM_TEACHER, {"scenario": "stamping", "seed": 0,
+                                                                              "tool": "gripper"}, timeout=120))
+        teaching.start()
+        while len(seen) < 1000 and teaching.is_alive():
+            time.sleep(0.01)
+        publisher.put(schema.encode(keys.ROBOT_FT, {"t": 1e9, "f": [0.0, 0.0, 0.0], "tau": [0.0, 0.0, 0.0]}))
+        teaching.join(150)
+        time.sleep(1.0)
+        names = [m["name"] for m in tools.got]
+        counters = call(s, keys.service_health("tool-estimator"))["counters"]
+        publisher.undeclare()
+        sub.undeclare()
+    assert UNKNOWN in names and names[-1] == "gripper", names
+    assert counters["rejected.robot/ft.time_ahead"] == 1 and "clock_restarts" not in counters, counters
+
+
 def test_calibration_and_naming_of_an_unknown_tool_in_the_cell(zsettings, registry_path):
     sim = SimService(zsettings, speed=4.0, tool_info=False)
     with serving(sim, ToolEstimatorService(zsettings, registry_path)), open_session(zsettings) as s:

@@ -1,15 +1,22 @@
-"""`intap run [--from N]`: execute the stored task graph, printing the progress per skill."""
+"""`intap run [--from N]`: execute the stored task graph, printing the progress per skill.
+
+The command is the run's operator: it holds the liveliness token `operator/<id>` on its session while it
+follows the run, so if it dies (killed, its link lost) the robot holds (the executor's dead-man). Ctrl-C or
+SIGTERM stops the run. What the run does differently from what was taught (a push limited, a skill slowed)
+is printed as a warning.
+"""
 
 from __future__ import annotations
 
 import argparse
 import queue
+import signal
 import time
 from typing import Any
 
 from shared import keys, schema
 from shared.cli import CliError
-from shared.service import RemoteError, call
+from shared.service import RemoteError, call, hold_operator_token
 from shared.session import add_zenoh_args, open_session
 
 
@@ -28,6 +35,10 @@ def _describe(msg: dict[str, Any]) -> str:
     return f"{text}: {msg['message']}" if msg.get("message") else text
 
 
+def _interrupt(*_: Any) -> None:
+    raise KeyboardInterrupt
+
+
 def _run(args: argparse.Namespace) -> int:
     if args.from_index < 0:
         raise CliError(f"run: --from must be >= 0, got {args.from_index}")
@@ -39,11 +50,13 @@ def _run(args: argparse.Namespace) -> int:
         except schema.SchemaError:
             pass
 
-    with open_session(args) as s:
+    signal.signal(signal.SIGTERM, _interrupt)  # stopped as by Ctrl-C: the run stops, then the token goes
+    with open_session(args) as s, hold_operator_token(s, "intap-run") as operator:
         sub = s.declare_subscriber(keys.EXECUTOR_STATUS, on_status)
         try:
             try:
-                reply = call(s, keys.EXECUTOR_RUN, {"from_index": args.from_index}, timeout=15.0)
+                reply = call(s, keys.EXECUTOR_RUN, {"from_index": args.from_index, "operator": operator},
+                             timeout=15.0)
             except RemoteError as e:
                 raise CliError(f"run: {e.message}", code=1) from None
             print(f"intap: executing {reply['skills']} skills from skill {reply['from_index']} "
@@ -61,6 +74,7 @@ def _follow(session: Any, got: queue.Queue[dict[str, Any]], timeout: float) -> i
     end = time.monotonic() + timeout
     last = None
     started = False
+    warned: set[str] = set()
     while time.monotonic() < end:
         try:
             msg = got.get(timeout=0.2)
@@ -71,6 +85,10 @@ def _follow(session: Any, got: queue.Queue[dict[str, Any]], timeout: float) -> i
         if line != last:
             print(f"  {line}", flush=True)
             last = line
+        for w in msg.get("warnings", []):
+            if w not in warned:
+                warned.add(w)
+                print(f"  warning: {w}", flush=True)
         if not started:
             continue
         if msg["state"] == "done":

@@ -1,11 +1,13 @@
 """Turn learned skills into streams of impedance targets for `robot/cmd`, limits applied; pure.
 
 A `SkillPlan` is one skill's targets at `RATE_HZ` (time from the skill's start, pose, feed-forward wrench,
-gripper command, the contact force allowed). `plan_skill` samples a learned skill's GMR reference and
-slows it down where it would exceed the speed limits; `plan_demo` does the same from a demonstration's
-own samples (the replay of thesis section 4.1); `transition` joins the robot's pose to a skill's start
-(lift, travel, lower when far). `plan_graph` chains them, keeps the contact force continuous across them,
-makes the targets lead the tool by its impedance lag, and checks the whole stream before anything moves.
+gripper command, the contact force allowed). `plan_skill` samples a learned skill's GMR reference, slows it
+down where it would exceed the speed limits and limits its push; each such change from what was taught is a
+warning in words on the plan (`SkillPlan.warnings`, shown on `executor/status`). `plan_demo` does the same
+from a demonstration's own samples (the replay of thesis section 4.1); `transition` joins the robot's pose to
+a skill's start (lift, travel, lower when far). `plan_graph` chains them, keeps the contact force continuous
+across them, makes the targets lead the tool by its impedance lag, and checks the whole stream before
+anything moves.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from services.executor.learning import GRIPPER_COMMAND, Demo, LearnedSkill, align_quats, min_jerk, skill_kind
-from services.executor.safety import Limits, check_speeds, check_workspace
+from services.executor.safety import Limits, check_speeds, check_workspace, speed_ratio
 from shared import skills as sk
 
 RATE_HZ = 100.0
@@ -44,6 +46,9 @@ EASE_N = 5.0
 EASE_S = 0.2
 #: a Press pushes along one line while its contact force is above this (N): `along_push`
 PUSH_N = 5.0
+#: the feed-forward push is at most this share of the skill's contact-force stop (the measured force overshoots
+#: the commanded push when the tool meets the surface)
+PUSH_SHARE = 0.8
 
 
 @dataclass
@@ -59,6 +64,7 @@ class SkillPlan:
     gripper: str | None  # "open" / "close": commanded when the plan starts
     allowed_force: float  # N: the measured contact force that stops the robot
     slowed: float = 1.0  # how much the plan was slowed to respect the speed limits
+    warnings: tuple[str, ...] = ()  # what this plan does differently from what was taught, in words
 
     @property
     def duration(self) -> float:
@@ -77,14 +83,23 @@ class SkillPlan:
         return pose, wrench
 
 
-def _slow_factor(t: np.ndarray, pose: np.ndarray, limits: Limits) -> float:
+def _slow_factor(t: np.ndarray, pose: np.ndarray, limits: Limits) -> tuple[float, str]:
+    """How much slower than `t` the poses must be sent to keep SPEED_SHARE of the speed limits, and why."""
     dt = np.diff(t)
     if len(dt) == 0:
-        return 1.0
-    v = np.linalg.norm(np.diff(pose[:, :3], axis=0), axis=1) / dt
+        return 1.0, ""
+    v = float((np.linalg.norm(np.diff(pose[:, :3], axis=0), axis=1) / dt).max())
     dot = np.clip(np.abs(np.sum(pose[:-1, 3:] * pose[1:, 3:], axis=1)), 0.0, 1.0)
-    w = 2 * np.arccos(dot) / dt
-    return float(max(1.0, v.max() / (SPEED_SHARE * limits.speed), w.max() / (SPEED_SHARE * limits.max_angular_speed)))
+    w = float((2 * np.arccos(dot) / dt).max())
+    by_speed, by_turn = v / (SPEED_SHARE * limits.speed), w / (SPEED_SHARE * limits.max_angular_speed)
+    if max(by_speed, by_turn) <= 1.0:
+        return 1.0, ""
+    if by_speed >= by_turn:
+        mode = "reduced" if limits.reduced else "normal"
+        return by_speed, (f"the taught {v:.2f} m/s is above {SPEED_SHARE:.0%} of the {mode}-mode speed limit "
+                          f"{limits.speed:g} m/s")
+    return by_turn, (f"the taught {w:.2f} rad/s turn is above {SPEED_SHARE:.0%} of the rotation limit "
+                     f"{limits.max_angular_speed:g} rad/s")
 
 
 def plan_reference(skill_index: int, label: str, kind: str, t: np.ndarray, pose: np.ndarray,
@@ -94,7 +109,9 @@ def plan_reference(skill_index: int, label: str, kind: str, t: np.ndarray, pose:
     t = np.asarray(t, float) - float(t[0])
     pose = np.asarray(pose, float).copy()
     pose[:, 3:] = align_quats(pose[:, 3:])
-    slowed = _slow_factor(t, pose, limits)
+    slowed, why = _slow_factor(t, pose, limits)
+    what = f"skill {skill_index} ({label})"
+    warnings = [f"{what}: runs {slowed:.2f}x slower than taught ({why})"] if slowed > 1.0 + 1e-3 else []
     t = t * slowed
     n = max(2, int(np.ceil(t[-1] * RATE_HZ)) + 1)
     tt = np.linspace(0.0, max(t[-1], 1.0 / RATE_HZ), n)
@@ -108,10 +125,16 @@ def plan_reference(skill_index: int, label: str, kind: str, t: np.ndarray, pose:
             p[:, :3] = along_push(p[:, :3], f)
         # the environment pushed the tool with f: the robot pushes with -f, never more than allowed
         norm = np.linalg.norm(f, axis=1, keepdims=True)
-        f = np.where(norm > 0.8 * allowed, f * (0.8 * allowed / np.maximum(norm, 1e-9)), f)
+        cap = PUSH_SHARE * allowed
+        if norm.max() > cap:
+            stop = ("contact-force limit" if allowed >= limits.max_contact_force else
+                    "contact force at which this skill stops")
+            warnings.append(f"{what}: the taught {norm.max():.0f} N push is limited to {cap:.0f} N "
+                            f"({PUSH_SHARE:.0%} of the {allowed:.0f} N {stop})")
+        f = np.where(norm > cap, f * (cap / np.maximum(norm, 1e-9)), f)
         wrench = np.concatenate([-f, np.zeros_like(f)], 1)
     gripper = GRIPPER_COMMAND[label] if kind == "gripper" else None
-    return SkillPlan(skill_index, label, kind, tt, p, wrench, gripper, allowed, slowed)
+    return SkillPlan(skill_index, label, kind, tt, p, wrench, gripper, allowed, slowed, tuple(warnings))
 
 
 def along_push(p: np.ndarray, f: np.ndarray, threshold: float = PUSH_N) -> np.ndarray:
@@ -224,6 +247,27 @@ def lead_targets(plan: SkillPlan, omega: float = TRACK_OMEGA) -> SkillPlan:
     return replace(plan, pose=pose)
 
 
+def _led_within_limits(plan: SkillPlan, limits: Limits) -> SkillPlan:
+    """`lead_targets(plan)`, slowed further where the lead alone would take the targets past SPEED_SHARE of
+    the speed limits: the lead's acceleration term makes a sharp start faster than the reference, and the
+    executor slows what was taught rather than refuse it for its own compensation. Slowing by k divides the
+    lead's speed term by k and its acceleration term by k squared, so a few rounds settle."""
+    led = lead_targets(plan)
+    for _ in range(8):
+        excess = speed_ratio(led.t, led.pose, limits) / SPEED_SHARE
+        if excess <= 1.0:
+            break
+        k = 1.02 * excess
+        warnings = plan.warnings
+        if plan.kind != "transition":
+            warnings = (*warnings, f"skill {plan.skill_index} ({plan.label}): runs {k:.2f}x slower so that its "
+                                   f"targets, led by the robot's impedance lag, stay within {SPEED_SHARE:.0%} of "
+                                   "the speed limits")
+        plan = replace(plan, t=plan.t * k, slowed=plan.slowed * k, warnings=warnings)
+        led = lead_targets(plan)
+    return led
+
+
 def _eased(plan: SkillPlan, at_start: bool) -> SkillPlan:
     """The plan with its push eased in from nothing before its first target (`at_start`) or out to nothing
     after its last one, the pose held there for `EASE_S`: the force of a contact skill never steps."""
@@ -279,7 +323,7 @@ def plan_graph(skills: list[tuple[int, str, SkillPlan]], start_pose: np.ndarray,
         else:
             move = transition(index, label, here, plan.pose[0], limits)
         for p in ([move] if move is not None else []) + [plan]:
-            p = lead_targets(p)
+            p = _led_within_limits(p, limits)
             what = f"skill {index} ({label}{', transition' if p.kind == 'transition' else ''})"
             check_workspace(p.pose[:, :3], limits, f"{what}: target")
             check_speeds(p.t, p.pose, limits, f"{what}: the targets would")

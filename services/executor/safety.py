@@ -4,6 +4,7 @@ A planned stream of targets is checked as a whole before the robot moves (worksp
 one target to the next, feed-forward force); while running, every command is checked again and the
 measured contact force is watched: above `free_force` outside planned contact skills, or above a contact
 skill's own allowance, the executor stops. Each refusal is a `SafetyError` whose text says what and where.
+`RobotPresence` judges whether the robot is there (its stream and its liveliness token; the watchdog).
 """
 
 from __future__ import annotations
@@ -34,9 +35,12 @@ class Limits:
     free_force: float = 20.0  # N, contact force that stops the robot outside planned contact skills
     contact_margin: float = 1.5  # a contact skill may reach this times its demonstrated peak force
     max_contact_force: float = 60.0  # N, never more, whatever was demonstrated
-    # s without robot/ft before the executor stops: with its 10 ms tick and the send, the hold goes out within
-    # 100 ms of the last sample (measured 107 ms median with 0.1)
-    watchdog_s: float = 0.085
+    # s of this process's running time without a new robot/ft before the executor stops the run
+    # (`RobotPresence`; a robot whose token goes is stopped at once). The plan follows the robot's clock, so
+    # while no sample comes the target stands still: the robot holds at its last target, as the stop would
+    # make it, and the limit only decides whether the run goes on when the samples come back. On a 2-core
+    # machine at load 12-15 a simulator's stream paused for up to 0.5-0.8 s so counted, its own clock with it
+    watchdog_s: float = 1.0
 
     @property
     def speed(self) -> float:
@@ -65,17 +69,30 @@ def _angles(q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
     return 2 * np.arccos(dot)
 
 
+def _speeds(t: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tool speed (m/s) and rotation speed (rad/s) between consecutive targets (times must increase)."""
+    dt = np.diff(t)
+    return (np.linalg.norm(np.diff(pose[:, :3], axis=0), axis=1) / dt, _angles(pose[:-1, 3:], pose[1:, 3:]) / dt)
+
+
+def speed_ratio(t: np.ndarray, pose: np.ndarray, limits: Limits) -> float:
+    """The largest share of the speed limits (tool speed or rotation) a stream of targets uses."""
+    t, pose = np.asarray(t, float), np.asarray(pose, float)
+    if len(t) < 2:
+        return 0.0
+    v, w = _speeds(t, pose)
+    return float(max(v.max() / limits.speed, w.max() / limits.max_angular_speed))
+
+
 def check_speeds(t: np.ndarray, pose: np.ndarray, limits: Limits, what: str = "targets") -> None:
     """Refuse a stream of targets (times (n,), poses (n, 7)) that moves the tool faster than allowed."""
     t = np.asarray(t, float)
     pose = np.asarray(pose, float)
     if len(t) < 2:
         return
-    dt = np.diff(t)
-    if np.any(dt <= 0):
+    if np.any(np.diff(t) <= 0):
         raise SafetyError(f"{what}: target times must increase")
-    v = np.linalg.norm(np.diff(pose[:, :3], axis=0), axis=1) / dt
-    w = _angles(pose[:-1, 3:], pose[1:, 3:]) / dt
+    v, w = _speeds(t, pose)
     i = int(np.argmax(v))
     if v[i] > limits.speed * (1 + 1e-6):
         mode = "reduced" if limits.reduced else "normal"
@@ -102,3 +119,52 @@ def check_force(force: np.ndarray | float, allowed: float, what: str) -> None:
     f = float(np.linalg.norm(force))
     if f > allowed:
         raise ForceLimitError(f"contact force {f:.1f} N during {what} exceeds the limit of {allowed:.1f} N")
+
+
+@dataclass
+class RobotPresence:
+    """Whether the robot is there, judged by its own stream and its liveliness token, not by this process's
+    scheduling (ARCHITECTURE.md section 9); pure: the caller passes its monotonic clock (s).
+
+    A sample is a sign of life when its robot time `t` is later than the previous one's (a repeated or older
+    sample is not). Silence is counted over the time this process runs its command loop: each `tick(now)`, once
+    per control period after the queued inputs are handled, adds the time since the previous tick (or since
+    the latest sample) but at most `tick_cap_s`. A stall of this process (descheduled, a GC pause, a burst of
+    queued samples) so adds one capped step, not its length, and the ticks after it see the samples it
+    delayed; a robot whose stream stops is silent on every tick. The robot is gone when its token is absent,
+    or after `limit_s` of silence so counted.
+    """
+
+    limit_s: float
+    tick_cap_s: float
+    key: str  # the stream watched (robot/ft)
+    token: str  # the robot's liveliness token (service/sim)
+    token_alive: bool = False
+    last_t: float | None = None  # robot time of the latest new sample
+    last_wall: float | None = None  # this process's clock when it was handled
+    silence_s: float = 0.0  # running time since then
+    longest_silence_s: float = 0.0
+    _tick_wall: float | None = None
+
+    def sample(self, t: float, now: float) -> None:
+        if self.last_t is None or t > self.last_t:
+            self.last_t, self.last_wall, self.silence_s = t, now, 0.0
+
+    def tick(self, now: float) -> None:
+        if self._tick_wall is not None and self.last_wall is not None:
+            self.silence_s += min(max(0.0, now - max(self._tick_wall, self.last_wall)), self.tick_cap_s)
+            self.longest_silence_s = max(self.longest_silence_s, self.silence_s)
+        self._tick_wall = now
+
+    def problem(self, now: float) -> str | None:
+        """None while the robot is there; else what was seen, in words."""
+        token = f"the robot's liveliness token {self.token} is {'present' if self.token_alive else 'absent'}"
+        if self.last_t is None:
+            return f"no {self.key} from the robot yet ({token})"
+        last = (f"the last {self.key} at robot time {self.last_t:.3f} s, received {now - self.last_wall:.2f} s "
+                f"ago")
+        if not self.token_alive:
+            return f"{token} (its service stopped or lost its link; {last})"
+        if self.silence_s > self.limit_s:
+            return f"no new {self.key} for {self.silence_s:.2f} s of this executor's running time ({last}; {token})"
+        return None

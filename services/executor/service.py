@@ -1,12 +1,18 @@
 """`intap executor`: learns the skills of the stored task graph and executes them on the robot (thin wiring).
 
-`executor/run {from_index}` checks the request (services present, graph not empty, index in range, robot
-streaming), replies at once and learns the skills from `from_index` on in a background thread (fetching
-`skills/<i>` at the graph's revision; a learned skill is kept while its id, label and span are unchanged);
-then the command loop (`execution.Execution`) runs on the service's 100 Hz tick, on the robot's clock, and
-publishes `robot/cmd` with congestion control BLOCK. `executor/status` says what happens. The robot is
-stopped (told to hold where it is) when `executor/stop` comes, when no `robot/ft` came for the watchdog
-time, when a needed service is missing for more than 3 s, or when the task graph changes while running.
+`executor/run {from_index, operator}` checks the request (a live operator, services present, graph not empty,
+index in range, robot streaming), replies at once and learns the skills from `from_index` on in a background
+thread (fetching `skills/<i>` at the graph's revision; a learned skill is kept while its id, label and span
+are unchanged); then the command loop (`execution.Execution`) runs on the service's 100 Hz tick, on the
+robot's clock, and publishes `robot/cmd` with congestion control BLOCK. `executor/status` says what happens,
+and its `warnings` what the run does differently from what was taught (a push limited, a skill slowed).
+
+The run's operator is the client that commands it (`intap run`, the page's service): it holds the liveliness
+token `operator/<id>` while the run lasts, its dead-man. The robot is stopped (told to hold where it is) when
+`executor/stop` comes, when that token goes, when the robot is gone (`safety.RobotPresence`: its token went,
+or its stream stopped for the watchdog time of this process's running time), when a needed service is missing
+for more than 3 s, or when the task graph changes. `executor/stop` only ever stops: in any state it starts
+nothing, and after an error the state is `error`, never left `running`.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ import numpy as np
 from services.executor.execution import Execution, RobotState, hold_command
 from services.executor.learning import LearnedSkill, LearningError, learn_from_samples
 from services.executor.plan import plan_graph, plan_skill
-from services.executor.safety import Limits, SafetyError
+from services.executor.safety import Limits, RobotPresence, SafetyError
 from shared import keys
 from shared.recording import Recording
 from shared.service import QueryError, RemoteError, Service, call
@@ -31,6 +37,13 @@ from shared.session import SessionSettings, settings_from_args
 GRAPH_STORE = "graph-store"
 #: how long a query to the graph store may take (s)
 QUERY_TIMEOUT_S = 5.0
+#: how long `executor/run` looks for its operator's token when its own watch has not seen it yet (s): the client
+#: declares the token just before the query, whose route to this executor may be faster
+OPERATOR_LOOKUP_S = 1.0
+#: the most warnings one status message carries (the schema's bound)
+MAX_WARNINGS = 32
+HOW_TO_OPERATE = ("run `intap run [--from N]`, or press RUN on the page: each holds an operator token while the "
+                  "run lasts")
 
 
 def samples_from_reply(reply: dict[str, Any]) -> Recording:
@@ -63,7 +76,11 @@ class ExecutorService(Service):
         self.label = ""
         self.rev: int | None = None
         self.execution: Execution | None = None
-        self._last_ft_wall = 0.0
+        self.presence = RobotPresence(self.limits.watchdog_s, 2 * self.tick_period, keys.ROBOT_FT,
+                                      keys.service_token(robot))
+        self.operator: str | None = None  # the id of the current run's operator token
+        self.warnings: list[str] = []  # of the current run
+        self._operators: set[str] = set()  # ids of the operator tokens alive
         self._learned: dict[tuple[Any, ...], LearnedSkill] = {}
         self._results: queue.Queue[tuple[int, list[tuple[int, tuple[Any, ...], LearnedSkill]] | str]] = queue.Queue()
         self._job = 0  # number of the current learning job (a stopped one's result is ignored)
@@ -83,15 +100,18 @@ class ExecutorService(Service):
         for key in (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.ROBOT_TOOL):
             self.subscribe(key, self._on_robot)
         self.subscribe(keys.GRAPH_CURRENT, self._on_graph)
-        self.queryable(keys.EXECUTOR_RUN, self._on_run)
-        self.queryable(keys.EXECUTOR_STOP, self._on_stop)
+        self.queryable(keys.EXECUTOR_RUN, self._on_run, acts=True)
+        self.queryable(keys.EXECUTOR_STOP, self._on_stop, acts=True)
         self.watch_services([self.robot_name, GRAPH_STORE])
+        self.watch_tokens(f"{keys.OPERATOR}/*", self._on_operator)
         self._status("idle")
 
     def health_details(self) -> dict[str, Any]:
         return {"state": self.state, "skill_index": self.skill_index, "label": self.label, "rev": self.rev,
                 "learned_skills": len(self._learned), "reduced": self.limits.reduced,
-                "stalls": self.execution.stalls if self.execution is not None else 0}
+                "stalls": self.execution.stalls if self.execution is not None else 0,
+                "operator": self.operator, "operators": len(self._operators), "warnings": len(self.warnings),
+                "robot_silence_max_s": round(self.presence.longest_silence_s, 3)}
 
     # ---- status ----------------------------------------------------------------------------------
     def _status(self, state: str, skill_index: int | None = None, label: str | None = None,
@@ -105,6 +125,8 @@ class ExecutorService(Service):
                                "skill_index": self.skill_index, "label": self.label}
         if message:
             msg["message"] = message[:1024]
+        if self.warnings:
+            msg["warnings"] = self.warnings
         self.publish(keys.EXECUTOR_STATUS, msg)
 
     def _send(self, cmd: dict[str, Any] | None) -> None:
@@ -129,32 +151,66 @@ class ExecutorService(Service):
             self._status("error", message=message)
         self.log.warning("%s", message)
 
+    @property
+    def _active(self) -> bool:
+        return self.state in ("learning", "running")
+
     # ---- inputs ----------------------------------------------------------------------------------
     def _on_robot(self, msg: dict[str, Any]) -> None:
         key = msg["_key"]
         self.robot.offer(key, msg)
         if key == keys.ROBOT_FT:
-            self._last_ft_wall = time.monotonic()
+            self.presence.sample(float(msg["t"]), time.monotonic())
 
     def _on_graph(self, msg: dict[str, Any]) -> None:
-        if self.state in ("learning", "running") and self.rev is not None and msg["rev"] != self.rev:
+        if self._active and self.rev is not None and msg["rev"] != self.rev:
             self._fail(f"the task graph changed while {self.state} (rev {self.rev} -> {msg['rev']}); stopped")
 
+    def _on_operator(self, token: str, alive: bool) -> None:
+        operator = token.removeprefix(f"{keys.OPERATOR}/")
+        if alive:
+            self._operators.add(operator)
+            return
+        self._operators.discard(operator)
+        if operator == self.operator and self._active:
+            self._fail(self._operator_gone())
+
+    def _operator_gone(self) -> str:
+        return (f"the operator's client went away (its token {keys.operator_token(self.operator or '?')} is gone: "
+                f"`intap run` ended or was killed, or the page closed); the robot holds where it is. To go on, "
+                f"{HOW_TO_OPERATE.replace('[--from N]', f'--from {max(self.skill_index, 0)}')}")
+
+    def _operator_alive(self, operator: str) -> bool:
+        """Whether operator/<operator> is alive: seen by the watch, else asked of the network (the client
+        declares its token just before it queries, and the query may arrive first)."""
+        if operator in self._operators:
+            return True
+        for reply in self.session.liveliness().get(keys.operator_token(operator), timeout=OPERATOR_LOOKUP_S):
+            if reply.ok is not None:
+                self._operators.add(operator)
+                return True
+        return False
+
     def _on_run(self, args: dict[str, Any], key: str) -> dict[str, Any]:
-        raw = args.get("from_index", 0)
-        try:
-            from_index = int(raw)
-            if isinstance(raw, bool) or (isinstance(raw, float) and raw != from_index):
-                raise ValueError
-        except (TypeError, ValueError):
-            raise QueryError("bad_request", f"from_index must be an integer, got {raw!r}") from None
-        if self.state in ("learning", "running"):
+        # checked by the base against schema.QUERY_ARGS: from_index an integer >= 0, operator one key chunk
+        from_index, operator = args.get("from_index", 0), args.get("operator")
+        if self._active:
             raise QueryError("busy", f"the executor is {self.state} (skill {self.skill_index}); stop it first")
+        if operator is None:
+            raise QueryError("no_operator", "a run needs an operator: `operator` names the live liveliness token "
+                                            f"{keys.OPERATOR}/<id> of the client that commands it (its dead-man: "
+                                            f"the robot holds when it goes); {HOW_TO_OPERATE}")
+        if not self._operator_alive(operator):
+            raise QueryError("no_operator", f"no live operator token {keys.operator_token(operator)}: the client "
+                                            "that commands a run must hold it while the run lasts; "
+                                            f"{HOW_TO_OPERATE}")
         missing = self.missing()
         if missing:
             raise QueryError("service_missing", f"refusing to move: {', '.join(missing)} missing for more than 3 s")
-        if not self.robot.ready or time.monotonic() - self._last_ft_wall > self.limits.watchdog_s:
-            raise QueryError("no_robot", f"refusing to move: no robot/ft from the robot ({self.robot_name})")
+        self.presence.token_alive = self.is_alive(self.robot_name)
+        absent = self.presence.problem(time.monotonic()) or ("" if self.robot.ready else "no robot/pose yet")
+        if absent:
+            raise QueryError("no_robot", f"refusing to move: the robot ({self.robot_name}) is not there: {absent}")
         try:
             graph = call(self.session, keys.GRAPH_CURRENT, timeout=QUERY_TIMEOUT_S)
         except RemoteError as e:
@@ -165,6 +221,8 @@ class ExecutorService(Service):
         if not 0 <= from_index < len(skills):
             raise QueryError("bad_index", f"from_index {from_index} is outside the graph (valid: 0..{len(skills) - 1})")
         self.rev = int(graph["rev"])
+        self.operator = operator
+        self.warnings = []
         self._job += 1
         job = self._job
         self._status("learning", from_index, skills[from_index]["label"],
@@ -174,6 +232,10 @@ class ExecutorService(Service):
         return {"ok": True, "rev": self.rev, "from_index": from_index, "skills": len(skills) - from_index}
 
     def _on_stop(self, args: dict[str, Any], key: str) -> dict[str, Any]:
+        """Stop a run that learns or moves (the robot holds where it is); in any other state nothing happens:
+        a stop never starts anything."""
+        if args:
+            raise QueryError("bad_request", f"executor/stop takes no fields, got {', '.join(map(str, args))}")
         was = self.state
         self._job += 1  # a learning job in flight is dropped
         if self.execution is not None and not self.execution.finished:
@@ -182,7 +244,7 @@ class ExecutorService(Service):
             self._flush_events()
         elif was == "learning":
             self._status("idle", message="stopped on request")
-        return {"ok": True, "was": was}
+        return {"ok": True, "was": was, "state": self.state}
 
     # ---- learning (background thread: only Zenoh queries and numpy, results through a queue) ----
     def _learn(self, job: int, rev: int, skills: list[dict[str, Any]]) -> None:
@@ -219,11 +281,29 @@ class ExecutorService(Service):
         except SafetyError as e:
             self._status("error", message=f"refused: {e}")
             return
+        warnings = list(dict.fromkeys(w for p in plans for w in p.warnings))
+        for w in warnings:
+            self.log.warning("%s", w)
+        if len(warnings) > MAX_WARNINGS:
+            warnings = [*warnings[:MAX_WARNINGS - 1], f"... and {len(warnings) - MAX_WARNINGS + 1} more (see the "
+                                                      "executor's log)"]
+        self.warnings = [w[:300] for w in warnings]
         self.execution = Execution(plans, self.limits)
 
     # ---- the command loop ------------------------------------------------------------------------
     def on_tick(self) -> None:
         self.drain()
+        now = time.monotonic()
+        self.presence.tick(now)
+        self.presence.token_alive = self.is_alive(self.robot_name)
+        try:
+            self._step(now)
+        except Exception as e:  # never leave a run "running" (or "learning") that no longer steps
+            self.counters["errors.run"] += 1
+            self.log.exception("the command loop failed")
+            self._fail(f"internal error in the command loop ({type(e).__name__}: {e}); the robot holds where it is")
+
+    def _step(self, now: float) -> None:
         try:
             job, result = self._results.get_nowait()
         except queue.Empty:
@@ -233,6 +313,9 @@ class ExecutorService(Service):
                 self._status("error", message=result)
             else:
                 self._start(result)
+        if self._active and self.operator not in self._operators:
+            self._fail(self._operator_gone())
+            return
         ex = self.execution
         if ex is None or ex.finished:
             return
@@ -240,8 +323,11 @@ class ExecutorService(Service):
         if missing:
             self._fail(f"{', '.join(missing)} missing for more than 3 s; stopped")
             return
-        if time.monotonic() - self._last_ft_wall > self.limits.watchdog_s:
-            self._fail("the robot stopped answering")
+        gone = self.presence.problem(now)
+        if gone:
+            self._fail(f"the robot stopped answering: {gone}. The robot is told to hold where it is; check the "
+                       f"robot ({self.robot_name}, `intap status`), then run again (`intap run --from "
+                       f"{max(self.skill_index, 0)}`)")
             return
         self._send(ex.update(self.robot.observation()))
         self._flush_events()

@@ -33,16 +33,18 @@ def empty_samples() -> Recording:
 
 class DemoBuffer:
     """The robot streams of one demonstration: the samples with t0 <= t <= t1 (t1 once the recording
-    ended), whatever order they arrive in relative to `teach/state` (Zenoh keeps the order per key only)."""
+    ended), whatever order they arrive in relative to `teach/state` (Zenoh keeps the order per key only).
+    Each stream comes in time order (the service's `time_checked` subscriptions, `shared.clock`), on the time
+    line `line` (the robot's clock restarts: a new line, whose samples belong to other buffers)."""
 
     def __init__(self, demo_id: str, t0: float, tool: dict[str, Any] | None = None,
-                 max_samples: int = 1_000_000) -> None:
+                 max_samples: int = 1_000_000, line: int = 0) -> None:
         self.demo_id = demo_id
         self.t0 = t0
+        self.line = line
         self.t1: float | None = None
         self.max_samples = max_samples  # per stream; later samples are dropped and counted
         self.rows: dict[str, array[float]] = {k: array("d") for k in _WIDTH}  # flat rows [t, values...]
-        self.last: dict[str, float] = {}  # per stream: the time of the last sample kept
         self.seen: dict[str, float] = {}  # per stream: the latest time seen, kept or not
         self.tools: list[tuple[float, dict[str, Any]]] = [(t0, tool)] if tool is not None else []
 
@@ -52,8 +54,7 @@ class DemoBuffer:
 
     def offer(self, key: str, msg: Mapping[str, Any]) -> str | None:
         """Take one validated message of `robot/ft|pose|gripper|tool` if it belongs to the recording;
-        else say why not: "outside" (before t0 or after t1), "time" (not after the stream's previous
-        sample), "full" (the stream holds `max_samples`)."""
+        else say why not: "outside" (before t0 or after t1), "full" (the stream holds `max_samples`)."""
         if key == keys.ROBOT_TOOL:
             if self.t1 is not None:
                 return "outside"
@@ -64,11 +65,8 @@ class DemoBuffer:
         if t < self.t0 or (self.t1 is not None and t > self.t1):
             return "outside"
         rows = self.rows[key]
-        if key in self.last and t <= self.last[key]:
-            return "time"
         if len(rows) >= self.max_samples * _WIDTH[key]:
             return "full"
-        self.last[key] = t
         if key == keys.ROBOT_FT:
             rows.extend((t, *msg["f"], *msg["tau"]))
         elif key == keys.ROBOT_POSE:
@@ -88,6 +86,9 @@ class DemoBuffer:
     def recording(self) -> Recording:
         def split(key: str) -> tuple[np.ndarray, np.ndarray]:
             a = np.frombuffer(self.rows[key], dtype=float).reshape(-1, _WIDTH[key])
+            # in time order already, but for a stream whose line the clock moved back alone (its first samples
+            # were off): slicing needs sorted times
+            a = a[np.argsort(a[:, 0], kind="stable")]
             return a[:, 0].copy(), a[:, 1:].copy()
 
         ft_t, ft = split(keys.ROBOT_FT)

@@ -8,7 +8,10 @@ state change (open, answered, withdrawn); `graph/questions` is also a queryable 
 `graph/labelled`. The robot streams of a demonstration (by time: from its
 `teach/state` recording=true to recording=false, since Zenoh keeps the order per key only) are buffered;
 when `graph/final` for that demo arrives and the streams have passed its end, its skills are appended
-with their slices of the samples. All logic is in `graph.py`, `store.py` and `samples.py`.
+with their slices of the samples. The robot streams are judged by their times (`shared.clock`: an outlier is
+rejected and counted); when the robot's clock restarts, the recent samples of the old time line are dropped
+and a recording open then ends at its last sample (the segmenter closes it the same way), so a demonstration
+started soon after the restart has its own samples. All logic is in `graph.py`, `store.py` and `samples.py`.
 """
 
 from __future__ import annotations
@@ -29,8 +32,9 @@ from shared import keys
 from shared.service import QueryError, Service
 from shared.session import SessionSettings, settings_from_args
 
-#: the robot streams buffered during a demonstration
-BUFFERED_KEYS: tuple[str, ...] = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.ROBOT_TOOL)
+#: the robot streams buffered during a demonstration (robot/tool: announcements, not ordered by time)
+ROBOT_STREAMS: tuple[str, ...] = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER)
+BUFFERED_KEYS: tuple[str, ...] = (*ROBOT_STREAMS, keys.ROBOT_TOOL)
 
 
 def default_db(env: dict[str, str] | None = None) -> Path:
@@ -66,6 +70,7 @@ class GraphStoreService(Service):
         self.pending: dict[str, tuple[dict[str, Any], float]] = {}  # demo_id -> (graph/final, since)
         self.preroll: deque[tuple[str, dict[str, Any]]] = deque(maxlen=self.store_settings.preroll)
         self.tool: dict[str, Any] | None = None
+        self.time_line = 0  # the robot clock's restarts seen (DemoBuffer.line)
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -97,14 +102,14 @@ class GraphStoreService(Service):
         self.log.info("graph store %s: rev %d, %d skills", self.store.path, self.store.rev,
                       len(self.store.graph))
         for key in BUFFERED_KEYS:
-            self.subscribe(key, self.on_robot)
+            self.subscribe(key, self.on_robot, time_checked=key in ROBOT_STREAMS)
         self.subscribe(keys.TEACH_STATE, self.on_teach_state)
         self.subscribe(keys.GRAPH_FINAL, self.on_final)
         self.queryable(keys.GRAPH_CURRENT, self.query_current)
-        self.queryable(keys.edit("*"), self.query_edit)
+        self.queryable(keys.edit("*"), self.query_edit, acts=True)
         self.queryable(keys.skill("*"), self.query_skill)
         self.queryable(keys.GRAPH_QUESTIONS, self.query_questions)
-        self.queryable(keys.answer("*"), self.query_answer)
+        self.queryable(keys.answer("*"), self.query_answer, acts=True)
         self.publish(keys.GRAPH_CURRENT, self.store.current())
 
     def teardown(self) -> None:
@@ -134,9 +139,20 @@ class GraphStoreService(Service):
         else:
             self.preroll.append((key, msg))
         for buf in self.buffers.values():
-            reason = buf.offer(key, msg)
-            if reason in ("time", "full"):
-                self.counters[f"rejected.{key}.{reason}"] += 1
+            if buf.line == self.time_line and buf.offer(key, msg) == "full":
+                self.counters[f"rejected.{key}.full"] += 1
+
+    def on_clock_restart(self) -> None:
+        """The recent samples are of the old time line: dropped; a recording open then ends at its last sample."""
+        self.time_line += 1
+        self.preroll.clear()
+        for demo, b in self.buffers.items():
+            if b.t1 is None:
+                b.close(max(b.seen.values(), default=b.t0))
+                self.ended[demo] = time.monotonic()
+                self.counters["demos_cut_by_restart"] += 1
+                self.log.warning("demonstration %s: the robot's clock restarted before its end; its samples end "
+                                 "at t=%.3f s", demo, b.t1)
 
     def on_teach_state(self, msg: dict[str, Any]) -> None:
         demo, t = msg["demo_id"], msg["t"]
@@ -148,7 +164,8 @@ class GraphStoreService(Service):
                 if b.t1 is None:  # a recording whose end we missed ends here
                     b.close(t)
                     self.ended[other] = time.monotonic()
-            buf = self.buffers[demo] = smp.DemoBuffer(demo, t, self.tool, self.store_settings.max_samples)
+            buf = self.buffers[demo] = smp.DemoBuffer(demo, t, self.tool, self.store_settings.max_samples,
+                                                      self.time_line)
             for key, sample in self.preroll:
                 buf.offer(key, sample)
             self.log.info("buffering the samples of demonstration %s", demo)
@@ -217,9 +234,6 @@ class GraphStoreService(Service):
         return QueryError(e.code, e.message)
 
     def query_current(self, args: dict[str, Any], key: str) -> dict[str, Any]:
-        if args:
-            raise self._refuse(g.EditError("bad_request", f"graph/current takes no parameters, got "
-                                                          f"{', '.join(map(str, args))}"))
         return self.store.current()
 
     def query_edit(self, args: dict[str, Any], key: str) -> dict[str, Any]:
@@ -234,9 +248,6 @@ class GraphStoreService(Service):
 
     def query_questions(self, args: dict[str, Any], key: str) -> dict[str, Any]:
         """`{questions: [the open questions]}` for late joiners (the page, `intap ask`)."""
-        if args:
-            raise self._refuse(g.EditError("bad_request", f"graph/questions takes no parameters, got "
-                                                          f"{', '.join(map(str, args))}"))
         return {"questions": self.store.open_questions()}
 
     def query_answer(self, args: dict[str, Any], key: str) -> dict[str, Any]:
@@ -257,10 +268,7 @@ class GraphStoreService(Service):
         (ft_t [N], ft [N][6], pose_t [M], pose [M][7], grip_t [K], grip [K][2]) and `tool`."""
         try:
             index = g.parse_index(key.rsplit("/", 1)[-1], "skills/<index>")
-            unknown = sorted(set(args) - {"rev"})
-            if unknown:
-                raise g.EditError("bad_request", f"skills/<index>: unknown parameter(s) {', '.join(unknown)}")
-            if "rev" in args and g.parse_index(args["rev"], "rev") != self.store.rev:
+            if "rev" in args and args["rev"] != self.store.rev:
                 raise g.EditError("stale_rev", f"the graph is at rev {self.store.rev}, not {args['rev']}")
             if index >= len(self.store.graph):
                 raise g.EditError("bad_index", f"no skill {index}; the graph has {len(self.store.graph)}")

@@ -13,7 +13,9 @@ change drops the redo branch), `replies` (first reply per idempotency key), `met
 as a labelled example: the confirmed label of a span, and the sample blocks of its whole demonstration,
 which stay stored while an answer refers to them; read by `answers.load_examples`). An answer, its edit and
 the question's new state are one transaction; an edit withdraws, in its transaction, the open questions it
-made void.
+made void, and `withdrawals` keeps which (per history entry, done or undone): undoing the edit reopens those
+of them that stand again, redoing it withdraws them again (and reopens what its undo withdrew, e.g. the
+questions of an appended demonstration whose append was undone). They go with the history entry.
 """
 
 from __future__ import annotations
@@ -51,6 +53,8 @@ CREATE TABLE IF NOT EXISTS history (seq INTEGER PRIMARY KEY, op TEXT NOT NULL, s
 CREATE TABLE IF NOT EXISTS replies (key TEXT PRIMARY KEY, request TEXT NOT NULL, reply TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS questions (id TEXT PRIMARY KEY, state TEXT NOT NULL, body TEXT NOT NULL,
     at REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS withdrawals (seq INTEGER NOT NULL, undone INTEGER NOT NULL, question_id TEXT NOT NULL,
+    PRIMARY KEY (seq, undone, question_id));
 CREATE TABLE IF NOT EXISTS answers (question_id TEXT PRIMARY KEY, demo_id TEXT NOT NULL, skill_id TEXT NOT NULL,
     label TEXT NOT NULL, t_start REAL NOT NULL, t_end REAL NOT NULL, kind TEXT NOT NULL, choice TEXT NOT NULL,
     blocks TEXT NOT NULL, at REAL NOT NULL);
@@ -180,15 +184,22 @@ class GraphStore:
                 first = self._first_reply(key, request)
                 if first is not None:
                     return first
+            reopen: tuple[int, bool] | None = None  # the questions to reopen: those withdrawn by (seq, undone)
             if op == "undo":
+                seq = self.head
                 reply = self._step(back=True)
+                reopen, withdraw = (seq, False), (seq, True)
             elif op == "redo":
                 reply = self._step(back=False)
+                reopen, withdraw = (self.head, True), (self.head, False)
             else:
                 new, inverse = g.apply_edit(self.graph, op, args)
                 reply = self._record(op, new, inverse.inverted())
+                withdraw = (self.head, False)
             if reply["changed"]:
-                self._withdraw_void()
+                if reopen is not None:
+                    self._reopen(*reopen)
+                self._withdraw_void(*withdraw)
             if key is not None:
                 self._db.execute("INSERT INTO replies (key, request, reply) VALUES (?, ?, ?)",
                                  (key, request, json.dumps(reply)))
@@ -281,7 +292,7 @@ class GraphStore:
                 (q.id, q.demo_id, confirmed.id, confirmed.label, confirmed.t_start, confirmed.t_end, q.kind,
                  choice, json.dumps(blocks), time.time()))
             if reply["changed"]:
-                self._withdraw_void()
+                self._withdraw_void(self.head, False)
             reply["question"] = answered.to_msg(self.graph)
             if key is not None:
                 self._db.execute("INSERT INTO replies (key, request, reply) VALUES (?, ?, ?)",
@@ -317,11 +328,26 @@ class GraphStore:
         self._db.execute("UPDATE questions SET state=?, body=? WHERE id=?", (q.state, json.dumps(q.to_row()), q.id))
         self.changes.append(q)
 
-    def _withdraw_void(self) -> None:
-        """Withdraw the open questions the graph no longer fits (their skill edited away or relabelled)."""
+    def _withdraw_void(self, seq: int, undone: bool) -> None:
+        """Withdraw the open questions the graph no longer fits (their skill edited away or relabelled) after
+        history entry `seq` was applied (or `undone`), and note them with it."""
         for q in [q for q in self.open.values() if not qs.stands(q, self.graph)]:
             del self.open[q.id]
             self._set_state(replace(q, state="withdrawn"))
+            self._db.execute("INSERT OR REPLACE INTO withdrawals (seq, undone, question_id) VALUES (?, ?, ?)",
+                             (seq, int(undone), q.id))
+
+    def _reopen(self, seq: int, undone: bool) -> None:
+        """Reopen the questions history entry `seq` (or its undoing) withdrew, those that stand again."""
+        rows = self._db.execute("SELECT question_id FROM withdrawals WHERE seq=? AND undone=? ORDER BY rowid",
+                                (seq, int(undone))).fetchall()
+        self._db.execute("DELETE FROM withdrawals WHERE seq=? AND undone=?", (seq, int(undone)))
+        for (question_id,) in rows:
+            q = self.question(question_id)
+            if q is not None and q.state == "withdrawn" and qs.stands(q, self.graph):
+                reopened = replace(q, state="open")
+                self.open[q.id] = reopened
+                self._set_state(reopened)
 
     def _first_reply(self, key: str, request: str) -> dict[str, Any] | None:
         row = self._db.execute("SELECT request, reply FROM replies WHERE key=?", (key,)).fetchone()
@@ -351,11 +377,13 @@ class GraphStore:
         if not forward:
             return {"ok": True, "rev": self.rev, "changed": False}
         dropped = self._db.execute("DELETE FROM history WHERE seq > ?", (self.head,)).rowcount
+        self._db.execute("DELETE FROM withdrawals WHERE seq > ?", (self.head,))
         self.head += 1
         self._db.execute("INSERT INTO history (seq, op, splice, at) VALUES (?, ?, ?, ?)",
                          (self.head, op, json.dumps(forward.to_row()), time.time()))
         dropped += self._db.execute("DELETE FROM history WHERE seq <= ?",
                                     (self.head - self.history_limit,)).rowcount
+        self._db.execute("DELETE FROM withdrawals WHERE seq <= ?", (self.head - self.history_limit,))
         self._write(new, forward.start)
         if dropped:
             self._collect_blocks()

@@ -36,6 +36,13 @@ SERVICE_NAMES: dict[str, str] = {
     "sim": "simulated cell",
 }
 EXECUTOR_STATES = ("idle", "learning", "running", "done", "error")
+#: the executor's states while a run is under way (learning its skills, then moving the robot)
+ACTIVE_STATES = ("learning", "running")
+#: most warnings of one run kept (the executor sends up to 32 per message)
+MAX_RUN_WARNINGS = 32
+#: what the page says when the executor vanished in the middle of a run (it cannot say so itself)
+EXECUTOR_LOST = ("The robot program runner is gone (its process stopped or lost the network) in the middle "
+                 "of the run. Make sure the robot stands still, then start the runner again (intap executor).")
 QUESTION_KINDS = ("label", "merge")
 QUESTION_STATES = ("open", "answered", "withdrawn")
 #: the choices of a merge question, as the page words them
@@ -125,7 +132,10 @@ class GuiState:
     #: {demo_id, warnings} of the last finished demonstration whose segmentation worked around something (a
     #: bridged gap, a stream that stopped: graph/final `warnings`), shown until the next one is taught
     demo_warnings: dict[str, Any] | None = None
-    _closed: dict[str, None] = field(default_factory=dict, repr=False)  # answered/withdrawn ids, oldest first
+    #: what the current or last run does differently from what was taught (executor/status `warnings`, e.g. a
+    #: force clamped to a limit), in words; kept after the run ends, until the next run starts
+    run_warnings: list[str] = field(default_factory=list)
+    _closed: dict[str, None] = field(default_factory=dict, repr=False)  # answered ids, oldest first
 
     def _stored_demos(self) -> set[str]:
         return {s["demo_id"] for s in self.stored}
@@ -182,15 +192,36 @@ class GuiState:
         return changed
 
     def on_executor(self, msg: dict[str, Any]) -> bool:
+        """The executor's state; the warnings of a run gather from its messages until the next run starts."""
         new = {"state": msg["state"], "skill_index": msg.get("skill_index", -1),
                "label": msg.get("label", ""), "message": msg.get("message", "")}
-        changed = new != self.executor
-        self.executor = new
+        starts = new["state"] in ACTIVE_STATES and self.executor["state"] not in ACTIVE_STATES
+        warnings = [] if starts else list(self.run_warnings)
+        for w in msg.get("warnings", []):
+            if w not in warnings and len(warnings) < MAX_RUN_WARNINGS:
+                warnings.append(w)
+        changed = new != self.executor or warnings != self.run_warnings
+        self.executor, self.run_warnings = new, warnings
         return changed
 
+    def executor_gone(self) -> bool:
+        """The executor's liveliness went: a run it was doing is shown as failed (it cannot say so any more),
+        not as running forever. True if the view changed."""
+        if self.executor["state"] not in ACTIVE_STATES:
+            return False
+        self.executor = {**self.executor, "state": "error", "message": EXECUTOR_LOST}
+        return True
+
+    @property
+    def run_active(self) -> bool:
+        return self.executor["state"] in ACTIVE_STATES
+
     def on_question(self, msg: dict[str, Any]) -> bool:
-        """One question's new state: open ones are shown, answered or withdrawn ones disappear for good."""
+        """One question's new state: open ones are shown, answered ones disappear for good, withdrawn ones until
+        they open again (an undo reopens the questions its edit withdrew)."""
         q = read_question(msg)
+        if q["state"] == "withdrawn":
+            return self.withdraw_question(q["id"])
         if q["state"] != "open":
             return self.close_question(q["id"])
         if q["id"] in self._closed or self.questions.get(q["id"]) == q:
@@ -215,6 +246,10 @@ class GuiState:
         changed = now != self.questions
         self.questions = now
         return changed
+
+    def withdraw_question(self, question_id: str) -> bool:
+        """Hide a withdrawn question (an undo of the edit that withdrew it opens it again); True if it was shown."""
+        return self.questions.pop(question_id, None) is not None
 
     def close_question(self, question_id: str) -> bool:
         """Forget a question (answered, withdrawn, or unknown to the store); True if it was shown."""
@@ -274,6 +309,7 @@ class GuiState:
             "services": dict(self.services),
             "scenarios": self.scenarios if self.services.get("sim") else [],
             "demo_warnings": None if self.demo_warnings is None else dict(self.demo_warnings),
+            "run_warnings": list(self.run_warnings),
         }
 
 
@@ -366,7 +402,7 @@ COMMANDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "redo": (("id",), ()),
     "reload": (("id",), ()),  # fetch the stored graph again and merge consecutive equal skills
     "play": (("rev",), ("from_index",)),  # execute the stored graph
-    "stop": ((), ()),  # stop the execution
+    "stop": ((), ()),  # stop the execution (never starts one, whatever the executor's state)
     "pedal": ((), ()),  # press the teach pedal (start/stop recording)
     #: simulation: the simulated person demonstrates; `forceful_setdown` (0..1, the teacher knob) is how often
     #: they push a set-down into the table (a surplus Press before the Place)
@@ -424,6 +460,8 @@ def check_command(state: GuiState, cmd: Command) -> None:
                 raise CommandError("This skill is still being taught. Wait until the demonstration ends.")
             raise CommandError(f"There is no skill {a['index'] + 1}.")
     if cmd.op == "play":
+        if state.run_active:
+            raise CommandError("The robot is already running the task. Tap STOP to stop it first.")
         if n == 0:
             raise CommandError("There is nothing to run yet. Teach the task first.")
         if a.get("from_index") is not None and a["from_index"] >= n:

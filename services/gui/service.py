@@ -5,8 +5,15 @@ Subscriptions (`graph/current`, `graph/preliminary`, `graph/final`, `teach/state
 `graph/questions` whenever the store comes up (the page may start after they were asked). On each tick the
 worker handles the pages' commands (edits with an idempotency key, RELOAD = fetch + merge, PLAY = teach
 pedal or `executor/run`, STOP, EXIT, ANSWER = `graph/answer/<id>`) and, when something changed, broadcasts
-the state. The simulated person's demonstration (`sim/teacher`, answered
+the state; a change of the executor's state is broadcast at once, so the page draws every skill the robot
+does, however short. The simulated person's demonstration (`sim/teacher`, answered
 only when it is over) is asked from a thread of its own, so the worker never waits for it.
+
+The operator (issue 16, the dead-man of ARCHITECTURE.md section 9): each connected page is an operator with
+a liveliness token `operator/<id>` of its own, declared when its websocket is admitted and undeclared when it
+closes (on the page server's thread, so a busy worker never delays it). PLAY passes the id of the page that
+pressed it, so the run is bound to that page: when that tablet is closed or drops off the network the robot
+holds, even if another page is still open.
 """
 
 from __future__ import annotations
@@ -14,6 +21,7 @@ from __future__ import annotations
 import argparse
 import os
 import queue
+import secrets
 import threading
 import time
 from typing import Any
@@ -57,6 +65,13 @@ class GuiService(Service):
         self._questions_loaded = False  # the open questions were listed by the store since it came up
         self._next_questions = 0.0  # monotonic time of the next try to list them
         self._teacher_done: queue.Queue[tuple[dict[str, Any] | None, str | None]] = queue.Queue()
+        #: page -> (operator id, its liveliness token), while the page is connected; written by the page server's
+        #: thread, read by the worker
+        self._operators: dict[int, tuple[str, Any]] = {}
+        self._operators_lock = threading.Lock()
+        #: operator ids are this prefix and the page's number: unique per run of the service, so a token left
+        #: by an earlier run (until its lease ends) never stands for a page of this one
+        self._operator_prefix = f"gui-{secrets.token_hex(4)}"
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -78,25 +93,51 @@ class GuiService(Service):
 
     # ---- lifecycle -----------------------------------------------------------------------------
     def setup(self) -> None:
-        self.web = WebServer(self.web_settings, self.inbox, core.page_config())
+        self.web = WebServer(self.web_settings, self.inbox, core.page_config(), on_page=self._on_page)
         self.web.start()  # first: a port in use ends the service before it declares anything
         self.watch_services(core.SERVICE_NAMES)
         self.subscribe(keys.GRAPH_CURRENT, self._on(self.state.on_current))
         self.subscribe(keys.GRAPH_PRELIMINARY, self._on(self.state.on_preliminary))
         self.subscribe(keys.GRAPH_FINAL, self._on(self.state.on_final))
         self.subscribe(keys.TEACH_STATE, self._on(self.state.on_teach_state))
-        self.subscribe(keys.EXECUTOR_STATUS, self._on(self.state.on_executor))
+        self.subscribe(keys.EXECUTOR_STATUS, self._on_executor)
         self.subscribe(keys.GRAPH_QUESTIONS, self._on_question)
         self.log.info("the tablet page is at %s", self.web.url)
 
     def teardown(self) -> None:
         if self.web is not None:
             self.web.stop()
+        with self._operators_lock:
+            left, self._operators = list(self._operators.values()), {}
+        for _, token in left:
+            token.undeclare()
 
     def health_details(self) -> dict[str, Any]:
         return {"url": self.web.url if self.web else None, "pages": self.web.clients if self.web else 0,
-                "rev": self.state.rev, "recording": self.state.recording,
+                "operators": len(self._operators), "rev": self.state.rev, "recording": self.state.recording,
                 "executor": self.state.executor["state"], "questions": len(self.state.questions)}
+
+    # ---- the pages as operators -------------------------------------------------------------------
+    def _on_page(self, page: int, connected: bool) -> None:  # the page server's thread
+        """A page came (its operator token is declared) or went (the token goes: a run it started holds)."""
+        if connected:
+            operator = f"{self._operator_prefix}-{page}"
+            token = self.session.liveliness().declare_token(keys.operator_token(operator))
+            with self._operators_lock:
+                self._operators[page] = (operator, token)
+            self.log.info("page %d connected: operator %s", page, operator)
+            return
+        with self._operators_lock:
+            gone = self._operators.pop(page, None)
+        if gone is not None:
+            gone[1].undeclare()
+            self.log.info("page %d gone: operator %s ended", page, gone[0])
+
+    def operator_of(self, page: int) -> str | None:
+        """The operator id of a connected page (None once it is gone)."""
+        with self._operators_lock:
+            entry = self._operators.get(page)
+        return None if entry is None else entry[0]
 
     def _on(self, handler: Any) -> Any:
         def on(msg: dict[str, Any]) -> None:
@@ -104,6 +145,16 @@ class GuiService(Service):
             if handler(msg):
                 self._dirty = True
         return on
+
+    def _on_executor(self, msg: dict[str, Any]) -> None:
+        msg.pop("_key", None)
+        if self.state.on_executor(msg):
+            self._broadcast()
+
+    def _broadcast(self) -> None:
+        self._dirty = False
+        if self.web is not None:
+            self.web.broadcast(self.state.snapshot())
 
     def _on_question(self, msg: dict[str, Any]) -> None:
         msg.pop("_key", None)
@@ -119,6 +170,9 @@ class GuiService(Service):
         services = {n: self.is_alive(n) for n in core.SERVICE_NAMES}
         if services != self.state.services:
             self.state.services = services
+            self._dirty = True
+        if not services["executor"] and self.state.executor_gone():
+            self.log.warning("the executor is gone in the middle of a run")
             self._dirty = True
         if services["sim"] and not self.state.scenarios:
             self.state.scenarios = scenario_list()
@@ -138,9 +192,8 @@ class GuiService(Service):
             except queue.Empty:
                 break
             self._handle(item)
-        if self._dirty and self.web is not None:
-            self._dirty = False
-            self.web.broadcast(self.state.snapshot())
+        if self._dirty:
+            self._broadcast()
 
     def _fetch(self) -> None:
         try:
@@ -167,7 +220,10 @@ class GuiService(Service):
         cmd = item.command
         try:
             core.check_command(self.state, cmd)
-            reply = getattr(self, f"_do_{cmd.op}")(cmd.args)
+            if cmd.op == "play":  # the one command bound to the page that sent it
+                reply = self._do_play(cmd.args, item.client)
+            else:
+                reply = getattr(self, f"_do_{cmd.op}")(cmd.args)
         except core.CommandError as e:
             self.counters[f"refused.{cmd.op}"] += 1
             self.web.send(item.client, {"type": "error", "req": cmd.req, "op": cmd.op, "message": str(e)})
@@ -221,15 +277,21 @@ class GuiService(Service):
         reply = self._edit("merge", {"id": a["id"]})
         return {**reply, "merged": before - len(self.state.stored)}
 
-    def _do_play(self, a: dict[str, Any]) -> dict[str, Any]:
+    def _do_play(self, a: dict[str, Any], page: int) -> dict[str, Any]:
+        """PLAY: the run is the operator's of `page`, whose token the executor watches (it holds when it goes)."""
         if not self.state.services["executor"]:
             raise core.CommandError("The robot program runner is not running, so the robot cannot execute "
                                     "the task. Start it (intap executor) and try again.")
+        operator = self.operator_of(page)
+        if operator is None:
+            raise core.CommandError("This page is not connected any more, so it cannot watch the robot. "
+                                    "Reload the page and try again.")
         start = a.get("from_index") or 0
-        self._call(keys.EXECUTOR_RUN, {"from_index": start}, "executor")
+        self._call(keys.EXECUTOR_RUN, {"from_index": start, "operator": operator}, "executor")
         return {"from_index": start}
 
     def _do_stop(self, a: dict[str, Any]) -> dict[str, Any]:
+        """STOP only ever stops: it calls executor/stop, never executor/run, whatever the state shown."""
         self._call(keys.EXECUTOR_STOP, {}, "executor")
         return {}
 
@@ -282,7 +344,8 @@ class GuiService(Service):
         try:  # with the page's idempotency key: a retry after a lost reply is applied once
             reply = self._call(keys.answer(qid), {"choice": choice, "id": a["id"]}, "graph-store")
         except core.RefusedError as e:
-            if e.code in CLOSED_CODES and self.state.close_question(qid):
+            gone = self.state.withdraw_question if e.code == "withdrawn" else self.state.close_question
+            if e.code in CLOSED_CODES and gone(qid):
                 self._dirty = True  # the store does not ask it (any more): the card goes
             raise
         self.state.close_question(qid)  # answered: gone now, not only when graph/questions says so
@@ -293,7 +356,7 @@ class GuiService(Service):
 
     def _do_exit(self, a: dict[str, Any]) -> dict[str, Any]:
         """EXIT (thesis section 4.6): stop what moves, check that the task is saved, say so."""
-        if self.state.executor["state"] == "running" and self.state.services["executor"]:
+        if self.state.run_active and self.state.services["executor"]:
             self._call(keys.EXECUTOR_STOP, {}, "executor")
         if self.state.recording and self.state.teaching is None:
             self.publish(keys.TEACH_PEDAL, {"t": time.time(), "pedal": "teach"})

@@ -6,6 +6,9 @@ reason a message was refused) goes to the service's worker through a thread-safe
 answers come back through `loop.call_soon_threadsafe` (`broadcast`, `send`). The server knows nothing of
 Zenoh. Access: the Host header (loopback names only when bound to loopback), the Origin of websockets
 (the page's own, or one allowed by flag) and the operator token (`?token=`) are checked at the handshake.
+An admitted page's arrival and departure are told to `on_page(page, connected)` at once, on the server's
+thread (the service holds the page's operator liveliness token meanwhile: a closed page holds the robot);
+a page that stops answering pings (a tablet off the network) goes within SILENT_PAGE_S.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import json
 import logging
 import queue
 import threading
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -51,6 +54,14 @@ SECURITY_HEADERS = (
     ("Cache-Control", "no-store"),
 )
 MAX_CLIENTS = 32
+#: seconds between pings to each page, the longest wait for its pong, and for its answer to the closing
+#: handshake: a page silently gone (network lost, tablet asleep) is dropped after at most their sum, which ends
+#: its operator token; the browser answers pings itself, whatever its page's script is doing
+PING_INTERVAL_S = 1.0
+PING_TIMEOUT_S = 3.0
+CLOSE_TIMEOUT_S = 1.0
+#: the longest a silent page stays connected (and an operator)
+SILENT_PAGE_S = PING_INTERVAL_S + PING_TIMEOUT_S + CLOSE_TIMEOUT_S
 
 
 @dataclass(frozen=True)
@@ -92,10 +103,12 @@ def _response(status: http.HTTPStatus, body: bytes, content_type: str) -> Respon
 class WebServer:
     """The server thread; `start()` binds (raising OSError if it cannot), `stop()` closes everything."""
 
-    def __init__(self, settings: WebSettings, inbox: queue.Queue[Inbound], config: dict[str, Any]) -> None:
+    def __init__(self, settings: WebSettings, inbox: queue.Queue[Inbound], config: dict[str, Any],
+                 on_page: Callable[[int, bool], None] | None = None) -> None:
         settings.check()
         self.settings = settings
         self.inbox = inbox
+        self.on_page = on_page
         self._files = {path: ((STATIC_DIR / name).read_bytes(), ctype)
                        for path, (name, ctype) in PAGES.items()}
         self._files["/config.json"] = (json.dumps(config).encode(), "application/json")
@@ -158,8 +171,8 @@ class WebServer:
         self._closing = asyncio.Event()
         s = self.settings
         async with serve(self._handle, s.host, s.port, process_request=self._process_request,
-                         max_size=core.MAX_MESSAGE_BYTES, max_queue=16, ping_interval=10, ping_timeout=10,
-                         server_header=None) as server:
+                         max_size=core.MAX_MESSAGE_BYTES, max_queue=16, ping_interval=PING_INTERVAL_S,
+                         ping_timeout=PING_TIMEOUT_S, close_timeout=CLOSE_TIMEOUT_S, server_header=None) as server:
             self.port = next(iter(server.sockets)).getsockname()[1]
             log.info("page served at %s", self.url)
             self._bound.set()
@@ -200,6 +213,7 @@ class WebServer:
     async def _handle(self, ws: ServerConnection) -> None:
         client = next(self._ids)
         self._clients[client] = ws
+        self._tell(client, True)  # before any of its commands reaches the worker
         try:
             if self._latest is not None:
                 await ws.send(self._latest)
@@ -215,6 +229,15 @@ class WebServer:
             pass
         finally:
             self._clients.pop(client, None)
+            self._tell(client, False)
+
+    def _tell(self, client: int, connected: bool) -> None:
+        if self.on_page is None:
+            return
+        try:
+            self.on_page(client, connected)
+        except Exception:  # the service's side failed (its session closing at shutdown): the page is served on
+            log.exception("on_page(%d, %s) failed", client, connected)
 
     def _broadcast(self, text: str, is_state: bool) -> None:
         if is_state:

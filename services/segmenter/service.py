@@ -16,8 +16,11 @@ A demonstration is never lost silently:
 - a demonstration whose sensor stream stops (the sim died, a cable) is closed at its last sample after
   `stream_timeout_s` (10 s) without samples (while the worker has nothing queued: a lagging worker is not a
   stopped stream), segmented and published on `graph/final` (health: `demos_stream_stopped`); a
-  `teach/state` recording=true of another demonstration, or a robot clock that restarts (a stream's time
-  going back), closes the open one the same way;
+  `teach/state` recording=true of another demonstration, or a restart of the robot's clock (`shared.clock`:
+  every robot stream going on from another time, not one sample out of order), closes the open one the same way;
+- robot samples out of order or far ahead (an outlier, `shared.clock`) are rejected and counted; graph/final
+  says how many of each stream the demonstration lost so (its `warnings`, with the other losses counted meanwhile:
+  invalid samples, a worker that fell behind);
 - a demonstration that cannot be segmented at all (e.g. no overlap of ft and pose) is logged as an error
   and counted (`demos_failed`); nothing is published for it.
 
@@ -44,6 +47,7 @@ from services.segmenter.model import SegmentationModel, load_model, save_model
 from services.segmenter.online import OnlineSegmenter, OnlineUpdate
 from services.segmenter.resample import prepare
 from shared import keys
+from shared.losses import describe_losses, loss_counts
 from shared.recording import Recording
 from shared.service import Service
 from shared.session import SessionSettings, settings_from_args
@@ -55,6 +59,8 @@ SENSOR_STREAMS = (keys.ROBOT_FT, keys.ROBOT_POSE)
 DEFAULT_MODEL = Path(__file__).with_name("default_model.npz")
 #: finished demonstrations whose raw samples are kept for learning from answers (a 60 s one: about 2 MB)
 RECENT_DEMOS = 20
+#: the loss counters that graph/final's warnings report (a gap and a cut end have warnings of their own)
+LOST_HERE = ("rejected.", "dropped.")
 
 
 @dataclass
@@ -85,6 +91,7 @@ class _Demo:
         self.gaps_reported = 0
         self.retro_tool = False  # an estimated tool arrived that holds from a time already taken in
         self.warnings: list[str] = []  # said in graph/final: what had to be worked around
+        self.counted: dict[str, int] = {}  # the service's counters at the start (what was lost meanwhile)
 
 
 class SegmenterService(Service):
@@ -100,7 +107,6 @@ class SegmenterService(Service):
             self.log.info("no gripper stream: the gripper is taken as closed and holding")
         self.demo: _Demo | None = None
         self._preroll: deque[tuple[str, dict[str, Any]]] = deque()
-        self._last_seen: dict[str, float] = {}  # per robot stream: the time of its last sample
         self._tool: dict[str, Any] | None = None
         self._finished: set[str] = set()
         self._recent: OrderedDict[str, Recording] = OrderedDict()
@@ -129,7 +135,7 @@ class SegmenterService(Service):
 
     def setup(self) -> None:
         for key in ROBOT_STREAMS:
-            self.subscribe(key, self._on_sample)
+            self.subscribe(key, self._on_sample, time_checked=True)
         self.subscribe(keys.ROBOT_TOOL, self._on_tool)
         self.subscribe(keys.TEACH_STATE, self._on_state)
         self.subscribe(keys.GRAPH_LABELLED, self._on_labelled)
@@ -192,16 +198,13 @@ class SegmenterService(Service):
             d.retro_tool |= msg.get("source") == "estimated" and msg.get("t", t_ft) < t_ft
             self._push(d, keys.ROBOT_TOOL, msg, msg.get("t", t_ft))
 
+    def on_clock_restart(self) -> None:
+        self._preroll.clear()
+        if self.demo is not None:
+            self._close_open(self.demo, "the robot's clock restarted")
+
     def _on_sample(self, msg: dict[str, Any]) -> None:
-        key = msg.pop("_key")
-        last = self._last_seen.get(key)
-        if last is not None and msg["t"] < last:  # Zenoh keeps the order within a key: the robot's clock restarted
-            self.log.info("%s: time went back from %.3f to %.3f s (the robot restarted): pre-roll forgotten", key,
-                          last, msg["t"])
-            self._preroll.clear()
-            if self.demo is not None:
-                self._close_open(self.demo, "the robot's clock restarted")
-        self._last_seen[key] = msg["t"]
+        key = msg.pop("_key")  # in time order per key (time_checked)
         self._preroll.append((key, msg))
         while self._preroll and msg["t"] - self._preroll[0][1]["t"] > self.config.preroll_s:
             self._preroll.popleft()
@@ -223,6 +226,7 @@ class SegmenterService(Service):
 
     def _start(self, demo_id: str, t0: float) -> None:
         d = self.demo = _Demo(demo_id, t0, self.model, self.config.gripper)
+        d.counted = dict(self.counters)
         self.log.info("demonstration %s started at t=%.3f", demo_id, t0)
         if self._tool is not None:
             self._push(d, keys.ROBOT_TOOL, self._tool, t0)
@@ -312,8 +316,9 @@ class SegmenterService(Service):
             self._recent.popitem(last=False)
         skills = [{"label": s["label"], "t_start": s["start"], "t_end": s["end"], "status": "final",
                    **{k: s[k] for k in ("score", "scores") if k in s}} for s in seg.skills("combined")]
+        lost = {k: n for k, n in loss_counts(d.counted, self.counters).items() if k.startswith(LOST_HERE)}
         warnings = d.warnings + [f"{name} had a gap of {gap:.3f} s after t={before:.3f} s, bridged by linear "
-                                 f"interpolation" for name, before, gap in d.online.gaps]
+                                 f"interpolation" for name, before, gap in d.online.gaps] + describe_losses(lost)
         final = {"demo_id": d.demo_id, "skills": wire_skills(skills, d.demo_id)}
         self.publish(keys.GRAPH_FINAL, {**final, "warnings": warnings[:32]} if warnings else final)
         self.counters["demos_finished"] += 1

@@ -2,15 +2,18 @@
 
 `Cell` knows nothing of Zenoh or of the teacher. The flange is pulled toward a target pose by a 6-D
 spring-damper (MuJoCo position actuators with damping on its six joints) plus a feed-forward wrench; in
-teaching the teacher's hand sets that target, in execution `robot/cmd` does. The sensor reading is the
-physical wrench between flange and gripper (see `model.py` for frames and sign), plus noise and a bias
-added here. The gripper status is decided from the fingers' motion and contacts: -1 empty, 0 moving,
-1 holding; a grasp found that way activates a weld so the held object stays put and is weighed.
+teaching the teacher's hand sets that target, in execution `robot/cmd` does, within the robot's own limits
+(`limits`: a command outside them is refused, and the target moves toward an accepted one no faster than
+the speed limits). The sensor reading is the physical wrench between flange and gripper (see `model.py` for
+frames and sign), plus noise and a bias added here. The gripper status is decided from the fingers' motion
+and contacts: -1 empty, 0 moving, 1 holding; a grasp found that way activates a weld so the held object
+stays put and is weighed.
 """
 
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -19,17 +22,18 @@ import mujoco
 import numpy as np
 
 from services.sensor_sim import model as mdl
-from services.sensor_sim.robot import Robot, RobotCommand, RobotSample
+from services.sensor_sim.limits import DEFAULT_LIMITS, CommandLimits, PoseHistory, check_command, ramp_duration, slerp
+from services.sensor_sim.robot import CommandError, CommandRefused, Robot, RobotCommand, RobotSample
 from shared import keys
 from shared.schema import SchemaError, validate
 
 GRAVITY = 9.81
 N_FLANGE_DOF = 6
-
-
-class CommandError(ValueError):
-    """A robot command that cannot be executed (malformed, out of range, outside the workspace)."""
-
+#: health counter of the commands whose target the robot followed slower than sent (the speed limits)
+SPEED_CLAMPS = "clamped.robot/cmd.speed"
+#: s, a commanded target is reached over at least this (the executor's 100 Hz command period): a short
+#: control period (a tick that came early) does not make the executor's 1 cm step a fast one
+MIN_RAMP_S = 0.01
 
 @dataclass(frozen=True)
 class CellConfig:
@@ -42,11 +46,7 @@ class CellConfig:
     stiffness: tuple[float, ...] = (800.0, 800.0, 800.0, 20.0, 20.0, 20.0)  # default coupling, N/m and Nm/rad
     damping_ratio: float = 1.0  # of the coupling, per axis, against the guided mass
     finger_speed: float = 0.07  # m/s per finger: a full stroke takes about 0.6 s
-    max_stiffness: tuple[float, float] = (5000.0, 200.0)  # accepted translational / rotational stiffness
-    max_force: float = 150.0  # N, accepted feed-forward force
-    max_torque: float = 15.0  # Nm, accepted feed-forward torque
-    workspace_lo: tuple[float, float, float] = (0.0, -0.45, -0.02)  # m, tool-centre targets accepted
-    workspace_hi: tuple[float, float, float] = (0.85, 0.45, 0.60)
+    limits: CommandLimits = DEFAULT_LIMITS  # what the robot accepts from robot/cmd
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -79,35 +79,24 @@ def tool_wrench(q_sensor: np.ndarray, mass: float, com: np.ndarray) -> np.ndarra
 DEFAULT_CONFIG = CellConfig()
 
 
-def parse_cmd(msg: Mapping[str, Any], config: CellConfig = DEFAULT_CONFIG) -> RobotCommand:
-    """Validate a `robot/cmd` payload (schema, then ranges and workspace) into a `RobotCommand`.
+def parse_cmd(msg: Mapping[str, Any]) -> RobotCommand:
+    """Validate a `robot/cmd` payload's form (schema, unit quaternion) into a `RobotCommand`.
 
-    Raises `CommandError` saying what is wrong.
+    Raises `CommandRefused` saying what is wrong; the robot's limits are checked when it is sent.
     """
     try:
         m = validate(keys.ROBOT_CMD, msg)
     except SchemaError as e:
-        raise CommandError(f"bad robot/cmd: {e}") from None
-    p = np.array(m["p"])
-    lo, hi = np.array(config.workspace_lo), np.array(config.workspace_hi)
-    if np.any(p < lo) or np.any(p > hi):
-        raise CommandError(f"bad robot/cmd: p={p.round(4).tolist()} is outside the workspace "
-                           f"{lo.tolist()}..{hi.tolist()}")
+        raise CommandRefused("schema", f"bad robot/cmd: {e}") from None
     q = np.array(m["q"])
     n = float(np.linalg.norm(q))
     if not 0.9 < n < 1.1:
-        raise CommandError(f"bad robot/cmd: q has norm {n:.3g}, expected a unit quaternion [w, x, y, z]")
-    wrench = stiffness = None
-    if "wrench" in m:
-        wrench = np.array(m["wrench"])
-        if np.linalg.norm(wrench[:3]) > config.max_force or np.linalg.norm(wrench[3:]) > config.max_torque:
-            raise CommandError(f"bad robot/cmd: wrench exceeds {config.max_force:g} N / {config.max_torque:g} Nm")
-    if "stiffness" in m:
-        stiffness = np.array(m["stiffness"])
-        kt, kr = config.max_stiffness
-        if np.any(stiffness < 0) or np.any(stiffness[:3] > kt) or np.any(stiffness[3:] > kr):
-            raise CommandError(f"bad robot/cmd: stiffness must lie in [0, {kt:g}] N/m and [0, {kr:g}] Nm/rad")
-    return RobotCommand(p=p, q=q / n, wrench=wrench, stiffness=stiffness, gripper=m.get("gripper"))
+        raise CommandRefused("quaternion", f"bad robot/cmd: q has norm {n:.3g}, expected a unit quaternion "
+                             "[w, x, y, z]")
+    wrench = np.array(m["wrench"]) if "wrench" in m else None
+    stiffness = np.array(m["stiffness"]) if "stiffness" in m else None
+    return RobotCommand(p=np.array(m["p"]), q=q / n, wrench=wrench, stiffness=stiffness, gripper=m.get("gripper"),
+                        t=float(m["t"]))
 
 
 @dataclass
@@ -125,8 +114,10 @@ class Cell(Robot):
     """The physics of one teaching cell for one layout and tool; `t0` continues the clock of a previous cell."""
 
     def __init__(self, layout: mdl.Layout, tool: mdl.ToolSpec, seed: int = 0,
-                 config: CellConfig = DEFAULT_CONFIG, t0: float = 0.0) -> None:
+                 config: CellConfig = DEFAULT_CONFIG, t0: float = 0.0, counters: Counter[str] | None = None) -> None:
         self.layout = layout
+        #: what the robot side clamped (`SPEED_CLAMPS`); a runner shares one over the cells it makes
+        self.counters: Counter[str] = Counter() if counters is None else counters
         self.tool_spec = tool
         self.config = config
         self.t0 = t0
@@ -182,6 +173,15 @@ class Cell(Robot):
         # home: tool pointing down, fingers open
         d.qpos[self._finger_qadr] = mdl.FINGER_TRAVEL
         d.ctrl[6:8] = mdl.FINGER_TRAVEL
+        # the tool-centre target: the latest accepted one, where the impedance pulls now (`_ref`, on its way
+        # there at most at the speed limits) and, while it is not there yet, the commanded goal
+        self._accepted = np.array([*mdl.HOME_P, *mdl.DOWN_Q])
+        self._ref = self._accepted.copy()
+        self._goal: np.ndarray | None = None
+        self._new_goal = False  # an accepted goal whose ramp starts with the next control period
+        self._ramp_from = self._ref
+        self._ramp_s = self._ramp_done_s = 0.0  # the ramp's duration and how much of it is done (s)
+        self._history = PoseHistory(self.config.limits.max_age_s)
         self._target = self._flange_target(np.array(mdl.HOME_P), np.array(mdl.DOWN_Q))
         d.qpos[self._flange_qadr] = self._target
         d.ctrl[:6] = self._target
@@ -203,7 +203,13 @@ class Cell(Robot):
         return self._last
 
     def send(self, cmd: RobotCommand) -> None:
-        self.set_target(cmd.p, cmd.q, cmd.wrench, cmd.stiffness)
+        """A command within the robot's limits (`limits.check_command`, else `CommandRefused` and nothing
+        changes); its target is then approached at most at the speed limits, its wrench and stiffness apply."""
+        check_command(cmd, self.t, self._accepted, self._last.pose, self._history, self.config.limits)
+        self._accepted = np.concatenate([cmd.p, cmd.q])
+        self._goal = self._accepted.copy()
+        self._new_goal = True
+        self._set_wrench_and_gains(cmd.wrench, cmd.stiffness)
         if cmd.gripper is not None:
             self.set_gripper(cmd.gripper)
 
@@ -225,8 +231,15 @@ class Cell(Robot):
     # ----- commands ----------------------------------------------------------------------------------------
     def set_target(self, p: np.ndarray, q: np.ndarray, wrench: np.ndarray | None = None,
                    stiffness: np.ndarray | None = None) -> None:
-        """Tool-centre target pose (base frame), optional feed-forward wrench at the TCP and stiffness."""
-        self._target = self._flange_target(np.asarray(p, float), np.asarray(q, float))
+        """Tool-centre target pose (base frame), optional feed-forward wrench at the TCP and stiffness, as the
+        teacher's hand sets it: at once, without the limits of `send`."""
+        p, q = np.asarray(p, float), np.asarray(q, float)
+        self._accepted = self._ref = np.concatenate([p, q])
+        self._goal = None
+        self._target = self._flange_target(p, q)
+        self._set_wrench_and_gains(wrench, stiffness)
+
+    def _set_wrench_and_gains(self, wrench: np.ndarray | None, stiffness: np.ndarray | None) -> None:
         self._wrench = np.zeros(6) if wrench is None else np.asarray(wrench, float)
         k = np.array(self.config.stiffness, float) if stiffness is None else np.asarray(stiffness, float)
         if not np.array_equal(k, self._stiffness):
@@ -256,9 +269,14 @@ class Cell(Robot):
 
     # ----- stepping ----------------------------------------------------------------------------------------
     def step(self, n: int) -> Samples:
-        """Advance n physics steps (2 ms each), moving the flange target linearly to the latest target."""
+        """Advance n physics steps (2 ms each), moving the flange target linearly to the latest target (a
+        commanded one: as far along its ramp, `follow_for`, as these n steps go)."""
         m, d = self._model()
         c = self.config
+        if self._goal is not None:
+            if self._new_goal:
+                self.follow_for(n)
+            self._advance_ramp(n * m.opt.timestep)
         ctrl = np.empty((n, 8))
         steps = np.arange(1, n + 1)
         ctrl[:, :6] = d.ctrl[:6] + (steps / n)[:, None] * (self._target - d.ctrl[:6])
@@ -285,6 +303,7 @@ class Cell(Robot):
         pose[pose[:, 4] < 0, 3:] *= -1  # one hemisphere: the tool points down, so qx stays positive
         self._update_gripper()
         self._last = RobotSample(float(t[-1]), ft[-1], pose[-1], self.width, self._status)
+        self._history.add(float(t[-1]), pose[-1].copy())
         width = np.clip(raw[:, 13:15].sum(1) / (2 * mdl.FINGER_TRAVEL), 0.0, 1.0)
         return Samples(t, ft, pose, width, ncon)
 
@@ -377,6 +396,31 @@ class Cell(Robot):
                 return True
             body = self.m.body_parentid[body]
         return False
+
+    def follow_for(self, n: int) -> None:
+        """The next n physics steps are one control period (the time until the next `robot/cmd` can act): a
+        newly accepted target is reached at a steady speed over that period (at least `MIN_RAMP_S`), or
+        later where the speed limits need it (counted as a clamp)."""
+        if self._goal is None or not self._new_goal:
+            return
+        self._new_goal = False
+        self._ramp_from = self._ref
+        g = self._goal
+        self._ramp_s, clamped = ramp_duration(self._ref[:3], self._ref[3:], g[:3], g[3:],
+                                              max(n * mdl.TIMESTEP, MIN_RAMP_S), self.config.limits)
+        self._ramp_done_s = 0.0
+        if clamped:
+            self.counters[SPEED_CLAMPS] += 1
+
+    def _advance_ramp(self, dt: float) -> None:
+        """Move the internal target dt s further along its ramp to the commanded goal."""
+        self._ramp_done_s += dt
+        u = min(1.0, self._ramp_done_s / self._ramp_s)
+        a, g = self._ramp_from, self._goal
+        self._ref = g if u >= 1.0 else np.concatenate([a[:3] + u * (g[:3] - a[:3]), slerp(a[3:], g[3:], u)])
+        self._target = self._flange_target(self._ref[:3], self._ref[3:])
+        if u >= 1.0:
+            self._goal = None
 
     def _set_gains(self, k: np.ndarray) -> None:
         m = self.m

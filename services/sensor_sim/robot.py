@@ -2,7 +2,9 @@
 
 It follows LeRobot's `Robot` (connect / read / send / disconnect) and reachy_mini's split between one
 abstract backend and its simulated and real implementations. Payload formats are the contract's
-(ARCHITECTURE.md section 3); nothing here knows of Zenoh.
+(ARCHITECTURE.md section 3); nothing here knows of Zenoh. `send` enforces the robot's own limits
+(`limits.CommandLimits`, docs/robot-side-limits.md): whoever sends a command, the robot refuses what is
+outside them and holds its last accepted target.
 """
 
 from __future__ import annotations
@@ -14,6 +16,18 @@ from typing import Any
 import numpy as np
 
 
+class CommandError(ValueError):
+    """A robot command that cannot be executed (malformed, out of range, outside the workspace)."""
+
+
+class CommandRefused(CommandError):
+    """A command the robot does not follow; `reason` names the limit (a health counter's last part)."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
 @dataclass(frozen=True)
 class RobotCommand:
     """A 6-D impedance target for the tool-centre point, base frame (the `robot/cmd` payload, parsed)."""
@@ -23,6 +37,7 @@ class RobotCommand:
     wrench: np.ndarray | None = None  # (6,) feed-forward [fx, fy, fz, tx, ty, tz] the robot applies at the TCP
     stiffness: np.ndarray | None = None  # (6,) [kx, ky, kz] N/m, [krx, kry, krz] Nm/rad
     gripper: str | None = None  # "open" / "close"
+    t: float | None = None  # s, robot time of the newest sample its sender had seen (None: not checked)
 
 
 @dataclass(frozen=True)
@@ -57,7 +72,10 @@ class Robot(ABC):
 
     @abstractmethod
     def send(self, cmd: RobotCommand) -> None:
-        """Set the impedance target (and the gripper, if the command names it)."""
+        """Set the impedance target (and the gripper, if the command names it), within the robot's limits.
+
+        Raises `CommandRefused` for a command outside them (stale, a jump, too much force or stiffness);
+        the robot then keeps following its last accepted target, at most at its speed limit."""
 
     @property
     @abstractmethod

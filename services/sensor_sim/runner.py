@@ -3,7 +3,9 @@
 It owns a `Cell` and, during a demonstration, a `Teacher`; `step(n)` advances the physics by n steps of
 2 ms and returns the contract messages to publish, in time order: `robot/ft` (500 Hz), `robot/pose`
 (250 Hz), `robot/gripper` (100 Hz), `robot/tool` (on change), `teach/pedal`, `teach/state` (on change and
-at 1 Hz), `sim/truth` (when a skill ends). Every payload passes `shared.schema.validate`.
+at 1 Hz), `sim/truth` (when a skill ends). Every payload passes `shared.schema.validate`. `apply_cmd` executes a
+`robot/cmd` within the robot's limits (`limits`; refused and clamped ones are counted in `counters`); the
+commands applied before a `step(n)` act over all of its n steps, the control period.
 
 Ground truth (`TruthTracker`) is decided physically: a gripper skill spans the fingers' motion (status 0);
 a contact skill starts at the first contact between robot and environment, dated to the physics step
@@ -15,6 +17,7 @@ left in its hole, an object pushed onto the table), where the gripper starts to 
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -22,7 +25,9 @@ from typing import Any
 import numpy as np
 
 from services.sensor_sim import model as mdl
-from services.sensor_sim.cell import DEFAULT_CONFIG, Cell, CellConfig, CommandError, Samples, parse_cmd
+from services.sensor_sim.cell import DEFAULT_CONFIG, SPEED_CLAMPS, Cell, CellConfig, Samples, parse_cmd
+from services.sensor_sim.limits import ThrottledLog
+from services.sensor_sim.robot import CommandRefused
 from services.sensor_sim.scenarios import SCENARIOS
 from services.sensor_sim.scenarios import scenario as get_scenario
 from services.sensor_sim.teacher import PROFILES, TICK, Observation, Step, Teacher, TeacherKnobs, profile
@@ -181,11 +186,17 @@ class CellRunner:
     """The simulator's loop: a cell, optionally a teacher demonstrating, and the messages they produce."""
 
     def __init__(self, config: CellConfig = DEFAULT_CONFIG, seed: int = 0, streams_as_arrays: bool = False,
-                 run_id: str = "") -> None:
+                 run_id: str = "", counters: Counter[str] | None = None) -> None:
         self.config = config
+        #: `robot/cmd` refused (`refused.robot/cmd.<reason>`) and clamped (`clamped.robot/cmd.speed`), over all
+        #: the cells of this runner (the live service passes its health counters)
+        self.counters: Counter[str] = Counter() if counters is None else counters
+        self.last_refusal = ""
+        self._limit_log = ThrottledLog(log)
+        self._clamps_logged = self.counters[SPEED_CLAMPS]
         #: with `streams_as_arrays`, the robot streams go here instead of into `step`'s messages
         self.streams: StreamArrays | None = StreamArrays() if streams_as_arrays else None
-        self.cell = Cell(mdl.Layout(), mdl.TOOLS[0], seed=seed, config=config)
+        self.cell = Cell(mdl.Layout(), mdl.TOOLS[0], seed=seed, config=config, counters=self.counters)
         self.cell.connect()
         self.teacher: Teacher | None = None
         self.info: DemoInfo | None = None
@@ -236,7 +247,8 @@ class CellRunner:
         scenario = name
         if self.recording:
             self._pending += self._set_recording(False)
-        self.cell = Cell(layout, tool_spec, seed=int(rng.integers(2**31)), config=self.config, t0=self.t)
+        self.cell = Cell(layout, tool_spec, seed=int(rng.integers(2**31)), config=self.config, t0=self.t,
+                         counters=self.counters)
         self.cell.connect()
         self._ncon_t, self._ncon_before = [], int(self.cell.d.ncon)
         self._last_tool = None
@@ -251,11 +263,18 @@ class CellRunner:
         return self.info
 
     def apply_cmd(self, msg: Mapping[str, Any]) -> None:
-        """Execute a `robot/cmd` payload; raises `CommandError` (a ValueError) on bad input, state unchanged."""
-        cmd = parse_cmd(msg, self.config)
-        if self.teacher is not None and not self.teacher.done:
-            raise CommandError("robot/cmd refused: the simulated teacher is guiding the robot")
-        self.cell.send(cmd)
+        """Execute a `robot/cmd` payload within the robot's limits; raises `CommandRefused` (a ValueError)
+        otherwise, counted and logged (at most once a second per reason), the robot's state unchanged."""
+        try:
+            cmd = parse_cmd(msg)
+            if self.teacher is not None and not self.teacher.done:
+                raise CommandRefused("teaching", "robot/cmd refused: the simulated teacher is guiding the robot")
+            self.cell.send(cmd)
+        except CommandRefused as e:
+            self.counters[f"refused.robot/cmd.{e.reason}"] += 1
+            self.last_refusal = str(e)
+            self._limit_log.warning(f"refused {e.reason}", str(e))
+            raise
 
     def press_pedal(self, pedal: str) -> list[Message]:
         """A pedal pressed by a real person (`intap teach start|stop`); returns the messages it causes."""
@@ -273,6 +292,7 @@ class CellRunner:
     def step(self, n: int) -> list[Message]:
         """Advance n physics steps (2 ms each); the messages produced, in time order."""
         out, self._pending = self._pending, []
+        self.cell.follow_for(n)  # the commands applied before this step act over all of it
         remaining = n
         while remaining > 0:
             k = min(remaining, STEPS_PER_TICK - self._steps % STEPS_PER_TICK)
@@ -282,6 +302,11 @@ class CellRunner:
             remaining -= k
             if self._steps % STEPS_PER_TICK == 0:
                 self._tick(out)
+        if self.counters[SPEED_CLAMPS] > self._clamps_logged:
+            self._clamps_logged = self.counters[SPEED_CLAMPS]
+            self._limit_log.warning("clamped speed", f"robot/cmd: a target followed at the speed limits "
+                                    f"({self.config.limits.max_speed:g} m/s, {self.config.limits.max_angular_speed:g} "
+                                    f"rad/s), slower than sent ({self._clamps_logged} commands in all)")
         return out
 
     def run_demo(self) -> list[Message]:

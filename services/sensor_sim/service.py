@@ -1,7 +1,8 @@
 """`intap sim`: the simulated teaching cell as a live Zenoh service (thin wiring around `CellRunner`).
 
 Steps the physics in (a multiple of) real time on the service's tick, publishes what the runner
-produces (`robot/*`, `teach/*`, `sim/truth`), executes `robot/cmd` impedance targets, takes pedal presses
+produces (`robot/*`, `teach/*`, `sim/truth`), executes `robot/cmd` impedance targets within the robot's own
+limits (docs/robot-side-limits.md: refusals and clamps in the health counters), takes pedal presses
 from people (`teach/pedal`), and answers `sim/teacher` by letting the simulated person demonstrate a
 scenario — the reply comes when the demonstration is over (`calibrate`: the tool calibration motion, no
 demonstration; a `tool` parameter names the tool of the new cell). With `--no-tool-info` the cell does
@@ -14,12 +15,13 @@ import argparse
 import re
 import secrets
 import time
-from dataclasses import fields, replace
+from dataclasses import asdict, fields, replace
 from typing import Any
 
 import numpy as np
 
 from services.sensor_sim import model as mdl
+from services.sensor_sim.cell import DEFAULT_CONFIG
 from services.sensor_sim.runner import CellRunner
 from services.sensor_sim.scenarios import CALIBRATE, SCENARIOS
 from services.sensor_sim.teacher import TICK, TeacherKnobs
@@ -72,6 +74,9 @@ class SimService(Service):
         self._teacher_reply: Responder | None = None
         self._demo_start = 0.0
         self._truth: list[dict[str, Any]] = []
+        # a command's latency is wall time: at `speed` x real time it takes `speed` x as much robot time
+        self.config = replace(DEFAULT_CONFIG, limits=DEFAULT_CONFIG.limits.scaled_for(speed))
+        self._cmd_age = (0.0, 0.0)  # s of robot time: (the age of the latest robot/cmd followed, the largest)
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -100,26 +105,30 @@ class SimService(Service):
                 for i, ns in enumerate(names)]
 
     def setup(self) -> None:
-        self.runner = CellRunner(seed=self.seed, run_id=secrets.token_hex(3))
+        self.runner = CellRunner(self.config, seed=self.seed, run_id=secrets.token_hex(3), counters=self.counters)
         self._wall0, self._sim0 = time.monotonic(), self.runner.t
         self._last_tool_t = -1e9
         self.subscribe(keys.ROBOT_CMD, self._on_cmd)
         self.subscribe(keys.TEACH_PEDAL, self._on_pedal, remote_only=True)
-        self.queryable(keys.SIM_TEACHER, self._on_teacher, deferred=True)
+        self.queryable(keys.SIM_TEACHER, self._on_teacher, deferred=True, acts=True)
 
     def health_details(self) -> dict[str, Any]:
         r = self.runner
         return {"sim_time": r.t if r else 0.0, "speed": self.speed, "recording": bool(r and r.recording),
-                "demo_id": r.demo_id if r else "", "teaching": self._teacher_reply is not None}
+                "demo_id": r.demo_id if r else "", "teaching": self._teacher_reply is not None,
+                "cmd_limits": asdict(self.config.limits), "cmd_age_s": {"last": self._cmd_age[0],
+                                                                        "max": self._cmd_age[1]},
+                "last_refusal": r.last_refusal if r else ""}
 
     # ---- inputs ----------------------------------------------------------------------------------------
     def _on_cmd(self, msg: dict[str, Any]) -> None:
         msg.pop("_key", None)
         try:
             self.runner.apply_cmd(msg)
-        except ValueError as e:
-            self.counters["rejected.robot/cmd.range"] += 1
-            self.log.warning("%s", e)
+        except ValueError:
+            return  # refused: counted (refused.robot/cmd.<reason>) and logged by the runner; the robot holds
+        age = round(self.runner.t - msg["t"], 6)
+        self._cmd_age = (age, max(age, self._cmd_age[1]))
 
     def _on_pedal(self, msg: dict[str, Any]) -> None:
         self._publish_all(self.runner.press_pedal(msg["pedal"]))
@@ -132,8 +141,6 @@ class SimService(Service):
             raise QueryError("unknown_scenario", f"unknown scenario {scenario!r}; expected one of: "
                              f"{', '.join([*SCENARIOS, CALIBRATE.name])}")
         seed = args.pop("seed", 0)
-        if isinstance(seed, str) and seed.isdigit():
-            seed = int(seed)
         teacher = args.pop("teacher", None)
         tool = args.pop("tool", None)
         names = [f.name for f in fields(TeacherKnobs)]
@@ -144,8 +151,6 @@ class SimService(Service):
         try:
             knobs = TeacherKnobs(**args) if args else None
             if scenario == CALIBRATE.name:
-                if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**32:
-                    raise ValueError(f"seed must be an integer in [0, 2**32), got {seed!r}")
                 rng = np.random.default_rng([seed, len(SCENARIOS)])
                 layout, plan = CALIBRATE.build(rng)
                 info = self.runner.start_plan(plan, layout, seed, knobs, teacher, CALIBRATE.name, rng, tool)

@@ -1,8 +1,10 @@
 """`intap tool-estimator`: knowing the tool without being told, as a Zenoh service around `LiveToolEstimator`.
 
-Listens to `robot/ft`, `robot/pose`, `robot/gripper` and `teach/state`; publishes the estimated tool on
-`robot/tool` (`source: "estimated"`, with `mass_std`, `com_std` and `t`, the time from which the payload
-holds) whenever a payload is known well enough or changed, and again every second for late joiners.
+Listens to `robot/ft`, `robot/pose`, `robot/gripper` (judged by their times, `shared.clock`: an outlier is
+rejected and counted, a restart of the robot's clock starts the estimate afresh) and `teach/state`; publishes
+the estimated tool on `robot/tool` (`source: "estimated"`, with `mass_std`, `com_std` and `t`, the time from
+which the payload holds) whenever a payload is known well enough or changed, and again every second for late
+joiners.
 
 Two publishers on `robot/tool`: with `--publish auto` (default) the service publishes only while nobody
 else announces a tool; when the cell announces its own (any `robot/tool` without `source: "estimated"`
@@ -12,7 +14,7 @@ it only listens (a cell re-announces its tool at least that often). `--publish a
 
 Queryables (namespace-relative):
 - `tool/current` `{}` -> the current estimate, its recognition, the calibration state, the mode;
-- `tool/calibrate` `{timeout_s?: 60}` -> answered when the calibration motion has determined the tool and
+- `tool/calibrate` `{timeout_s?: 60 (0.1..600)}` -> answered when the calibration motion has determined the tool and
   the sensor bias from still poses alone (`{name, mass, com, mass_std, com_std, bias, bias_std, ...}`),
   or an error `not_identifiable` saying what is missing; the person (or the simulated one, scenario
   `calibrate`) holds the tool still in a few orientations tilted in two directions meanwhile;
@@ -37,7 +39,6 @@ from shared.session import SessionSettings, settings_from_args
 ANNOUNCED_GRACE_S = 3.0
 #: the estimate is announced again this often (s, wall time), for late joiners
 REANNOUNCE_S = 1.0
-MAX_CALIBRATION_S = 600.0
 
 
 class ToolEstimatorService(Service):
@@ -75,15 +76,15 @@ class ToolEstimatorService(Service):
 
     def setup(self) -> None:
         self._up_since = time.monotonic()
-        self.subscribe(keys.ROBOT_FT, self._on_ft)
-        self.subscribe(keys.ROBOT_POSE, self._on_pose)
+        self.subscribe(keys.ROBOT_FT, self._on_ft, time_checked=True)
+        self.subscribe(keys.ROBOT_POSE, self._on_pose, time_checked=True)
         if self.estimator.config.gripper:
-            self.subscribe(keys.ROBOT_GRIPPER, self._on_gripper)
+            self.subscribe(keys.ROBOT_GRIPPER, self._on_gripper, time_checked=True)
         self.subscribe(keys.TEACH_STATE, self._on_state)
         self.subscribe(keys.ROBOT_TOOL, self._on_tool, remote_only=True)
         self.queryable(keys.TOOL_CURRENT, lambda args, key: self._state())
-        self.queryable(keys.TOOL_CALIBRATE, self._on_calibrate, deferred=True)
-        self.queryable(keys.TOOL_NAME, self._on_name)
+        self.queryable(keys.TOOL_CALIBRATE, self._on_calibrate, deferred=True, acts=True)
+        self.queryable(keys.TOOL_NAME, self._on_name, acts=True)
 
     # ---- inputs ------------------------------------------------------------------------------------------
     def _on_ft(self, msg: dict[str, Any]) -> None:
@@ -94,6 +95,14 @@ class ToolEstimatorService(Service):
 
     def _on_gripper(self, msg: dict[str, Any]) -> None:
         self.estimator.push_gripper(msg["t"], msg["width"], msg["status"])
+
+    def on_clock_restart(self) -> None:
+        """The estimate and its windows are of the old time line: start afresh (the registry stays)."""
+        old = self.estimator
+        self.estimator = LiveToolEstimator(old.registry, old.registry_path, old.config, old.bias_prior)
+        if self._calibrating is not None:
+            self._calibrating[0].fail("restarted", "the robot's clock restarted during the calibration: start it again")
+            self._calibrating = None
 
     def _on_state(self, msg: dict[str, Any]) -> None:
         self.estimator.set_recording(bool(msg["recording"]), float(msg["t"]))
@@ -108,20 +117,15 @@ class ToolEstimatorService(Service):
     def _on_calibrate(self, args: dict[str, Any], key: str, responder: Responder) -> None:
         if self._calibrating is not None:
             raise QueryError("busy", "a calibration is already under way")
-        try:
-            timeout = float(args.get("timeout_s", 60.0))
-        except (TypeError, ValueError):
-            raise QueryError("bad_request", f"timeout_s must be a number, got {args.get('timeout_s')!r}") from None
-        if not 0 < timeout <= MAX_CALIBRATION_S:
-            raise QueryError("bad_request", f"timeout_s must be in (0, {MAX_CALIBRATION_S:g}], got {timeout:g}")
+        timeout = args.get("timeout_s", 60.0)  # in [0.1, 600] s (schema.QUERY_ARGS)
         self.estimator.start_calibration()
         self._calibrating = (responder, time.monotonic() + timeout)
         self.log.info("calibration started: hold the tool still in a few orientations, tilted in two directions")
 
     def _on_name(self, args: dict[str, Any], key: str) -> dict[str, Any]:
-        name = args.get("name")
-        if not isinstance(name, str) or not name.strip():
-            raise QueryError("bad_request", "tool/name needs {name: text}")
+        name = args["name"]
+        if not name.strip():
+            raise QueryError("bad_request", "tool/name needs a name that is not blank")
         try:
             msg = self.estimator.name_current(name)
         except ValueError as e:

@@ -451,6 +451,14 @@ class ViewerBridge:
         if len(self._grip_t) >= self.max_rows:
             self.flush()
 
+    def new_time_line(self) -> None:
+        """The robot's clock restarted: what is buffered goes out first; the path and `now` start afresh."""
+        self.flush()
+        self.now = 0.0
+        self._path_t.clear()
+        self._path_p.clear()
+        self._path_logged_at = -np.inf
+
     def _on_tool(self, m: dict[str, Any]) -> None:
         self.flush()  # samples before the announcement are compensated with the tool before it
         self.tool = dict(m)

@@ -23,7 +23,7 @@ from shared.session import SessionSettings, settings_from_args
 
 #: how long the viewer waits at start for the list of open questions (no store: no list, no wait)
 QUESTIONS_TIMEOUT_S = 2.0
-#: the streams whose times must increase (the contract rejects out-of-order samples)
+#: the streams judged by their times (`shared.clock`: out-of-order and far-off samples rejected)
 TIME_CHECKED = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.TEACH_STATE, keys.EXECUTOR_STATUS)
 
 
@@ -106,6 +106,9 @@ class ViewerService(Service):
         msg.pop("_key", None)
         self.bridge.handle(key, msg)
         self._busy_s += time.perf_counter() - t0
+
+    def on_clock_restart(self) -> None:
+        self.bridge.new_time_line()
 
     def on_tick(self) -> None:
         t0 = time.perf_counter()

@@ -5,6 +5,11 @@
 
 const $ = (id) => document.getElementById(id);
 const MODE_NAMES = { menu: "MENU", teach: "TEACHING", execute: "RUNNING", edit: "EDITING" };
+// the badge in execute mode says what the robot is doing now, not only that the page is in that mode
+const RUN_NAMES = { learning: "STARTING", running: "RUNNING", done: "FINISHED", error: "ERROR", idle: "STOPPED" };
+// the main button ignores taps for this long after it changed to anything but STOP: a tap aimed at STOP that
+// lands just after the run ended must not start it again (a change to STOP takes effect at once)
+const CHANGE_GUARD_MS = 1500;
 const STAGE_WORDS = {
   predicting: "recognising…", preliminary: "may still change", final: "final", executing: "robot is doing this",
 };
@@ -25,6 +30,12 @@ let exited = false;
 let panelKey = "";
 let retryMs = 500;
 const sim = { scenario: null, seed: 0, forceful: false };
+// what the main button shows: its action (pedal / stop / play), and until when taps are ignored after a change
+const mainButton = { action: null, guardUntil: 0, timer: null };
+let pressedAction = null; // the action the main button showed when the finger came down on it
+// the executor's state when the service answered PLAY, until it changes: the run is starting (its first status
+// comes after the answer), so the page does not show the last run's end meanwhile
+let startingFrom = null;
 
 // ---- small helpers ------------------------------------------------------------------------------------
 function el(tag, props = {}, children = []) {
@@ -45,7 +56,11 @@ function makeId() {
 }
 function skillName(label) { return cfg.names[label] || label; }
 function nodeName(i) { return st && st.nodes[i] ? st.nodes[i].name : "?"; }
-function busy() { return st && (st.recording || st.teaching || st.executor.state === "running"); }
+function runActive() {
+  return Boolean(st) && (startingFrom !== null || st.executor.state === "running" || st.executor.state === "learning");
+}
+function busy() { return st && (st.recording || st.teaching || runActive()); }
+function sentence(t) { return t ? t[0].toUpperCase() + t.slice(1) : t; }
 function plural(n, word) { return `${n} ${word}${n === 1 ? "" : "s"}`; }
 
 function toast(message, opts = {}) {
@@ -108,7 +123,8 @@ function onState(s) {
   if (!s.recording && wasRecording && mode === "teach") recorded = true;
   wasRecording = s.recording;
   if (s.teaching) mode = "teach";
-  if (s.executor.state === "running") mode = "execute";
+  if (startingFrom !== null && JSON.stringify(s.executor) !== startingFrom) startingFrom = null;
+  if (s.executor.state === "running" || s.executor.state === "learning") mode = "execute";
   if (selected !== null && selected >= s.stored) selected = null;
   render();
 }
@@ -164,16 +180,44 @@ function skillDialog(title, current, onPick) {
 }
 
 // ---- the main menu ---------------------------------------------------------------------------------------
-function onPlay() {
+function mainAction() {
+  // what the main button does now: it is drawn from this, and a tap does what was drawn
+  if (mode === "teach") return "pedal";
+  if (runActive()) return "stop";
+  return "play";
+}
+function onMainPress() { pressedAction = mainButton.action; }
+function onMainRelease() { setTimeout(() => { pressedAction = null; }, 0); } // after the click it ends
+function onMainClick() {
+  // the action the button showed when the finger came down, not whatever the state is by the time it is lifted:
+  // a STOP only ever stops, and a press that saw the button change under it does nothing else
+  const shown = mainButton.action;
+  const pressed = pressedAction === null ? shown : pressedAction;
+  pressedAction = null;
   if (!st) return;
-  if (mode === "teach") { send("pedal"); return; }
-  if (st.executor.state === "running") { send("stop", {}, () => toast("Stopping the robot.")); return; }
+  if (pressed === "stop" || shown === "stop") { stopRobot(); return; }
+  if (pressed !== shown || performance.now() < mainButton.guardUntil) return;
+  if (shown === "pedal") { send("pedal"); return; }
   if (st.nodes.length === 0) { mode = "teach"; recorded = false; render(); return; }
   play(selected);
 }
+function stopRobot() { send("stop", {}, () => toast("Stopping the robot.")); }
 function play(from) {
   if (st.stored === 0) { toast("The demonstration is still being stored. Wait a moment.", { error: true }); return; }
-  send("play", { rev: st.rev, from_index: from }, () => { mode = "execute"; selected = null; render(); });
+  const go = () => send("play", { rev: st.rev, from_index: from }, () => {
+    mode = "execute";
+    selected = null;
+    startingFrom = JSON.stringify(st.executor);
+    render();
+  });
+  if (st.executor.state !== "error") { go(); return; }
+  // the last run failed: starting again is a decision of its own, with what went wrong in view
+  const at = from === null ? 0 : from;
+  dialog("Run the task again?", [
+    el("div", { className: "run-error", text: sentence(st.executor.message) || "The last run stopped with an error." }),
+    el("div", { text: `The robot will start from skill ${at + 1} “${nodeName(at)}”.` })],
+  [cancelButton(), el("button", { className: "act primary", id: "confirm-run", text: `▶ RUN FROM SKILL ${at + 1}`,
+    onclick: () => { closeDialog(); go(); } })]);
 }
 function onReload() {
   send("reload", { id: makeId() }, (r) => {
@@ -246,7 +290,7 @@ function onAnswer(q, choice) {
   }, done);
 }
 function questionCard(q) {
-  const locked = answering.has(q.id) || (st.executor.state === "running");
+  const locked = answering.has(q.id) || runActive();
   const choices = q.choices.map((c) => {
     const b = el("button", { className: "choice", "data-choice": c.choice, onclick: () => onAnswer(q, c.choice) },
       [el("span", { className: "choice-name", text: c.name })]);
@@ -274,7 +318,9 @@ function questionHint() {
 // ---- drawing ---------------------------------------------------------------------------------------------
 function render() {
   document.body.dataset.mode = mode;
-  $("mode-badge").textContent = MODE_NAMES[mode];
+  document.body.dataset.run = startingFrom !== null ? "learning" : st ? st.executor.state : "";
+  const run = startingFrom !== null ? "learning" : st && st.executor.state;
+  $("mode-badge").textContent = mode === "execute" && st ? RUN_NAMES[run] : MODE_NAMES[mode];
   $("rec-badge").hidden = !(st && st.recording);
   renderMenu();
   renderWarnings();
@@ -285,16 +331,28 @@ function render() {
 
 function renderMenu() {
   const play = $("btn-play");
+  const action = mainAction();
   let text = "PLAY", icon = "M7 4l13 8-13 8z", cls = "";
-  if (mode === "teach") {
+  if (action === "pedal") {
     cls = "record";
     if (st && st.recording) { text = "STOP REC"; icon = "M6 6h12v12H6z"; } else { text = "RECORD"; icon = "M12 4a8 8 0 1 0 0 16a8 8 0 1 0 0-16z"; }
-  } else if (st && st.executor.state === "running") { text = "STOP"; icon = "M6 6h12v12H6z"; cls = "stop"; }
+  } else if (action === "stop") { text = "STOP"; icon = "M6 6h12v12H6z"; cls = "stop"; }
+  if (action !== mainButton.action) {
+    if (mainButton.action !== null && action !== "stop") {
+      mainButton.guardUntil = performance.now() + CHANGE_GUARD_MS;
+      clearTimeout(mainButton.timer);
+      mainButton.timer = setTimeout(renderMenu, CHANGE_GUARD_MS + 20);
+    }
+    if (action === "stop") mainButton.guardUntil = 0;
+    mainButton.action = action;
+  }
   $("play-text").textContent = text;
   $("play-icon").setAttribute("d", icon);
   play.className = "tool " + cls;
+  play.dataset.action = action;
   play.setAttribute("aria-label", text.toLowerCase());
-  play.disabled = !st || Boolean(st.teaching);
+  const guarded = performance.now() < mainButton.guardUntil;
+  play.disabled = !st || Boolean(st.teaching) || guarded;
   $("btn-edit").classList.toggle("on", mode === "edit");
   $("btn-edit").disabled = !st || busy() || st.rev === null;
   $("btn-reload").disabled = !st || busy();
@@ -310,12 +368,24 @@ function renderWarnings() {
     if (mode === "teach" && !sv.segmenter) w.push("Skill recognition is not running: a demonstration will not show up as skills.");
     if ((mode === "execute" || (mode === "menu" && st.stored > 0)) && !sv.executor) w.push("The robot program runner is not running: the robot cannot execute the task.");
     if (st.demo_warnings) for (const t of st.demo_warnings.warnings) w.push("The last demonstration: " + t);
+    // out of execute mode (the person went to the menu, or opened the page after the run failed) the error
+    // stays in view until the next run
+    if (st.executor.state === "error" && mode !== "execute") {
+      w.push("The last run stopped: " + (sentence(st.executor.message) || "something went wrong."));
+    }
   }
-  $("warnings").replaceChildren(...w.map((t) => el("div", { text: "⚠ " + t })));
+  const notes = w.map((t) => el("div", { text: "⚠ " + t }));
+  if (st && st.run_warnings.length) {
+    // what the robot does differently from what was taught (e.g. a force held to a limit): during and after the run
+    const head = runActive() ? "The robot does this differently from what was taught:" : "The last run differed from what was taught:";
+    notes.push(el("div", { className: "run-warnings", role: "note" }, [el("strong", { text: "⚠ " + head }),
+      el("ul", {}, st.run_warnings.map((t) => el("li", { text: sentence(t) })))]));
+  }
+  $("warnings").replaceChildren(...notes);
 }
 
 function panelParts() {
-  // -> [headline, explanation, [buttons]] for the current mode
+  // -> [headline, explanation, [buttons], style] for the current mode (style "error": what went wrong, in red)
   if (!st) return ["Connecting to the robot cell…", "", []];
   const ex = st.executor;
   const n = st.stored;
@@ -338,17 +408,21 @@ function panelParts() {
   }
   if (mode === "execute") {
     const menu = el("button", { className: "act", text: "MENU", onclick: () => { mode = "menu"; render(); } });
+    const stop = el("button", { className: "act danger", id: "stop-run", text: "■ STOP", onclick: stopRobot });
+    if (startingFrom !== null) return ["Starting the robot…", "Tap STOP to cancel.", [stop, menu]];
     if (ex.state === "running") {
-      return [`The robot is doing skill ${ex.skill_index + 1} of ${n}: ${nodeName(ex.skill_index)}.`, "Tap STOP to stop the robot.",
-        [el("button", { className: "act danger", id: "stop-run", text: "■ STOP", onclick: () => send("stop") })]];
+      return [`The robot is doing skill ${ex.skill_index + 1} of ${n}: ${nodeName(ex.skill_index)}.`, "Tap STOP to stop the robot.", [stop]];
     }
     if (ex.state === "done") {
       return ["Finished.", "The robot stays where the last skill ended. You can teach more from here.", [
         el("button", { className: "act record", text: "● TEACH MORE", onclick: () => { mode = "teach"; recorded = false; render(); } }), menu]];
     }
-    if (ex.state === "error") return ["The robot stopped.", ex.message || "Something went wrong while executing.", [menu]];
-    if (ex.state === "learning") return ["The robot is learning the task…", "It starts when it has learned every skill.", [menu]];
-    if (ex.message) return ["The robot stopped.", ex.message, [menu]];
+    if (ex.state === "error") {
+      const at = ex.skill_index >= 0 ? ` during skill ${ex.skill_index + 1}` : "";
+      return [`The robot stopped${at}: something went wrong.`, sentence(ex.message) || "Something went wrong while executing.", [menu], "error"];
+    }
+    if (ex.state === "learning") return ["The robot is learning the task…", "It starts when it has learned every skill. Tap STOP to cancel.", [stop, menu]];
+    if (ex.message) return ["The robot stopped.", sentence(ex.message), [menu]];
     return ["Starting the robot…", "", [menu]];
   }
   if (mode === "edit") {
@@ -390,13 +464,15 @@ function simBox() {
 }
 
 function renderPanel() {
-  const [headline, text] = panelParts();
+  const [headline, text, , style = ""] = panelParts();
   const hint = questionHint();
-  const key = JSON.stringify([mode, headline, text, hint, recorded, st && st.scenarios.length, selected]);
+  const key = JSON.stringify([mode, headline, text, style, hint, recorded, st && st.scenarios.length, selected]);
   if (key === panelKey) return; // keep the person's open menus and inputs as they are
   panelKey = key;
   const [, , buttons] = panelParts();
-  $("panel-text").replaceChildren(el("span", { className: "big", text: headline }), text,
+  $("panel").className = style;
+  const said = style === "error" ? el("span", { className: "message", id: "run-message", text }) : text;
+  $("panel-text").replaceChildren(el("span", { className: "big", text: headline }), said,
     ...(hint ? [el("span", { className: "hint", text: hint })] : []));
   $("panel-actions").replaceChildren(...buttons);
 }
@@ -444,7 +520,7 @@ function renderGraph() {
 
 function onNode(node) {
   if (!node.stored) { toast("This skill is still being taught. Wait until the demonstration ends."); return; }
-  if (mode === "teach" || (mode === "execute" && st.executor.state === "running")) return;
+  if (mode === "teach" || (mode === "execute" && runActive())) return;
   if (mode === "execute") mode = "menu";
   selected = selected === node.index ? null : node.index;
   render();
@@ -462,7 +538,10 @@ async function start() {
   for (const [status, colour] of Object.entries(cfg.status_colours)) {
     document.documentElement.style.setProperty(`--${status}`, colour);
   }
-  $("btn-play").onclick = onPlay;
+  $("btn-play").addEventListener("pointerdown", onMainPress);
+  $("btn-play").addEventListener("pointerup", onMainRelease);
+  $("btn-play").addEventListener("pointercancel", () => { pressedAction = null; });
+  $("btn-play").onclick = onMainClick;
   $("btn-reload").onclick = onReload;
   $("btn-edit").onclick = onEdit;
   $("btn-delete").onclick = onDelete;
@@ -483,6 +562,7 @@ async function start() {
 window.intap = {
   get state() { return st; },
   get mode() { return mode; },
+  get mainButton() { return { action: mainButton.action, guarded: performance.now() < mainButton.guardUntil }; },
   sendRaw(text) { ws.send(text); },
 };
 start();
