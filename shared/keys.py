@@ -32,6 +32,9 @@ SERVICE = "service"  # service/<name> liveliness, service/<name>/health queryabl
 #: operator/<id> liveliness: the client (intap run, the page) that commands a run holds it; when it goes, the
 #: robot holds (the dead-man of ARCHITECTURE.md section 9)
 OPERATOR = "operator"
+#: teach/samples/<service> queryable: the raw samples a service holds of the demonstration in progress (the store,
+#: the segmenter), for a service that joined it late (shared.demo_samples)
+TEACH_SAMPLES = "teach/samples"
 
 #: the streams a recording holds, in the order they are written
 RECORDED_KEYS: tuple[str, ...] = (
@@ -58,6 +61,10 @@ def service_token(name: str) -> str:
 
 def service_health(name: str) -> str:
     return f"{SERVICE}/{name}/health"
+
+
+def teach_samples(service: str) -> str:
+    return f"{TEACH_SAMPLES}/{service}"
 
 
 def operator_token(operator_id: str) -> str:

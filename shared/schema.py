@@ -257,7 +257,8 @@ SCHEMAS: dict[str, Schema] = {
         },
     ),
     keys.TEACH_PEDAL: Schema({"t": TIME, "pedal": one_of("teach", "gripper")}),
-    keys.TEACH_STATE: Schema({"t": TIME, "recording": boolean, "demo_id": text()}),
+    # t_start: the robot time the demonstration began (a service that hears of it late knows what it missed)
+    keys.TEACH_STATE: Schema({"t": TIME, "recording": boolean, "demo_id": text()}, optional={"t_start": TIME}),
     # t_data: the robot time of the newest sample the segmenter had taken in (for latency measurements)
     keys.GRAPH_PRELIMINARY: Schema({"demo_id": text(), "rev": integer(0), "skills": SKILL_LIST},
                                    optional={"t_data": TIME}, max_bytes=GRAPH),
@@ -321,6 +322,7 @@ QUERY_ARGS: dict[str, Schema | Mapping[str, Schema]] = {
     keys.EXECUTOR_RUN: _query(optional={"from_index": _INDEX, "operator": key_chunk}),
     keys.EXECUTOR_STOP: _query(),
     keys.GRAPH_CURRENT: _query(),
+    keys.teach_samples("*"): _query({"demo_id": text(128)}),
     keys.GRAPH_QUESTIONS: _query(),
     keys.skill("*"): _query(optional={"rev": integer(0)}),
     keys.edit("*"): {

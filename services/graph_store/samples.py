@@ -9,6 +9,7 @@ by the column count); `samples_msg` is the list form of the `skills/<index>` rep
 
 from __future__ import annotations
 
+import math
 from array import array
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -16,13 +17,11 @@ from typing import Any
 import numpy as np
 
 from shared import keys
+from shared.demo_samples import COLUMNS, STREAMS, from_blobs, to_blobs
 from shared.recording import Recording
 
-#: array name -> columns per row (the times have one)
-COLUMNS: dict[str, int] = {"ft_t": 1, "ft": 6, "pose_t": 1, "pose": 7, "grip_t": 1, "grip": 2}
-#: the (times, values) pairs of a Recording
-STREAMS: tuple[tuple[str, str], ...] = (("ft_t", "ft"), ("pose_t", "pose"), ("grip_t", "grip"))
-_LE_F8 = np.dtype("<f8")
+__all__ = ["COLUMNS", "STREAMS", "DemoBuffer", "empty_samples", "from_blobs", "join_samples", "samples_msg",
+           "slice_samples", "to_blobs", "tool_at", "tool_info"]
 #: values per buffered row (time first) of each robot stream
 _WIDTH: dict[str, int] = {keys.ROBOT_FT: 7, keys.ROBOT_POSE: 8, keys.ROBOT_GRIPPER: 3}
 
@@ -47,6 +46,42 @@ class DemoBuffer:
         self.rows: dict[str, array[float]] = {k: array("d") for k in _WIDTH}  # flat rows [t, values...]
         self.seen: dict[str, float] = {}  # per stream: the latest time seen, kept or not
         self.tools: list[tuple[float, dict[str, Any]]] = [(t0, tool)] if tool is not None else []
+        #: the samples before this time are missing (nobody held them when this buffer joined late); None: none
+        self.missing_until: float | None = None
+
+    def first(self) -> float | None:
+        """The time of the earliest ft or pose sample held (None: none yet)."""
+        times = [min(self.rows[k][::_WIDTH[k]]) for k in (keys.ROBOT_FT, keys.ROBOT_POSE) if len(self.rows[k])]
+        return min(times) if times else None
+
+    def first_per_stream(self, default: float | None = None) -> dict[str, float]:
+        """Per times array name of a Recording (ft_t, pose_t, grip_t): the earliest sample held, else `default`
+        (where the demonstration was heard of: a stream's later samples are still on their way)."""
+        out = {}
+        for key, (tname, _) in zip(_WIDTH, STREAMS, strict=True):
+            rows = self.rows[key]
+            out[tname] = min(rows[::_WIDTH[key]]) if len(rows) else (math.inf if default is None else default)
+        return out
+
+    def add_earlier(self, rec: Recording) -> int:
+        """Take the samples of `rec` with t0 <= t (another service's copy of what this buffer missed, all
+        earlier than what it holds); returns how many. The rows need no order: `recording()` sorts them."""
+        n = 0
+        for key, (tname, vname) in zip(_WIDTH, STREAMS, strict=True):
+            t, v = getattr(rec, tname), getattr(rec, vname)
+            keep = t >= self.t0
+            if self.t1 is not None:
+                keep &= t <= self.t1
+            block = np.column_stack([t[keep], v[keep]]) if keep.any() else np.empty((0, _WIDTH[key]))
+            self.rows[key].extend(block.ravel().tolist())
+            if len(block):
+                self.seen[key] = max(self.seen.get(key, -math.inf), float(block[-1, 0]))
+            n += len(block)
+        for t, tool in rec.tools:
+            if not any(tt == t for tt, _ in self.tools):
+                self.tools.append((t, tool))
+        self.tools.sort(key=lambda e: e[0])
+        return n
 
     def close(self, t1: float) -> None:
         """The recording ended at `t1`: later samples are not part of it."""
@@ -141,19 +176,6 @@ def join_samples(parts: Sequence[Recording]) -> Recording:
         out[tname], out[vname] = np.concatenate(ts), np.concatenate(vs)
     tools = next((p.tools[:1] for p in parts if p.tools), [])
     return Recording(**out, tools=list(tools))
-
-
-def to_blobs(rec: Recording) -> dict[str, bytes]:
-    """Each array as raw float64 little-endian bytes."""
-    return {name: np.ascontiguousarray(getattr(rec, name), dtype=_LE_F8).tobytes() for name in COLUMNS}
-
-
-def from_blobs(blobs: Mapping[str, bytes], tool: dict[str, Any] | None) -> Recording:
-    arrays = {}
-    for name, cols in COLUMNS.items():
-        a = np.frombuffer(blobs[name], dtype=_LE_F8).astype(float)
-        arrays[name] = a if cols == 1 else a.reshape(-1, cols)
-    return Recording(**arrays, tools=[(0.0, tool)] if tool is not None else [])
 
 
 def samples_msg(rec: Recording | None) -> dict[str, Any]:

@@ -11,7 +11,10 @@ when `graph/final` for that demo arrives and the streams have passed its end, it
 with their slices of the samples. The robot streams are judged by their times (`shared.clock`: an outlier is
 rejected and counted); when the robot's clock restarts, the recent samples of the old time line are dropped
 and a recording open then ends at its last sample (the segmenter closes it the same way), so a demonstration
-started soon after the restart has its own samples. All logic is in `graph.py`, `store.py` and `samples.py`.
+started soon after the restart has its own samples. A store that hears of a demonstration late (it
+restarted in the middle of one) asks `teach/samples/*` (the segmenter) for the samples it missed
+(`shared.demo_samples`), and answers `teach/samples/graph-store` with what it buffers, for a segmenter that
+restarted. All logic is in `graph.py`, `store.py` and `samples.py`.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from services.graph_store import graph as g
 from services.graph_store import questions as qs
 from services.graph_store import samples as smp
 from services.graph_store.store import GraphStore
-from shared import keys
+from shared import demo_samples, keys
 from shared.service import QueryError, Service
 from shared.session import SessionSettings, settings_from_args
 
@@ -109,6 +112,7 @@ class GraphStoreService(Service):
         self.queryable(keys.edit("*"), self.query_edit, acts=True)
         self.queryable(keys.skill("*"), self.query_skill)
         self.queryable(keys.GRAPH_QUESTIONS, self.query_questions)
+        self.queryable(keys.teach_samples(self.name), self.query_samples)
         self.queryable(keys.answer("*"), self.query_answer, acts=True)
         self.publish(keys.GRAPH_CURRENT, self.store.current())
 
@@ -164,11 +168,14 @@ class GraphStoreService(Service):
                 if b.t1 is None:  # a recording whose end we missed ends here
                     b.close(t)
                     self.ended[other] = time.monotonic()
-            buf = self.buffers[demo] = smp.DemoBuffer(demo, t, self.tool, self.store_settings.max_samples,
+            t0 = msg.get("t_start", t)
+            buf = self.buffers[demo] = smp.DemoBuffer(demo, t0, self.tool, self.store_settings.max_samples,
                                                       self.time_line)
             for key, sample in self.preroll:
                 buf.offer(key, sample)
             self.log.info("buffering the samples of demonstration %s", demo)
+            if t - t0 > demo_samples.MISSED_S and demo_samples.missed(t0, buf.first()):
+                self._fill(buf, late=t)
         elif buf is not None and buf.t1 is None:
             buf.close(t)
             self.ended[demo] = time.monotonic()
@@ -204,9 +211,48 @@ class GraphStoreService(Service):
             self._append(msg, self.buffers.pop(demo, None))
             self.ended.pop(demo, None)
 
+    def _fill(self, buf: smp.DemoBuffer, late: float | None = None) -> None:
+        """Heard of demonstration `buf` late (this store restarted, or started after it began): the samples it
+        missed, asked of the services that buffer it (the segmenter); what nobody holds is logged and counted."""
+        first = buf.first_per_stream(default=late)
+        held, problems = demo_samples.fetch(self.session, buf.demo_id, not_from=self.name)
+        for p in problems:
+            self.log.warning("demonstration %s: asking for the samples missed: %s", buf.demo_id, p)
+        n = buf.add_earlier(demo_samples.before(held.rec, first)) if held is not None else 0
+        if n:
+            self.counters["demos_filled"] += 1
+            self.log.warning("demonstration %s began at t=%.3f s before this store heard of it: %d samples taken "
+                             "from %s", buf.demo_id, buf.t0, n, held.service)
+        start = buf.first()
+        if demo_samples.missed(buf.t0, start):
+            buf.missing_until = start if start is not None else late
+            self.counters["demos_missing_samples"] += 1
+            self.log.warning("demonstration %s: no samples of t=%.3f..%s s (the store was not running then, and "
+                             "no service held them): the skills there are stored without samples", buf.demo_id,
+                             buf.t0, "?" if buf.missing_until is None else f"{buf.missing_until:.3f}")
+
+    def query_samples(self, args: dict[str, Any], key: str) -> dict[str, Any]:
+        """`teach/samples/graph-store`: the samples buffered of a demonstration in progress (or awaiting its
+        graph/final), for a segmenter that joined it late."""
+        buf = self.buffers.get(args["demo_id"])
+        if buf is None:
+            raise QueryError("unknown_demo", f"the graph store buffers no demonstration {args['demo_id']!r}")
+        return demo_samples.samples_reply(buf.demo_id, buf.t0, buf.recording())
+
     def _append(self, msg: dict[str, Any], buf: smp.DemoBuffer | None) -> None:
         demo = msg["demo_id"]
         skills = msg["skills"]
+        if buf is None:  # this store did not hear of the demonstration at all: asked of those that did
+            held, problems = demo_samples.fetch(self.session, demo, not_from=self.name)
+            for p in problems:
+                self.log.warning("demonstration %s: asking for its samples: %s", demo, p)
+            if held is not None:
+                buf = smp.DemoBuffer(demo, held.rec.t0 if held.first < float("inf") else 0.0, None,
+                                     self.store_settings.max_samples, self.time_line)
+                buf.add_earlier(held.rec)
+                self.counters["demos_filled"] += 1
+                self.log.warning("demonstration %s: its samples taken from %s (this store did not buffer it)",
+                                 demo, held.service)
         if buf is None:
             self.counters["final_without_samples"] += 1
             self.log.warning("demonstration %s: no samples were buffered; its skills will have no data", demo)
@@ -214,6 +260,13 @@ class GraphStoreService(Service):
         else:
             rec = buf.recording()
             parts = [smp.slice_samples(rec, s["t_start"], s["t_end"]) for s in skills]
+        empty = [i for i, p in enumerate(parts) if p is None or not (len(p.ft_t) or len(p.pose_t))]
+        if empty:
+            self.counters["skills_without_samples"] += len(empty)
+            why = ("this store was not running when they were demonstrated, and no service held their samples"
+                   if buf is None or buf.missing_until is not None else "no robot samples arrived in their spans")
+            self.log.warning("demonstration %s: skill(s) %s stored without samples (%s): they cannot be executed",
+                             demo, ", ".join(str(i + 1) for i in empty), why)
         cfg = self.store_settings
         reply = self.store.append_demo(demo, skills, parts,
                                        lambda new: qs.ask(new, demo, cfg.ask_margin, cfg.max_questions))

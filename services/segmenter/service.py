@@ -21,6 +21,11 @@ A demonstration is never lost silently:
 - robot samples out of order or far ahead (an outlier, `shared.clock`) are rejected and counted; graph/final
   says how many of each stream the demonstration lost so (its `warnings`, with the other losses counted meanwhile:
   invalid samples, a worker that fell behind);
+- a segmenter that hears of a demonstration late (it restarted in the middle of one: `teach/state` says where
+  it began, `t_start`) asks the services that buffer it (`teach/samples/*`, `shared.demo_samples`) for what it
+  missed, replays that first and so publishes the graph an undisturbed segmenter would; what nobody held is a
+  warning on graph/final naming the missing span (health: `demos_resumed`, `demos_missing_start`). It answers
+  `teach/samples/segmenter` itself (for a graph store that restarted);
 - a demonstration that cannot be segmented at all (e.g. no overlap of ft and pose) is logged as an error
   and counted (`demos_failed`); nothing is published for it.
 
@@ -35,6 +40,7 @@ adds that span as a labelled example and refits the segment SVM on its support v
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from collections import OrderedDict, deque
 from dataclasses import dataclass
@@ -46,15 +52,17 @@ from services.segmenter.core import segment_signals
 from services.segmenter.model import SegmentationModel, load_model, save_model
 from services.segmenter.online import OnlineSegmenter, OnlineUpdate
 from services.segmenter.resample import prepare
-from shared import keys
+from shared import demo_samples, keys
 from shared.losses import describe_losses, loss_counts
 from shared.recording import Recording
-from shared.service import Service
+from shared.service import QueryError, Service
 from shared.session import SessionSettings, settings_from_args
 from shared.skills import DATA_DRIVEN_CLASSES
 
 ROBOT_STREAMS = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER)
 SENSOR_STREAMS = (keys.ROBOT_FT, keys.ROBOT_POSE)
+#: each robot stream and its times array in a Recording
+PREROLL_STREAMS = ((keys.ROBOT_FT, "ft_t"), (keys.ROBOT_POSE, "pose_t"), (keys.ROBOT_GRIPPER, "grip_t"))
 #: the packaged default model (trained by the documented `intap train` command)
 DEFAULT_MODEL = Path(__file__).with_name("default_model.npz")
 #: finished demonstrations whose raw samples are kept for learning from answers (a 60 s one: about 2 MB)
@@ -92,6 +100,7 @@ class _Demo:
         self.retro_tool = False  # an estimated tool arrived that holds from a time already taken in
         self.warnings: list[str] = []  # said in graph/final: what had to be worked around
         self.counted: dict[str, int] = {}  # the service's counters at the start (what was lost meanwhile)
+        self.replayed: dict[str, float] = {}  # per stream: the last sample taken from another service's copy
 
 
 class SegmenterService(Service):
@@ -139,6 +148,7 @@ class SegmenterService(Service):
         self.subscribe(keys.ROBOT_TOOL, self._on_tool)
         self.subscribe(keys.TEACH_STATE, self._on_state)
         self.subscribe(keys.GRAPH_LABELLED, self._on_labelled)
+        self.queryable(keys.teach_samples(self.name), self._on_samples_query)
 
     def health_details(self) -> dict[str, Any]:
         d = self.demo
@@ -210,6 +220,8 @@ class SegmenterService(Service):
             self._preroll.popleft()
         d = self.demo
         if d is not None and msg["t"] >= d.t0 and (d.t1 is None or msg["t"] <= d.t1):
+            if msg["t"] <= d.replayed.get(key, -math.inf):
+                return  # taken in already, from another service's copy (a resumed demonstration)
             self._push(d, key, msg)
 
     def _on_state(self, msg: dict[str, Any]) -> None:
@@ -219,20 +231,74 @@ class SegmenterService(Service):
                 self._close_open(d, f"demonstration {msg['demo_id']} started")
                 d = self.demo
             if d is None and msg["demo_id"] not in self._finished:
-                self._start(msg["demo_id"], msg["t"])
+                self._start(msg["demo_id"], msg.get("t_start", msg["t"]), late=msg["t"])
         elif d is not None and d.demo_id == msg["demo_id"] and d.t1 is None:
             d.t1 = msg["t"]
             d.ended_at = time.monotonic()
 
-    def _start(self, demo_id: str, t0: float) -> None:
+    def _start(self, demo_id: str, t0: float, late: float | None = None) -> None:
+        """Open demonstration `demo_id`, begun at robot time `t0`; heard of at robot time `late` (a periodic
+        `teach/state`: this service restarted, or started after the demonstration began), the samples it
+        missed before its pre-roll are asked of the services that buffer them, and replayed first."""
         d = self.demo = _Demo(demo_id, t0, self.model, self.config.gripper)
         d.counted = dict(self.counters)
         self.log.info("demonstration %s started at t=%.3f", demo_id, t0)
         if self._tool is not None:
             self._push(d, keys.ROBOT_TOOL, self._tool, t0)
-        for key, msg in list(self._preroll):
-            if msg["t"] >= t0:
-                self._push(d, key, msg)
+        preroll = [(key, msg) for key, msg in self._preroll if msg["t"] >= t0]
+        if late is not None and late - t0 > demo_samples.MISSED_S:
+            # per stream, where this service's own samples begin (a stream without any in the pre-roll: where
+            # it heard of the demonstration; its later samples are still on their way)
+            first = {tname: min((m["t"] for k, m in preroll if k == key), default=late)
+                     for key, tname in PREROLL_STREAMS}
+            if demo_samples.missed(t0, min(first["ft_t"], first["pose_t"])):
+                self._resume(d, first)
+        for key, msg in preroll:
+            self._push(d, key, msg)
+
+    def _resume(self, d: _Demo, first: dict[str, float]) -> None:
+        """Replay the samples of `d` before `first` (per stream) that another service holds; what nobody
+        holds is said in graph/final's warnings."""
+        have = min(first["ft_t"], first["pose_t"])
+        held, problems = demo_samples.fetch(self.session, d.demo_id, not_from=self.name)
+        for p in problems:
+            self.log.warning("demonstration %s: asking for the samples missed: %s", d.demo_id, p)
+        got = demo_samples.before(held.rec, first) if held is not None else None
+        start = held.first if got is not None and len(got.ft_t) + len(got.pose_t) else have
+        if got is not None and start < have:
+            n = 0
+            for key, t, msg in got.messages():
+                if key == keys.ROBOT_TOOL:  # the tool in use then (this service may not have heard of it yet)
+                    self._push(d, key, msg, max(t, d.t0))
+                    self._tool = self._tool or msg
+                elif t >= d.t0:
+                    self._push(d, key, msg)
+                    n += 1
+            d.replayed = dict(d.last_t)
+            self.counters["demos_resumed"] += 1
+            self.log.warning("demonstration %s began at t=%.3f s before this segmenter heard of it: %d samples of "
+                             "t=%.3f..%.3f s taken from %s and segmented first", d.demo_id, d.t0, n, start, have,
+                             held.service)
+        if start - d.t0 > demo_samples.MISSED_S:
+            span = f"t={d.t0:.3f}..{min(start, have):.3f} s"
+            why = ("no service held its samples" if held is None else
+                   f"no service held its samples (the earliest copy, {held.service}'s, begins at t={start:.3f} s)")
+            self.counters["demos_missing_start"] += 1
+            self.log.warning("demonstration %s: %s is missing (the segmenter was not running; %s)", d.demo_id,
+                             span, why)
+            d.warnings.append(f"{span} of the demonstration is missing: the segmenter was not running then and "
+                              f"{why}; the skills there are not in this graph"[:300])
+
+    def _on_samples_query(self, args: dict[str, Any], key: str) -> dict[str, Any]:
+        """`teach/samples/segmenter`: the raw samples of the demonstration in progress, or of a recent one."""
+        demo_id = args["demo_id"]
+        d = self.demo
+        if d is not None and d.demo_id == demo_id:
+            return demo_samples.samples_reply(demo_id, d.t0, d.online.recording(d.t1))
+        rec = self._recent.get(demo_id)
+        if rec is None:
+            raise QueryError("unknown_demo", f"the segmenter holds no samples of demonstration {demo_id!r}")
+        return demo_samples.samples_reply(demo_id, rec.t0, rec)
 
     def _push(self, d: _Demo, key: str, msg: dict[str, Any], t: float | None = None) -> None:
         try:

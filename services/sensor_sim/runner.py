@@ -201,6 +201,7 @@ class CellRunner:
         self.teacher: Teacher | None = None
         self.info: DemoInfo | None = None
         self.recording = False
+        self._t_start: float | None = None  # robot time the latest demonstration began
         self.demo_id = ""
         self.demo_done = False
         self._truth: TruthTracker | None = None
@@ -320,6 +321,12 @@ class CellRunner:
         return out
 
     # ----- internals -----------------------------------------------------------------------------------------
+    def _teach_state(self, t: float) -> dict[str, Any]:
+        """`teach/state` at robot time `t`; `t_start` lets a service that hears of the demonstration late (a
+        restart) know what it missed."""
+        msg: dict[str, Any] = {"t": t, "recording": self.recording, "demo_id": self.demo_id}
+        return {**msg, "t_start": self._t_start} if self.recording and self._t_start is not None else msg
+
     def _emit_samples(self, s: Samples, out: list[Message]) -> None:
         n = len(s.t)
         j = np.arange(self._steps + 1, self._steps + n + 1)
@@ -328,8 +335,7 @@ class CellRunner:
             self.streams.add(s, j, status)
             if self.demo_id:
                 for i in np.flatnonzero(j % STATE_EVERY == 0).tolist():
-                    out.append((keys.TEACH_STATE, {"t": float(s.t[i]), "recording": self.recording,
-                                                   "demo_id": self.demo_id}))
+                    out.append((keys.TEACH_STATE, self._teach_state(float(s.t[i]))))
         else:
             t = s.t.tolist()
             f, tau = s.ft[:, :3].tolist(), s.ft[:, 3:].tolist()
@@ -344,7 +350,7 @@ class CellRunner:
                 if ji % GRIPPER_EVERY == 0:
                     out.append((grip_key, {"t": ti, "width": width[i], "status": status}))
                 if ji % STATE_EVERY == 0 and self.demo_id:
-                    out.append((keys.TEACH_STATE, {"t": ti, "recording": self.recording, "demo_id": self.demo_id}))
+                    out.append((keys.TEACH_STATE, self._teach_state(ti)))
         self._steps += n
         tool = self.cell.tool
         if tool is not self._last_tool and tool != self._last_tool:
@@ -404,13 +410,14 @@ class CellRunner:
                 self._demos += 1
                 self.demo_id = f"live-{self._demos}{self._suffix}"
             self._demo_id_spent = False
+            self._t_start = t
             self._truth = TruthTracker(t, self.cell.status) if self.teacher is not None else None
         elif self._truth is not None:
             msgs += [(keys.SIM_TRUTH, seg) for seg in self._truth.close(t)]
             self._truth = None
         self.recording = on
         self._demo_id_spent = self._demo_id_spent or not on
-        msgs.append((keys.TEACH_STATE, {"t": t, "recording": on, "demo_id": self.demo_id}))
+        msgs.append((keys.TEACH_STATE, self._teach_state(t)))
         if on and self._last_tool is not None:
             msgs.append((keys.ROBOT_TOOL, {**self._last_tool, "t": t}))
         return msgs
