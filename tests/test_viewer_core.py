@@ -223,7 +223,8 @@ def test_live_messages_lanes_graph_and_execution(tmp_path):
                     skill(0, "move", 0.0, 1.1, "preliminary"), skill(1, "press", 1.1, 1.5, "predicting")]})
         bridge.handle(keys.GRAPH_FINAL, {"demo_id": "d1", "skills": [
             skill(0, "move", 0.0, 1.0, "final"), skill(1, "press", 1.0, 2.0, "final"),
-            skill(2, "move", 2.0, 3.0, "final"), skill(3, "pick", 3.0, 3.9, "final")]})
+            skill(2, "move", 2.0, 3.0, "final"), skill(3, "pick", 3.0, 3.9, "final")],
+            "warnings": ["t=0.000..0.500 s of the demonstration is missing: the segmenter was not running then"]})
         bridge.handle(keys.EXECUTOR_STATUS,
                       {"t": 5.0, "state": "running", "skill_index": 1, "label": "press"})
         bridge.handle(keys.EXECUTOR_STATUS, {"t": 6.0, "state": "done"})
@@ -247,6 +248,7 @@ def test_live_messages_lanes_graph_and_execution(tmp_path):
     assert "| 1 | 🟥 | Press | executing |" in docs[-2][0]
     _, texts = rrd.column(core.EVENTS, "TextLog:text")
     assert any("executing skill 1 (Press)" in x[0] for x in texts)
+    assert ["d1: t=0.000..0.500 s of the demonstration is missing: the segmenter was not running then"] in texts
     # the path took the final graph's colours
     _, path_colours = rrd.column(core.PATH, "LineStrips3D:colors")
     assert path_colours[-1][-2:] == [rgba(COLOURS["pick"]),

@@ -541,6 +541,8 @@ class ViewerBridge:
         self.show_segmentation("final", m["skills"], m["demo_id"])
         self._show_graph(m["skills"], f"Demonstration {m['demo_id']} (final)")
         log_event(self.rec, self.now, f"final graph of {m['demo_id']}: {len(m['skills'])} skills")
+        for w in m.get("warnings", []):  # what was cut, bridged or rejected on the way: the person sees it here too
+            log_event(self.rec, self.now, f"{m['demo_id']}: {w}", "WARN")
 
     def _on_current(self, m: dict[str, Any]) -> None:
         self._stored_spans = {s["id"]: (float(s["t_start"]), float(s["t_end"])) for s in m["skills"]}
