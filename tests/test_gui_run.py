@@ -139,6 +139,46 @@ def test_a_page_gone_silent_loses_its_operator_when_it_misses_the_pings(cell):
             "the silent page is still an operator"
 
 
+def test_a_page_that_answers_its_pings_stays_the_operator_while_the_page_server_is_starved(cell):
+    """A loaded machine deschedules the page server for seconds (the cause of the page test's held runs under
+    two CPU burners): the page answered every ping at once, its pongs wait in the socket, and a watchdog that
+    counts the server's own stall as the page's silence drops the page, ending its operator token and holding
+    the robot. Here the server's event loop is blocked twice, each time longer than the whole silence limit,
+    while a live client answers every ping; the page must stay connected and its token alive throughout."""
+    import threading
+    import time
+
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    gui, _, s = cell
+    gone: list[str] = []
+    sub = s.liveliness().declare_subscriber(f"{keys.OPERATOR}/*", lambda smp: gone.append(str(smp.key_expr))
+                                            if smp.kind == zenoh.SampleKind.DELETE else None)
+    url, origin = gui.web.url.replace("http://", "ws://") + "ws", gui.web.url.rstrip("/")
+    with connect(url, origin=origin) as page:
+        closed: list[str] = []
+
+        def read() -> None:  # the client answers pings while it reads
+            try:
+                while True:
+                    page.recv()
+            except ConnectionClosed as e:
+                closed.append(repr(e))
+
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        assert wait_for(lambda: len(operators(s)) == 1, 5)
+        for _ in range(2):
+            time.sleep(1.5)  # a ping goes out and is answered at once
+            gui.web._loop.call_soon_threadsafe(time.sleep, SILENT_PAGE_S + 1.0)
+            time.sleep(SILENT_PAGE_S + 1.0 + 2.0)
+        assert not closed, f"the page server dropped a page that answered every ping: {closed}"
+        assert not gone and len(operators(s)) == 1, "the page's operator token went while it was connected"
+    assert wait_for(lambda: not operators(s), 5), "the page closed: its operator goes"
+    sub.undeclare()
+
+
 def main_button(page: Any) -> tuple[float, float]:
     box = page.locator("#btn-play").bounding_box()
     return box["x"] + box["width"] / 2, box["y"] + box["height"] / 2

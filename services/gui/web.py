@@ -93,6 +93,17 @@ class Inbound:
     error: str | None = None
 
 
+def close_cause(ws: ServerConnection) -> str:
+    """Why a page's websocket ended, in words: who closed it, its code and reason (1001: the page went away;
+    1011 "keepalive ping timeout": it stopped answering pings; 1006: the link broke without a closing frame)."""
+    sent, rcvd = ws.protocol.close_sent, ws.protocol.close_rcvd
+    if rcvd is not None and (sent is None or ws.protocol.close_rcvd_then_sent):
+        return f"closed by the page ({rcvd.code} {rcvd.reason!r})".replace(" ''", "")
+    if sent is not None:
+        return f"closed by this server ({sent.code} {sent.reason!r})".replace(" ''", "")
+    return "the connection broke without a closing handshake (1006)"
+
+
 def _response(status: http.HTTPStatus, body: bytes, content_type: str) -> Response:
     headers = Headers([("Date", email.utils.formatdate(usegmt=True)), ("Connection", "close"),
                        ("Content-Length", str(len(body))), ("Content-Type", content_type),
@@ -229,6 +240,7 @@ class WebServer:
             pass
         finally:
             self._clients.pop(client, None)
+            log.info("page %d disconnected: %s", client, close_cause(ws))
             self._tell(client, False)
 
     def _tell(self, client: int, connected: bool) -> None:
