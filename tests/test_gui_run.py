@@ -287,3 +287,57 @@ def test_what_the_run_does_differently_and_why_it_stopped_are_on_the_page(cell, 
     assert page.locator("#warnings .run-warnings").count() == 0
     assert page.inner_text("#mode-badge") == "STARTING"
     assert page.errors == []
+
+
+def ws_replies(page: Any, wanted: int, timeout: float = 60.0) -> list[dict[str, Any]]:
+    """The replies and errors (not the states) a page gets until `wanted` of them came."""
+    import time
+
+    out: list[dict[str, Any]] = []
+    end = time.monotonic() + timeout
+    while len(out) < wanted:
+        msg = json.loads(page.recv(timeout=max(0.1, end - time.monotonic())))
+        if msg["type"] != "state":
+            out.append(msg)
+    return out
+
+
+@pytest.mark.parametrize("message", [
+    lambda i: {"op": "nonsense", "req": i},  # refused by the check
+    lambda i: {"op": "stop", "req": i},  # a valid command (nothing runs: the stand-in answers "was running")
+])
+def test_a_flood_of_messages_keeps_the_page_connected_and_every_answer_names_its_request(cell, message):
+    """5 000 messages as fast as a page can send them: the worker's queue (1 000) fills, the connection stays
+    open (it was closed with 1011 when the queue was full of refusals), and each message gets one answer that
+    carries its `req`: a reply, a refusal, or "busy" (was without `req`, so the page could not tell which of its
+    requests was not taken)."""
+    from websockets.sync.client import connect
+
+    gui, _, s = cell
+    url, origin = gui.web.url.replace("http://", "ws://") + "ws", gui.web.url.rstrip("/")
+    n = 5000
+    with connect(url, origin=origin, max_queue=None) as page:
+        for i in range(n):
+            page.send(json.dumps(message(i)))
+        answers = ws_replies(page, n, timeout=120)
+        assert sorted(a.get("req") for a in answers) == list(range(n)), "an answer without its req"
+        busy = [a for a in answers if a.get("busy")]
+        assert all(a["type"] == "error" and "not taken" in a["message"] for a in busy)
+        page.send(json.dumps({"op": "stop", "req": n}))
+        (last,) = ws_replies(page, 1)
+        assert (last["type"], last["req"], last["op"]) == ("reply", n, "stop"), last
+        health = call(s, keys.service_health("gui"))
+        assert health["pages"] == 1 and health["busy_refusals"] == len(busy)
+    print(f"\n{n} messages: {len(busy)} answered busy, {n - len(busy)} handled; the page stayed connected")
+
+
+def test_a_request_with_two_host_headers_is_refused_not_an_internal_error(cell):
+    gui, _, _ = cell
+    for header in ("Host", "Origin"):
+        with socket.create_connection(("127.0.0.1", gui.web.port), timeout=5) as raw:
+            extra = f"{header}: evil.example\r\n"
+            raw.sendall((f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{gui.web.port}\r\nOrigin: http://127.0.0.1\r\n"
+                         f"{extra}\r\n").encode())
+            head = raw.recv(4096).decode()
+        assert head.startswith("HTTP/1.1 400"), head
+        assert f"more than one {header} header" in head, head

@@ -322,7 +322,13 @@ def _node(position: int, skill: dict[str, Any], status: str, *, stored: bool) ->
 
 # ---- commands from the page ------------------------------------------------------------------------------
 class CommandError(ValueError):
-    """A websocket message from the page that is not a valid command; the text says why."""
+    """A websocket message from the page that is not a valid command; the text says why. `req` and `op` are
+    the message's own where they could be read, so the page can tell which of its requests was refused."""
+
+    def __init__(self, text: str, req: int | None = None, op: str | None = None) -> None:
+        super().__init__(text)
+        self.req = req
+        self.op = op
 
 
 class RefusedError(CommandError):
@@ -427,12 +433,20 @@ def parse_command(text: str | bytes) -> Command:
         raise CommandError(f"not JSON: {e}") from None
     if not isinstance(msg, dict):
         raise CommandError(f"expected a JSON object, got {type(msg).__name__}")
-    op = msg.get("op")
-    if op not in COMMANDS:
-        raise CommandError(f"unknown op {op!r}; expected one of: {', '.join(COMMANDS)}")
     req = msg.get("req")
     if req is not None and (isinstance(req, bool) or not isinstance(req, int) or not 0 <= req < 2**53):
         raise CommandError(f"req must be a non-negative integer, got {req!r}")
+    try:
+        return _parse_fields(msg, req)
+    except CommandError as e:
+        op = msg.get("op")
+        raise CommandError(str(e), req, op if isinstance(op, str) and op in COMMANDS else None) from None
+
+
+def _parse_fields(msg: dict[str, Any], req: int | None) -> Command:
+    op = msg.get("op")
+    if op not in COMMANDS:
+        raise CommandError(f"unknown op {op!r}; expected one of: {', '.join(COMMANDS)}")
     required, optional = COMMANDS[op]
     missing = [f for f in required if f not in msg]
     if missing:

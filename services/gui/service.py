@@ -115,7 +115,8 @@ class GuiService(Service):
     def health_details(self) -> dict[str, Any]:
         return {"url": self.web.url if self.web else None, "pages": self.web.clients if self.web else 0,
                 "operators": len(self._operators), "rev": self.state.rev, "recording": self.state.recording,
-                "executor": self.state.executor["state"], "questions": len(self.state.questions)}
+                "executor": self.state.executor["state"], "questions": len(self.state.questions),
+                "busy_refusals": self.web.busy if self.web else 0}
 
     # ---- the pages as operators -------------------------------------------------------------------
     def _on_page(self, page: int, connected: bool) -> None:  # the page server's thread
@@ -214,8 +215,9 @@ class GuiService(Service):
         if item.command is None:
             self.counters["rejected.ws"] += 1
             self.log.warning("refused a message from page %d: %s", item.client, item.error)
-            self.web.send(item.client, {"type": "error",
-                                        "message": f"The page sent a bad request: {item.error}"})
+            self.web.send(item.client, {"type": "error", "message": f"The page sent a bad request: {item.error}",
+                                        **({"req": item.req} if item.req is not None else {}),
+                                        **({"op": item.op} if item.op is not None else {})})
             return
         cmd = item.command
         try:

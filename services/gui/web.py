@@ -91,6 +91,8 @@ class Inbound:
     client: int
     command: core.Command | None
     error: str | None = None
+    req: int | None = None  # of a refused message, where it could be read
+    op: str | None = None
 
 
 def close_cause(ws: ServerConnection) -> str:
@@ -127,6 +129,7 @@ class WebServer:
         self._thread: threading.Thread | None = None
         self._clients: dict[int, ServerConnection] = {}
         self._ids = itertools.count(1)
+        self.busy = 0  # page messages not taken because the worker's queue was full (each was told so)
         self._latest: str | None = None  # the last broadcast, sent to pages as they connect
         self._bound = threading.Event()
         self._closing: asyncio.Event | None = None
@@ -193,6 +196,11 @@ class WebServer:
 
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
         url = urlsplit(request.path)
+        repeated = [h for h in ("Host", "Origin") if len(request.headers.get_all(h)) > 1]
+        if repeated:  # which one would be checked is ambiguous: neither is
+            log.warning("refused a request with more than one %s header", repeated[0])
+            return _response(http.HTTPStatus.BAD_REQUEST, f"refused: more than one {repeated[0]} header\n".encode(),
+                             "text/plain")
         host = request.headers.get("Host")
         why = core.check_host(host, core.is_loopback(self.settings.host))
         if why is not None:
@@ -230,12 +238,18 @@ class WebServer:
                 await ws.send(self._latest)
             async for text in ws:
                 try:
-                    self.inbox.put_nowait(Inbound(client, core.parse_command(text)))
+                    item = Inbound(client, core.parse_command(text))
                 except core.CommandError as e:
-                    self.inbox.put_nowait(Inbound(client, None, str(e)))
-                except queue.Full:
-                    busy = {"type": "error", "message": "The page server is busy. Try again."}
-                    await ws.send(json.dumps(busy))
+                    item = Inbound(client, None, str(e), e.req, e.op)
+                try:
+                    self.inbox.put_nowait(item)
+                except queue.Full:  # the worker is behind: this message is not taken, and the page is told which
+                    self.busy += 1
+                    req, op = (item.command.req, item.command.op) if item.command else (item.req, item.op)
+                    busy = {"type": "error", "message": "The page server is busy: this request was not taken. "
+                                                        "Try again in a moment.", "busy": True}
+                    await ws.send(json.dumps({**busy, **({"req": req} if req is not None else {}),
+                                              **({"op": op} if op is not None else {})}))
         except ConnectionClosed:
             pass
         finally:
