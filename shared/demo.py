@@ -13,8 +13,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -268,6 +270,18 @@ def _print_summary(summary: dict[str, Any], out: Path) -> None:
     print(f"execution: {summary.get('execution', 'not run')}"
           + (f" ({summary['execution_message']})" if summary.get("execution_message") else ""))
     print(f"files in {out}: " + ", ".join(Path(f).name for f in summary.get("files", [])))
-    print(f"open the viewer recording with: rerun {out / 'demo.rrd'}")
+    print(f"open the viewer recording with: {rerun_command()} {out / 'demo.rrd'}")
+
+
+def rerun_command() -> str:
+    """How to start the Rerun viewer from here: `rerun` where it is on PATH, else the one beside this Python
+    (the project's .venv/bin/rerun, which `./intap` uses without putting it on PATH)."""
+    if shutil.which("rerun"):
+        return "rerun"
+    beside = Path(sys.executable).with_name("rerun")
+    try:
+        return os.path.relpath(beside)
+    except ValueError:  # another drive (Windows)
+        return str(beside)
 
 

@@ -569,6 +569,7 @@ def call(session: zenoh.Session, key: str, args: dict[str, Any] | None = None,
          timeout: float = 5.0) -> dict[str, Any]:
     """Query `key` with a msgpack map (no payload for no arguments) and return the first reply's map; RemoteError
     on error/no reply."""
+    started = time.monotonic()
     replies = session.get(key, payload=schema.pack(args) if args else None, timeout=timeout)
     for reply in replies:
         if reply.ok is not None:
@@ -582,7 +583,13 @@ def call(session: zenoh.Session, key: str, args: dict[str, Any] | None = None,
         except schema.SchemaError:
             text = raw.decode("utf-8", "replace")
             raise RemoteError("timeout" if "imeout" in text else "error", text) from None
-    raise RemoteError("no_reply", f"no reply on {key} within {timeout:g} s (is the service running?)")
+    waited = time.monotonic() - started
+    if waited < min(timeout, 1.0) * 0.5:  # the query ended at once: nothing that answers it was reached
+        raise RemoteError("no_reply", f"nothing answers {key} (the query ended after {waited:.2f} s: no service "
+                                      "serving it is running, or the router's access control denies this "
+                                      "identity that key)")
+    raise RemoteError("no_reply", f"no reply on {key} within {waited:.0f} s: the service that serves it did not "
+                                  "answer in time (busy or stuck: see its log), or access control held the reply")
 
 
 def subscribe_valid(session: zenoh.Session, key: str, on_msg: Callable[[dict[str, Any]], None]) -> Any:

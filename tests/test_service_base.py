@@ -70,6 +70,13 @@ def test_query_reply_and_error_reply(echo, zsettings):
         with pytest.raises(RemoteError) as e:
             call(s, "test/nobody", {}, timeout=0.5)
         assert e.value.code == "no_reply"
+        # nothing serves the key: the query ends at once, and the message says so rather than "within 600 s"
+        start = time.monotonic()
+        with pytest.raises(RemoteError) as e:
+            call(s, "test/nobody", {}, timeout=600)
+        assert time.monotonic() - start < 60 and e.value.code == "no_reply"
+        assert e.value.message.startswith("nothing answers test/nobody (the query ended after 0."), e.value.message
+        assert "600" not in e.value.message
 
 
 def test_liveliness_token_goes_with_the_service(zsettings):
