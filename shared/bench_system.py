@@ -291,7 +291,40 @@ def bench_load() -> Result:
     return Result(f"load_{cells}_cells", float(held), "cells", f"= {cells} held", held == cells, detail)
 
 
-BENCHES = {"live_latency_p99": bench_latency, "segmenter_memory": bench_memory}
+CSV_READ_TARGET_X = 1000.0  # issue 23: a vectorised CSV parser reaches more than 1 000x real time
+
+
+def bench_csv_read(minutes: float = 20.0) -> Result:
+    """`read_recording` of a CSV recording of `minutes` of 500 Hz data with a gripper (16 columns): times real
+    time; the row-wise checked reader's speed is the detail (it reads files the column-wise one refuses)."""
+    from shared.recording import Recording
+    from shared.recording_files import CSV_COLUMNS, _csv_checked_rows, _csv_rows, read_recording, write_csv
+
+    n = int(minutes * 60 * 500)
+    rng = np.random.default_rng(0)
+    t = np.arange(n) * 0.002
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+    pose = np.column_stack([rng.uniform(-1, 1, (n, 3)), q])
+    grip = np.column_stack([rng.uniform(0, 1, n), rng.choice([-1.0, 0.0, 1.0], n)])
+    rec = Recording(ft_t=t, ft=rng.normal(0, 3, (n, 6)), pose_t=t, pose=pose, grip_t=t, grip=grip)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "day.csv"
+        write_csv(rec, path)
+        start = time.perf_counter()
+        read_recording(path)
+        took = time.perf_counter() - start
+        start = time.perf_counter()
+        header, rows = _csv_rows(path, CSV_COLUMNS)
+        _csv_checked_rows(path, header, rows, [*CSV_COLUMNS, "gripper_width", "gripper_status"], True)
+        row_wise = time.perf_counter() - start
+        size = path.stat().st_size
+    x = n * 0.002 / took
+    return Result("csv_read", x, "x real", f">= {CSV_READ_TARGET_X:g}x", x >= CSV_READ_TARGET_X,
+                  f"{minutes:g} min at 500 Hz ({size / 1e6:.0f} MB) in {took:.2f} s; row by row "
+                  f"{n * 0.002 / row_wise:.0f}x ({row_wise:.1f} s)")
+
+
+BENCHES = {"live_latency_p99": bench_latency, "segmenter_memory": bench_memory, "csv_read": bench_csv_read}
 #: heavy benchmarks run only when named with `intap bench --only`
 OPTIONAL_BENCHES = {"load": bench_load}
 

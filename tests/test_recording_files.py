@@ -18,6 +18,9 @@ from shared.recording_files import (
     SAMPLED_KEYS,
     McapRecordingWriter,
     RecordingError,
+    _csv_checked_rows,
+    _csv_columns,
+    _csv_rows,
     decode_sample,
     read_csv,
     read_labels_csv,
@@ -268,6 +271,31 @@ def test_bad_csv_is_a_clear_error(tmp_path: Path, header: list[str], rows: list[
     with pytest.raises(RecordingError, match=match) as e:
         read_recording(path)
     assert str(e.value).startswith(str(path)) and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("gripper", [True, False])
+def test_the_column_wise_csv_reader_agrees_with_the_row_wise_one(tmp_path: Path, gripper: bool) -> None:
+    """The fast path (pyarrow, column-wise) reads exactly what the checked row-wise reader reads, for files
+    as people write them: a BOM, blank lines, spaces around the header's names, an unknown column."""
+    rec = make_recording(seconds=6.0, seed=3)
+    if not gripper:
+        rec.grip_t, rec.grip = np.empty(0), np.empty((0, 2))
+    path = tmp_path / "r.csv"
+    write_csv(rec, path)
+    lines = path.read_text().splitlines()
+    lines[0] = " , ".join(lines[0].split(",")) + ", note"
+    lines[1:] = [line + ",x" for line in lines[1:]]
+    lines.insert(100, "")
+    path.write_text("\ufeff" + "\n".join(lines) + "\n\n", encoding="utf-8")
+    fast = read_csv(path)
+    header, rows = _csv_rows(path, CSV_COLUMNS)
+    columns = [*CSV_COLUMNS, *(["gripper_width", "gripper_status"] if gripper else [])]
+    assert _csv_columns(path, header, columns) is not None, "the column-wise reader did not take a good file"
+    slow = _csv_checked_rows(path, header, rows, columns, gripper)
+    np.testing.assert_array_equal(fast.ft_t, slow[:, 0])
+    np.testing.assert_array_equal(fast.ft, slow[:, 1:7])
+    np.testing.assert_array_equal(fast.pose, slow[:, 7:14])
+    np.testing.assert_array_equal(fast.grip, slow[:, 14:16] if gripper else np.empty((0, 2)))
 
 
 def test_empty_csv_file_is_a_clear_error(tmp_path: Path) -> None:
