@@ -185,11 +185,17 @@ class ExecutorService(Service):
         declares its token just before it queries, and the query may arrive first)."""
         if operator in self._operators:
             return True
-        for reply in self.session.liveliness().get(keys.operator_token(operator), timeout=OPERATOR_LOOKUP_S):
-            if reply.ok is not None:
-                self._operators.add(operator)
-                return True
-        return False
+        # asked again until the deadline: the router answers at once from what it knows, and the token's
+        # declaration may still be on its way (Zenoh keeps no order between a declaration and a query)
+        deadline = time.monotonic() + OPERATOR_LOOKUP_S
+        while True:
+            for reply in self.session.liveliness().get(keys.operator_token(operator), timeout=OPERATOR_LOOKUP_S):
+                if reply.ok is not None:
+                    self._operators.add(operator)
+                    return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.05)
 
     def _on_run(self, args: dict[str, Any], key: str) -> dict[str, Any]:
         # checked by the base against schema.QUERY_ARGS: from_index an integer >= 0, operator one key chunk
