@@ -262,7 +262,10 @@ class ExecutorService(Service):
                 if learned is None:
                     reply = call(self.session, keys.skill(s["index"]), {"rev": rev}, timeout=QUERY_TIMEOUT_S)
                     if not reply.get("has_data"):
-                        raise LearningError(f"skill {s['index']} ({s['label']}) has no samples to learn from")
+                        raise LearningError(
+                            f"skill {s['index']} ({s['label']}) has no samples to learn from: it was inserted by an "
+                            "edit, or the graph store got none of its demonstration's samples (its log says "
+                            "why); teach it again, or remove it")
                     try:
                         learned = learn_from_samples(s["label"], [samples_from_reply(reply)])
                     except LearningError as e:
