@@ -23,6 +23,7 @@ import numpy as np
 
 from services.sensor_sim import model as mdl
 from services.sensor_sim.cell import CellConfig
+from services.sensor_sim.limits import slerp
 from shared import skills
 
 TICK = 0.02  # s, the teacher's control period
@@ -150,16 +151,6 @@ def tool_quat(yaw: float, tilt_x: float = 0.0, tilt_y: float = 0.0) -> np.ndarra
     return _quat_mul(_quat_mul(_quat_mul(qx, qy), qz), np.array(mdl.DOWN_Q))
 
 
-def _slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
-    d = float(np.dot(q0, q1))
-    if d < 0:
-        q1, d = -q1, -d
-    if d > 0.9995:
-        q = q0 + s * (q1 - q0)
-        return q / np.linalg.norm(q)
-    th = math.acos(d)
-    return (math.sin((1 - s) * th) * q0 + math.sin(s * th) * q1) / math.sin(th)
-
 
 def min_jerk(s: float) -> float:
     s = min(1.0, max(0.0, s))
@@ -250,7 +241,7 @@ class Teacher:
         for i in range(1, n + 1):
             s = min_jerk(i / n) if stop_at is None else self._hesitant(i / n, stop_at)
             self.p = p0 + s * (p - p0)
-            self.q = _slerp(q0, q1, s)
+            self.q = slerp(q0, q1, s)
             yield
             if stop_at is not None and abs(i / n - stop_at) < 0.5 / n:
                 yield from self._wait(self._u(0.2, 0.7))
