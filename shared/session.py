@@ -18,6 +18,7 @@ import argparse
 import json
 import logging
 import os
+import socket
 import stat
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -217,11 +218,28 @@ def open_session(settings: SessionSettings | argparse.Namespace | None = None) -
         where = ", ".join((s.listen if s.mode == "router" else s.connect) or []) or "(no endpoints)"
         hint = ""
         if s.mode == "client":
-            hint = " — is the router running? start one with `intap up`" + (
-                f"; does it accept {s.user}'s credentials from {s.secrets}?" if s.user else
-                "; if it needs a login, give --user and --secrets (docs/security.md)")
+            reachable = [ep for ep in s.connect or [] if _listening(ep)]
+            if reachable:  # a router is there and refused this session: not an outage
+                hint = (f" — a router listens at {', '.join(reachable)} but refused this session: " + (
+                    f"it does not accept {s.user}'s credentials from {s.secrets}, or needs TLS (docs/security.md)"
+                    if s.user else "it needs a login (--user and --secrets) or TLS (docs/security.md)"))
+            else:
+                hint = " — no router answers there: is it running? start one with `intap up`"
         reason = str(e).split(" at /")[0].strip()
         raise ConnectionError(f"cannot open a Zenoh {s.mode} session at {where}{hint} ({reason})") from None
+
+
+def _listening(endpoint: str, timeout: float = 1.0) -> bool:
+    """Whether something accepts TCP connections at a tcp/ or tls/ endpoint (`tcp/host:port`)."""
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.split("#")[0].rpartition(":")
+    if proto not in ("tcp", "tls") or not port.isdigit():
+        return False
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            return True
+    except OSError:
+        return False
 
 
 def router_settings(listen: list[str] | None = None, config_file: str | None = None) -> SessionSettings:

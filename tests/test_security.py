@@ -258,8 +258,11 @@ def test_wrong_password_or_no_login_is_refused(secrets, tmp_path):
     (bad / "executor.password").chmod(0o600)
     with shipped_router("router", secrets["good"], tmp_path) as endpoint:
         for user, folder in (("executor", bad), (None, None), ("executor", secrets["foreign"])):
-            with pytest.raises(ConnectionError):
+            with pytest.raises(ConnectionError) as e:
                 login(endpoint, user, folder).close()
+            # a refusal, not an outage: the message says the router is there and what it wants
+            assert f"a router listens at {endpoint} but refused this session" in str(e.value), str(e.value)
+            assert ("does not accept executor's credentials" if user else "it needs a login") in str(e.value)
         _no_effect_from_a_peer_without_peers(endpoint, secrets["good"], "executor", bad)
 
 

@@ -49,7 +49,7 @@ def test_bad_config_file_is_a_clear_error(tmp_path):
 
 
 def test_no_router_is_a_clear_connection_error():
-    with pytest.raises(ConnectionError, match="is the router running"):
+    with pytest.raises(ConnectionError, match="no router answers there: is it running"):
         open_session(SessionSettings(connect=["tcp/127.0.0.1:9"]))
 
 
