@@ -25,17 +25,16 @@ from typing import Any
 import pytest
 
 from services.graph_store.service import GraphStoreService, StoreSettings
-from services.segmenter.core import segment_recording
 from services.segmenter.service import DEFAULT_MODEL, SegmenterService
 from services.sensor_sim.service import SimService
 from shared import keys, schema
 from shared.cli import main as intap
 from shared.cli_main import SERVICE_CMD
 from shared.losses import loss_counts
-from shared.recording import Recording
 from shared.service import alive_services, call
 from shared.session import SessionSettings, open_session, router_settings
 from tests.conftest import free_port, serving
+from tests.demo_recorder import DemoRecorder
 
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")]
@@ -81,32 +80,17 @@ def teach_with(cell: Cell, fault: Callable[[float], float] | None,
                capsys: pytest.CaptureFixture[str]) -> dict[str, Any]:
     """Run `intap teach --scenario stamping --seed 3`, injecting one robot/ft sample at `fault(t)` (t: the robot's
     time) INTO_DEMO_S into the demonstration; what the person saw, what was stored and segmented."""
-    recorded: list[tuple[str, dict[str, Any]]] = []
-    state: dict[str, Any] = {}
     injected: list[float] = []
-    streams = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.ROBOT_TOOL, keys.TEACH_STATE)
-
-    def keep(key: str) -> Callable[[Any], None]:
-        def on(sample: Any) -> None:
-            msg = schema.decode(key, sample.payload.to_bytes())
-            if key == keys.ROBOT_FT and msg["f"] == MARK:
-                return  # the injected one: not part of what the robot measured
-            recorded.append((key, msg))
-            if key == keys.TEACH_STATE and msg["recording"]:
-                state.setdefault("t0", msg["t"])
-            if key == keys.ROBOT_FT:
-                state["t"] = msg["t"]
-        return on
-
     with open_session(cell.settings) as s:
-        subs = [s.declare_subscriber(k, keep(k)) for k in streams]
+        # the injected sample is not part of what the robot measured
+        rec = DemoRecorder(s, skip=lambda key, msg: key == keys.ROBOT_FT and msg["f"] == MARK)
         publisher = s.declare_publisher(keys.ROBOT_FT)
         done = threading.Event()
 
         def inject() -> None:
             while not done.is_set():
-                if "t0" in state and state.get("t", 0.0) >= state["t0"] + INTO_DEMO_S:
-                    t = fault(state["t"])
+                if rec.into_demo(INTO_DEMO_S):
+                    t = fault(rec.t)
                     publisher.put(schema.encode(keys.ROBOT_FT, {"t": t, "f": MARK, "tau": [0.0, 0.0, 0.0]}))
                     injected.append(t)
                     return
@@ -124,18 +108,12 @@ def teach_with(cell: Cell, fault: Callable[[float], float] | None,
         graph = call(s, keys.GRAPH_CURRENT)
         lost = {n: loss_counts(before[n], c) for n, c in counters(s).items()}
         publisher.undeclare()
-        for sub in subs:
-            sub.undeclare()
+        rec.close()
     assert code == 0, out
     assert (fault is None) == (not injected), "the fault was not injected"
     demo = next(line.split()[2] for line in out.splitlines() if line.startswith("intap: demonstration "))
     stored = [x for x in graph["skills"] if x["demo_id"] == demo]
-    # offline: the robot's own messages of the demonstration, segmented by `intap segment`'s code
-    t0 = next(m["t"] for k, m in recorded if k == keys.TEACH_STATE and m["recording"] and m["demo_id"] == demo)
-    t1 = next(m["t"] for k, m in recorded
-              if k == keys.TEACH_STATE and not m["recording"] and m["demo_id"] == demo and m["t"] > t0)
-    kept = [(k, m) for k, m in recorded if k != keys.TEACH_STATE and t0 <= m.get("t", t0) <= t1]
-    offline = segment_recording(Recording.from_messages(kept), cell.segmenter.model).skills("combined")
+    offline = rec.offline(demo, cell.segmenter.model)
     return {"out": out, "stored": stored, "offline": offline, "lost": lost, "injected": injected}
 
 

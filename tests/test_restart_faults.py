@@ -17,24 +17,23 @@ import signal
 import subprocess
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from services.segmenter.core import segment_recording
 from services.segmenter.model import load_model
 from services.segmenter.service import DEFAULT_MODEL
 from services.sensor_sim.service import SimService
 from shared import keys
 from shared.cli import main as intap
 from shared.cli_main import SERVICE_CMD
-from shared.recording import Recording
 from shared.service import RemoteError, alive_services, call, subscribe_valid
 from shared.session import SessionSettings, open_session, router_settings
 from tests.conftest import free_port, serving
+from tests.demo_recorder import DemoRecorder
 
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")]
@@ -106,29 +105,18 @@ def teach_with_restart(cell: Cell, victim: str | None, capsys: pytest.CaptureFix
     `victim` and start it again (or kill each of `order`, then start them in that order, each once the one
     before has joined the demonstration). What the person saw, what was stored, what the offline segmenter makes
     of the robot's own messages of the demonstration, and the graph/final the segmenter published."""
-    recorded: list[tuple[str, dict[str, Any]]] = []
     finals: list[dict[str, Any]] = []
     state: dict[str, Any] = {}
     restarted = threading.Event()
-    streams = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.ROBOT_TOOL, keys.TEACH_STATE)
-
-    def keep(key: str) -> Callable[[dict[str, Any]], None]:
-        def on(msg: dict[str, Any]) -> None:
-            recorded.append((key, msg))
-            if key == keys.TEACH_STATE and msg["recording"]:
-                state.setdefault("t0", msg["t"])
-            if key == keys.ROBOT_FT:
-                state["t"] = msg["t"]
-        return on
 
     with open_session(cell.settings) as s:
-        subs = [subscribe_valid(s, k, keep(k)) for k in streams]
-        subs.append(subscribe_valid(s, keys.GRAPH_FINAL, finals.append))
+        rec = DemoRecorder(s)
+        final_sub = subscribe_valid(s, keys.GRAPH_FINAL, finals.append)
 
         def restart() -> None:
-            while not ("t0" in state and state.get("t", 0.0) >= state["t0"] + INTO_DEMO_S):
+            while not rec.into_demo(INTO_DEMO_S):
                 time.sleep(0.005)
-            state["killed_at"] = state["t"]
+            state["killed_at"] = rec.t
             for name in order or (victim,):
                 cell.kill(name)
             for name in order or (victim,):
@@ -138,7 +126,7 @@ def teach_with_restart(cell: Cell, victim: str | None, capsys: pytest.CaptureFix
                     assert time.monotonic() < end, f"{name} did not join the demonstration:\n{cell.log(name)}"
                     time.sleep(0.1)
             wait_for_services(cell, s)
-            state["back_at"] = state["t"]
+            state["back_at"] = rec.t
             restarted.set()
 
         killer = threading.Thread(target=restart, daemon=True)
@@ -155,19 +143,15 @@ def teach_with_restart(cell: Cell, victim: str | None, capsys: pytest.CaptureFix
             if x["demo_id"] == demo:
                 data[i] = call(s, keys.skill(i), {"rev": graph["rev"]}, timeout=10)["has_data"]
         health = {n: call(s, keys.service_health(n), timeout=30)["counters"] for n in ("segmenter", "graph-store")}
-        for sub in subs:
-            sub.undeclare()
+        rec.close()
+        final_sub.undeclare()
     assert code == 0, out
     assert not (victim or order) or restarted.is_set(), f"{victim or order} not restarted during the demonstration"
     stored = [x for x in graph["skills"] if x["demo_id"] == demo]
-    t0 = next(m["t"] for k, m in recorded if k == keys.TEACH_STATE and m["recording"] and m["demo_id"] == demo)
-    t1 = next(m["t"] for k, m in recorded
-              if k == keys.TEACH_STATE and not m["recording"] and m["demo_id"] == demo and m["t"] > t0)
-    kept = [(k, m) for k, m in recorded if k != keys.TEACH_STATE and t0 <= m.get("t", t0) <= t1]
-    offline = segment_recording(Recording.from_messages(kept), load_model(DEFAULT_MODEL)).skills("combined")
+    offline = rec.offline(demo, load_model(DEFAULT_MODEL))
     final = next(f for f in finals if f["demo_id"] == demo)
     return {"out": out, "stored": stored, "offline": offline, "final": final, "has_data": data, "health": health,
-            "killed_at": state.get("killed_at"), "back_at": state.get("back_at"), "t0": t0}
+            "killed_at": state.get("killed_at"), "back_at": state.get("back_at"), "t0": rec.span(demo)[0]}
 
 
 def call_or_none(s: Any, name: str) -> dict[str, Any]:
