@@ -350,7 +350,8 @@ def test_cli_without_a_store_fails_in_one_line(zsettings, capsys):
     z = ["--connect", zsettings.connect[0], "--namespace", zsettings.namespace, "--timeout", "0.5"]
     assert intap(["graph", "show", *z]) == 2
     err = capsys.readouterr().err
-    assert "no reply" in err and err.count("\n") == 1
+    # nothing serves graph/current: said at once, with the likely causes (not "no reply within 0.5 s")
+    assert "nothing answers graph/current (the query ended after" in err and err.count("\n") == 1, err
 
 
 def test_service_with_an_unusable_db_fails_in_one_line(zsettings, tmp_path, capsys):
