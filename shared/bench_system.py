@@ -324,7 +324,37 @@ def bench_csv_read(minutes: float = 20.0) -> Result:
                   f"{n * 0.002 / row_wise:.0f}x ({row_wise:.1f} s)")
 
 
-BENCHES = {"live_latency_p99": bench_latency, "segmenter_memory": bench_memory, "csv_read": bench_csv_read}
+def bench_mcap_read(minutes: float = 10.0) -> Result:
+    """`read_recording` of an MCAP recording as this project writes it (`write_mcap`): `minutes` of 500 Hz
+    ft, 100 Hz pose, 50 Hz gripper; times real time; the message-by-message read's speed is the detail."""
+    from shared.recording import Recording
+    from shared.recording_files import _decoded, _raw_messages, _recording_of, read_recording, write_mcap
+
+    n = int(minutes * 60 * 500)
+    rng = np.random.default_rng(0)
+    t = np.round(np.arange(n) * 0.002, 6)
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (n // 5, 1))
+    rec = Recording(ft_t=t, ft=rng.normal(0, 3, (n, 6)), pose_t=t[::5],
+                    pose=np.column_stack([rng.uniform(-1, 1, (n // 5, 3)), q]), grip_t=t[::10],
+                    grip=np.column_stack([rng.uniform(0, 1, n // 10), rng.choice([-1.0, 0.0, 1.0], n // 10)]))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "day.mcap"
+        write_mcap(rec, path)
+        start = time.perf_counter()
+        read_recording(path)
+        took = time.perf_counter() - start
+        start = time.perf_counter()
+        _recording_of(_decoded(path, *_raw_messages(path)))
+        one_by_one = time.perf_counter() - start
+        size = path.stat().st_size
+    x = n * 0.002 / took
+    return Result("mcap_read", x, "x real", f">= {CSV_READ_TARGET_X:g}x", x >= CSV_READ_TARGET_X,
+                  f"{minutes:g} min ({size / 1e6:.0f} MB) in {took:.2f} s; message by message "
+                  f"{n * 0.002 / one_by_one:.0f}x ({one_by_one:.1f} s)")
+
+
+BENCHES = {"live_latency_p99": bench_latency, "segmenter_memory": bench_memory, "csv_read": bench_csv_read,
+           "mcap_read": bench_mcap_read}
 #: heavy benchmarks run only when named with `intap bench --only`
 OPTIONAL_BENCHES = {"load": bench_load}
 

@@ -28,9 +28,12 @@ from typing import IO, Any
 import msgpack
 import numpy as np
 import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
+from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Metadata
-from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+from mcap.records import Schema as McapSchema
+from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_stream
 from mcap.writer import CompressionType, Writer
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -245,9 +248,60 @@ class McapContents:
     rejected: int
 
 
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+
+class _IndexSkippingReader(StreamReader):
+    """The library's stream reader, less the parsing of message indexes: one entry a message, each field read
+    through its byte stream, they took half of a file's reading time, and a file is read in its order here.
+    Their bytes are still read (and count in the data section's CRC)."""
+
+    def _read_record(self, opcode: int, length: int) -> Any:
+        if opcode == Opcode.MESSAGE_INDEX:
+            self._stream.read(length)
+            return None
+        return super()._read_record(opcode, length)
+
+
+def chunk_records(chunk: Chunk) -> list[Any]:
+    """The records of a chunk, as `mcap.stream_reader.breakup_chunk(chunk, validate_crc=True)` gives them:
+    decompressed, its CRC checked, then read record by record; except that a Message record is the tuple
+    (channel id, sequence, log time, publish time, data) of its fields. Message records (all but a few) are
+    read here with one struct call each: the library's byte stream took about 13 us a message, most of the
+    time a file took to read. Channel and Schema records go through the library's own readers; others are
+    skipped."""
+    stream, size = get_chunk_data_stream(chunk, validate_crc=True)
+    data = stream.read(size)
+    records: list[Any] = []
+    pos, n = 0, len(data)
+    while pos < n:
+        if pos + 9 > n:
+            raise McapError(f"a record header runs past the end of its chunk ({n - pos} bytes left)")
+        opcode, length = data[pos], int.from_bytes(data[pos + 1:pos + 9], "little")
+        body, end = pos + 9, pos + 9 + length
+        if end > n:
+            raise McapError(f"a record of {length} bytes runs past the end of its chunk")
+        if opcode == Opcode.MESSAGE:
+            if length < _MESSAGE_HEAD.size:
+                raise McapError(f"a message record of {length} bytes is shorter than its header")
+            records.append((*_MESSAGE_HEAD.unpack_from(data, body), data[body + _MESSAGE_HEAD.size:end]))
+        elif opcode == Opcode.CHANNEL:
+            records.append(Channel.read(ReadDataStream(io.BytesIO(data[body:end]))))
+        elif opcode == Opcode.SCHEMA:
+            records.append(McapSchema.read(ReadDataStream(io.BytesIO(data[body:end]))))
+        pos = end
+    return records
+
+
 def read_mcap_messages(path: str | os.PathLike[str]) -> McapContents:
     """Read and validate every message of an MCAP file (see the module docstring for the rules)."""
-    path = Path(path)
+    raw, meta, truncated = _raw_messages(Path(path))
+    return _decoded(Path(path), raw, meta, truncated)
+
+
+def _raw_messages(path: Path) -> tuple[list[tuple[int, int, str, bytes]], dict[str, Any], bool]:
+    """Every message of an MCAP file as (log time ns, order, key, payload), in log-time order; the file's
+    metadata; whether it was truncated."""
     channels: dict[int, Channel] = {}
     raw: list[tuple[int, int, str, bytes]] = []  # (log time, order, key, data)
     meta: dict[str, Any] = {}
@@ -256,7 +310,12 @@ def read_mcap_messages(path: str | os.PathLike[str]) -> McapContents:
 
     def take(records: Iterable[Any]) -> None:
         for r in records:
-            if isinstance(r, Channel):
+            if type(r) is tuple:  # a message of a chunk (chunk_records)
+                ch = channels.get(r[0])
+                if ch is None:
+                    raise RecordingError(f"{path}: message on unknown channel {r[0]}")
+                raw.append((r[2], len(raw), ch.topic, r[4]))
+            elif isinstance(r, Channel):
                 channels[r.id] = r
             elif isinstance(r, Message):
                 ch = channels.get(r.channel_id)
@@ -273,8 +332,8 @@ def read_mcap_messages(path: str | os.PathLike[str]) -> McapContents:
     try:
         with open(path, "rb") as f:
             size = os.fstat(f.fileno()).st_size
-            reader = StreamReader(_StrictFile(f, size), emit_chunks=True, validate_crcs=True,
-                                  record_size_limit=size)
+            reader = _IndexSkippingReader(_StrictFile(f, size), emit_chunks=True, validate_crcs=True,
+                                          record_size_limit=size)
             try:
                 for record in reader.records:
                     if isinstance(record, Header):
@@ -283,7 +342,7 @@ def read_mcap_messages(path: str | os.PathLike[str]) -> McapContents:
                         if record.uncompressed_size > MAX_CHUNK_BYTES:  # a corrupt size: never allocate it
                             raise RecordingError(f"{path}: corrupt MCAP chunk (it claims "
                                                  f"{record.uncompressed_size} bytes uncompressed)")
-                        take(breakup_chunk(record, validate_crc=True))
+                        take(chunk_records(record))
                     elif isinstance(record, DataEnd | Footer):
                         continue
                     else:
@@ -305,6 +364,12 @@ def read_mcap_messages(path: str | os.PathLike[str]) -> McapContents:
         raise RecordingError(f"{path}: not a readable MCAP file ({what})") from None
 
     raw.sort()
+    return raw, meta, truncated
+
+
+def _decoded(path: Path, raw: list[tuple[int, int, str, bytes]], meta: dict[str, Any],
+             truncated: bool) -> McapContents:
+    """Each message decoded and checked by its schema, the robot streams judged by `shared.clock`."""
     messages: list[tuple[str, float, dict[str, Any]]] = []
     timeline: SampleClock[tuple[str, float, dict[str, Any]]] = SampleClock(SAMPLED_KEYS, FILE_CLOCK)
     rejected = 0
@@ -334,16 +399,132 @@ def read_mcap_messages(path: str | os.PathLike[str]) -> McapContents:
 
 
 def read_mcap(path: str | os.PathLike[str]) -> Recording:
-    """Read an MCAP recording; `meta` gets the file's metadata plus `truncated` and `rejected`."""
-    contents = read_mcap_messages(path)
+    """Read an MCAP recording; `meta` gets the file's metadata plus `truncated` and `rejected`.
+
+    The robot streams of a file as this project writes them are decoded in batches (`_stream_arrays`); any
+    other file, or one with a message that is not in that exact form or off its stream's time line, is read
+    message by message (`_recording_of`), which judges and reports each (and is the batch path's oracle)."""
+    path = Path(path)
+    raw, meta, truncated = _raw_messages(path)
+    rec = _batch_recording(raw, meta)
+    if rec is None:
+        rec = _recording_of(_decoded(path, raw, meta, truncated))
+    elif truncated:
+        log.warning("%s: truncated MCAP file; read the %d messages of its complete chunks", path, len(raw))
+    rec.meta["truncated"] = truncated
+    if not len(rec.ft_t) and not len(rec.pose_t):
+        log.warning("%s: recording has no force/torque and no pose samples", path)
+    return rec
+
+
+def _recording_of(contents: McapContents) -> Recording:
     rec = Recording.from_messages(((k, m) for k, _, m in contents.messages), meta=contents.meta)
     # a tool announcement without its own time was at its log time
     tool_times = [m.get("t", t) for k, t, m in contents.messages if k == keys.ROBOT_TOOL]
     rec.tools = [(float(t), tool) for t, (_, tool) in zip(tool_times, rec.tools, strict=True)]
-    rec.meta["truncated"] = contents.truncated
     rec.meta["rejected"] = contents.rejected
-    if not len(rec.ft_t) and not len(rec.pose_t):
-        log.warning("%s: recording has no force/torque and no pose samples", path)
+    return rec
+
+
+#: per robot stream, the fields of a sample in the order of a Recording row (after its time)
+_ROW_FIELDS: dict[str, tuple[str, ...]] = {keys.ROBOT_FT: ("f", "tau"), keys.ROBOT_POSE: ("p", "q"),
+                                           keys.ROBOT_GRIPPER: ("width", "status")}
+#: keys a Recording keeps with times of their own (a tool's is its log time), not the previous message's
+_TIMED_BY_RECORDING = (keys.ROBOT_TOOL, keys.SIM_TRUTH, keys.TEACH_PEDAL, keys.TEACH_STATE)
+_FLOAT64 = 0xCB  # msgpack's marker of a float 64
+_STATUS_BYTES = {-1: 0xFF, 0: 0x00, 1: 0x01}  # msgpack fixints
+
+
+def _stream_arrays(key: str, payloads: list[bytes]) -> np.ndarray | None:
+    """The (n, 1 + columns) rows [t, values...] of a robot stream's payloads if every one has the byte layout
+    of the first, which must be the exact form `_fast_sample` takes (all floats, the stream's fields and no
+    other, the schema version); else None. Checked as `_fast_sample` checks each: the layout's fixed bytes
+    (map and array headers, keys, float markers, version) equal, values finite, t in [0, 1e10], a gripper's
+    width in [0, 1] and status -1, 0 or 1."""
+    first = payloads[0]
+    size = len(first)
+    if any(len(p) != size for p in payloads) or _fast_sample(key, first) is None:
+        return None
+    m = msgpack.unpackb(first, raw=False)
+    offsets: list[tuple[int, bool]] = []  # (offset of the value's encoding, is a float 64)
+    at = 0
+
+    def find(value: Any) -> None:
+        nonlocal at
+        if isinstance(value, float):
+            code = bytes([_FLOAT64]) + struct.pack(">d", value)
+        else:
+            code = bytes([_STATUS_BYTES[value]])
+        i = first.find(code, at)
+        if i < 0:
+            raise ValueError(value)
+        offsets.append((i, isinstance(value, float)))
+        at = i + len(code)
+
+    try:
+        find(m["t"])
+        for name in _ROW_FIELDS[key]:
+            v = m[name]
+            for x in v if isinstance(v, list) else [v]:
+                find(x)
+    except ValueError:  # a float packed some other way than as a float 64
+        return None
+    rows = np.frombuffer(b"".join(payloads), dtype=np.uint8).reshape(len(payloads), size)
+    fixed = np.ones(size, dtype=bool)
+    for i, is_float in offsets:
+        if is_float:
+            fixed[i + 1:i + 9] = False
+        else:
+            fixed[i] = False
+    template = rows[0, fixed]
+    if not (rows[:, fixed] == template).all():
+        return None
+    out = np.empty((len(payloads), len(offsets)))
+    for j, (i, is_float) in enumerate(offsets):
+        if is_float:
+            out[:, j] = np.ascontiguousarray(rows[:, i + 1:i + 9]).view(">f8")[:, 0]
+        else:
+            status = rows[:, i].view(np.int8).astype(float)
+            if not np.isin(status, (-1.0, 0.0, 1.0)).all():
+                return None
+            out[:, j] = status
+    t = out[:, 0]
+    if not (np.isfinite(out).all() and (t >= 0.0).all() and (t <= 1e10).all()):
+        return None
+    if key == keys.ROBOT_GRIPPER and not ((out[:, 1] >= 0.0) & (out[:, 1] <= 1.0)).all():
+        return None
+    return out
+
+
+def _batch_recording(raw: list[tuple[int, int, str, bytes]], meta: dict[str, Any]) -> Recording | None:
+    """The Recording of a file whose robot streams `_stream_arrays` decodes and whose every stream keeps its
+    time line (each sample after its stream's last by at most FILE_CLOCK's step: the clock would take all);
+    the other messages decoded one by one. None for any other file."""
+    payloads: dict[str, list[bytes]] = {k: [] for k in SAMPLED_KEYS}
+    others: list[tuple[str, float, dict[str, Any]]] = []
+    for log_time, _, key, data in raw:
+        if key in payloads:
+            payloads[key].append(data)
+            continue
+        try:
+            msg = decode_sample(key, data)
+        except schema.SchemaError:
+            return None
+        if "t" not in msg and key not in _TIMED_BY_RECORDING:
+            return None  # an extra without a time of its own is at the previous message's, samples included
+        others.append((key, log_time / 1e9, msg))
+    arrays: dict[str, np.ndarray] = {}
+    for key, width in ((keys.ROBOT_FT, 6), (keys.ROBOT_POSE, 7), (keys.ROBOT_GRIPPER, 2)):
+        a = _stream_arrays(key, payloads[key]) if payloads[key] else np.empty((0, 1 + width))
+        if a is None or a.shape[1] != 1 + width:
+            return None
+        step = np.diff(a[:, 0])
+        if not ((step > 0.0) & (step <= FILE_CLOCK.max_step_s)).all():
+            return None
+        arrays[key] = a
+    rec = _recording_of(McapContents(others, meta, False, 0))
+    (rec.ft_t, rec.ft), (rec.pose_t, rec.pose), (rec.grip_t, rec.grip) = (
+        (arrays[k][:, 0].copy(), arrays[k][:, 1:].copy()) for k in (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER))
     return rec
 
 

@@ -21,6 +21,7 @@ from shared.recording_files import (
     _csv_checked_rows,
     _csv_columns,
     _csv_rows,
+    chunk_records,
     decode_sample,
     read_csv,
     read_labels_csv,
@@ -79,6 +80,44 @@ def test_mcap_round_trip(tmp_path: Path) -> None:
     assert back.meta == {"scenario": "stamping", "seed": 7, "knobs": {"speed": 1.2, "tool": "stamp"},
                          "truncated": False, "rejected": 0}
     assert not list(tmp_path.glob("*.part"))
+
+
+def test_chunks_are_read_as_the_mcap_library_reads_them(tmp_path: Path) -> None:
+    """`chunk_records` (messages parsed with struct) against the library's `breakup_chunk`, record by record."""
+    from mcap.records import Chunk, Message
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    path = tmp_path / "r.mcap"
+    write_mcap(make_recording(seconds=30.0), path)
+    with open(path, "rb") as f:
+        chunks = [r for r in StreamReader(f, emit_chunks=True).records if isinstance(r, Chunk)]
+    assert len(chunks) >= 2
+    for chunk in chunks:
+        ours, theirs = chunk_records(chunk), breakup_chunk(chunk, validate_crc=True)
+        assert ours == [(r.channel_id, r.sequence, r.log_time, r.publish_time, r.data) if isinstance(r, Message)
+                        else r for r in theirs]
+        assert any(isinstance(r, Message) for r in theirs)
+
+
+def test_the_batch_read_of_an_mcap_file_agrees_with_the_message_by_message_read(tmp_path: Path) -> None:
+    """`read_mcap` decodes the robot streams of a file as this project writes it in batches; the result is the
+    message-by-message read's (which judges each message, and reads every other file)."""
+    from shared.recording_files import _batch_recording, _decoded, _raw_messages, _recording_of
+
+    good = tmp_path / "good.mcap"
+    write_mcap(make_recording(seconds=10.0, seed=4), good)
+    odd = tmp_path / "odd.mcap"  # one robot/ft sample with integers where the writer puts floats
+    with McapRecordingWriter(odd) as w:
+        for key, t, msg in make_recording(seconds=2.0).messages():
+            w.write_packed(key, msgpack.packb({"t": t, "f": [1, 2, 3], "tau": [0, 0, 0]}) if
+                           key == keys.ROBOT_FT and t == 1.0 else schema.encode(key, msg), t)
+    for path, batched in ((good, True), (odd, False)):
+        raw, meta, truncated = _raw_messages(path)
+        assert (_batch_recording(raw, meta) is not None) == batched, path
+        slow = _recording_of(_decoded(path, raw, meta, truncated))
+        fast = read_mcap(path)
+        assert_same(fast, slow)
+        assert fast.meta == {**slow.meta, "truncated": False}
 
 
 def test_mcap_unstorable_meta_is_a_clear_error(tmp_path: Path) -> None:
