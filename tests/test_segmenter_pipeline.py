@@ -183,6 +183,16 @@ def test_round_trip_on_unseen_recordings(demos, model) -> None:
         assert {PICK, PLACE, CLOSE_GRIPPER, OPEN_GRIPPER, MOVE} <= found
 
 
+def test_an_evaluation_in_two_processes_equals_the_one_in_this_process(demos, model) -> None:
+    from services.segmenter.evaluate import evaluate_model
+
+    one = evaluate_model(demos, model, n_jobs=1).report()
+    two = evaluate_model(demos, model, n_jobs=2, parallel_from_s=0.0).report()
+    for r in (one, two):
+        r.pop("timing")
+    assert one == two
+
+
 def test_online_final_equals_offline(demos, model) -> None:
     rec = demos[7]
     for config in (SegmenterConfig(), SegmenterConfig.thesis()):

@@ -45,7 +45,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plots", type=Path, metavar="DIR", help="write figures 3.6, 3.7 and 3.9 as PNG into DIR")
     p.add_argument("--folds", type=int, default=5, help="cross-validation folds (default 5)")
     _variant_args(p)
-    p.add_argument("--jobs", type=int, default=2, help="parallel grid-search jobs (default 2)")
+    p.add_argument("--jobs", type=int, default=2,
+                   help="processes reading and segmenting (with --model), or of the grid search (default 2)")
     p.set_defaults(func=_eval)
 
     p = sub.add_parser("active-curve", help="label efficiency: margin-based questions against random ones")
@@ -287,7 +288,7 @@ def _eval(args: argparse.Namespace) -> int:
     if args.model is not None:
         model = _load(args.model)
         with tqdm(total=len(recs), desc="segmenting", unit="demo", leave=False) as bar:
-            ev = evaluate_model(recs, model, config, progress=bar.update)
+            ev = evaluate_model(recs, model, config, progress=bar.update, n_jobs=args.jobs)
         ev.extra.update({"model": str(args.model), "variant": model.variant})
     else:
         variant = "thesis" if args.thesis else args.features

@@ -112,16 +112,35 @@ def labelled(recordings: Sequence[Recording]) -> None:
             raise ValueError(f"{name} has no ground-truth labels (sim/truth channel or .labels.csv)")
 
 
+#: recordings holding less than this (s of data) are segmented in this process
+PARALLEL_FROM_S = 1800.0
+
+
+def _segment_timed(rec: Recording, model: SegmentationModel, config: SegmenterConfig | None) -> tuple[Any, float]:
+    t = time.perf_counter()
+    seg = segment_recording(rec, model, config)
+    return seg, time.perf_counter() - t
+
+
 def evaluate_model(recordings: Sequence[Recording], model: SegmentationModel,
                    config: SegmenterConfig | None = None, evaluation: Evaluation | None = None,
-                   progress: Callable[[int], None] | None = None) -> Evaluation:
-    """Segment each recording with `model` and add it to the totals."""
+                   progress: Callable[[int], None] | None = None, n_jobs: int = 1,
+                   parallel_from_s: float = PARALLEL_FROM_S) -> Evaluation:
+    """Segment each recording with `model` (in `n_jobs` processes from `parallel_from_s` of data: the
+    recordings are independent) and add it to the totals, in the recordings' order. `seconds_segmenting` sums each recording's own time, so the speed
+    it gives is one core's."""
+    from joblib import Parallel, delayed
+
     labelled(recordings)
     ev = evaluation or Evaluation()
-    for rec in recordings:
-        t = time.perf_counter()
-        seg = segment_recording(rec, model, config)
-        ev.seconds_segmenting += time.perf_counter() - t
+    # starting the processes costs about a second: worth it from half an hour of data (16 demonstrations,
+    # 17 min: 5.3 s in one process, 6.3 s in two; 96 demonstrations, 100 min: 21.6 s and 15.0 s)
+    recorded = sum(r.duration for r in recordings if len(r.ft_t) or len(r.pose_t))
+    jobs = min(n_jobs, len(recordings)) if recorded >= parallel_from_s else 1
+    results = Parallel(n_jobs=jobs, return_as="generator")(
+        delayed(_segment_timed)(rec, model, config) for rec in recordings)
+    for rec, (seg, took) in zip(recordings, results, strict=True):
+        ev.seconds_segmenting += took
         ev.seconds_recorded += seg.n / 50.0
         ev.add(rec, seg)
         if progress:
