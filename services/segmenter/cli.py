@@ -35,6 +35,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--online", action="store_true",
                    help="feed the recording message by message through the online segmenter")
     p.add_argument("--thesis", action="store_true", help="the thesis's own semantic/combination rules")
+    p.add_argument("--explain", action="store_true",
+                   help="also say which features lie outside the model's training ranges (z-scores against "
+                        "its training features), and how far: a recording unlike the training data")
     p.set_defaults(func=_segment)
 
     p = sub.add_parser("eval", help="evaluate the segmentation (thesis section 3.2 metrics)")
@@ -269,13 +272,19 @@ def _segment(args: argparse.Namespace) -> int:
     else:
         seg = segment_recording(rec, model, config)
     skills = seg.skills()
+    if args.explain:
+        from services.segmenter.explain import explain
+        extra["explain"] = explain(rec, model)
     if args.json:
         print(json.dumps({"skills": skills, **extra}))
         return 0
     for s in skills:
         print(f"{s['start']:9.2f} {s['end']:9.2f}  {DISPLAY_NAMES.get(s['label'], s['label'])}")
-    if extra:
+    if "online" in extra:
         print(f"online: {extra['online']['updates']} graph updates while feeding the recording")
+    if "explain" in extra:
+        from services.segmenter.explain import explain_text
+        print(explain_text(extra["explain"]))
     return 0
 
 

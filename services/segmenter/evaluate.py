@@ -127,8 +127,8 @@ def evaluate_model(recordings: Sequence[Recording], model: SegmentationModel,
                    progress: Callable[[int], None] | None = None, n_jobs: int = 1,
                    parallel_from_s: float = PARALLEL_FROM_S) -> Evaluation:
     """Segment each recording with `model` (in `n_jobs` processes from `parallel_from_s` of data: the
-    recordings are independent) and add it to the totals, in the recordings' order. `seconds_segmenting` sums each recording's own time, so the speed
-    it gives is one core's."""
+    recordings are independent) and add it to the totals, in the recordings' order. `seconds_segmenting`
+    sums each recording's own time, so the speed it gives is one core's."""
     from joblib import Parallel, delayed
 
     labelled(recordings)

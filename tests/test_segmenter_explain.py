@@ -1,0 +1,52 @@
+"""`intap segment --explain`: a recording's features against the packaged model's training ranges (issue 18).
+A simulated demonstration like the training data has few features out of range; the same demonstration with
+its wrench ten times larger (another sensor's scale) has the force features far out, and says so."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import pytest
+
+from services.segmenter.explain import OUT_OF_RANGE_Z, explain
+from services.segmenter.model import load_model
+from services.segmenter.service import DEFAULT_MODEL
+from shared.cli import main
+from shared.recording_files import write_mcap
+
+pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")
+
+
+@pytest.fixture(scope="module")
+def demo():
+    simulate = pytest.importorskip("services.sensor_sim.simulate")
+    return simulate.simulate("stamping", 11)
+
+
+def test_a_demonstration_like_the_training_data_is_in_range_and_a_rescaled_wrench_is_not(demo):
+    model = load_model(DEFAULT_MODEL)
+    like = explain(demo, model)
+    assert like["windows"] > 1000 and like["contact_segments"] >= 1
+    assert like["windows_out"] < 0.3, like["windows_out"]
+    assert like["window_features"][0]["median_abs_z"] < OUT_OF_RANGE_Z, like["window_features"][:3]
+
+    loud = explain(replace(demo, ft=demo.ft * 10.0), model)
+    assert loud["windows_out"] > 0.5 and loud["segments_out"] == 1.0, (loud["windows_out"], loud["segments_out"])
+    top = [r["feature"] for r in loud["segment_features"][:5]]
+    assert all(f.startswith(("force", "torque", "mean_power")) for f in top), top
+    assert loud["segment_features"][0]["median_abs_z"] > OUT_OF_RANGE_Z
+    assert loud["segment_features"][0]["median_z"] > 0, "ten times the force lies above the training mean"
+
+
+def test_the_cli_prints_the_furthest_features_and_gives_them_in_json(demo, tmp_path, capsys):
+    path = tmp_path / "demo.mcap"
+    write_mcap(demo, path)
+    assert main(["segment", str(path), "--explain"]) == 0
+    out = capsys.readouterr().out
+    assert "features (directional) against the model's training ranges" in out
+    assert "contact-segment features (furthest" in out and "median |z|" in out
+    assert main(["segment", str(path), "--explain", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)["explain"]
+    assert {"feature", "median_abs_z", "p95_abs_z", "share_out", "median_z"} == set(report["window_features"][0])
+    assert len(report["window_features"]) == len(load_model(DEFAULT_MODEL).feature_names)
