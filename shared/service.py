@@ -535,7 +535,7 @@ class Service:
                 if len(text) > schema.SELECTOR_BYTES:
                     raise QueryError("too_large", f"{name}: selector parameters of {len(text)} characters are over "
                                                   f"the limit of {schema.SELECTOR_BYTES}")
-                for k, v in params:
+                for k, v in selector_pairs(text):
                     if k not in args:
                         args[k] = checks.from_text(k, v)
             args = checks(args, name)
@@ -563,6 +563,19 @@ class Service:
 def _relative(key: str, namespace: str) -> str:
     ns = namespace.strip("/")
     return key[len(ns) + 1:] if ns and key.startswith(ns + "/") else key
+
+
+def selector_pairs(text: str) -> list[tuple[str, str]]:
+    """The `name=value` pairs of a selector's parameters, separated by `;` (Zenoh's separator) or `&` (as in a
+    URL, which people type: `graph/edit/relabel?index=1&label=slide`); the first of a repeated name counts."""
+    out: list[tuple[str, str]] = []
+    seen: set[str] = set()
+    for part in re.split(r"[;&]", text):
+        name, _, value = part.partition("=")
+        if name and name not in seen:
+            seen.add(name)
+            out.append((name, value))
+    return out
 
 
 def call(session: zenoh.Session, key: str, args: dict[str, Any] | None = None,

@@ -70,6 +70,27 @@ def is_contact(label: str) -> bool:
     return label in CONTACT_SKILLS or label == CONTACT
 
 
+def _spelling(text: str) -> str:
+    return "".join(c for c in text.lower() if c.isalnum())
+
+
+#: every way a person writes a skill (its id or its display name; case, spaces, "-" and "_" aside) -> its id
+_SPELLINGS: dict[str, str] = {**{_spelling(s): s for s in SKILLS},
+                              **{_spelling(DISPLAY_NAMES[s]): s for s in SKILLS}, "userinteraction": USER}
+
+
+def label_from_text(text: object) -> str:
+    """The skill id a person means: an id (`peg_in_hole`) or a display name as `intap graph show` and the page
+    print it (`Peg-in-hole`, `Open Gripper`), in any case; ValueError naming both forms otherwise."""
+    if isinstance(text, str) and text in SKILLS:
+        return text
+    found = _SPELLINGS.get(_spelling(text)) if isinstance(text, str) else None
+    if found is None:
+        raise ValueError(f"unknown skill {text!r}; expected one of: "
+                         + ", ".join(f"{s} ({DISPLAY_NAMES[s]})" for s in SKILLS))
+    return found
+
+
 def check_label(label: object) -> str:
     """Return `label` if it is a skill id, else raise ValueError naming the valid ids."""
     if not isinstance(label, str) or label not in SKILLS:

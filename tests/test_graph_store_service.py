@@ -92,6 +92,29 @@ def test_each_edit_and_undo_redo_over_zenoh(store, client):
     assert h["rev"] == revs[-1] and h["can_undo"] and h["can_redo"]
 
 
+def test_an_edit_by_selector_as_people_type_it(store, client):
+    """A generic Zenoh tool's query: parameters separated by `&` as in a URL (or Zenoh's `;`), a label as
+    `intap graph show` prints it (`Pick`, `Open Gripper`); an unknown one is named with both forms."""
+    for i, label in enumerate(["move", "press", "move"]):
+        edit(client, "insert", index=i, skill={"label": label, "t_start": i, "t_end": i + 1})
+
+    def by_selector(text: str) -> dict[str, Any]:
+        (reply,) = list(client.get(f"{keys.edit('relabel')}?{text}", timeout=5))
+        assert reply.ok is not None, schema.unpack(reply.err.payload.to_bytes())
+        return schema.unpack(reply.ok.payload.to_bytes())
+
+    by_selector("index=1&label=Slide")
+    assert labels(client) == ["move", "slide", "move"]
+    by_selector("index=2;label=Open Gripper")
+    assert labels(client) == ["move", "slide", "open_gripper"]
+    assert edit(client, "relabel", index=0, label="Peg-in-hole")["ok"]
+    assert labels(client)[0] == "peg_in_hole"
+    with pytest.raises(RemoteError) as e:
+        edit(client, "relabel", index=0, label="Wiggle")
+    assert e.value.code == "unknown_label" and "press (Press)" in e.value.message and "user (User Interaction)" \
+        in e.value.message, e.value.message
+
+
 def test_idempotent_edit_over_zenoh(store, client):
     edit(client, "insert", index=0, skill={"label": "move"})
     first = edit(client, "insert", index=0, skill={"label": "user"}, id="abc")

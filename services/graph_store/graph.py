@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from shared import schema
-from shared.skills import check_label
+from shared.skills import label_from_text
 
 #: `demo_id` of skills a person inserted by hand
 MANUAL_DEMO = "manual"
@@ -210,8 +210,9 @@ def parse_index(value: Any, name: str = "index") -> int:
 
 
 def parse_label(value: Any) -> str:
+    """A label of an edit, as a person gives it: the skill's id or its display name (`Pick`, `Open Gripper`)."""
     try:
-        return check_label(value)
+        return label_from_text(value)
     except ValueError as e:
         raise EditError("unknown_label", str(e)) from None
 
