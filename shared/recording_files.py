@@ -87,9 +87,29 @@ def _json_value(v: Any) -> Any:
     raise TypeError(f"{type(v).__name__} is not JSON serialisable")
 
 
+def _meta_text(v: Any) -> str:
+    """A metadata value as MCAP keeps it (a string): a text as itself, so that other tools show `intap record`
+    and not `"intap record"`, unless it would read back as JSON (`"123"`); any other value as JSON."""
+    if isinstance(v, str):
+        try:
+            json.loads(v)
+        except ValueError:
+            return v
+    return json.dumps(v, default=_json_value)
+
+
+def _meta_value(text: str) -> Any:
+    """The inverse of `_meta_text`: JSON where the text is JSON, else the text (also another tool's plain
+    strings, and the JSON-quoted strings of older files)."""
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
 def _meta_record(meta: Mapping[str, Any]) -> dict[str, str]:
     try:
-        return {str(k): json.dumps(v, default=_json_value) for k, v in meta.items() if k not in READ_META}
+        return {str(k): _meta_text(v) for k, v in meta.items() if k not in READ_META}
     except (TypeError, ValueError) as e:
         raise RecordingError(f"recording meta cannot be stored: {e}") from None
 
@@ -324,10 +344,7 @@ def _raw_messages(path: Path) -> tuple[list[tuple[int, int, str, bytes]], dict[s
                 raw.append((r.log_time, len(raw), ch.topic, r.data))
             elif isinstance(r, Metadata) and r.name == META_NAME:
                 for k, v in r.metadata.items():
-                    try:
-                        meta[k] = json.loads(v)
-                    except ValueError:
-                        raise RecordingError(f"{path}: metadata entry {k!r} is not JSON") from None
+                    meta[k] = _meta_value(v)
 
     try:
         with open(path, "rb") as f:

@@ -120,6 +120,28 @@ def test_the_batch_read_of_an_mcap_file_agrees_with_the_message_by_message_read(
         assert fast.meta == {**slow.meta, "truncated": False}
 
 
+def test_mcap_metadata_texts_are_stored_as_texts_and_every_value_reads_back(tmp_path: Path) -> None:
+    """Other tools show a metadata string as it is: `intap record`, not `"intap record"`; values that are not
+    texts, and texts that would read as JSON, are JSON; older files' JSON-quoted texts still read."""
+    from mcap.reader import make_reader
+
+    meta = {"source": "intap record", "number_text": "123", "quoted": '"x"', "seed": 7, "knobs": {"a": [1, 2.5]},
+            "empty": ""}
+    rec = make_recording(seconds=1.0)
+    rec.meta = dict(meta)
+    path = tmp_path / "m.mcap"
+    write_mcap(rec, path)
+    with open(path, "rb") as f:
+        stored = next(m.metadata for m in make_reader(f).iter_metadata() if m.name == "intap")
+    assert stored["source"] == "intap record" and stored["number_text"] == '"123"' and stored["seed"] == "7"
+    back = read_mcap(path).meta
+    assert {k: back[k] for k in meta} == meta
+    with McapRecordingWriter(tmp_path / "old.mcap") as w:  # as files before: every value JSON
+        w._writer.add_metadata("intap", {"source": '"intap record"', "seed": "7"})
+    assert {k: v for k, v in read_mcap(tmp_path / "old.mcap").meta.items() if k in ("source", "seed")} == {
+        "source": "intap record", "seed": 7}
+
+
 def test_mcap_unstorable_meta_is_a_clear_error(tmp_path: Path) -> None:
     rec = make_recording(0.1)
     rec.meta["callback"] = object()
