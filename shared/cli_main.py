@@ -8,16 +8,26 @@ import importlib.util
 import json
 import logging
 import os
+import queue
 import signal
 import subprocess
 import sys
+import threading
 import time
 from typing import Any
 
 from shared import keys, schema
 from shared.cli import CliError
 from shared.losses import describe_losses, loss_counts
-from shared.service import RemoteError, Service, alive_services, call, serve_together, subscribe_valid
+from shared.service import (
+    RemoteError,
+    Service,
+    alive_services,
+    call,
+    serve_together,
+    stop_signals,
+    subscribe_valid,
+)
 from shared.session import add_zenoh_args, open_session, router_settings
 
 log = logging.getLogger("intap")
@@ -84,6 +94,19 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     add_zenoh_args(p)
     p.set_defaults(func=_status)
 
+    p = sub.add_parser("echo", help="print the messages on a key (wildcards allowed) as JSON lines, until Ctrl-C")
+    p.add_argument("key", help="key expression relative to the cell, e.g. robot/ft or graph/*")
+    p.add_argument("--count", type=int, default=0, help="stop after this many messages (default: never)")
+    add_zenoh_args(p)
+    p.set_defaults(func=_echo)
+
+    p = sub.add_parser("query", help="query a key and print each reply as JSON (read-only keys also take wildcards)")
+    p.add_argument("key", help="key relative to the cell, e.g. graph/current or service/*/health")
+    p.add_argument("--args", default=None, metavar="JSON", help="the query's arguments as a JSON object")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for replies (default 5)")
+    add_zenoh_args(p)
+    p.set_defaults(func=_query)
+
     p = sub.add_parser("teach", help="the teach pedal, or (simulation) let the simulated person demonstrate")
     p.add_argument("action", nargs="?", choices=("start", "stop"), help="press the teach pedal to start/stop")
     p.add_argument("--scenario", help="(simulation) the simulated person demonstrates this scenario")
@@ -121,24 +144,22 @@ def _run_service(args: argparse.Namespace) -> int:
 
 
 def _router(args: argparse.Namespace) -> int:
-    stop = _stop_on_signals()
-    with open_session(router_settings([args.listen])):
+    stop = threading.Event()
+    with stop_signals(stop), open_session(router_settings([args.listen])):
         print(f"intap: Zenoh router listening on {args.listen} (Ctrl-C to stop)", flush=True)
-        while not stop:
-            time.sleep(0.2)
+        while not stop.wait(0.5):
+            pass
     return 0
-
-
-def _stop_on_signals() -> list[int]:
-    flag: list[int] = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda s, _f: flag.append(s))
-    return flag
 
 
 def _up(args: argparse.Namespace) -> int:
     names = [n for n in (args.only or SERVICES) if n not in args.without and service_available(n)]
-    stop = _stop_on_signals()
+    stop = threading.Event()
+    with stop_signals(stop):
+        return _run_up(args, names, stop)
+
+
+def _run_up(args: argparse.Namespace, names: list[str], stop: threading.Event) -> int:
     env = {**os.environ, "INTAP_CONNECT": args.listen, "INTAP_MODE": "client"}
     # with INTAP_SECRETS set (docs/security.md), every service logs in as itself: its name is its identity
     secured = bool(os.environ.get("INTAP_SECRETS"))
@@ -150,12 +171,12 @@ def _up(args: argparse.Namespace) -> int:
         for n in names:
             procs[n] = subprocess.Popen([*SERVICE_CMD, n], env=envs[n])
         try:
-            while not stop:
+            while not stop.is_set():
                 for n, p in procs.items():
-                    if p.poll() is not None and not stop:
+                    if p.poll() is not None and not stop.is_set():
                         print(f"intap: service {n} exited with code {p.returncode}; restarting", flush=True)
                         procs[n] = subprocess.Popen([*SERVICE_CMD, n], env=envs[n])
-                time.sleep(0.5)
+                stop.wait(0.5)
         finally:
             for p in procs.values():
                 if p.poll() is None:
@@ -194,6 +215,71 @@ def _status(args: argparse.Namespace) -> int:
         print(f"  {n:<12} up {h.get('uptime_s', 0):8.1f} s   rejected/errors {bad}   "
               + ("missing: " + ", ".join(h["missing"]) if h.get("missing") else ""))
     return 0 if names else 1
+
+
+def _printable(data: bytes) -> Any:
+    """A payload as JSON can show it: the msgpack map (bytes as hex), else the bytes as text or hex."""
+    def plain(v: Any) -> Any:
+        if isinstance(v, bytes | bytearray):
+            return {"bytes": len(v), "hex": bytes(v[:64]).hex() + ("..." if len(v) > 64 else "")}
+        if isinstance(v, dict):
+            return {str(k): plain(x) for k, x in v.items()}
+        if isinstance(v, list | tuple):
+            return [plain(x) for x in v]
+        return v
+    try:
+        return plain(schema.unpack(data, schema.LARGE))
+    except schema.SchemaError:
+        try:
+            return {"text": data.decode("utf-8")}
+        except UnicodeDecodeError:
+            return plain(data)
+
+
+def _echo(args: argparse.Namespace) -> int:
+    """Every message on the key, decoded (InTAP's payloads are msgpack maps: what a generic Zenoh tool prints
+    as "not an UTF8 error"), one JSON line each with its key."""
+    if args.count < 0:
+        raise CliError(f"--count must be >= 0, got {args.count}")
+    got: queue.Queue[tuple[str, bytes]] = queue.Queue()
+    stop = threading.Event()
+    with stop_signals(stop), open_session(args) as s:
+        sub = s.declare_subscriber(args.key, lambda smp: got.put((str(smp.key_expr), smp.payload.to_bytes())))
+        print(f"intap: printing the messages on {args.key} (Ctrl-C to stop)", file=sys.stderr, flush=True)
+        n = 0
+        try:
+            while not stop.is_set() and (not args.count or n < args.count):
+                try:
+                    key, data = got.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                print(json.dumps({"key": key, "msg": _printable(data)}), flush=True)
+                n += 1
+        finally:
+            sub.undeclare()
+    return 0
+
+
+def _query(args: argparse.Namespace) -> int:
+    """Each reply of a query, decoded: {"key", "reply"} or {"key", "error"} per line; 1 when none came."""
+    try:
+        query_args = json.loads(args.args) if args.args is not None else None
+    except ValueError as e:
+        raise CliError(f"--args is not JSON: {e}") from None
+    if query_args is not None and not isinstance(query_args, dict):
+        raise CliError("--args must be a JSON object, e.g. '{\"index\": 1}'")
+    n = 0
+    with open_session(args) as s:
+        payload = schema.pack(query_args) if query_args else None
+        for reply in s.get(args.key, payload=payload, timeout=args.timeout):
+            ok = reply.ok is not None
+            sample = reply.ok if ok else reply.err
+            key = str(sample.key_expr) if ok else args.key
+            print(json.dumps({"key": key, "reply" if ok else "error": _printable(sample.payload.to_bytes())}))
+            n += 1
+    if not n:
+        print(f"intap: nothing answered {args.key} within {args.timeout:g} s", file=sys.stderr)
+    return 0 if n else 1
 
 
 def _parse_knobs(pairs: list[str]) -> dict[str, Any]:

@@ -14,13 +14,11 @@ import json
 import logging
 import multiprocessing
 import queue
-import signal
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -38,7 +36,7 @@ from shared.recording_files import (
     write_mcap,
     write_recording,
 )
-from shared.service import MSGPACK
+from shared.service import MSGPACK, stop_signals
 from shared.session import add_zenoh_args, open_session, settings_from_args
 from shared.skills import DISPLAY_NAMES, SKILLS
 
@@ -80,20 +78,6 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 # -------------------------------------------------------------------------------------------- record
 
 
-@contextmanager
-def _stop_signals(stop: threading.Event) -> Iterator[None]:
-    """SIGINT/SIGTERM set `stop` while inside (main thread only; elsewhere nothing changes)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, handler in old.items():
-            signal.signal(s, handler)
-
-
 def _record(args: argparse.Namespace) -> int:
     out: Path = args.out
     if out.suffix.lower() != ".mcap":
@@ -120,7 +104,7 @@ def _record(args: argparse.Namespace) -> int:
     rejected = 0
     teaching_seen = teaching_ended = False
     last_t = 0.0
-    with _stop_signals(stop), open_session(settings) as session, McapRecordingWriter(out, meta) as writer:
+    with stop_signals(stop), open_session(settings) as session, McapRecordingWriter(out, meta) as writer:
         subs = [session.declare_subscriber(k, listener(k)) for k in keys.RECORDED_KEYS]
         until = f"for {args.duration:g} s" if args.duration else "until Ctrl-C or the end of teaching"
         print(f"intap: recording {', '.join(keys.RECORDED_KEYS)} to {out} {until}", flush=True)
@@ -185,7 +169,7 @@ def _replay(args: argparse.Namespace) -> int:
     stop = threading.Event()
     t_first = messages[0][1]
     published = 0
-    with _stop_signals(stop), open_session(args) as session:
+    with stop_signals(stop), open_session(args) as session:
         publishers: dict[str, zenoh.Publisher] = {}
         start = time.monotonic()
         try:

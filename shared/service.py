@@ -313,14 +313,13 @@ class Service:
 
     def run(self, install_signals: bool = True) -> None:
         """Open the session, serve until stopped (SIGINT/SIGTERM or `stop()`), then close everything."""
-        if install_signals:
-            _stop_on_signals(self._stop)
-        limits = self._open()
-        try:
-            self._begin()
-            self._loop()
-        finally:
-            self._end(limits)
+        with stop_signals(self._stop, install_signals):
+            limits = self._open()
+            try:
+                self._begin()
+                self._loop()
+            finally:
+                self._end(limits)
 
     @classmethod
     def instances_from_args(cls, args: Any) -> list[Service]:
@@ -644,11 +643,20 @@ def alive_services(session: zenoh.Session, timeout: float = 1.0) -> list[str]:
     return sorted(set(names))
 
 
-def _stop_on_signals(stop: threading.Event) -> None:
-    """SIGINT and SIGTERM set `stop` (only the main thread may install handlers; elsewhere nothing happens)."""
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+@contextlib.contextmanager
+def stop_signals(stop: threading.Event, install: bool = True) -> Iterator[None]:
+    """SIGINT and SIGTERM set `stop` while inside, the handlers before restored after (only the main thread
+    may install handlers: elsewhere, or with `install` false, nothing changes). The one way a service, `intap
+    up`, `intap router`, `intap record` and the other long-running commands stop cleanly."""
+    if not install or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 def _following_tick(due: float, period: float) -> float:
@@ -667,9 +675,12 @@ def serve_together(services: Sequence[Service], install_signals: bool = True) ->
     the latency target in 8 of 10 runs, with ten sim processes 162-180 % and 0 of 6
     (docs/contract-extensions.md "Load")."""
     stop = threading.Event()
-    if install_signals:
-        _stop_on_signals(stop)
     opened: list[tuple[Service, Any]] = []
+    with stop_signals(stop, install_signals):
+        _serve_group(services, stop, opened)
+
+
+def _serve_group(services: Sequence[Service], stop: threading.Event, opened: list[tuple[Service, Any]]) -> None:
     try:
         for svc in services:
             opened.append((svc, svc._open()))
