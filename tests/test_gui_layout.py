@@ -1,0 +1,67 @@
+"""The page on any screen (issue 22): at phone (390x844), tablet (820x1180) and desktop (1920x1080) sizes the
+page is no wider than the screen and every button of the main menu, and the edit bar, lies fully on it and is
+at least 44 px in each direction, in the menu, while recording and in edit mode. Real gui service, real store,
+real headless browser. INTAP_GUI_SCREENSHOTS=DIR writes layout-<mode>-<w>x<h>.png there."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from shared import keys, schema
+from tests.test_gui_page import CHROMIUM, browser, wait_state  # noqa: F401
+from tests.test_gui_run import cell  # noqa: F401
+
+pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed")
+SIZES = [(390, 844), (820, 1180), (1920, 1080)]
+MIN_TARGET_PX = 44
+
+
+def off_screen(page: Any, selector: str) -> list[str]:
+    """The visible elements of `selector` not fully on the screen or smaller than MIN_TARGET_PX, in words."""
+    return page.evaluate("""([sel, min]) => {
+        const w = window.innerWidth, h = window.innerHeight, out = [];
+        for (const e of document.querySelectorAll(sel)) {
+            const r = e.getBoundingClientRect();
+            if (r.width === 0 && r.height === 0) continue;  // hidden
+            if (r.left < 0 || r.right > w + 0.5 || r.top < 0 || r.bottom > h + 0.5)
+                out.push(`${e.id || e.textContent.trim()} at x ${r.left.toFixed(0)}..${r.right.toFixed(0)} of ${w}`);
+            else if (r.width < min || r.height < min)
+                out.push(`${e.id || e.textContent.trim()} is ${r.width.toFixed(0)}x${r.height.toFixed(0)} px`);
+        }
+        return out; }""", [selector, MIN_TARGET_PX])
+
+
+def check(page: Any, what: str, selectors: str) -> list[str]:
+    problems = [f"{what}: {p}" for p in off_screen(page, selectors)]
+    width, inner = page.evaluate("[document.documentElement.scrollWidth, window.innerWidth]")
+    if width > inner:
+        problems.append(f"{what}: the page is {width} px wide on a {inner} px screen")
+    shots = os.environ.get("INTAP_GUI_SCREENSHOTS")
+    if shots:
+        Path(shots).mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(Path(shots) / f"layout-{what}.png"))
+    return problems
+
+
+def test_the_page_fits_phone_tablet_and_desktop_screens(cell, browser):  # noqa: F811
+    gui, _, s = cell
+    problems: list[str] = []
+    for w, h in SIZES:
+        page = browser.new_page(viewport={"width": w, "height": h}, has_touch=w < 1000)
+        page.goto(gui.web.url)
+        wait_state(page, "s.stored === 3")
+        problems += check(page, f"menu-{w}x{h}", "#menu button")
+        s.put(keys.TEACH_STATE, schema.encode(keys.TEACH_STATE, {"t": 1.0, "recording": True, "demo_id": "d-rec"}))
+        wait_state(page, "s.recording")
+        problems += check(page, f"recording-{w}x{h}", "#menu button, #panel-actions button")
+        s.put(keys.TEACH_STATE, schema.encode(keys.TEACH_STATE, {"t": 2.0, "recording": False, "demo_id": "d-rec"}))
+        wait_state(page, "!s.recording")
+        page.click("#btn-edit")
+        page.click(".node[data-index='1']")
+        problems += check(page, f"edit-{w}x{h}", "#menu button, #editbar button")
+        page.close()
+    assert not problems, "\n".join(problems)
