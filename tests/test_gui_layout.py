@@ -65,3 +65,20 @@ def test_the_page_fits_phone_tablet_and_desktop_screens(cell, browser):  # noqa:
         problems += check(page, f"edit-{w}x{h}", "#menu button, #editbar button")
         page.close()
     assert not problems, "\n".join(problems)
+
+
+def test_teach_mode_is_one_tap_from_the_menu_with_a_task_there(cell, browser):  # noqa: F811
+    """With a task stored, PLAY runs it; TEACH goes to teach mode (it was reachable only by the pedal or at
+    the end of a run), where RECORD starts a demonstration that is added at the end, and MENU goes back."""
+    gui, _, s = cell
+    page = browser.new_page(viewport={"width": 390, "height": 844}, has_touch=True)
+    page.goto(gui.web.url)
+    wait_state(page, "s.stored === 3")
+    assert page.inner_text("#mode-badge") == "MENU"
+    page.click("#btn-teach")
+    assert page.inner_text("#mode-badge") == "TEACHING"
+    assert "Teach more: the new skills are added at the end." in page.inner_text("#panel")
+    assert page.is_visible("#start-rec") and page.is_disabled("#btn-teach")
+    page.click("#panel-actions >> text=MENU")
+    assert page.inner_text("#mode-badge") == "MENU" and page.is_enabled("#btn-teach")
+    page.close()

@@ -355,6 +355,8 @@ function renderMenu() {
   play.disabled = !st || Boolean(st.teaching) || guarded;
   $("btn-edit").classList.toggle("on", mode === "edit");
   $("btn-edit").disabled = !st || busy() || st.rev === null;
+  $("btn-teach").disabled = !st || busy() || mode === "teach";
+  $("btn-teach").classList.toggle("on", mode === "teach");
   $("btn-reload").disabled = !st || busy();
   $("btn-delete").disabled = !st || busy() || st.stored === 0;
   $("btn-exit").disabled = !st;
@@ -431,14 +433,14 @@ function panelParts() {
     return [`Skill ${selected + 1} “${nodeName(selected)}” selected.`, "Choose what to do with it below, or tap another skill.", []];
   }
   if (st.rev === null) return ["The task is not loaded.", "The task store is not answering.", []];
-  if (st.nodes.length === 0) return ["No task yet.", "Tap PLAY to teach the robot a task.", []];
+  if (st.nodes.length === 0) return ["No task yet.", "Tap TEACH (or PLAY) to teach the robot a task.", []];
   if (n === 0) return ["The demonstration is being stored…", "", []];
   const learning = ex.state === "learning" ? " The robot is still learning the task." : "";
   if (selected !== null) {
     return [`Start from skill ${selected + 1}: ${nodeName(selected)}.`, "Tap PLAY to run the task from this skill." + learning,
       [el("button", { className: "act", text: "UNSELECT", onclick: () => { selected = null; render(); } })]];
   }
-  return [`Task of ${plural(n, "skill")}.`, "Tap PLAY to run it, or tap a skill first to start from there. EDIT changes the task." + learning, []];
+  return [`Task of ${plural(n, "skill")}.`, "Tap PLAY to run it, or tap a skill first to start from there. TEACH adds to it, EDIT changes it." + learning, []];
 }
 
 function simBox() {
@@ -542,6 +544,8 @@ async function start() {
   $("btn-play").addEventListener("pointerup", onMainRelease);
   $("btn-play").addEventListener("pointercancel", () => { pressedAction = null; });
   $("btn-play").onclick = onMainClick;
+  // teach mode from the menu at any time, a task there or not (the new demonstration's skills are appended)
+  $("btn-teach").onclick = () => { mode = "teach"; recorded = false; selected = null; render(); };
   $("btn-reload").onclick = onReload;
   $("btn-edit").onclick = onEdit;
   $("btn-delete").onclick = onDelete;
