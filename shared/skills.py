@@ -70,6 +70,27 @@ def is_contact(label: str) -> bool:
     return label in CONTACT_SKILLS or label == CONTACT
 
 
+#: what the robot does when it executes each skill, in words for the person (the executor's rule:
+#: services/executor/learning.skill_kind and GRIPPER_COMMAND). A skill is executed by its label, so a relabel
+#: between two labels with different entries here changes the robot's motion, not only its meaning: the page
+#: says so before it is applied (docs/contract-extensions.md "Relabelling")
+_PATH = "follows the taught path"
+EXECUTION: dict[str, str] = {
+    MOVE: _PATH,
+    **{s: f"{_PATH} and pushes as taught" for s in CONTACT_SKILLS},
+    PICK: f"{_PATH}, then closes the gripper", CLOSE_GRIPPER: f"{_PATH}, then closes the gripper",
+    PLACE: f"{_PATH}, then opens the gripper", OPEN_GRIPPER: f"{_PATH}, then opens the gripper",
+}
+
+
+def execution_change(old: str, new: str) -> str | None:
+    """What a relabel from `old` to `new` changes in what the robot does, in words; None: only the meaning."""
+    if EXECUTION[old] == EXECUTION[new]:
+        return None
+    return (f"as {DISPLAY_NAMES[new]} the robot {EXECUTION[new]}; as {DISPLAY_NAMES[old]} it "
+            f"{EXECUTION[old]}")
+
+
 def _spelling(text: str) -> str:
     return "".join(c for c in text.lower() if c.isalnum())
 

@@ -239,3 +239,32 @@ def test_a_plan_whose_lead_would_pass_the_speed_limit_is_slowed_not_refused():
     assert chained.slowed > 1.0 and chained.duration > plan.duration
     assert len(chained.warnings) >= 1 and "skill 0 (move): runs" in chained.warnings[0]
     assert "led by the robot's impedance lag" in chained.warnings[0]
+
+
+def test_a_skill_is_executed_by_its_label_as_the_page_says():
+    """InTAP executes a skill by its label (a relabel corrects what the robot does, not only the name), and
+    shared.skills.EXECUTION, which the page shows before a relabel that changes it, says the same as the
+    executor's rule: the same Press demonstration learned as Press pushes, as Move it only follows the path,
+    as Pick it closes the gripper."""
+    from services.executor.learning import GRIPPER_COMMAND, skill_kind
+    from shared import skills as sk
+
+    for label in sk.SKILLS:
+        said = sk.EXECUTION[label]
+        assert ("pushes" in said) == (skill_kind(label) == "contact"), label
+        assert GRIPPER_COMMAND.get(label) == ("close" if "closes" in said else "open" if "opens" in said else None)
+    n = 60
+    f = np.column_stack([np.zeros(n), np.zeros(n), np.concatenate([np.linspace(0, 12, 15), np.full(n - 30, 12.0),
+                                                                   np.linspace(12, 0, 15)])])
+    t = np.linspace(0.0, 1.5, n)
+    pose = np.column_stack([np.linspace(0.4, 0.45, n), np.zeros(n), np.full(n, 0.1), np.ones(n), np.zeros((n, 3))])
+    demo = Demo(t, pose, f, np.ones(n))
+    plans = {label: plan_skill(0, learn_skill(label, [demo]), Limits()) for label in ("press", "move", "pick")}
+    assert plans["press"].wrench is not None and np.abs(plans["press"].wrench[:, 2]).max() > 5.0
+    assert plans["move"].wrench is None or np.abs(plans["move"].wrench).max() == 0.0
+    assert (plans["press"].gripper, plans["move"].gripper, plans["pick"].gripper) == (None, None, "close")
+    for plan in plans.values():  # the same taught path, from its start to its end (timed by each kind's model)
+        assert np.allclose(plan.pose[[0, -1], :3], [[0.4, 0.0, 0.1], [0.45, 0.0, 0.1]], atol=2e-3), plan.label
+    assert sk.execution_change("press", "slide") is None
+    assert sk.execution_change("press", "move") == ("as Move the robot follows the taught path; as Press it "
+                                                    "follows the taught path and pushes as taught")

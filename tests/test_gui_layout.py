@@ -82,3 +82,32 @@ def test_teach_mode_is_one_tap_from_the_menu_with_a_task_there(cell, browser):  
     page.click("#panel-actions >> text=MENU")
     assert page.inner_text("#mode-badge") == "MENU" and page.is_enabled("#btn-teach")
     page.close()
+
+
+def test_a_relabel_that_changes_what_the_robot_does_is_confirmed_first(cell, browser):  # noqa: F811
+    """Press -> Slide changes only the meaning (both push as taught): applied at once. Slide -> Move changes
+    the motion (no more push): the page says what the robot will do instead and applies it only on CHANGE."""
+    from shared.service import call
+
+    gui, _, s = cell
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page.goto(gui.web.url)
+    wait_state(page, "s.stored === 3")
+    page.click("#btn-edit")
+    page.click(".node[data-index='1']")
+    page.click("#ed-relabel")
+    page.click(".skill-choice[data-skill='slide']")
+    wait_state(page, "s.nodes[1].label === 'slide'")
+    assert page.is_hidden("#overlay"), "a change of meaning only: no question"
+    page.click("#ed-relabel")
+    page.click(".skill-choice[data-skill='move']")
+    text = page.inner_text("#dialog")
+    assert "This changes what the robot does" in text and "pushes as taught" in text, text
+    page.click("#dialog-actions >> text=CANCEL")
+    assert [x["label"] for x in call(s, keys.GRAPH_CURRENT)["skills"]][1] == "slide", "cancelled: unchanged"
+    page.click("#ed-relabel")
+    page.click(".skill-choice[data-skill='move']")
+    page.click("#confirm-ok")
+    wait_state(page, "s.nodes[1].label === 'move'")
+    assert [x["label"] for x in call(s, keys.GRAPH_CURRENT)["skills"]] == ["move", "move", "move"]
+    page.close()

@@ -65,6 +65,7 @@ def page_config() -> dict[str, Any]:
         "colours": {s: _hex(sk.COLOURS[s]) for s in sk.SKILLS},
         "status_colours": {s: _hex(c) for s, c in sk.STATUS_COLOURS.items()},
         "contact_skills": list(sk.CONTACT_SKILLS),
+        "execution": {s: sk.EXECUTION[s] for s in sk.SKILLS},  # what the robot does for each: a relabel warns
         "services": SERVICE_NAMES,
     }
 

@@ -247,8 +247,15 @@ function onExit() {
 function editArgs(index) { return { index, rev: st.rev, id: makeId() }; }
 function onRelabel() {
   const i = selected;
-  skillDialog(`Change skill ${i + 1} “${nodeName(i)}” to:`, st.nodes[i].label,
-    (label) => send("relabel", { ...editArgs(i), label }, () => toast(`Skill ${i + 1} is now ${skillName(label)}.`)));
+  const old = st.nodes[i].label;
+  const apply = (label) => send("relabel", { ...editArgs(i), label }, () => toast(`Skill ${i + 1} is now ${skillName(label)}.`));
+  skillDialog(`Change skill ${i + 1} “${nodeName(i)}” to:`, old, (label) => {
+    // a skill is executed by its label: a change of what the robot does is said, and confirmed, first
+    if (label === old || cfg.execution[label] === cfg.execution[old]) { apply(label); return; }
+    confirmDialog("This changes what the robot does",
+      `As ${skillName(label)}, skill ${i + 1} ${cfg.execution[label]}; as ${skillName(old)} it ${cfg.execution[old]}. ` +
+      "The taught path stays. You can undo this.", "CHANGE", () => apply(label), st.stored);
+  });
 }
 function onInsert(after) {
   const i = selected === null ? st.stored : selected + (after ? 1 : 0);
