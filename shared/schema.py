@@ -216,7 +216,8 @@ SKILL = Schema(
         "status": one_of(*STATUSES),
         "demo_id": text(),
     },
-    optional={"score": number(0.0, 1.0), "scores": scores_map(), "truth": any_value},
+    # unknown: the segmenter's features of it lie far from its training data (its label is a guess)
+    optional={"score": number(0.0, 1.0), "scores": scores_map(), "truth": any_value, "unknown": boolean},
 )
 SKILL_LIST = list_of(SKILL, 100_000)
 

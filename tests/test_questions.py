@@ -80,6 +80,21 @@ def test_label_question_when_the_top_two_scores_are_close():
     assert qs.ask(skills(("slide", 3, {"slide": float("nan"), "contour": 0.4, "bogus": 0.5})), "d") == []
 
 
+def test_a_skill_unlike_the_training_data_is_asked_about_whatever_its_scores_margin():
+    """The segmenter marks a contact skill `unknown` when its features lie far from every support vector: its
+    scores then mean little (on real recordings the SVM gave every segment the same confident User), so the
+    store asks what it was, offering the three best, before the sure-looking skills."""
+    sure = {"user": 0.9, "slide": 0.06, "contour": 0.03, "press": 0.01}
+    sk = skills(("move", 3, None), ("user", 3, sure), ("move", 3, None), ("user", 3, sure))
+    sk[1].update(unknown=True, score=0.2)
+    asked = qs.ask(sk, "d1")
+    assert [(q.skill_id, q.options) for q in asked] == [(sk[1]["id"], ("user", "slide", "contour"))]
+    assert asked[0].benefit == pytest.approx(0.8)
+    assert asked[0].text == ("This part is unlike what the robot learnt from: was it User Interaction or Slide "
+                             "or Contour?")
+    assert qs.ask(sk, "d1", cap=0) == []
+
+
 def test_one_question_per_skill_ranked_by_benefit_and_capped():
     # a short Press before a Slide whose own scores are close: one question, whether it was meant
     sk = skills(("press", 0.7, {"press": 0.4, "slide": 0.35, "contour": 0.25}), ("slide", 3, None))

@@ -50,3 +50,22 @@ def test_the_cli_prints_the_furthest_features_and_gives_them_in_json(demo, tmp_p
     report = json.loads(capsys.readouterr().out)["explain"]
     assert {"feature", "median_abs_z", "p95_abs_z", "share_out", "median_z"} == set(report["window_features"][0])
     assert len(report["window_features"]) == len(load_model(DEFAULT_MODEL).feature_names)
+
+
+def test_segments_far_from_the_training_data_are_marked_unknown_with_their_own_lower_scores(demo, capsys, tmp_path):
+    from services.segmenter.core import segment_recording
+    from shared.skills import CONTACT_SKILLS
+
+    model = load_model(DEFAULT_MODEL)
+    like = [s for s in segment_recording(demo, model).skills() if s["label"] in CONTACT_SKILLS]
+    assert like and not any(s.get("unknown") for s in like), like
+    loud = [s for s in segment_recording(replace(demo, ft=demo.ft * 10.0), model).skills()
+            if s["label"] in CONTACT_SKILLS]
+    unknown = [s for s in loud if s.get("unknown")]
+    assert len(unknown) >= len(loud) - 1 and len(unknown) >= 2, loud
+    assert all(s["score"] < max(s["scores"].values()) for s in unknown), "lowered with the distance"
+    assert len({s["score"] for s in unknown}) == len(unknown), "no two share a score"
+    path = tmp_path / "loud.mcap"
+    write_mcap(replace(demo, ft=demo.ft * 10.0), path)
+    assert main(["segment", str(path), "--json"]) == 0
+    assert any(s.get("unknown") for s in json.loads(capsys.readouterr().out)["skills"])

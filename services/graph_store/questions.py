@@ -39,6 +39,9 @@ MAX_PER_DEMO = 3
 #: expected benefit of a merge question: half of the thesis's study participants removed the surplus
 #: Press when they noticed it (thesis section 5), so an even chance that the Press was not meant
 MERGE_BENEFIT = 0.5
+#: the least expected benefit of asking about a skill the segmenter marks unknown (features unlike its training
+#: data): its label is a guess whatever its score says
+UNKNOWN_BENEFIT = 0.8
 MERGE_OPTIONS: tuple[str, ...] = ("merge", "keep")
 KINDS: tuple[str, ...] = ("label", "merge")
 STATES: tuple[str, ...] = ("open", "answered", "withdrawn")
@@ -121,6 +124,10 @@ def label_question(skill: Mapping[str, Any], margin: float = ASK_MARGIN) -> tupl
         return None
     scores = clean_scores(skill.get("scores"))
     ranked = sorted(scores.items(), key=lambda kv: (-kv[1], SKILLS.index(kv[0])))
+    if skill.get("unknown") is True and len(ranked) >= 2:
+        # unlike the training data: the scores mean little, so the three best are offered whatever their margin
+        chosen = ranked[:3]
+        return tuple(k for k, _ in chosen), dict(chosen), max(UNKNOWN_BENEFIT, 1.0 - float(skill.get("score", 0.0)))
     if len(ranked) < 2 or ranked[0][1] - ranked[1][1] >= margin:
         return None
     chosen = ranked[:2] + [kv for kv in ranked[2:3] if ranked[0][1] - kv[1] < margin]
@@ -172,6 +179,8 @@ def ask(skills: Sequence[Mapping[str, Any]], demo_id: str, margin: float = ASK_M
             options, scores, benefit = asked
             text = f"Was this {' or '.join(map(_name, options))}? " + ", ".join(
                 f"{_name(k)} {v:.2f}" for k, v in scores.items())
+            if s.get("unknown") is True:
+                text = f"This part is unlike what the robot learnt from: was it {' or '.join(map(_name, options))}?"
             candidates.append(Question("", "label", demo_id, s["id"], s["label"], options, scores, benefit,
                                        text))
         if candidates:  # the merge question first: if the Press was not meant, its kind does not matter

@@ -26,6 +26,12 @@ from shared.recording import Recording
 from shared.skills import GRIPPER_SKILLS, is_contact
 
 MIN_SEGMENT = 20  # samples: 0.4 s (thesis 3.2)
+#: a contact segment further than this from every support vector of the segment SVM (in training standard
+#: deviations) is `unknown`: its features are unlike the training data, its label a guess. Chosen on the
+#: first 8 demonstrations of `intap dataset generate --seed 5 --demos 16` with their wrench x10 and replaced by
+#: 30 N noise; checked on the other 8: 5 % of their contact segments flagged, 91 % of x10, 100 % of the
+#: noise and of the real peeling recordings (services/segmenter/README.md)
+UNKNOWN_DISTANCE = 11.0
 #: what each segment of the combined tiling costs, in score x samples (`combined.best_tiling`): splitting one
 #: span into two skills must explain it better by this much, e.g. by 3 (about half a one-vs-one vote of each
 #: SVM) over 20 samples. Chosen among 0, 20, 30, 40, 60, 80 on 40 simulated demonstrations that neither the
@@ -71,6 +77,8 @@ class Segmentation:
     combined: list[Segment]
     meta: dict[str, Any] = field(default_factory=dict)
     scores: list[dict[str, float] | None] = field(default_factory=list)
+    #: aligned with `combined`: a contact skill's distance to the segment SVM's nearest support vector
+    distances: list[float | None] = field(default_factory=list)
 
     def time(self, index: int) -> float:
         return self.t0 + DT * index
@@ -81,10 +89,15 @@ class Segmentation:
         out = [{"label": s.label, "start": round(self.time(s.start), 4), "end": round(self.time(s.end), 4)}
                for s in getattr(self, which)]
         if which == "combined":
-            for skill, sc in zip(out, self.scores, strict=False):
+            for skill, sc, d in zip(out, self.scores, self.distances or [None] * len(out), strict=False):
                 if sc is not None:
                     skill["scores"] = sc
                     skill["score"] = max(sc.values())
+                if d is not None and d > UNKNOWN_DISTANCE:
+                    # unlike what the model was trained on: said, and its score lowered with the distance
+                    # (two segments no longer share the intercepts' score)
+                    skill["unknown"] = True
+                    skill["score"] = round(skill.get("score", 1.0) * (UNKNOWN_DISTANCE / d) ** 2, 6)
         return out
 
 
@@ -111,6 +124,19 @@ def segment_scorer(model: SegmentationModel, channels: np.ndarray, window_scores
             out = out + (csum[e] - csum[s]) / (e - s)[:, None]
         return out
     return score
+
+
+def support_distances(model: SegmentationModel, channels: np.ndarray, segments: list[Segment]) -> list[float | None]:
+    """Per segment: for a contact skill, the distance of its features to the segment SVM's nearest support
+    vector (`SvmArrays.support_distance`); None for other skills."""
+    idx = [k for k, s in enumerate(segments) if is_contact(s.label)]
+    out: list[float | None] = [None] * len(segments)
+    if idx:
+        d = model.segment.support_distance(segment_features(
+            channels, [(segments[k].start, segments[k].end) for k in idx], model.variant))
+        for k, v in zip(idx, d.tolist(), strict=True):
+            out[k] = v
+    return out
 
 
 def contact_scores(model: SegmentationModel, channels: np.ndarray, segments: list[Segment],
@@ -175,7 +201,8 @@ def segment_signals(sig: Signals, model: SegmentationModel,
              for a, b in cb.gripper_intervals(sem, n)]
     final = assemble(sem, parts)
     return Segmentation(float(sig.t[0]), n, sem, dd, final, {"bias": sig.bias.tolist()},
-                        contact_scores(model, channels, final, flags.holding if config.object_rule else None))
+                        contact_scores(model, channels, final, flags.holding if config.object_rule else None),
+                        support_distances(model, channels, final))
 
 
 def segment_recording(rec: Recording, model: SegmentationModel,

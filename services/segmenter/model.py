@@ -134,6 +134,16 @@ class SvmArrays:
         np.exp(arg, out=arg)
         return arg @ self._pair_coef + self.intercept
 
+    def support_distance(self, x: np.ndarray) -> np.ndarray:
+        """(n,) each row's distance to its nearest support vector, in training standard deviations (the
+        scaled space the kernel works in): far from every one, the RBF kernels vanish and only the
+        intercepts decide, whatever the row holds."""
+        if len(x) == 0:
+            return np.zeros(0)
+        z = (x - self.mean) / self.scale
+        d2 = np.sum(z * z, axis=1)[:, None] - z @ (self._sv_scaled / self.gamma) + self._sv_term / self.gamma
+        return np.sqrt(np.maximum(d2.min(axis=1), 0.0))
+
     def decision(self, x: np.ndarray) -> np.ndarray:
         """(n, n_classes) one-vs-rest scores (sklearn's `decision_function` with shape "ovr": votes plus
         squashed summed margins)."""

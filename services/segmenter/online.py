@@ -45,6 +45,7 @@ from services.segmenter.core import (
     contact_scores,
     data_driven,
     holds_object,
+    support_distances,
 )
 from services.segmenter.features import HALF, N_CHANNELS, sample_channels, window_feature_blocks
 from services.segmenter.model import SegmentationModel, SvmArrays
@@ -433,4 +434,5 @@ class OnlineSegmenter:
         assert self._t0 is not None
         return Segmentation(float(self._t0), n, sem, dd, assemble(sem, self._final), {"bias": sig.bias.tolist()},
                             contact_scores(self.model, channels, assemble(sem, self._final),
-                                           np.asarray(self._holding, bool) if self.config.object_rule else None))
+                                           np.asarray(self._holding, bool) if self.config.object_rule else None),
+                            support_distances(self.model, channels, assemble(sem, self._final)))

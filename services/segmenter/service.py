@@ -67,6 +67,8 @@ PREROLL_STREAMS = ((keys.ROBOT_FT, "ft_t"), (keys.ROBOT_POSE, "pose_t"), (keys.R
 DEFAULT_MODEL = Path(__file__).with_name("default_model.npz")
 #: finished demonstrations whose raw samples are kept for learning from answers (a 60 s one: about 2 MB)
 RECENT_DEMOS = 20
+#: what a contact skill carries from the segmenter besides its span: its scores, and whether it is unknown
+SCORED = ("score", "scores", "unknown")
 #: the loss counters that graph/final's warnings report (a gap and a cut end have warnings of their own)
 LOST_HERE = ("rejected.", "dropped.")
 
@@ -381,7 +383,7 @@ class SegmenterService(Service):
         while len(self._recent) > RECENT_DEMOS:
             self._recent.popitem(last=False)
         skills = [{"label": s["label"], "t_start": s["start"], "t_end": s["end"], "status": "final",
-                   **{k: s[k] for k in ("score", "scores") if k in s}} for s in seg.skills("combined")]
+                   **{k: s[k] for k in SCORED if k in s}} for s in seg.skills("combined")]
         lost = {k: n for k, n in loss_counts(d.counted, self.counters).items() if k.startswith(LOST_HERE)}
         warnings = d.warnings + [f"{name} had a gap of {gap:.3f} s after t={before:.3f} s, bridged by linear "
                                  f"interpolation" for name, before, gap in d.online.gaps] + describe_losses(lost)
@@ -396,7 +398,7 @@ def wire_skills(skills: list[dict[str, Any]], demo_id: str) -> list[dict[str, An
     """The contract `Skill` maps of a demonstration's skill list (with `score` and `scores` where given)."""
     return [{"index": i, "id": f"{demo_id}/{i}", "label": s["label"], "t_start": float(s["t_start"]),
              "t_end": float(s["t_end"]), "status": s["status"], "demo_id": demo_id,
-             **{k: s[k] for k in ("score", "scores") if k in s}}
+             **{k: s[k] for k in SCORED if k in s}}
             for i, s in enumerate(skills)]
 
 
