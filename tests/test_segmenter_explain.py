@@ -69,3 +69,21 @@ def test_segments_far_from_the_training_data_are_marked_unknown_with_their_own_l
     write_mcap(replace(demo, ft=demo.ft * 10.0), path)
     assert main(["segment", str(path), "--json"]) == 0
     assert any(s.get("unknown") for s in json.loads(capsys.readouterr().out)["skills"])
+
+
+def test_the_time_line_view_of_a_demonstration_beside_its_skills(demo, tmp_path, capsys):
+    """`intap segment --keyframes`: the keyframes of the same demonstration and both counts (issue 24)."""
+    path = tmp_path / "demo.mcap"
+    write_mcap(demo, path)
+    assert main(["segment", str(path), "--keyframes", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    frames = out["keyframes"]
+    assert frames[0]["why"] == "start" and frames[-1]["why"] == "end"
+    assert {"path", "gripper"} <= {k["why"] for k in frames}
+    assert len(frames) > len(out["skills"]) / 2
+    assert main(["segment", str(path), "--keyframes"]) == 0
+    text = capsys.readouterr().out
+    assert f"{len(out['skills'])} skills; the time-line view of the same demonstration has {len(frames)} keyframes" \
+        in text
+    assert main(["segment", str(path), "--keyframes", "--position-tol", "0"]) == 2
+    assert "tolerances must be > 0" in capsys.readouterr().err

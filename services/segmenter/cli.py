@@ -35,6 +35,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--online", action="store_true",
                    help="feed the recording message by message through the online segmenter")
     p.add_argument("--thesis", action="store_true", help="the thesis's own semantic/combination rules")
+    p.add_argument("--keyframes", action="store_true",
+                   help="also the time-line view the thesis compared with: keyframes where the path turns, the "
+                        "tool rotates or the gripper settles (shared/keyframes.py), their count beside the skills'")
+    p.add_argument("--position-tol", type=float, default=0.01, metavar="M",
+                   help="keyframes: Douglas-Peucker tolerance of the path (default %(default)g m)")
+    p.add_argument("--rotation-tol", type=float, default=0.2, metavar="RAD",
+                   help="keyframes: a rotation since the last keyframe that makes one (default %(default)g rad)")
     p.add_argument("--explain", action="store_true",
                    help="also say which features lie outside the model's training ranges (z-scores against "
                         "its training features), and how far: a recording unlike the training data")
@@ -272,6 +279,15 @@ def _segment(args: argparse.Namespace) -> int:
     else:
         seg = segment_recording(rec, model, config)
     skills = seg.skills()
+    if args.keyframes:
+        from dataclasses import asdict
+
+        from shared.keyframes import keyframes
+        try:
+            frames = keyframes(rec, args.position_tol, args.rotation_tol)
+        except ValueError as e:
+            raise CliError(str(e)) from None
+        extra["keyframes"] = [asdict(k) for k in frames]
     if args.explain:
         from services.segmenter.explain import explain
         extra["explain"] = explain(rec, model)
@@ -282,6 +298,13 @@ def _segment(args: argparse.Namespace) -> int:
         print(f"{s['start']:9.2f} {s['end']:9.2f}  {DISPLAY_NAMES.get(s['label'], s['label'])}")
     if "online" in extra:
         print(f"online: {extra['online']['updates']} graph updates while feeding the recording")
+    if "keyframes" in extra:
+        frames = extra["keyframes"]
+        print(f"{len(skills)} skills; the time-line view of the same demonstration has {len(frames)} keyframes "
+              f"(path within {args.position_tol:g} m, rotation {args.rotation_tol:g} rad, gripper):")
+        for k in frames:
+            x, y, z = k["pose"][:3]
+            print(f"{k['t']:9.2f}  ({x:.3f}, {y:.3f}, {z:.3f})  {k['why']}")
     if "explain" in extra:
         from services.segmenter.explain import explain_text
         print(explain_text(extra["explain"]))
