@@ -220,6 +220,9 @@ def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsett
         shot(page, "edit")
         page.click("#ed-relabel")
         page.click(".skill-choice[data-skill='place']")
+        # Press -> Place changes what the robot does (a push becomes a gripper opening): confirmed first
+        page.wait_for_selector("#dialog:has-text('This changes what the robot does')")
+        page.click("#confirm-ok")
         wait_state(page, f"s.nodes[{surplus}].label === 'place' && !({asked_here})")
         page.click("#ed-done")
         page.click("#btn-reload")
