@@ -58,6 +58,9 @@ QUERIES: dict[str, tuple[str, frozenset[str]]] = {
     keys.GRAPH_CURRENT: ("graph-store", EVERYONE), keys.GRAPH_QUESTIONS: ("graph-store", EVERYONE),
     keys.skill(0): ("graph-store", EVERYONE), "tool/current": ("tool-estimator", EVERYONE),
     **{keys.service_health(n): (n, EVERYONE) for n in SERVICES},
+    # the raw samples of a demonstration in progress, for a service that joined it late (as readable as the streams)
+    keys.teach_samples("graph-store"): ("graph-store", EVERYONE),
+    keys.teach_samples("segmenter"): ("segmenter", EVERYONE),
 }
 #: queries no one may make: wildcards that would reach protected queryables
 WILD_QUERIES = ("**", "executor/*", "graph/edit/**", "*/*", "sim/**")
