@@ -294,19 +294,26 @@ def bench_load() -> Result:
 CSV_READ_TARGET_X = 1000.0  # issue 23: a vectorised CSV parser reaches more than 1 000x real time
 
 
+def _synthetic_recording(n: int, every: int) -> Any:
+    """`n` samples of 500 Hz wrench (random), the pose at every `every`-th and the gripper at every
+    2*`every`-th sample (every=1: all at every sample, as a CSV row holds them)."""
+    from shared.recording import Recording
+
+    rng = np.random.default_rng(0)
+    t = np.round(np.arange(n) * 0.002, 6)
+    pose_t, grip_t = t[::every], t[::2 * every if every > 1 else 1]
+    pose = np.column_stack([rng.uniform(-1, 1, (len(pose_t), 3)), np.tile([1.0, 0.0, 0.0, 0.0], (len(pose_t), 1))])
+    grip = np.column_stack([rng.uniform(0, 1, len(grip_t)), rng.choice([-1.0, 0.0, 1.0], len(grip_t))])
+    return Recording(ft_t=t, ft=rng.normal(0, 3, (n, 6)), pose_t=pose_t, pose=pose, grip_t=grip_t, grip=grip)
+
+
 def bench_csv_read(minutes: float = 20.0) -> Result:
     """`read_recording` of a CSV recording of `minutes` of 500 Hz data with a gripper (16 columns): times real
     time; the row-wise checked reader's speed is the detail (it reads files the column-wise one refuses)."""
-    from shared.recording import Recording
     from shared.recording_files import CSV_COLUMNS, _csv_checked_rows, _csv_rows, read_recording, write_csv
 
     n = int(minutes * 60 * 500)
-    rng = np.random.default_rng(0)
-    t = np.arange(n) * 0.002
-    q = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
-    pose = np.column_stack([rng.uniform(-1, 1, (n, 3)), q])
-    grip = np.column_stack([rng.uniform(0, 1, n), rng.choice([-1.0, 0.0, 1.0], n)])
-    rec = Recording(ft_t=t, ft=rng.normal(0, 3, (n, 6)), pose_t=t, pose=pose, grip_t=t, grip=grip)
+    rec = _synthetic_recording(n, every=1)  # a CSV row holds every column at every time
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "day.csv"
         write_csv(rec, path)
@@ -327,16 +334,10 @@ def bench_csv_read(minutes: float = 20.0) -> Result:
 def bench_mcap_read(minutes: float = 10.0) -> Result:
     """`read_recording` of an MCAP recording as this project writes it (`write_mcap`): `minutes` of 500 Hz
     ft, 100 Hz pose, 50 Hz gripper; times real time; the message-by-message read's speed is the detail."""
-    from shared.recording import Recording
     from shared.recording_files import _decoded, _raw_messages, _recording_of, read_recording, write_mcap
 
     n = int(minutes * 60 * 500)
-    rng = np.random.default_rng(0)
-    t = np.round(np.arange(n) * 0.002, 6)
-    q = np.tile([1.0, 0.0, 0.0, 0.0], (n // 5, 1))
-    rec = Recording(ft_t=t, ft=rng.normal(0, 3, (n, 6)), pose_t=t[::5],
-                    pose=np.column_stack([rng.uniform(-1, 1, (n // 5, 3)), q]), grip_t=t[::10],
-                    grip=np.column_stack([rng.uniform(0, 1, n // 10), rng.choice([-1.0, 0.0, 1.0], n // 10)]))
+    rec = _synthetic_recording(n, every=5)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "day.mcap"
         write_mcap(rec, path)
