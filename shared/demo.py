@@ -27,7 +27,7 @@ from shared.cli import CliError
 from shared.cli_main import SERVICE_CMD
 from shared.service import RemoteError, alive_services, call, hold_operator_token, subscribe_valid
 from shared.session import SessionSettings, open_session, router_settings
-from shared.skills import DISPLAY_NAMES
+from shared.skills import DISPLAY_NAMES, skill_number, skill_ref
 
 NAMESPACE = "intap/demo"
 MARK = {"predicting": "?", "preliminary": "", "final": ""}
@@ -188,7 +188,7 @@ def _correct(demo: Demo, s: Any, demo_id: str) -> dict[str, Any]:
     corrections = []
     questions = ask.open_questions(s)
     for q in questions:
-        demo.say(f"question ({q['kind']}, skill {q['skill_index']}): {q['text']} "
+        demo.say(f"question ({q['kind']}, skill {skill_number(q['skill_index'])}): {q['text']} "
                  f"[{' / '.join(q['options'])}]")
     for reply in ask.answer_open(s, "merge", "merge", demo_id):
         q = reply["question"]
@@ -234,8 +234,7 @@ def _execute_as(demo: Demo, s: Any, operator: str) -> dict[str, Any]:
             line = f"{st['state']} {st.get('skill_index', '')} {st.get('label', '')}"
             if line != last:
                 last = line
-                label = DISPLAY_NAMES.get(st.get("label", ""), st.get("label", ""))
-                demo.say(f"executor: {st['state']}" + (f", skill {st['skill_index']} {label}"
+                demo.say(f"executor: {st['state']}" + (f", {skill_ref(st['skill_index'], st.get('label', ''))}"
                                                        if st.get("skill_index", -1) >= 0 else "")
                          + (f" — {st['message']}" if st.get("message") else ""))
             for w in st.get("warnings", []):

@@ -112,6 +112,23 @@ def label_from_text(text: object) -> str:
     return found
 
 
+def skill_number(index: int) -> int:
+    """The number people read for the skill at the 0-based position `index` (the payloads' `index`): the CLI,
+    the messages, the page and the viewer all number skills from 1."""
+    return index + 1
+
+
+def skill_index(number: int) -> int:
+    """The 0-based position of the skill people call `number` (from 1)."""
+    return number - 1
+
+
+def skill_ref(index: int, label: str, detail: str = "") -> str:
+    """"skill 3 (Press)" or "skill 3 (Press, transition)": how a message names the skill at the 0-based
+    position `index`."""
+    return f"skill {skill_number(index)} ({DISPLAY_NAMES.get(label, label)}{', ' + detail if detail else ''})"
+
+
 def check_label(label: object) -> str:
     """Return `label` if it is a skill id, else raise ValueError naming the valid ids."""
     if not isinstance(label, str) or label not in SKILLS:

@@ -129,14 +129,14 @@ def test_plans_respect_the_speed_limit_and_transitions_lift():
     assert plan.slowed > 3
     check_speeds(plan.t, plan.pose, reduced)
     # the slow-down is said, with the taught speed and the limit
-    assert len(plan.warnings) == 1 and plan.warnings[0].startswith(f"skill 0 (move): runs {plan.slowed:.2f}x "
+    assert len(plan.warnings) == 1 and plan.warnings[0].startswith(f"skill 1 (Move): runs {plan.slowed:.2f}x "
                                                                     "slower than taught (the taught ")
     assert "m/s is above 90% of the reduced-mode speed limit 0.25 m/s" in plan.warnings[0]
     assert plan_skill(0, fast, Limits()).warnings == (), "within the normal-mode limit: nothing changed"
     start = np.array([0.4, 0.2, 0.05, 0.0, 1.0, 0.0, 0.0])
     move = transition(0, "move", start, plan.pose[0], reduced)
     assert move.pose[:, 2].max() > 0.05 + 0.04, "a far transition goes over, not through, the table"
-    with pytest.raises(SafetyError, match="skill 0 .*outside the workspace"):
+    with pytest.raises(SafetyError, match="skill 1 .*outside the workspace"):
         plan_graph([(0, "move", plan)], np.array([0.4, 0.2, 0.7, 0, 1, 0, 0]), reduced)
 
 
@@ -213,7 +213,7 @@ def test_a_push_above_the_force_limit_is_limited_and_said():
     assert pushed == pytest.approx(0.8 * lim.max_contact_force, rel=1e-6)
     assert len(plan.warnings) == 1, plan.warnings
     w = plan.warnings[0]
-    assert w.startswith("skill 3 (press): the taught 2") and "N push is limited to 48 N" in w, w
+    assert w.startswith("skill 4 (Press): the taught 2") and "N push is limited to 48 N" in w, w
     assert "60 N" in w and len(w) <= 300
     chained = plan_graph([(3, "press", plan)], plan.pose[0], lim)
     assert [x for p in chained for x in p.warnings] == [w], "the chained plans keep the warning once"
@@ -237,7 +237,7 @@ def test_a_plan_whose_lead_would_pass_the_speed_limit_is_slowed_not_refused():
     (chained,) = plan_graph([(0, "move", plan)], pose[0], reduced)
     check_speeds(chained.t, chained.pose, reduced)
     assert chained.slowed > 1.0 and chained.duration > plan.duration
-    assert len(chained.warnings) >= 1 and "skill 0 (move): runs" in chained.warnings[0]
+    assert len(chained.warnings) >= 1 and "skill 1 (Move): runs" in chained.warnings[0]
     assert "led by the robot's impedance lag" in chained.warnings[0]
 
 

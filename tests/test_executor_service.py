@@ -262,7 +262,7 @@ def test_the_operator_going_holds_the_robot(cell):
         t_err, err = log.first(lambda m: m["state"] == "error", t_gone, 5, "the hold")
         assert err["message"].startswith(f"the operator's client went away (its token operator/{operator} is gone"), \
             err["message"]
-        assert "the robot holds where it is" in err["message"] and "intap run --from 0" in err["message"]
+        assert "the robot holds where it is" in err["message"] and "intap run --from 1" in err["message"]
         time.sleep(0.5)
         assert not [t for t, _ in log.cmds if t > t_err + 0.05], "nothing moves the robot after the hold"
         assert log.last_moving_cmd() < t_err
@@ -291,7 +291,7 @@ def test_intap_run_killed_holds_the_robot(cell, record_property):
         _idle(cell)
         log = Traffic(cell["client"])
         t0 = time.monotonic()
-        proc = _intap(cell, "run", "--from", "0")
+        proc = _intap(cell, "run", "--from", "1")
         try:
             log.first(lambda m: m["state"] == "running" and m["skill_index"] == 0, t0, 60, "intap run to start")
             time.sleep(1.0)
@@ -322,7 +322,7 @@ def test_intap_run_interrupted_stops_the_run(cell, sig):
     _idle(cell)
     log = Traffic(cell["client"])
     t0 = time.monotonic()
-    proc = _intap(cell, "run", "--from", "0")
+    proc = _intap(cell, "run", "--from", "1")
     try:
         log.first(lambda m: m["state"] == "running", t0, 60, "intap run to start")
         time.sleep(0.3)
@@ -391,11 +391,11 @@ def test_what_the_run_changes_is_said_on_the_status_and_by_intap_run(cell):
     ex.limits = replace(normal, max_angular_speed=0.15)
     log = Traffic(cell["client"])
     try:
-        proc = _intap(cell, "run", "--from", "2")
+        proc = _intap(cell, "run", "--from", "3")
         out = proc.communicate(timeout=180)[0]
         assert proc.returncode == 0, out
         printed = [line.strip() for line in out.splitlines() if line.strip().startswith("warning:")]
-        assert printed and printed[0].startswith("warning: skill 2 (move): runs "), out
+        assert printed and printed[0].startswith("warning: skill 3 (Move): runs "), out
         assert "slower than taught" in printed[0] and "of the rotation limit 0.15 rad/s" in printed[0], printed
         assert len(printed) == len(set(printed)), "each warning is printed once"
         done = [m for _, m in log.status if m["state"] == "done"][-1]
@@ -426,7 +426,7 @@ def test_cell_stopping_stops_the_executor(cell):
     assert err["message"].startswith("the robot stopped answering: the robot's liveliness token service/sim is "
                                      "absent (its service stopped or lost its link; the last robot/ft at robot "
                                      "time "), err["message"]
-    assert "`intap status`" in err["message"] and "intap run --from 0" in err["message"]
+    assert "`intap status`" in err["message"] and "intap run --from 1" in err["message"]
     with pytest.raises(RemoteError) as e:
         _run(cell)
     assert e.value.code in ("no_robot", "service_missing")

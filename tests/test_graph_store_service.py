@@ -345,9 +345,9 @@ def test_sigkill_loses_no_acknowledged_edit(zsettings, router, tmp_path, client)
 
 def test_cli_show_and_edit(store, zsettings, capsys):
     z = ["--connect", zsettings.connect[0], "--namespace", zsettings.namespace]
-    assert intap(["graph", "insert", "0", "Peg-in-hole", "--start", "1", "--end", "2.5", *z]) == 0
-    assert intap(["graph", "insert", "1", "press", *z]) == 0
-    assert intap(["graph", "relabel", "1", "close gripper", *z]) == 0
+    assert intap(["graph", "insert", "1", "Peg-in-hole", "--start", "1", "--end", "2.5", *z]) == 0
+    assert intap(["graph", "insert", "2", "press", *z]) == 0
+    assert intap(["graph", "relabel", "2", "close gripper", *z]) == 0
     assert "graph rev 3" in capsys.readouterr().out
     assert intap(["graph", "show", "--json", *z]) == 0
     shown = json.loads(capsys.readouterr().out)
@@ -356,17 +356,23 @@ def test_cli_show_and_edit(store, zsettings, capsys):
     assert intap(["graph", "show", *z]) == 0
     table = capsys.readouterr().out
     assert "Peg-in-hole" in table and "Close Gripper" in table and "1.50" in table and "manual" in table
-    for argv in (["merge"], ["undo"], ["redo"], ["delete-from", "1"], ["remove", "0"], ["undo"], ["clear"]):
+    rows = table.splitlines()
+    assert rows[1].split()[:2] == ["1", "Peg-in-hole"] and rows[2].split()[:3] == ["2", "Close", "Gripper"], \
+        "skills are numbered from 1, as on the page"
+    for argv in (["merge"], ["undo"], ["redo"], ["delete-from", "2"], ["remove", "1"], ["undo"], ["clear"]):
         assert intap(["graph", *argv, *z]) == 0, argv
     assert intap(["graph", "show", *z]) == 0
     assert "empty" in capsys.readouterr().out
-    assert intap(["graph", "remove", "5", *z]) == 2
+    assert intap(["graph", "remove", "6", *z]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("intap: graph remove: ") and "out of range" in err and err.count("\n") == 1
-    assert intap(["graph", "relabel", "0", "dance", *z]) == 2
+    assert err.startswith("intap: graph remove: there is no skill 6 (index 5; the graph is empty)"), err
+    assert err.count("\n") == 1
+    assert intap(["graph", "remove", "0", *z]) == 2
+    assert "skills are numbered from 1" in capsys.readouterr().err
+    assert intap(["graph", "relabel", "1", "dance", *z]) == 2
     assert "unknown skill 'dance'" in capsys.readouterr().err
     assert intap(["graph", "remove", "x", *z]) == 2
-    assert "invalid int value" in capsys.readouterr().err
+    assert "'x' is not a skill number" in capsys.readouterr().err
 
 
 def test_cli_without_a_store_fails_in_one_line(zsettings, capsys):

@@ -280,7 +280,7 @@ def test_a_demonstrations_warnings_are_shown_until_the_next_one_is_taught():
 def test_a_runs_warnings_gather_and_stay_after_it_until_the_next_run():
     st = core.GuiState()
     st.on_current({"rev": 1, "skills": [skill(0, "move"), skill(1, "press")]})
-    clamp = "skill 2 (press): the demonstrated 200 N is held to the 48 N contact limit"
+    clamp = "skill 2 (Press): the demonstrated 200 N is held to the 48 N contact limit"
     assert st.on_executor({"t": 0.0, "state": "learning", "skill_index": 0, "warnings": [clamp]})
     assert not st.on_executor({"t": 0.1, "state": "learning", "skill_index": 0, "warnings": [clamp]}), "once"
     st.on_executor({"t": 1.0, "state": "running", "skill_index": 1, "warnings": ["another"]})

@@ -34,8 +34,8 @@ from tests.test_service_base import wait_for
 #: an executor's error as it says it: what was seen, and what to do
 ERROR = ("the robot stopped answering: no robot/ft for 0.62 s (the last sample is 0.62 s old on the robot's "
          "clock); check the robot's connection and power, then start again")
-CLAMPED = "skill 2 (press): the demonstrated 200 N is held to the 48 N contact limit"
-SLOWED = "skill 3 (move): 2.1 m/s is held to the 1.7 m/s speed limit"
+CLAMPED = "skill 2 (Press): the demonstrated 200 N is held to the 48 N contact limit"
+SLOWED = "skill 3 (Move): 2.1 m/s is held to the 1.7 m/s speed limit"
 
 
 class StandInExecutor(Service):

@@ -18,19 +18,21 @@ from shared import keys, schema
 from shared.cli import CliError
 from shared.service import RemoteError, call, hold_operator_token
 from shared.session import add_zenoh_args, open_session
+from shared.skills import skill_index, skill_number, skill_ref
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="execute the stored task graph (from skill N)")
-    p.add_argument("--from", dest="from_index", type=int, default=0, metavar="N",
-                   help="start at skill N (default 0); the robot must not need to hold an object there")
+    p.add_argument("--from", dest="from_number", type=int, default=1, metavar="N",
+                   help="start at skill N, numbered from 1 as `intap graph show` prints them (default 1); "
+                        "the robot must not need to hold an object there")
     p.add_argument("--timeout", type=float, default=600.0, help="seconds to wait for the end (default 600)")
     add_zenoh_args(p)
     p.set_defaults(func=_run)
 
 
 def _describe(msg: dict[str, Any]) -> str:
-    where = f"skill {msg.get('skill_index', -1)} ({msg.get('label', '')})" if msg.get("skill_index", -1) >= 0 else ""
+    where = skill_ref(msg["skill_index"], msg.get("label", "")) if msg.get("skill_index", -1) >= 0 else ""
     text = f"{msg['state']:<8} {where}"
     return f"{text}: {msg['message']}" if msg.get("message") else text
 
@@ -40,8 +42,9 @@ def _interrupt(*_: Any) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    if args.from_index < 0:
-        raise CliError(f"run: --from must be >= 0, got {args.from_index}")
+    if args.from_number < 1:
+        raise CliError(f"run: skills are numbered from 1 (as `intap graph show` prints them); --from "
+                       f"{args.from_number} names none")
     got: queue.Queue[dict[str, Any]] = queue.Queue()
 
     def on_status(sample: Any) -> None:
@@ -55,11 +58,12 @@ def _run(args: argparse.Namespace) -> int:
         sub = s.declare_subscriber(keys.EXECUTOR_STATUS, on_status)
         try:
             try:
-                reply = call(s, keys.EXECUTOR_RUN, {"from_index": args.from_index, "operator": operator},
+                reply = call(s, keys.EXECUTOR_RUN, {"from_index": skill_index(args.from_number),
+                                                       "operator": operator},
                              timeout=15.0)
             except RemoteError as e:
                 raise CliError(f"run: {e.message}", code=1) from None
-            print(f"intap: executing {reply['skills']} skills from skill {reply['from_index']} "
+            print(f"intap: executing {reply['skills']} skills from skill {skill_number(reply['from_index'])} "
                   f"(graph rev {reply['rev']})", flush=True)
             return _follow(s, got, args.timeout)
         except KeyboardInterrupt:

@@ -29,6 +29,7 @@ from services.executor.learning import contact_force
 from services.executor.plan import RATE_HZ, SkillPlan
 from services.executor.safety import ForceLimitError, Limits, SafetyError, check_force, check_step
 from shared import keys
+from shared.skills import skill_ref
 
 log = logging.getLogger(__name__)
 
@@ -215,7 +216,7 @@ class Execution:
             self._tau += step
         tau = self._tau
         check_force(max(obs.peak, float(np.linalg.norm(obs.force))), plan.allowed_force,
-                    f"skill {plan.skill_index} ({plan.label}{', transition' if plan.kind == 'transition' else ''})")
+                    skill_ref(plan.skill_index, plan.label, "transition" if plan.kind == "transition" else ""))
         if plan.kind == "gripper" and obs.status == 0:
             self._seen_moving = True
         if self._plan_over(plan, tau, obs):
@@ -261,7 +262,7 @@ class Execution:
             return True
         settled = obs.status != 0 and (self._seen_moving or tau > plan.duration + GRIPPER_START_S)
         if not settled and tau > plan.duration + GRIPPER_TIMEOUT_S:
-            log.warning("skill %d (%s): the gripper did not settle in time; going on", plan.skill_index, plan.label)
+            log.warning("%s: the gripper did not settle in time; going on", skill_ref(plan.skill_index, plan.label))
             return True
         return settled
 

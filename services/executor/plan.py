@@ -19,6 +19,7 @@ import numpy as np
 from services.executor.learning import GRIPPER_COMMAND, Demo, LearnedSkill, align_quats, min_jerk, skill_kind
 from services.executor.safety import Limits, check_speeds, check_workspace, speed_ratio
 from shared import skills as sk
+from shared.skills import skill_ref
 
 RATE_HZ = 100.0
 #: plans are slowed to this share of the speed limits (margin for the interpolation of the command loop)
@@ -110,7 +111,7 @@ def plan_reference(skill_index: int, label: str, kind: str, t: np.ndarray, pose:
     pose = np.asarray(pose, float).copy()
     pose[:, 3:] = align_quats(pose[:, 3:])
     slowed, why = _slow_factor(t, pose, limits)
-    what = f"skill {skill_index} ({label})"
+    what = skill_ref(skill_index, label)
     warnings = [f"{what}: runs {slowed:.2f}x slower than taught ({why})"] if slowed > 1.0 + 1e-3 else []
     t = t * slowed
     n = max(2, int(np.ceil(t[-1] * RATE_HZ)) + 1)
@@ -260,7 +261,7 @@ def _led_within_limits(plan: SkillPlan, limits: Limits) -> SkillPlan:
         k = 1.02 * excess
         warnings = plan.warnings
         if plan.kind != "transition":
-            warnings = (*warnings, f"skill {plan.skill_index} ({plan.label}): runs {k:.2f}x slower so that its "
+            warnings = (*warnings, f"{skill_ref(plan.skill_index, plan.label)}: runs {k:.2f}x slower so that its "
                                    f"targets, led by the robot's impedance lag, stay within {SPEED_SHARE:.0%} of "
                                    "the speed limits")
         plan = replace(plan, t=plan.t * k, slowed=plan.slowed * k, warnings=warnings)
@@ -324,7 +325,7 @@ def plan_graph(skills: list[tuple[int, str, SkillPlan]], start_pose: np.ndarray,
             move = transition(index, label, here, plan.pose[0], limits)
         for p in ([move] if move is not None else []) + [plan]:
             p = _led_within_limits(p, limits)
-            what = f"skill {index} ({label}{', transition' if p.kind == 'transition' else ''})"
+            what = skill_ref(index, label, "transition" if p.kind == "transition" else "")
             check_workspace(p.pose[:, :3], limits, f"{what}: target")
             check_speeds(p.t, p.pose, limits, f"{what}: the targets would")
             out.append(p)

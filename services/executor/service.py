@@ -33,6 +33,7 @@ from shared import keys
 from shared.recording import Recording
 from shared.service import QueryError, RemoteError, Service, call
 from shared.session import SessionSettings, settings_from_args
+from shared.skills import skill_number, skill_ref
 
 GRAPH_STORE = "graph-store"
 #: how long a query to the graph store may take (s)
@@ -178,7 +179,7 @@ class ExecutorService(Service):
     def _operator_gone(self) -> str:
         return (f"the operator's client went away (its token {keys.operator_token(self.operator or '?')} is gone: "
                 f"`intap run` ended or was killed, or the page closed); the robot holds where it is. To go on, "
-                f"{HOW_TO_OPERATE.replace('[--from N]', f'--from {max(self.skill_index, 0)}')}")
+                f"{HOW_TO_OPERATE.replace('[--from N]', f'--from {skill_number(max(self.skill_index, 0))}')}")
 
     def _operator_alive(self, operator: str) -> bool:
         """Whether operator/<operator> is alive: seen by the watch, else asked of the network (the client
@@ -201,7 +202,8 @@ class ExecutorService(Service):
         # checked by the base against schema.QUERY_ARGS: from_index an integer >= 0, operator one key chunk
         from_index, operator = args.get("from_index", 0), args.get("operator")
         if self._active:
-            raise QueryError("busy", f"the executor is {self.state} (skill {self.skill_index}); stop it first")
+            raise QueryError("busy", f"the executor is {self.state} ({skill_ref(self.skill_index, self.label)}); "
+                                     f"stop it first")
         if operator is None:
             raise QueryError("no_operator", "a run needs an operator: `operator` names the live liveliness token "
                                             f"{keys.OPERATOR}/<id> of the client that commands it (its dead-man: "
@@ -225,7 +227,8 @@ class ExecutorService(Service):
         if not skills:
             raise QueryError("empty_graph", "the task graph is empty: teach a task first")
         if not 0 <= from_index < len(skills):
-            raise QueryError("bad_index", f"from_index {from_index} is outside the graph (valid: 0..{len(skills) - 1})")
+            raise QueryError("bad_index", f"from_index {from_index} (skill {skill_number(from_index)}) is outside the "
+                                          f"graph: it has {len(skills)} skills, from_index 0..{len(skills) - 1}")
         self.rev = int(graph["rev"])
         self.operator = operator
         self.warnings = []
@@ -263,13 +266,13 @@ class ExecutorService(Service):
                     reply = call(self.session, keys.skill(s["index"]), {"rev": rev}, timeout=QUERY_TIMEOUT_S)
                     if not reply.get("has_data"):
                         raise LearningError(
-                            f"skill {s['index']} ({s['label']}) has no samples to learn from: it was inserted by an "
+                            f"{skill_ref(s['index'], s['label'])} has no samples to learn from: it was inserted by an "
                             "edit, or the graph store got none of its demonstration's samples (its log says "
                             "why); teach it again, or remove it")
                     try:
                         learned = learn_from_samples(s["label"], [samples_from_reply(reply)])
                     except LearningError as e:
-                        raise LearningError(f"skill {s['index']} ({s['label']}): {e}") from None
+                        raise LearningError(f"{skill_ref(s['index'], s['label'])}: {e}") from None
                 out.append((s["index"], key, learned))
                 if job != self._job:
                     return
@@ -336,7 +339,7 @@ class ExecutorService(Service):
         if gone:
             self._fail(f"the robot stopped answering: {gone}. The robot is told to hold where it is; check the "
                        f"robot ({self.robot_name}, `intap status`), then run again (`intap run --from "
-                       f"{max(self.skill_index, 0)}`)")
+                       f"{skill_number(max(self.skill_index, 0))}`)")
             return
         self._send(ex.update(self.robot.observation()))
         self._flush_events()

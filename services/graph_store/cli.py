@@ -15,7 +15,7 @@ from shared import keys
 from shared.cli import CliError
 from shared.service import RemoteError, call
 from shared.session import add_zenoh_args, open_session
-from shared.skills import DISPLAY_NAMES, SKILLS
+from shared.skills import DISPLAY_NAMES, label_from_text, skill_index, skill_number
 
 #: attempts of one edit (same idempotency key) when no reply came
 ATTEMPTS = 3
@@ -36,21 +36,21 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--json", action="store_true", help="print {rev, skills: [Skill]}")
     a.set_defaults(func=_show)
     a = action("relabel", "give a skill another label")
-    a.add_argument("index", type=int)
+    a.add_argument("index", type=_skill_number, metavar="N", help="the skill's number (from 1)")
     a.add_argument("label", help="skill id or display name, e.g. press or 'Peg-in-hole'")
     a.set_defaults(func=_edit, op="relabel")
     a = action("delete-from", "delete a skill and all after it")
-    a.add_argument("index", type=int)
+    a.add_argument("index", type=_skill_number, metavar="N", help="the skill's number (from 1)")
     a.set_defaults(func=_edit, op="delete_from")
     a = action("merge", "merge consecutive skills of the same label (RELOAD)")
     a.set_defaults(func=_edit, op="merge")
     a = action("clear", "delete the whole graph")
     a.set_defaults(func=_edit, op="clear")
     a = action("remove", "delete one skill")
-    a.add_argument("index", type=int)
+    a.add_argument("index", type=_skill_number, metavar="N", help="the skill's number (from 1)")
     a.set_defaults(func=_edit, op="remove")
-    a = action("insert", "insert a skill (without recorded samples) at INDEX")
-    a.add_argument("index", type=int)
+    a = action("insert", "insert a skill (without recorded samples) as skill N")
+    a.add_argument("index", type=_skill_number, metavar="N", help="the new skill's number (from 1)")
     a.add_argument("label", help="skill id or display name")
     a.add_argument("--start", type=float, help="start time in s (default: where the previous skill ends)")
     a.add_argument("--end", type=float, help="end time in s (default: the start)")
@@ -73,14 +73,23 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 
 def skill_id(text: str) -> str:
-    """A skill id from an id or a display name (case and '_'/'-'/' ' insensitive)."""
-    def norm(s: str) -> str:
-        return s.lower().replace("-", "").replace("_", "").replace(" ", "")
+    """A skill id from an id or a display name (shared.skills.label_from_text), as a CliError if unknown."""
+    try:
+        return label_from_text(text)
+    except ValueError as e:
+        raise CliError(str(e)) from None
 
-    for sid in SKILLS:
-        if norm(text) in (norm(sid), norm(DISPLAY_NAMES[sid])):
-            return sid
-    raise CliError(f"unknown skill {text!r}; expected one of: {', '.join(SKILLS)}")
+
+def _skill_number(text: str) -> int:
+    """A skill's number as people read it (from 1, as `intap graph show` prints it), as the 0-based index."""
+    try:
+        number = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a skill number") from None
+    if number < 1:
+        raise argparse.ArgumentTypeError(f"skills are numbered from 1 (as `intap graph show` prints them), "
+                                         f"got {number}")
+    return skill_index(number)
 
 
 def _request(args: argparse.Namespace) -> dict[str, Any]:
@@ -115,8 +124,8 @@ def format_table(graph: dict[str, Any]) -> str:
         return f"the task graph is empty (rev {graph['rev']})"
     rows = [f"{'#':>3}  {'skill':<16} {'start s':>9} {'end s':>9} {'dur s':>7}  demo"]
     for s in graph["skills"]:
-        rows.append(f"{s['index']:>3}  {DISPLAY_NAMES.get(s['label'], s['label']):<16} {s['t_start']:>9.2f} "
-                    f"{s['t_end']:>9.2f} {s['t_end'] - s['t_start']:>7.2f}  {s['demo_id']}")
+        rows.append(f"{skill_number(s['index']):>3}  {DISPLAY_NAMES.get(s['label'], s['label']):<16} "
+                    f"{s['t_start']:>9.2f} {s['t_end']:>9.2f} {s['t_end'] - s['t_start']:>7.2f}  {s['demo_id']}")
     rows.append(f"{len(graph['skills'])} skills, rev {graph['rev']}")
     return "\n".join(rows)
 
@@ -138,7 +147,8 @@ def format_questions(questions: list[dict[str, Any]]) -> str:
     rows = [f"{'id':<8}  {'kind':<5} {'skill':>5}  {'label':<12} {'options':<28} question"]
     for q in questions:
         options = " | ".join(f"{o} {q['scores'][o]:.2f}" if o in q["scores"] else o for o in q["options"])
-        rows.append(f"{q['id'][:8]:<8}  {q['kind']:<5} {q['skill_index']:>5}  "
+        number = skill_number(q["skill_index"]) if q["skill_index"] >= 0 else "-"
+        rows.append(f"{q['id'][:8]:<8}  {q['kind']:<5} {number:>5}  "
                     f"{DISPLAY_NAMES.get(q.get('label', ''), q.get('label', '')):<12} {options:<28} {q['text']}")
     rows.append(f"{len(questions)} open; answer with: intap ask ID CHOICE")
     return "\n".join(rows)

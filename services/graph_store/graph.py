@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from shared import schema
-from shared.skills import label_from_text
+from shared.skills import label_from_text, skill_number
 
 #: `demo_id` of skills a person inserted by hand
 MANUAL_DEMO = "manual"
@@ -111,8 +111,8 @@ def _change(graph: Graph, forward: Splice) -> Edit:
 def _check_index(graph: Graph, index: int, *, allow_end: bool = False) -> None:
     hi = len(graph) if allow_end else len(graph) - 1
     if not 0 <= index <= hi:
-        where = "the graph is empty" if hi < 0 else f"valid: 0..{hi}"
-        raise EditError("bad_index", f"index {index} is out of range ({where})")
+        where = "the graph is empty" if hi < 0 else f"skills 1..{hi + 1}, index 0..{hi}"
+        raise EditError("bad_index", f"there is no skill {skill_number(index)} (index {index}; {where})")
 
 
 def relabel(graph: Graph, index: int, label: str) -> Edit:
@@ -187,7 +187,7 @@ def merge_into(graph: Graph, index: int, into: int) -> Edit:
     _check_index(graph, index)
     _check_index(graph, into)
     if abs(index - into) != 1:
-        raise EditError("bad_index", f"skill {into} is not next to skill {index}")
+        raise EditError("bad_index", f"skill {skill_number(into)} is not next to skill {skill_number(index)}")
     label = graph[into].label
     relabelled = graph[:index] + (replace(graph[index], label=label),) + graph[index + 1:]
     lo, hi = min(index, into), max(index, into) + 1

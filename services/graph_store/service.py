@@ -34,6 +34,7 @@ from services.graph_store.store import GraphStore
 from shared import demo_samples, keys
 from shared.service import QueryError, Service
 from shared.session import SessionSettings, settings_from_args
+from shared.skills import skill_number
 
 #: the robot streams buffered during a demonstration (robot/tool: announcements, not ordered by time)
 ROBOT_STREAMS: tuple[str, ...] = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER)
@@ -324,7 +325,8 @@ class GraphStoreService(Service):
             if "rev" in args and args["rev"] != self.store.rev:
                 raise g.EditError("stale_rev", f"the graph is at rev {self.store.rev}, not {args['rev']}")
             if index >= len(self.store.graph):
-                raise g.EditError("bad_index", f"no skill {index}; the graph has {len(self.store.graph)}")
+                raise g.EditError("bad_index", f"there is no skill {skill_number(index)} (index {index}); "
+                                                  f"the graph has {len(self.store.graph)}")
         except g.EditError as e:
             raise self._refuse(e) from None
         skill = self.store.graph[index]
