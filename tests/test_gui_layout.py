@@ -12,34 +12,14 @@ from typing import Any
 import pytest
 
 from shared import keys, schema
-from tests.test_gui_page import CHROMIUM, browser, wait_state  # noqa: F401
+from tests.test_gui_page import CHROMIUM, SIZES, browser, off_screen, too_wide, wait_state  # noqa: F401
 from tests.test_gui_run import cell  # noqa: F401
 
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed")
-SIZES = [(390, 844), (820, 1180), (1920, 1080)]
-MIN_TARGET_PX = 44
-
-
-def off_screen(page: Any, selector: str) -> list[str]:
-    """The visible elements of `selector` not fully on the screen or smaller than MIN_TARGET_PX, in words."""
-    return page.evaluate("""([sel, min]) => {
-        const w = window.innerWidth, h = window.innerHeight, out = [];
-        for (const e of document.querySelectorAll(sel)) {
-            const r = e.getBoundingClientRect();
-            if (r.width === 0 && r.height === 0) continue;  // hidden
-            if (r.left < 0 || r.right > w + 0.5 || r.top < 0 || r.bottom > h + 0.5)
-                out.push(`${e.id || e.textContent.trim()} at x ${r.left.toFixed(0)}..${r.right.toFixed(0)} of ${w}`);
-            else if (r.width < min || r.height < min)
-                out.push(`${e.id || e.textContent.trim()} is ${r.width.toFixed(0)}x${r.height.toFixed(0)} px`);
-        }
-        return out; }""", [selector, MIN_TARGET_PX])
 
 
 def check(page: Any, what: str, selectors: str) -> list[str]:
-    problems = [f"{what}: {p}" for p in off_screen(page, selectors)]
-    width, inner = page.evaluate("[document.documentElement.scrollWidth, window.innerWidth]")
-    if width > inner:
-        problems.append(f"{what}: the page is {width} px wide on a {inner} px screen")
+    problems = too_wide(page, what) + [f"{what}: {p}" for p in off_screen(page, selectors)]
     shots = os.environ.get("INTAP_GUI_SCREENSHOTS")
     if shots:
         Path(shots).mkdir(parents=True, exist_ok=True)

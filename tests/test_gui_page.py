@@ -153,11 +153,57 @@ def node_colours(page: Any, expected: list[str], timeout: float = 5_000) -> list
     return [node_colour(page, i) for i in range(len(expected))]
 
 
-def shot(page: Any, name: str) -> None:
+#: the screens the page is checked on and photographed at: phone, tablet, desktop (issue 22)
+SIZES = [(390, 844), (820, 1180), (1920, 1080)]
+MIN_TARGET_PX = 44
+#: the buttons that must be on the screen and big enough to tap whenever they show
+BUTTONS = "#menu button, #panel-actions button, #editbar button, #dialog-actions button"
+
+
+def off_screen(page: Any, selector: str) -> list[str]:
+    """The visible elements of `selector` not fully on the screen or smaller than MIN_TARGET_PX, in words."""
+    return page.evaluate("""([sel, min]) => {
+        const w = window.innerWidth, h = window.innerHeight, out = [];
+        for (const e of document.querySelectorAll(sel)) {
+            const r = e.getBoundingClientRect();
+            if (r.width === 0 && r.height === 0) continue;  // hidden
+            if (r.left < 0 || r.right > w + 0.5 || r.top < 0 || r.bottom > h + 0.5)
+                out.push(`${e.id || e.textContent.trim()} at x ${r.left.toFixed(0)}..${r.right.toFixed(0)} of ${w}`);
+            else if (r.width < min || r.height < min)
+                out.push(`${e.id || e.textContent.trim()} is ${r.width.toFixed(0)}x${r.height.toFixed(0)} px`);
+        }
+        return out; }""", [selector, MIN_TARGET_PX])
+
+
+def too_wide(page: Any, what: str) -> list[str]:
+    width, inner = page.evaluate("[document.documentElement.scrollWidth, window.innerWidth]")
+    return [f"{what}: the page is {width} px wide on a {inner} px screen"] if width > inner else []
+
+
+def shot(page: Any, name: str) -> list[str]:
+    """At each of SIZES: what of the menu and the panel's buttons is off the screen or too small, or the page
+    wider than the screen (returned, in words); with INTAP_GUI_SCREENSHOTS=DIR also gui-NAME-WxH.png there
+    (and gui-NAME.png at the page's own size). The page is back at its size afterwards."""
     if SHOTS:
         time.sleep(0.4)  # let colour transitions end
         page.evaluate("() => document.getElementById('toasts').replaceChildren()")  # transient messages
         page.screenshot(path=str(Path(SHOTS) / f"gui-{name}.png"))
+    own = page.viewport_size
+    problems: list[str] = []
+    try:
+        for w, h in SIZES:
+            page.set_viewport_size({"width": w, "height": h})
+            # where a person looks after the reflow: the skill they tapped, or the one the robot is doing
+            page.evaluate("() => document.querySelector('.node.selected, .node[data-status=executing]')"
+                          "?.scrollIntoView({block: 'center'})")
+            what = f"{name} at {w}x{h}"
+            problems += too_wide(page, what) + [f"{what}: {p}" for p in off_screen(page, BUTTONS)]
+            if SHOTS:
+                page.evaluate("() => document.getElementById('toasts').replaceChildren()")
+                page.screenshot(path=str(Path(SHOTS) / f"gui-{name}-{w}x{h}.png"))
+    finally:
+        page.set_viewport_size(own)
+    return problems
 
 
 def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsettings):
@@ -170,6 +216,7 @@ def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsett
         wait_state(page, "s.rev === 0 && s.scenarios.length > 0 && Object.values(s.services).every(Boolean)")
         assert "No task yet" in page.inner_text("#panel")
         page.evaluate(WATCH_NODES)
+        misfits: list[str] = []  # what does not fit a phone, tablet or desktop screen at each stage
 
         # PLAY on an empty graph: teach mode; the simulated person demonstrates from the scenario picker
         page.click("#btn-play")
@@ -189,7 +236,7 @@ def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsett
         page.wait_for_selector(".node[data-status='predicting']", timeout=30_000)
         wait_state(page, "s.nodes.length >= 5 && s.nodes.some(n => n.status === 'preliminary' "
                          "|| n.status === 'predicting')", timeout=30_000)
-        shot(page, "teach")
+        misfits += shot(page, "teach")
         page.wait_for_selector(".toast:has-text('finished the demonstration')", timeout=60_000)
         wait_state(page, "!s.recording && s.teaching === null && s.demo === null && s.stored > 0 "
                          f"&& s.demo_id.startsWith('sim-stamping-{SEED}')", timeout=20_000)
@@ -217,7 +264,7 @@ def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsett
         page.click("#btn-edit")
         assert page.inner_text("#mode-badge") == "EDITING"
         page.click(f".node[data-index='{surplus}']")
-        shot(page, "edit")
+        misfits += shot(page, "edit")
         page.click("#ed-relabel")
         page.click(".skill-choice[data-skill='place']")
         # Press -> Place changes what the robot does (a push becomes a gripper opening): confirmed first
@@ -246,7 +293,7 @@ def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsett
                          "|| s.executor.state === 'done' || s.executor.state === 'error'", timeout=LEARN_TIMEOUT_MS)
         ex = page.evaluate("window.intap.state.executor")
         assert ex["state"] == "running", f"the run ended before STOP: {ex}"
-        shot(page, "execute")
+        misfits += shot(page, "execute")
         page.click("#stop-run")
         page.wait_for_selector("#panel:has-text('stopped on request')")
         assert page.locator(".node[data-status='executing']").count() == 0
@@ -270,7 +317,7 @@ def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsett
         page.click(".node[data-index='3']")
         page.click("#ed-delete-from")
         assert "Delete from skill 4 to the end?" in page.inner_text("#dialog")
-        shot(page, "confirm")
+        misfits += shot(page, "confirm")
         page.click("#confirm-ok")
         wait_state(page, "s.stored === 3")
         page.click("#ed-undo")
@@ -282,6 +329,7 @@ def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsett
         page.wait_for_selector(f"#dialog:has-text('{n} skills')")
         assert wait_for(lambda: not operators(s), 5), "the page closed its connection: no operator is left"
         assert page.errors == []
+        assert not misfits, "\n".join(misfits)
 
 
 def operators(s: Any) -> set[str]:
