@@ -268,3 +268,56 @@ def test_a_skill_is_executed_by_its_label_as_the_page_says():
     assert sk.execution_change("press", "slide") is None
     assert sk.execution_change("press", "move") == ("as Move the robot follows the taught path; as Press it "
                                                     "follows the taught path and pushes as taught")
+
+
+def _path_error(executed: Recording, t0: float, t1: float, demo: Demo) -> float:
+    """Largest distance (m) between the executed tool path over [t0, t1] and the demonstration's path, both
+    on normalised time (the execution may run slower than taught)."""
+    mask = (executed.pose_t >= t0) & (executed.pose_t <= t1)
+    s_ex = (executed.pose_t[mask] - t0) / (t1 - t0)
+    s_demo = demo.t / demo.t[-1]
+    shown = np.column_stack([np.interp(s_ex, s_demo, demo.pose[:, i]) for i in range(3)])
+    return float(np.linalg.norm(executed.pose[mask, :3] - shown, axis=1).max())
+
+
+def test_a_skill_merged_across_two_demonstrations_replays_both_parts_in_order():
+    """RELOAD merges the Move that ends demonstration 1 with the Move that starts demonstration 2 (issue 21:
+    learned as two demonstrations of one Move, they averaged into a motion nobody taught). The merged
+    skill's samples are the two stretches with the gap between the demonstrations; executed on the MuJoCo
+    cell, the robot follows each part as shown, one after the other, and joins them at the seam."""
+    from services.executor.learning import demos_from_samples, learn_parts
+    from services.graph_store.samples import join_samples
+
+    runner = CellRunner(seed=3)
+    recs = []
+    for seed in (3, 4):  # the clock continues: demonstration 2 comes after 1 in robot time
+        runner.start_demo("stamping", seed)
+        recs.append(Recording.from_messages(runner.run_demo()))
+    last, first = recs[0].truth[-1], recs[1].truth[0]
+    assert last["label"] == first["label"] == "move"
+    merged = join_samples([slice_samples(recs[0], last["t_start"], last["t_end"]),
+                           slice_samples(recs[1], first["t_start"], first["t_end"])])
+    shown = demos_from_samples(merged)
+    assert len(shown) == 2, "the merged skill's samples are the two demonstrations' stretches"
+    parts = learn_parts("move", merged)
+    assert len(parts) == 2
+    averaged, _ = learn_skill("move", shown).reference(np.linspace(0, 1, 50))
+    assert max(np.linalg.norm(averaged[:, :3] - d.pose[np.linspace(0, len(d.t) - 1, 50).astype(int), :3],
+                              axis=1).max() for d in shown) > 0.05, "averaging the parts is far from both"
+
+    limits = Limits()
+    runner.reset_objects()
+    ex, messages = execute_plans(runner, [(0, "move", plan_skill(0, p, limits)) for p in parts], limits)
+    assert ex.state == "done", ex.message
+    out = Recording.from_messages(messages)
+    spans = [sp for sp in ex.spans if sp.kind != "transition"]
+    assert [sp.skill_index for sp in spans] == [0, 0], "one skill, executed as its two parts"
+    errors = [_path_error(out, sp.t_start, sp.t_end, d) for sp, d in zip(spans, shown, strict=True)]
+    # the GMR of one demonstration smooths its fastest turn by about 1 cm (more components do not help: BIC
+    # stops at 10-11); the averaged skill was 15 cm off both parts
+    assert max(errors) < 0.015, f"each part is reproduced as shown: {errors}"
+    # the seam: demonstration 2 started where 1 ended (the robot's rest pose), and so does the execution
+    at_seam = (out.pose_t >= spans[0].t_end - 0.05) & (out.pose_t <= spans[1].t_start + 0.05)
+    jump = np.ptp(out.pose[at_seam, :3], axis=0)
+    assert spans[1].t_start - spans[0].t_end < 0.3 and np.linalg.norm(jump) < 0.005, \
+        f"joined at the seam in {spans[1].t_start - spans[0].t_end:.2f} s, moving {jump} m"

@@ -103,6 +103,26 @@ def _run(cell: dict[str, Any], from_index: int = 0, operator: str | None = None)
                 timeout=10)
 
 
+def test_the_stored_graph_is_learned_ahead_so_a_run_learns_nothing(cell):
+    """Issue 21: the live executor learned only when PLAY came (9 skills, 5 s of the demonstration's 46 s). Each
+    stored graph is learned in the background while no run is active; the run then finds every skill learned."""
+    health = lambda: call(cell["client"], keys.service_health("executor"))  # noqa: E731
+    end = time.monotonic() + 120
+    while health()["learned_skills"] < KEEP:
+        assert time.monotonic() < end, f"not learned ahead: {health()}"
+        time.sleep(0.2)
+    before = health()["counters"]
+    assert before.get("learned.ahead", 0) >= KEEP and before.get("learned.run", 0) == 0, before
+    reply = _run(cell)
+    assert reply["ok"] and reply["skills"] == KEEP
+    log: StatusLog = cell["status"]
+    assert log.wait(lambda m: m["state"] == "running", timeout=20) is not None, log.got[-3:]
+    call(cell["client"], keys.EXECUTOR_STOP)
+    assert log.wait(lambda m: m["state"] in ("idle", "error", "done"), timeout=10) is not None
+    after = health()["counters"]
+    assert after.get("learned.run", 0) == 0, f"the run learned again what was learned ahead: {after}"
+
+
 def test_taught_graph_executes_end_to_end(cell):
     reply = _run(cell)
     assert reply["ok"] and reply["skills"] == KEEP and reply["from_index"] == 0
@@ -265,7 +285,9 @@ def test_the_operator_going_holds_the_robot(cell):
         assert "the robot holds where it is" in err["message"] and "intap run --from 1" in err["message"]
         time.sleep(0.5)
         assert not [t for t, _ in log.cmds if t > t_err + 0.05], "nothing moves the robot after the hold"
-        assert log.last_moving_cmd() < t_err
+        # the hold (a new target: where the robot is) and the error status are published together, on two keys
+        # whose arrival order Zenoh does not keep: seen here 2 ms apart either way on a loaded machine
+        assert log.last_moving_cmd() < t_err + 0.05
         # while learning too: a relabelled skill is learned anew, and its operator goes meanwhile
         call(cell["client"], keys.edit("relabel"), {"index": 3, "label": "slide"})
         try:

@@ -193,12 +193,13 @@ def shot(page: Any, name: str) -> list[str]:
     try:
         for w, h in SIZES:
             page.set_viewport_size({"width": w, "height": h})
-            # where a person looks after the reflow: the skill they tapped, or the one the robot is doing
-            page.evaluate("() => document.querySelector('.node.selected, .node[data-status=executing]')"
-                          "?.scrollIntoView({block: 'center'})")
+            page.evaluate("() => window.scrollTo(0, 0)")
             what = f"{name} at {w}x{h}"
             problems += too_wide(page, what) + [f"{what}: {p}" for p in off_screen(page, BUTTONS)]
             if SHOTS:
+                # the picture shows where a person looks: the skill they tapped, or the one the robot is doing
+                page.evaluate("() => document.querySelector('.node.selected, .node[data-status=executing]')"
+                              "?.scrollIntoView({block: 'center'})")
                 page.evaluate("() => document.getElementById('toasts').replaceChildren()")
                 page.screenshot(path=str(Path(SHOTS) / f"gui-{name}-{w}x{h}.png"))
     finally:
@@ -309,7 +310,8 @@ def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsett
         assert f"skill 2 of {n}: {DISPLAY_NAMES[merged[1]]}" in "\n".join(page.evaluate("window.seenPanels"))
         badges = page.evaluate("window.seenBadges")
         assert "RUNNING" in badges and badges[-1] == "STOPPED", badges
-        assert call(s, keys.service_health("executor"))["learned_skills"] == n - 1, "learned from the second on"
+        # learned: those from the second on by the run, the first too if the learning ahead came to it
+        assert call(s, keys.service_health("executor"))["learned_skills"] >= n - 1
         page.click("#panel-actions >> text=MENU")
 
         # delete from a skill (with the confirmation dialog), then undo

@@ -113,8 +113,18 @@ def teach_with_restart(cell: Cell, victim: str | None, capsys: pytest.CaptureFix
         rec = DemoRecorder(s)
         final_sub = subscribe_valid(s, keys.GRAPH_FINAL, finals.append)
 
+        taught = threading.Event()  # the teach command has returned: the restart gives up
+
         def restart() -> None:
+            try:
+                kill_and_restart()
+            except Exception as e:  # said by the test's own thread, below
+                state["not_joined"] = f"the restart failed: {type(e).__name__}: {e}"
+
+        def kill_and_restart() -> None:
             while not rec.into_demo(INTO_DEMO_S):
+                if taught.is_set():
+                    return
                 time.sleep(0.005)
             state["killed_at"] = rec.t
             for name in order or (victim,):
@@ -123,12 +133,16 @@ def teach_with_restart(cell: Cell, victim: str | None, capsys: pytest.CaptureFix
                 cell.start(name)
                 end = time.monotonic() + 60
                 while not call_or_none(s, name).get("recording"):
-                    assert time.monotonic() < end, f"{name} did not join the demonstration:\n{cell.log(name)}"
+                    if taught.is_set() or time.monotonic() > end:
+                        state["not_joined"] = f"{name} did not join the demonstration:\n{cell.log(name)}"
+                        return
                     time.sleep(0.1)
             wait_for_services(cell, s)
             state["back_at"] = rec.t
             restarted.set()
 
+        # the restart runs beside the teach command and reports through `state`: it never raises in its thread,
+        # and it has ended before this session closes
         killer = threading.Thread(target=restart, daemon=True)
         if victim is not None or order:
             killer.start()
@@ -136,6 +150,9 @@ def teach_with_restart(cell: Cell, victim: str | None, capsys: pytest.CaptureFix
         capsys.readouterr()
         code = intap(["teach", "--scenario", "stamping", "--seed", "3", *cell.args])
         out = capsys.readouterr().out
+        taught.set()
+        if killer.is_alive():
+            killer.join(90)
         graph = call(s, keys.GRAPH_CURRENT)
         demo = next((line.split()[2] for line in out.splitlines() if line.startswith("intap: demonstration ")), None)
         data = {}
@@ -146,6 +163,7 @@ def teach_with_restart(cell: Cell, victim: str | None, capsys: pytest.CaptureFix
         rec.close()
         final_sub.undeclare()
     assert code == 0, out
+    assert "not_joined" not in state, state["not_joined"]
     assert not (victim or order) or restarted.is_set(), f"{victim or order} not restarted during the demonstration"
     stored = [x for x in graph["skills"] if x["demo_id"] == demo]
     offline = rec.offline(demo, load_model(DEFAULT_MODEL))

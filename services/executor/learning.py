@@ -335,7 +335,13 @@ def pushed_as_shown(replay: Demo, demos: Sequence[Demo], floor: float = CONTACT_
     return replace(replay, force=force)
 
 
-def learn_from_samples(label: str, samples: Sequence[Recording], seed: int = 0) -> LearnedSkill:
-    """Learn a skill from sample sets (its stored samples, then e.g. the robot's replays of them)."""
-    demos = [d for rec in samples for d in demos_from_samples(rec)]
-    return learn_skill(label, demos, seed)
+def learn_parts(label: str, samples: Recording, seed: int = 0) -> list[LearnedSkill]:
+    """A stored skill as the parts it was taught in, in order, each learned on its own.
+
+    A skill's samples are one stretch per demonstration: a skill merged across two demonstrations (RELOAD,
+    or a merge answer) holds the end of one and the start of the next, with the gap between them. The thesis
+    executes a merged skill as one continuous execution of its parts (section 4.4), so the parts are
+    reproduced one after the other, never averaged into a motion nobody taught; the plan joins them at the
+    seam. A gripper skill's command comes once, at the end of its last part."""
+    parts = [learn_skill(label, [demo], seed) for demo in demos_from_samples(samples)]
+    return [replace(p, kind="motion", gripper=None) if p.kind == "gripper" else p for p in parts[:-1]] + parts[-1:]

@@ -2,10 +2,12 @@
 
 `executor/run {from_index, operator}` checks the request (a live operator, services present, graph not empty,
 index in range, robot streaming), replies at once and learns the skills from `from_index` on in a background
-thread (fetching `skills/<i>` at the graph's revision; a learned skill is kept while its id, label and span
-are unchanged); then the command loop (`execution.Execution`) runs on the service's 100 Hz tick, on the
-robot's clock, and publishes `robot/cmd` with congestion control BLOCK. `executor/status` says what happens,
-and its `warnings` what the run does differently from what was taught (a push limited, a skill slowed).
+thread (fetching `skills/<i>` at the graph's revision; a learned skill is kept while its id, label and span are
+unchanged). Ahead of that, every stored graph (`graph/current`) is learned in the background while no run is
+active, only the skills not learned yet, so PLAY finds them learned and starts at once. Then the command loop
+(`execution.Execution`) runs on the service's 100 Hz tick, on the robot's clock, and publishes `robot/cmd` with
+congestion control BLOCK. `executor/status` says what happens, and its `warnings` what the run does differently
+from what was taught (a push limited, a skill slowed).
 
 The run's operator is the client that commands it (`intap run`, the page's service): it holds the liveliness
 token `operator/<id>` while the run lasts, its dead-man. The robot is stopped (told to hold where it is) when
@@ -26,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from services.executor.execution import Execution, RobotState, hold_command
-from services.executor.learning import LearnedSkill, LearningError, learn_from_samples
+from services.executor.learning import LearnedSkill, LearningError, learn_parts
 from services.executor.plan import plan_graph, plan_skill
 from services.executor.safety import Limits, RobotPresence, SafetyError
 from shared import keys
@@ -41,6 +43,8 @@ QUERY_TIMEOUT_S = 5.0
 #: how long `executor/run` looks for its operator's token when its own watch has not seen it yet (s): the client
 #: declares the token just before the query, whose route to this executor may be faster
 OPERATOR_LOOKUP_S = 1.0
+#: how long closing waits for the learning ahead to stop (s; it stops between skills)
+AHEAD_JOIN_S = 3.0
 #: the most warnings one status message carries (the schema's bound)
 MAX_WARNINGS = 32
 HOW_TO_OPERATE = ("run `intap run [--from N]`, or press RUN on the page: each holds an operator token while the "
@@ -60,6 +64,10 @@ def samples_from_reply(reply: dict[str, Any]) -> Recording:
 
 def _skill_key(skill: dict[str, Any]) -> tuple[Any, ...]:
     return skill["id"], skill["label"], skill["t_start"], skill["t_end"]
+
+
+#: what a learning job gives the command loop: per skill its graph index, cache key and learned parts, in order
+LearnedGraph = list[tuple[int, tuple[Any, ...], list[LearnedSkill]]]
 
 
 class ExecutorService(Service):
@@ -82,9 +90,13 @@ class ExecutorService(Service):
         self.operator: str | None = None  # the id of the current run's operator token
         self.warnings: list[str] = []  # of the current run
         self._operators: set[str] = set()  # ids of the operator tokens alive
-        self._learned: dict[tuple[Any, ...], LearnedSkill] = {}
-        self._results: queue.Queue[tuple[int, list[tuple[int, tuple[Any, ...], LearnedSkill]] | str]] = queue.Queue()
+        self._learned: dict[tuple[Any, ...], list[LearnedSkill]] = {}  # a skill's parts, in order
+        self._learned_lock = threading.Lock()  # the command loop, the run's learning and the learning ahead
+        self._results: queue.Queue[tuple[int, LearnedGraph | str]] = queue.Queue()
         self._job = 0  # number of the current learning job (a stopped one's result is ignored)
+        # the newest stored graph to learn ahead of a run (one slot: a newer graph replaces an older one)
+        self._ahead: queue.Queue[dict[str, Any]] = queue.Queue(maxsize=1)
+        self._ahead_thread: threading.Thread | None = None
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -98,6 +110,8 @@ class ExecutorService(Service):
         return cls(settings_from_args(args), Limits(reduced=args.reduced), robot=args.robot)
 
     def setup(self) -> None:
+        self._ahead_thread = threading.Thread(target=self._learn_ahead, name="executor-learning-ahead", daemon=True)
+        self._ahead_thread.start()
         for key in (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.ROBOT_TOOL):
             self.subscribe(key, self._on_robot)
         self.subscribe(keys.GRAPH_CURRENT, self._on_graph)
@@ -166,6 +180,15 @@ class ExecutorService(Service):
     def _on_graph(self, msg: dict[str, Any]) -> None:
         if self._active and self.rev is not None and msg["rev"] != self.rev:
             self._fail(f"the task graph changed while {self.state} (rev {self.rev} -> {msg['rev']}); stopped")
+        wanted = {_skill_key(x) for x in msg.get("skills", [])}
+        with self._learned_lock:  # skills edited away are forgotten
+            for key in [k for k in self._learned if k not in wanted]:
+                del self._learned[key]
+        try:
+            self._ahead.get_nowait()  # an older graph not learned yet: this one replaces it
+        except queue.Empty:
+            pass
+        self._ahead.put_nowait(msg)
 
     def _on_operator(self, token: str, alive: bool) -> None:
         operator = token.removeprefix(f"{keys.OPERATOR}/")
@@ -256,24 +279,34 @@ class ExecutorService(Service):
         return {"ok": True, "was": was, "state": self.state}
 
     # ---- learning (background thread: only Zenoh queries and numpy, results through a queue) ----
+    def _learned_parts(self, s: dict[str, Any], rev: int, why: str) -> list[LearnedSkill]:
+        """Skill `s` of the graph at `rev`, learned (from the cache when its id, label and span are known;
+        otherwise learned now and counted as `learned.<why>`: `run` or `ahead`)."""
+        key = _skill_key(s)
+        with self._learned_lock:
+            parts = self._learned.get(key)
+        if parts is not None:
+            return parts
+        reply = call(self.session, keys.skill(s["index"]), {"rev": rev}, timeout=QUERY_TIMEOUT_S)
+        if not reply.get("has_data"):
+            raise LearningError(
+                f"{skill_ref(s['index'], s['label'])} has no samples to learn from: it was inserted by an "
+                "edit, or the graph store got none of its demonstration's samples (its log says "
+                "why); teach it again, or remove it")
+        try:
+            parts = learn_parts(s["label"], samples_from_reply(reply))
+        except LearningError as e:
+            raise LearningError(f"{skill_ref(s['index'], s['label'])}: {e}") from None
+        with self._learned_lock:
+            self._learned[key] = parts
+        self.counters[f"learned.{why}"] += 1
+        return parts
+
     def _learn(self, job: int, rev: int, skills: list[dict[str, Any]]) -> None:
-        out: list[tuple[int, tuple[Any, ...], LearnedSkill]] = []
+        out: LearnedGraph = []
         try:
             for s in skills:
-                key = _skill_key(s)
-                learned = self._learned.get(key)
-                if learned is None:
-                    reply = call(self.session, keys.skill(s["index"]), {"rev": rev}, timeout=QUERY_TIMEOUT_S)
-                    if not reply.get("has_data"):
-                        raise LearningError(
-                            f"{skill_ref(s['index'], s['label'])} has no samples to learn from: it was inserted by an "
-                            "edit, or the graph store got none of its demonstration's samples (its log says "
-                            "why); teach it again, or remove it")
-                    try:
-                        learned = learn_from_samples(s["label"], [samples_from_reply(reply)])
-                    except LearningError as e:
-                        raise LearningError(f"{skill_ref(s['index'], s['label'])}: {e}") from None
-                out.append((s["index"], key, learned))
+                out.append((s["index"], _skill_key(s), self._learned_parts(s, rev, "run")))
                 if job != self._job:
                     return
             self._results.put((job, out))
@@ -283,13 +316,40 @@ class ExecutorService(Service):
             self.log.exception("learning failed")
             self._results.put((job, f"learning failed: {type(e).__name__}: {e}"))
 
-    def _start(self, learned: list[tuple[int, tuple[Any, ...], LearnedSkill]]) -> None:
-        for _, key, skill in learned:
-            self._learned[key] = skill
+    def _learn_ahead(self) -> None:
+        """Learn each stored graph's new skills while no run is active (a run learns what it needs itself,
+        and its command loop keeps the CPU). A skill that cannot be learned is left to the run, which says why;
+        a graph changed meanwhile (stale rev) is dropped for the newer one."""
+        while not self._stop.is_set():
+            try:
+                graph = self._ahead.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            for s in graph.get("skills", []):
+                while self._active and not self._stop.is_set() and self._ahead.empty():
+                    time.sleep(0.1)
+                if self._stop.is_set() or not self._ahead.empty():
+                    break  # closing, or a newer graph is waiting
+                with self._learned_lock:
+                    if _skill_key(s) in self._learned:
+                        continue
+                try:
+                    self._learned_parts(s, int(graph["rev"]), "ahead")
+                except (RemoteError, LearningError) as e:
+                    self.counters["learned.ahead_skipped"] += 1
+                    self.log.debug("not learned ahead: %s", e)
+                except Exception:
+                    if self._stop.is_set():  # the session closed under it: nothing is lost
+                        break
+                    self.counters["learned.ahead_failed"] += 1
+                    self.log.exception("learning ahead failed")
+                    break
+
+    def _start(self, learned: LearnedGraph) -> None:
         obs = self.robot.observation()
         try:
-            plans = plan_graph([(i, s.label, plan_skill(i, s, self.limits)) for i, _, s in learned], obs.pose,
-                               self.limits)
+            plans = plan_graph([(i, p.label, plan_skill(i, p, self.limits)) for i, _, parts in learned
+                                for p in parts], obs.pose, self.limits)
         except SafetyError as e:
             self._status("error", message=f"refused: {e}")
             return
@@ -347,3 +407,5 @@ class ExecutorService(Service):
     def teardown(self) -> None:
         if self.execution is not None and not self.execution.finished and self.robot.ready:
             self._send(hold_command(self.robot.observation()))
+        if self._ahead_thread is not None:  # it stops at its next skill (at most one skill's learning away)
+            self._ahead_thread.join(timeout=AHEAD_JOIN_S)
