@@ -28,7 +28,7 @@ from shared.service import (
     stop_signals,
     subscribe_valid,
 )
-from shared.session import add_zenoh_args, open_session, router_settings
+from shared.session import add_namespace_arg, add_zenoh_args, open_session, router_settings, settings_from_args
 
 log = logging.getLogger("intap")
 
@@ -51,6 +51,15 @@ FINAL_WAIT_S = 60.0
 STORED_WAIT_S = 20.0
 #: how long a service's health may take to answer (a viewer catching up with its backlog answers late)
 HEALTH_WAIT_S = 10.0
+
+#: `intap up`'s port flags -> (the service, its own flag, that flag's default, what the port is for): two cells
+#: on one machine need a page and a viewer port each. A flag is passed on only when given, so the defaults
+#: stay the services' own.
+UP_PORTS: dict[str, tuple[str, str, int, str]] = {
+    "--gui-port": ("gui", "--port", 8080, "port of the tablet page"),
+    "--web-port": ("viewer", "--web-port", 9090, "HTTP port of the Rerun web viewer"),
+    "--grpc-port": ("viewer", "--grpc-port", 9876, "port of the viewer's gRPC proxy, which the recording streams to"),
+}
 
 #: how `intap up` starts a service: this interpreter running the `intap` entry point
 SERVICE_CMD = (sys.executable, "-c", "import sys; from shared.cli import main; sys.exit(main())")
@@ -81,6 +90,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("up", help="one local Zenoh router and all services, until Ctrl-C")
     p.add_argument("--listen", default=keys.DEFAULT_ROUTER, help="router endpoint (default %(default)s)")
+    add_namespace_arg(p)
+    for flag, (service, service_flag, default, what) in UP_PORTS.items():
+        p.add_argument(flag, type=int, metavar="PORT",
+                       help=f"{what} (`intap {service} {service_flag}`, default {default})")
     p.add_argument("--only", nargs="+", choices=list(SERVICES), help="start only these services")
     p.add_argument("--without", nargs="+", choices=list(SERVICES), default=[], help="do not start these")
     p.set_defaults(func=_up)
@@ -154,28 +167,51 @@ def _router(args: argparse.Namespace) -> int:
 
 def _up(args: argparse.Namespace) -> int:
     names = [n for n in (args.only or SERVICES) if n not in args.without and service_available(n)]
+    ports = {flag: getattr(args, _dest(flag)) for flag in UP_PORTS if getattr(args, _dest(flag)) is not None}
+    # checked here: a service that cannot start is restarted every half second
+    for flag, port in ports.items():
+        if not 1 <= port <= 65535:
+            raise CliError(f"up: {flag} must be a TCP port 1..65535, got {port}")
+    shared_port = [flag for flag, port in ports.items() if list(ports.values()).count(port) > 1]
+    if shared_port:
+        raise CliError(f"up: {', '.join(shared_port)} are the same port {ports[shared_port[0]]}: "
+                       "each needs one of its own")
     stop = threading.Event()
     with stop_signals(stop):
         return _run_up(args, names, stop)
 
 
+def _dest(flag: str) -> str:
+    return flag.lstrip("-").replace("-", "_")
+
+
 def _run_up(args: argparse.Namespace, names: list[str], stop: threading.Event) -> int:
     env = {**os.environ, "INTAP_CONNECT": args.listen, "INTAP_MODE": "client"}
+    if args.zenoh_namespace is not None:
+        env["INTAP_NAMESPACE"] = args.zenoh_namespace
+    namespace = settings_from_args(args).resolved().namespace
     # with INTAP_SECRETS set (docs/security.md), every service logs in as itself: its name is its identity
     secured = bool(os.environ.get("INTAP_SECRETS"))
     envs = {n: {**env, "INTAP_USER": n} if secured else env for n in names}
+    flags: dict[str, list[str]] = {n: [] for n in names}
+    for flag, (service, service_flag, _, _) in UP_PORTS.items():
+        port = getattr(args, _dest(flag))
+        if port is not None and service in flags:
+            flags[service] += [service_flag, str(port)]
+    commands = {n: [*SERVICE_CMD, n, *flags[n]] for n in names}
     procs: dict[str, subprocess.Popen[bytes]] = {}
     with open_session(router_settings([args.listen])):
         login = f"; each logs in as itself with the secrets in {os.environ['INTAP_SECRETS']}" if secured else ""
-        print(f"intap: router on {args.listen}; starting {', '.join(names) or 'no services'}{login}", flush=True)
+        print(f"intap: router on {args.listen}, cell {namespace or '(no namespace)'}; "
+              f"starting {', '.join(names) or 'no services'}{login}", flush=True)
         for n in names:
-            procs[n] = subprocess.Popen([*SERVICE_CMD, n], env=envs[n])
+            procs[n] = subprocess.Popen(commands[n], env=envs[n])
         try:
             while not stop.is_set():
                 for n, p in procs.items():
                     if p.poll() is not None and not stop.is_set():
                         print(f"intap: service {n} exited with code {p.returncode}; restarting", flush=True)
-                        procs[n] = subprocess.Popen([*SERVICE_CMD, n], env=envs[n])
+                        procs[n] = subprocess.Popen(commands[n], env=envs[n])
                 stop.wait(0.5)
         finally:
             for p in procs.values():

@@ -107,12 +107,18 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
                    help=f"endpoint to connect to, repeatable (default {keys.DEFAULT_ROUTER})")
     g.add_argument("--listen", dest="zenoh_listen", metavar="ENDPOINT", action="append",
                    help="endpoint to listen on, repeatable")
-    g.add_argument("--namespace", dest="zenoh_namespace", metavar="NS",
-                   help=f"the cell's key prefix (default {keys.DEFAULT_NAMESPACE}, or INTAP_NAMESPACE)")
+    add_namespace_arg(g)
     g.add_argument("--user", dest="zenoh_user", metavar="NAME",
                    help="identity to log in as (or INTAP_USER); its secrets are in --secrets")
     g.add_argument("--secrets", dest="zenoh_secrets", metavar="DIR",
                    help="folder of NAME.password / NAME.crt+key / ca.crt from scripts/make-certs.sh (or INTAP_SECRETS)")
+
+
+def add_namespace_arg(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    """`--namespace NS`, read by `settings_from_args`: on every networked command, and on `intap up`, which
+    has no other Zenoh flag of a client."""
+    parser.add_argument("--namespace", dest="zenoh_namespace", metavar="NS",
+                        help=f"the cell's key prefix (default {keys.DEFAULT_NAMESPACE}, or INTAP_NAMESPACE)")
 
 
 def settings_from_args(args: argparse.Namespace | None) -> SessionSettings:
