@@ -54,7 +54,7 @@ def collect(optional: bool = False) -> dict[str, Callable[[], Result]]:
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="measure the performance targets (ARCHITECTURE.md section 8)")
+    p = sub.add_parser("bench", help="measure the performance targets (docs/contract.md section 8)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--only", nargs="+", metavar="NAME", help="run only these benchmarks")
     p.add_argument("--list", action="store_true", help="list the benchmarks and exit")

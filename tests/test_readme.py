@@ -7,7 +7,9 @@ Fast (every run of the suite):
 - each file a command reads is in the checkout or made by a command above it (`intap eval --data data/test`
   needs a `--out data/test` first), and each command that needs a running cell comes after `./intap up`;
 - each flag of an `intap ...` example in the README's text exists;
-- the README and docs/*.md cite no ARCHITECTURE.md (it is not shipped) and their links resolve, anchors too.
+- the README and docs/*.md cite no ARCHITECTURE.md (it is not shipped) and their links resolve, anchors too;
+- `intap up --namespace --gui-port --web-port --grpc-port` (real processes: the page and the viewer) hands
+  them to its services, and refuses bad ports before it starts anything.
 
 Slow (marked `slow`; about 3 minutes on a quiet 2-core machine): the commands run, in README order, in a
 scratch copy of the checkout (its tracked files, the same `.venv`), with `INTAP_DATA` there:
@@ -516,6 +518,44 @@ class Runner:
             job.interrupt()
             return None, ports
         return job, ports
+
+
+def test_up_gives_its_services_the_namespace_and_ports_of_its_flags(tmp_path: Path) -> None:
+    """`intap up --namespace NS --gui-port P --web-port Q --grpc-port R` (real processes): the services' tokens
+    are in NS and none in the default namespace, the page answers on P and the web viewer on Q."""
+    router, gui, web, grpc = (free_port() for _ in range(4))
+    endpoint, namespace = f"tcp/127.0.0.1:{router}", f"uptest/{uuid.uuid4().hex[:8]}"
+    cmd = Command(f"./intap up --only gui viewer --listen {endpoint} --namespace {namespace} --gui-port {gui} "
+                  f"--web-port {web} --grpc-port {grpc}", 0)
+    cmd.argv = shlex.split(cmd.line)
+    job = Started(cmd.line, REPO, clean_env(tmp_path), tmp_path / "up.log")
+    sessions: list[Any] = []
+    try:
+        def ready() -> bool:
+            if not sessions:
+                sessions.extend(open_session(SessionSettings(mode="client", connect=[endpoint], namespace=ns))
+                                for ns in (namespace, "intap/cell0"))
+            return {"gui", "viewer"} <= set(alive_services(sessions[0])) and _http_ok(gui) and _http_ok(web)
+
+        assert job.wait_for(ready, 120) is None, job.output()
+        assert alive_services(sessions[1]) == [], "services in the default namespace: the flag did not reach them"
+        assert f"cell {namespace}" in job.output()
+    finally:
+        for session in sessions:
+            session.close()
+        code = job.interrupt()
+    assert code == 0, job.output()
+
+
+@pytest.mark.parametrize("flags, says", [
+    (["--gui-port", "0"], "--gui-port must be a TCP port 1..65535, got 0"),
+    (["--web-port", "70000"], "--web-port must be a TCP port 1..65535, got 70000"),
+    (["--gui-port", "9100", "--web-port", "9100"], "--gui-port, --web-port are the same port 9100"),
+])
+def test_up_refuses_bad_ports_before_starting_anything(flags: list[str], says: str,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["up", "--listen", f"tcp/127.0.0.1:{free_port()}", *flags]) == 2
+    assert says in capsys.readouterr().err
 
 
 @pytest.mark.slow
