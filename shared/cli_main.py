@@ -41,6 +41,7 @@ SERVICES: dict[str, str] = {
     "viewer": "services.viewer.service:ViewerService",
     "gui": "services.gui.service:GuiService",
     "tool-estimator": "services.tool_estimator.service:ToolEstimatorService",
+    "ros-bridge": "services.ros_bridge.service:RosBridgeService",
 }
 
 

@@ -1,0 +1,250 @@
+"""`intap ros-bridge`: a ROS 2 robot on InTAP's keys, through rmw_zenoh (ROS 2's Zenoh middleware) on the same
+Zenoh router: no DDS and no ROS installation on this side (thin wiring around `core` and `rmw`).
+
+It joins the ROS 2 graph as a node (`--node`, liveliness tokens as rmw_zenoh declares them), takes the robot's
+topics (the wrench, the tool pose or its TF, the gripper's joint state: `core.BridgeConfig`, flags or `--map
+FILE`), decodes their CDR with rosbags and publishes `robot/ft`, `robot/pose`, `robot/gripper` in the cell's
+namespace, each with the robot time of its header stamp. `robot/cmd` goes out as a `PoseStamped` target and a
+`WrenchStamped` feed-forward with rmw_zenoh's attachment. The robot's liveliness token `service/<robot>` is
+held only while ROS samples arrive: it goes after `--silence-s` (0.5 s) without one and comes back with the
+next, so the executor (`intap executor --robot NAME`) never moves a robot whose driver went quiet. Samples the
+bridge cannot map (bad CDR, no stamp, a foreign type definition) are counted in its health and logged.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import fields, replace
+from pathlib import Path
+from typing import Any
+
+import zenoh
+from zenoh.ext import HistoryConfig, declare_advanced_subscriber
+
+from services.ros_bridge import core, rmw
+from shared import keys, schema
+from shared.service import Service
+from shared.session import SessionSettings, open_session, settings_from_args
+
+#: the ROS type of each input stream and the InTAP key it feeds
+INPUTS = {"ft": (core.WRENCH_STAMPED, keys.ROBOT_FT), "pose": (core.POSE_STAMPED, keys.ROBOT_POSE),
+          "gripper": (core.JOINT_STATE, keys.ROBOT_GRIPPER)}
+OUTPUTS = {"cmd_pose": core.POSE_STAMPED, "cmd_wrench": core.WRENCH_STAMPED}
+TF_TOPICS = {"tf": "/tf", "tf_static": "/tf_static"}
+
+
+class RosBridgeService(Service):
+    """Bridge a ROS 2 robot (rmw_zenoh on the same router) to InTAP's robot keys."""
+
+    name = "ros-bridge"
+    tick_period = 0.05  # how often the robot's presence is judged
+
+    def __init__(self, settings: SessionSettings | None = None, config: core.BridgeConfig | None = None) -> None:
+        super().__init__(settings)
+        self.config = config or core.make_config({})
+        self.codec = core.Codec(self.config.distro)
+        self.seq = core.SequenceCheck()
+        self._ros: zenoh.Session | None = None
+        self._ros_declared: list[Any] = []
+        self._pubs: dict[str, tuple[zenoh.Publisher, bytes]] = {}  # role -> (publisher, its GID)
+        self._sent: dict[str, int] = {}  # role -> sequence number of its last sample
+        self._robot_token: Any = None
+        self._last_sample = -1e9  # monotonic time of the last ROS sample mapped
+        self._mappers: dict[str, Any] = {}
+        self._tf = core.TfChain(self.config.tf_base, self.config.tf_tool) if self.config.uses_tf else None
+        self.keys: dict[str, str] = {}  # role -> its ROS key expression
+
+    # ---- flags ---------------------------------------------------------------------------------------------
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        g = parser.add_argument_group("ROS 2 mapping (defaults: franka_ros2, ros2_control's force-torque "
+                                      "broadcaster, cartesian_controllers' compliance controller)")
+        g.add_argument("--map", type=Path, metavar="FILE",
+                       help="YAML file of the fields below (field: value, the names with underscores); flags win")
+        for f in fields(core.BridgeConfig):
+            flag = "--" + f.name.replace("_", "-")
+            kind = {int: int, float: float}.get(type(f.default), str)
+            shown = ",".join(f.default) if isinstance(f.default, tuple) else f.default
+            g.add_argument(flag, dest=f"ros_{f.name}", type=kind, metavar=f.name.upper().split("_")[-1],
+                           help=f"(default {shown if shown not in ('', None) else 'none'})"
+                           + ("; 'none': not bridged" if f.name.endswith("_topic") else "")
+                           + ("; comma-separated" if isinstance(f.default, tuple) else ""))
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> RosBridgeService:
+        values = core.load_map(args.map) if args.map else {}
+        for f in fields(core.BridgeConfig):
+            given = getattr(args, f"ros_{f.name}")
+            if given is not None:
+                values[f.name] = [j for j in given.split(",") if j] if isinstance(f.default, tuple) else given
+        where = f"the bridge's map {args.map}" if args.map else "the bridge's flags"
+        return cls(settings_from_args(args), core.make_config(values, where=where))
+
+    # ---- lifecycle -----------------------------------------------------------------------------------------
+    def setup(self) -> None:
+        c = self.config
+        # ROS keys lie outside the cell's namespace: a session of the same identity without it
+        self._ros = open_session(replace(self.settings, namespace=""))
+        node = rmw.Node(c.domain_id, str(self._ros.info.zid()), 0, c.node, c.ros_namespace)
+        self._token(node.token())
+        put = self._enqueue
+        topics = c.topics()
+        entity = 0
+        for role, (msgtype, _) in INPUTS.items():
+            if role in topics:
+                entity += 1
+                self._ros_input(node, entity, role, topics[role], msgtype, put)
+        if self._tf is not None:
+            for role, topic in TF_TOPICS.items():
+                entity += 1
+                self._ros_input(node, entity, role, topic, core.TF_MESSAGE, put, history=role == "tf_static")
+        if "gripper" in topics:
+            self._mappers["gripper"] = core.GripperFromJoints(c.gripper_joints, c.gripper_max_width)
+        for role, msgtype in OUTPUTS.items():
+            if role in topics:
+                entity += 1
+                h = self.codec.type_hash(msgtype)
+                token = node.entity_token(entity, rmw.PUBLISHER, topics[role], msgtype, h)
+                self._token(token)
+                self.keys[role] = rmw.topic_key(c.domain_id, topics[role], msgtype, h)
+                pub = self._ros.declare_publisher(self.keys[role], congestion_control=zenoh.CongestionControl.BLOCK)
+                self._ros_declared.append(pub)
+                self._pubs[role] = (pub, rmw.gid(token))
+        self.subscribe(keys.ROBOT_CMD, self._on_cmd)
+        self.queryable(keys.service_health(c.robot), lambda args, key: self.robot_health())
+        self.log.info("ROS 2 domain %d (%s) as node %s: %s", c.domain_id, c.distro, c.node,
+                      ", ".join(f"{r} {k}" for r, k in self.keys.items()))
+
+    def _ros_input(self, node: rmw.Node, entity: int, role: str, topic: str, msgtype: str, put: Any,
+                   history: bool = False) -> None:
+        c = self.config
+        h = self.codec.type_hash(msgtype)
+        self._token(node.entity_token(entity, rmw.SUBSCRIPTION, topic, msgtype, h, rmw.QOS_BEST_EFFORT))
+        # any hash chunk: a Humble publisher writes none; a foreign one is refused, counted, in _on_ros
+        self.keys[role] = rmw.topic_key(c.domain_id, topic, msgtype, "*")
+
+        def on_sample(s: zenoh.Sample, r: str = role) -> None:
+            put(("ros", r, (str(s.key_expr), s.payload.to_bytes(),
+                            None if s.attachment is None else s.attachment.to_bytes())))
+
+        if history:  # TRANSIENT_LOCAL (tf_static): rmw_zenoh keeps it in an advanced publisher's cache
+            sub = declare_advanced_subscriber(self._ros, self.keys[role], on_sample,
+                                              history=HistoryConfig(detect_late_publishers=True))
+        else:
+            sub = self._ros.declare_subscriber(self.keys[role], on_sample)
+        self._ros_declared.append(sub)
+
+    def _token(self, key: str) -> None:
+        self._ros_declared.append(self._ros.liveliness().declare_token(key))
+
+    def teardown(self) -> None:
+        self._set_robot_alive(False)
+        for d in reversed(self._ros_declared):
+            try:
+                d.undeclare()
+            except Exception:  # already gone with a closing session
+                pass
+        if self._ros is not None:
+            self._ros.close()
+
+    def health_details(self) -> dict[str, Any]:
+        c = self.config
+        age = time.monotonic() - self._last_sample
+        return {"robot": c.robot, "robot_alive": self._robot_token is not None,
+                "last_ros_sample_s": round(age, 3) if age < 1e8 else None,
+                "ros": {"domain_id": c.domain_id, "distro": c.distro, "node": c.node, "keys": dict(self.keys)},
+                "ros_publishers": self.seq.publishers, "ros_lost": self.seq.lost, "ros_repeated": self.seq.repeated}
+
+    def robot_health(self) -> dict[str, Any]:
+        """The health of the robot the bridge stands for (`service/<robot>/health`)."""
+        return {**self.health(), "name": self.config.robot, "bridged_by": self.name}
+
+    # ---- ROS -> InTAP --------------------------------------------------------------------------------------
+    def _dispatch(self, item: tuple[str, Any, Any]) -> None:
+        kind, role, data = item
+        if kind == "ros":
+            self._guard(f"ros.{role}", self._on_ros, role, *data)
+        else:
+            super()._dispatch(item)
+
+    def _on_ros(self, role: str, key: str, payload: bytes, attachment: bytes | None) -> None:
+        self.counters[f"received.ros.{role}"] += 1
+        self._check_attachment(role, attachment)  # whatever the payload: a gap in the sequence is a loss
+        msgtype = core.TF_MESSAGE if role in TF_TOPICS else INPUTS[role][0]
+        try:
+            type_hash = key.rsplit("/", 1)[-1]
+            if not self.codec.accepts_hash(msgtype, type_hash):
+                raise core.BadSample("type_hash", f"type hash {type_hash} is not {self.config.distro}'s "
+                                     f"{msgtype} ({self.codec.type_hash(msgtype)}): the robot's message "
+                                     "definition differs; set --distro to the robot's ROS 2 distribution")
+            msg = self.codec.decode(payload, msgtype)
+            if role in TF_TOPICS:
+                out = self._tf.offer(msg, static=role == "tf_static")
+                target = keys.ROBOT_POSE
+            else:
+                target = INPUTS[role][1]
+                out = self._mappers[role](msg) if role in self._mappers else (
+                    core.wrench_to_ft(msg) if role == "ft" else core.pose_to_intap(msg))
+        except core.BadSample as e:
+            self._rejected(f"rejected.ros.{role}.{e.reason}", f"rejected a ROS sample on {key}: {e}")
+            return
+        self._set_robot_alive(True)
+        if out is None:
+            return
+        try:
+            self.publish(target, out, drop=True)
+        except schema.SchemaError as e:
+            self._rejected(f"rejected.ros.{role}.value", f"rejected a ROS sample on {key}: as {target}: {e}")
+
+    def _check_attachment(self, role: str, attachment: bytes | None) -> None:
+        if attachment is None:
+            self.counters[f"ros.no_attachment.{role}"] += 1
+            return
+        try:
+            a = rmw.Attachment.decode(attachment)
+        except ValueError as e:
+            self._rejected(f"ros.bad_attachment.{role}", f"a ROS sample on {role} has a bad attachment: {e}")
+            return
+        self.seq.offer(a.source_gid, a.sequence_number)
+
+    # ---- the robot's presence ------------------------------------------------------------------------------
+    def on_tick(self) -> None:
+        if self._robot_token is not None and time.monotonic() - self._last_sample > self.config.silence_s:
+            self.log.warning("no ROS sample for %.2f s: the robot %s is gone (its token withdrawn) until they "
+                             "resume", self.config.silence_s, self.config.robot)
+            self._set_robot_alive(False)
+
+    def _set_robot_alive(self, alive: bool) -> None:
+        if alive:
+            self._last_sample = time.monotonic()
+            if self._robot_token is None:
+                self._robot_token = self.session.liveliness().declare_token(keys.service_token(self.config.robot))
+                self.counters["robot_token.declared"] += 1
+                self.log.info("ROS samples arrive: the robot %s is here", self.config.robot)
+        elif self._robot_token is not None:
+            token, self._robot_token = self._robot_token, None
+            try:
+                token.undeclare()
+            except Exception:  # already gone with a closing session
+                pass
+            self.counters["robot_token.withdrawn"] += 1
+
+    # ---- InTAP -> ROS --------------------------------------------------------------------------------------
+    def _on_cmd(self, msg: dict[str, Any]) -> None:
+        msg.pop("_key", None)
+        cmd = core.cmd_to_ros(msg, self.codec, self.config.frame_id)
+        for part in cmd.not_bridged:
+            self.counters[f"cmd.not_bridged.{part}"] += 1
+            if self.counters[f"cmd.not_bridged.{part}"] == 1:
+                self.log.warning("robot/cmd carries %s, which the ROS side gets no message for (the controller "
+                                 "keeps its own)", part)
+        for role, ros_msg in (("cmd_pose", cmd.pose), ("cmd_wrench", cmd.wrench)):
+            if role in self._pubs:
+                self._put_ros(role, self.codec.encode(ros_msg))
+
+    def _put_ros(self, role: str, payload: bytes) -> None:
+        pub, gid = self._pubs[role]
+        self._sent[role] = seq = self._sent.get(role, 0) + 1
+        pub.put(payload, attachment=rmw.Attachment(seq, time.time_ns(), gid).encode())
+        self.counters[f"published.ros.{role}"] += 1
