@@ -28,7 +28,7 @@ from services.segmenter.service import DEFAULT_MODEL
 from services.sensor_sim.simulate import demo_messages
 from shared import keys, schema
 from shared.cli_main import SERVICE_CMD
-from shared.service import alive_services, call
+from shared.service import RemoteError, alive_services, call
 from shared.session import SessionSettings, open_session
 from tests.conftest import serving
 
@@ -425,19 +425,28 @@ def test_task_graph_through_ros_equals_the_one_from_intap_keys(router: str, proc
             if n == len(messages) // 2:  # mid-demonstration: the ROS robot is an InTAP robot
                 seen_robot = "franka" in alive_services_in(s, bridged)
         sent = robot.seq[keys.ROBOT_FT]
-        wait(lambda: call(s, f"{bridged}/service/ros-bridge/health")["counters"].get("published.robot/ft") == sent,
-             30, f"the bridge to pass on all {sent} robot/ft")
+
+        def passed_on() -> bool:
+            try:  # a loaded machine: the bridge answers after its backlog of samples
+                health = call(s, f"{bridged}/service/ros-bridge/health", timeout=10.0)
+            except RemoteError:
+                return False
+            return health["counters"].get("published.robot/ft") == sent
+        wait(passed_on, 60, f"the bridge to pass on all {sent} robot/ft")
         time.sleep(0.3)
         for key, msg in ended:
             for ns in (direct, bridged):
                 pubs[(ns, key)].put(schema.encode(key, msg))
 
         def stored(ns: str) -> list[dict[str, Any]]:
-            skills = call(s, f"{ns}/graph/current")["skills"]
+            try:
+                skills = call(s, f"{ns}/graph/current", timeout=10.0)["skills"]
+            except RemoteError:
+                return []
             return skills if skills and all(k["status"] == "final" for k in skills) else []
         graphs = {ns: wait(lambda ns=ns: stored(ns), 60, f"the graph of {ns}") for ns in (direct, bridged)}
         gone = wait(lambda: "franka" not in alive_services_in(s, bridged), 5, "the robot's token to go")
-        health = call(s, f"{bridged}/service/ros-bridge/health")
+        health = call(s, f"{bridged}/service/ros-bridge/health", timeout=10.0)
         robot.close()
         for p in pubs.values():
             p.undeclare()
