@@ -43,6 +43,9 @@ SERVICES: dict[str, str] = {
     "tool-estimator": "services.tool_estimator.service:ToolEstimatorService",
     "ros-bridge": "services.ros_bridge.service:RosBridgeService",
 }
+#: services `intap up` starts only when asked (`--with`, `--only`): the ROS 2 bridge stands for a real robot,
+#: which the sim stands for by default (`intap up --without sim --with ros-bridge`)
+UP_ON_REQUEST: tuple[str, ...] = ("ros-bridge",)
 
 
 #: the services whose losses `intap teach` reports (what they rejected, cut or bridged during the demonstration)
@@ -97,6 +100,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                        help=f"{what} (`intap {service} {service_flag}`, default {default})")
     p.add_argument("--only", nargs="+", choices=list(SERVICES), help="start only these services")
     p.add_argument("--without", nargs="+", choices=list(SERVICES), default=[], help="do not start these")
+    p.add_argument("--with", dest="also", nargs="+", choices=list(UP_ON_REQUEST), default=[],
+                   help="also start these (not started by default)")
     p.set_defaults(func=_up)
 
     p = sub.add_parser("router", help="only the Zenoh router (a Python session in router mode)")
@@ -167,7 +172,8 @@ def _router(args: argparse.Namespace) -> int:
 
 
 def _up(args: argparse.Namespace) -> int:
-    names = [n for n in (args.only or SERVICES) if n not in args.without and service_available(n)]
+    default = [n for n in SERVICES if n not in UP_ON_REQUEST or n in args.also]
+    names = [n for n in (args.only or default) if n not in args.without and service_available(n)]
     ports = {flag: getattr(args, _dest(flag)) for flag in UP_PORTS if getattr(args, _dest(flag)) is not None}
     # checked here: a service that cannot start is restarted every half second
     for flag, port in ports.items():
@@ -237,7 +243,7 @@ def _status(args: argparse.Namespace) -> int:
                 report[n] = call(s, keys.service_health(n), timeout=2.0)
             except RemoteError as e:
                 report[n] = {"error": str(e)}
-    expected = [n for n in SERVICES if service_available(n)]
+    expected = [n for n in SERVICES if service_available(n) and n not in UP_ON_REQUEST]
     if args.json:
         print(json.dumps({"alive": names, "missing": [n for n in expected if n not in names],
                           "health": report}, indent=2))
