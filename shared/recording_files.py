@@ -1,14 +1,19 @@
 """Recording files (ARCHITECTURE.md section 5): MCAP recordings, CSV recordings and labels CSV.
 
-- MCAP: one channel per contract key, message encoding `msgpack` (payload = `shared.schema.pack`), log
-  time = the message's `t` in ns; the recording's `meta` in a metadata record named `intap`. Chunks carry
-  CRCs and are read with CRC validation; a truncated file yields every complete chunk
+- MCAP: one channel per contract key, message encoding `json` (payload = `shared.schema.encode_json`: the
+  message as compact JSON text, its version `v` included) with the key's JSON Schema (`jsonschema` schema
+  encoding, from `shared.schema`), so Foxglove and other MCAP tools show and plot every field; log time = the
+  message's `t` in ns; the recording's `meta` in a metadata record named `intap` (texts as they are, other
+  values as JSON text). Files of earlier versions (message encoding `msgpack`, no schema) read as before.
+  Chunks carry CRCs and are read with CRC validation; a truncated file yields every complete chunk
   (`meta["truncated"]`), each message is validated and bad ones are counted (`meta["rejected"]`) and skipped.
+- rosbag2 (a folder with metadata.yaml, db3 or mcap storage) and ROS 2 MCAP bags (CDR): read and written by
+  `shared.rosbag`, with the topic mapping of `shared.ros_mapping`.
 - CSV: `t,fx,fy,fz,tx,ty,tz,x,y,z,qw,qx,qy,qz[,gripper_width,gripper_status]`, read by column name.
 - Labels CSV: `start,end,label`, one row per skill.
 
-`read_recording` / `write_recording` pick the format from the suffix; every problem with a file raises
-`RecordingError` (a ValueError) whose one-line text names the file and what is wrong.
+`read_recording` / `write_recording` pick the format from the suffix (a folder: rosbag2); every problem with a
+file raises `RecordingError` (a ValueError) whose one-line text names the file and what is wrong.
 """
 
 from __future__ import annotations
@@ -43,7 +48,11 @@ from shared.recording import Recording
 
 log = logging.getLogger(__name__)
 
-MESSAGE_ENCODING = "msgpack"
+#: the message encoding this project writes, with its schema encoding; and the one of older files, still read
+MESSAGE_ENCODING = "json"
+SCHEMA_ENCODING = "jsonschema"
+MSGPACK_ENCODING = "msgpack"
+MESSAGE_ENCODINGS = (MESSAGE_ENCODING, MSGPACK_ENCODING)
 PROFILE = "intap"
 META_NAME = "intap"
 #: meta entries that describe one read of a file, set by the reader and never written
@@ -114,16 +123,29 @@ def _meta_record(meta: Mapping[str, Any]) -> dict[str, str]:
         raise RecordingError(f"recording meta cannot be stored: {e}") from None
 
 
+def channel_schema(key: str) -> bytes:
+    """The JSON Schema of a channel (`shared.schema`'s schema of `key`), as the MCAP schema record holds it."""
+    doc = {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": f"intap/{key}",
+           "description": f"InTAP payload on the key {key} (ARCHITECTURE.md section 3)",
+           **schema.SCHEMAS[key].json_schema()}
+    return json.dumps(doc, separators=(",", ":")).encode()
+
+
 class McapRecordingWriter:
     """Writes contract messages to an MCAP file as they come (the live recorder and `write_mcap`).
 
-    Channels are registered on first use; `flush()` closes the current chunk so that a crash loses at most
-    what came after it. Use as a context manager, or call `close()`.
+    Channels (and their JSON Schemas) are registered on first use; `flush()` closes the current chunk so that a
+    crash loses at most what came after it. Use as a context manager, or call `close()`. `encoding` "msgpack"
+    writes a file as earlier versions did (no schemas), for the tests that read such files.
     """
 
     def __init__(self, path: str | os.PathLike[str], meta: Mapping[str, Any] | None = None,
-                 chunk_size: int = 1024 * 1024) -> None:
+                 chunk_size: int = 1024 * 1024, encoding: str = MESSAGE_ENCODING) -> None:
+        if encoding not in MESSAGE_ENCODINGS:
+            raise ValueError(f"unknown message encoding {encoding!r}; expected one of {', '.join(MESSAGE_ENCODINGS)}")
         self.path = Path(path)
+        self.encoding = encoding
+        self._encode = encode_json_sample if encoding == MESSAGE_ENCODING else schema.encode
         metadata = _meta_record(meta or {})
         self._file: IO[bytes] = open(self.path, "wb")
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD,
@@ -136,15 +158,19 @@ class McapRecordingWriter:
 
     def write(self, key: str, msg: Mapping[str, Any], t: float | None = None) -> None:
         """Validate and write one message; `t` (s) defaults to the message's own, else the last time seen."""
-        data = schema.encode(key, msg)
+        data = self._encode(key, msg)
         self.write_packed(key, data, msg.get("t", self._last_t) if t is None else t)
 
     def write_packed(self, key: str, data: bytes, t: float) -> None:
-        """Write one already encoded payload at time `t` (s)."""
+        """Write one payload already encoded in this writer's encoding at time `t` (s)."""
         channel = self._channels.get(key)
         if channel is None:
+            schema_id = 0
+            if self.encoding == MESSAGE_ENCODING and key in schema.SCHEMAS:
+                schema_id = self._writer.register_schema(name=f"intap/{key}", encoding=SCHEMA_ENCODING,
+                                                         data=channel_schema(key))
             channel = self._writer.register_channel(
-                topic=key, message_encoding=MESSAGE_ENCODING, schema_id=0,
+                topic=key, message_encoding=self.encoding, schema_id=schema_id,
                 metadata={"schema_version": str(schema.SCHEMA_VERSION)},
             )
             self._channels[key] = channel
@@ -225,12 +251,18 @@ def _fast_sample(key: str, data: bytes) -> dict[str, Any] | None:
     return out if len(m) == len(out) + ("v" in m) else None
 
 
-def decode_sample(key: str, data: bytes) -> dict[str, Any]:
-    """`schema.decode(key, data)`, with a fast path for the common exact form of the high-rate streams.
+def decode_sample(key: str, data: bytes, encoding: str = MSGPACK_ENCODING) -> dict[str, Any]:
+    """`schema.decode(key, data)` (or `schema.decode_json` for a JSON channel), with a fast path for the common
+    exact form of the high-rate streams in msgpack.
 
     The fast path accepts a subset of what the schema accepts (floats where the schema takes numbers) and
     returns the same map; anything else goes through `schema.decode`, which decides and explains.
     """
+    if encoding == MESSAGE_ENCODING:
+        return schema.decode_json(key, data)
+    if encoding != MSGPACK_ENCODING:
+        raise schema.SchemaError(f"message encoding {encoding!r} is not one InTAP reads "
+                                 f"({', '.join(MESSAGE_ENCODINGS)}); a ROS 2 bag (cdr) reads as a rosbag2")
     if key in SAMPLED_KEYS and len(data) <= schema.SMALL:
         msg = _fast_sample(key, data)
         if msg is not None:
@@ -269,6 +301,8 @@ class McapContents:
 
 
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+#: one message of a file: (log time ns, order in the file, key, payload, message encoding)
+RawMessage = tuple[int, int, str, bytes, str]
 
 
 class _IndexSkippingReader(StreamReader):
@@ -283,17 +317,21 @@ class _IndexSkippingReader(StreamReader):
         return super()._read_record(opcode, length)
 
 
-def chunk_records(chunk: Chunk) -> list[Any]:
-    """The records of a chunk, as `mcap.stream_reader.breakup_chunk(chunk, validate_crc=True)` gives them:
-    decompressed, its CRC checked, then read record by record; except that a Message record is the tuple
-    (channel id, sequence, log time, publish time, data) of its fields. Message records (all but a few) are
-    read here with one struct call each: the library's byte stream took about 13 us a message, most of the
-    time a file took to read. Channel and Schema records go through the library's own readers; others are
-    skipped."""
+def read_chunk(chunk: Chunk, channels: dict[int, Channel], raw: list[RawMessage]) -> list[Any]:
+    """The records of a chunk as `mcap.stream_reader.breakup_chunk(chunk, validate_crc=True)` reads them
+    (decompressed, its CRC checked, then record by record), its messages appended to `raw` as (log time, order,
+    key, payload, encoding) and its Channel records entered in `channels` as they come; returns the Channel and
+    Schema records (others are skipped). Message records (all but a few) are read here with one struct call
+    each, straight into `raw`: the library's byte stream took about 13 us a message, most of the time a file
+    took to read. Channel and Schema records go through the library's own readers."""
     stream, size = get_chunk_data_stream(chunk, validate_crc=True)
     data = stream.read(size)
     records: list[Any] = []
     pos, n = 0, len(data)
+    head, message = _MESSAGE_HEAD, Opcode.MESSAGE
+    topics = {c.id: (c.topic, c.message_encoding) for c in channels.values()}
+    order = len(raw)
+    append = raw.append
     while pos < n:
         if pos + 9 > n:
             raise McapError(f"a record header runs past the end of its chunk ({n - pos} bytes left)")
@@ -301,12 +339,21 @@ def chunk_records(chunk: Chunk) -> list[Any]:
         body, end = pos + 9, pos + 9 + length
         if end > n:
             raise McapError(f"a record of {length} bytes runs past the end of its chunk")
-        if opcode == Opcode.MESSAGE:
-            if length < _MESSAGE_HEAD.size:
+        if opcode == message:
+            if length < head.size:
                 raise McapError(f"a message record of {length} bytes is shorter than its header")
-            records.append((*_MESSAGE_HEAD.unpack_from(data, body), data[body + _MESSAGE_HEAD.size:end]))
+            channel_id, _, log_time, _ = head.unpack_from(data, body)
+            try:
+                topic, encoding = topics[channel_id]
+            except KeyError:
+                raise McapError(f"message on unknown channel {channel_id}") from None
+            append((log_time, order, topic, data[body + head.size:end], encoding))
+            order += 1
         elif opcode == Opcode.CHANNEL:
-            records.append(Channel.read(ReadDataStream(io.BytesIO(data[body:end]))))
+            ch = Channel.read(ReadDataStream(io.BytesIO(data[body:end])))
+            channels[ch.id] = ch
+            topics[ch.id] = (ch.topic, ch.message_encoding)
+            records.append(ch)
         elif opcode == Opcode.SCHEMA:
             records.append(McapSchema.read(ReadDataStream(io.BytesIO(data[body:end]))))
         pos = end
@@ -319,29 +366,24 @@ def read_mcap_messages(path: str | os.PathLike[str]) -> McapContents:
     return _decoded(Path(path), raw, meta, truncated)
 
 
-def _raw_messages(path: Path) -> tuple[list[tuple[int, int, str, bytes]], dict[str, Any], bool]:
-    """Every message of an MCAP file as (log time ns, order, key, payload), in log-time order; the file's
-    metadata; whether it was truncated."""
+def _raw_messages(path: Path) -> tuple[list[RawMessage], dict[str, Any], bool]:
+    """Every message of an MCAP file as (log time ns, order, key, payload, encoding), in log-time order; the
+    file's metadata; whether it was truncated."""
     channels: dict[int, Channel] = {}
-    raw: list[tuple[int, int, str, bytes]] = []  # (log time, order, key, data)
+    raw: list[RawMessage] = []
     meta: dict[str, Any] = {}
     truncated = False
     seen_header = False
 
     def take(records: Iterable[Any]) -> None:
         for r in records:
-            if type(r) is tuple:  # a message of a chunk (chunk_records)
-                ch = channels.get(r[0])
-                if ch is None:
-                    raise RecordingError(f"{path}: message on unknown channel {r[0]}")
-                raw.append((r[2], len(raw), ch.topic, r[4]))
-            elif isinstance(r, Channel):
+            if isinstance(r, Channel):
                 channels[r.id] = r
             elif isinstance(r, Message):
                 ch = channels.get(r.channel_id)
                 if ch is None:
                     raise RecordingError(f"{path}: message on unknown channel {r.channel_id}")
-                raw.append((r.log_time, len(raw), ch.topic, r.data))
+                raw.append((r.log_time, len(raw), ch.topic, r.data, ch.message_encoding))
             elif isinstance(r, Metadata) and r.name == META_NAME:
                 for k, v in r.metadata.items():
                     meta[k] = _meta_value(v)
@@ -359,7 +401,12 @@ def _raw_messages(path: Path) -> tuple[list[tuple[int, int, str, bytes]], dict[s
                         if record.uncompressed_size > MAX_CHUNK_BYTES:  # a corrupt size: never allocate it
                             raise RecordingError(f"{path}: corrupt MCAP chunk (it claims "
                                                  f"{record.uncompressed_size} bytes uncompressed)")
-                        take(chunk_records(record))
+                        try:
+                            take(read_chunk(record, channels, raw))
+                        except McapError as e:
+                            if "unknown channel" in str(e):
+                                raise RecordingError(f"{path}: {e}") from None
+                            raise
                     elif isinstance(record, DataEnd | Footer):
                         continue
                     else:
@@ -384,16 +431,16 @@ def _raw_messages(path: Path) -> tuple[list[tuple[int, int, str, bytes]], dict[s
     return raw, meta, truncated
 
 
-def _decoded(path: Path, raw: list[tuple[int, int, str, bytes]], meta: dict[str, Any],
+def _decoded(path: Path, raw: list[RawMessage], meta: dict[str, Any],
              truncated: bool) -> McapContents:
     """Each message decoded and checked by its schema, the robot streams judged by `shared.clock`."""
     messages: list[tuple[str, float, dict[str, Any]]] = []
     timeline: SampleClock[tuple[str, float, dict[str, Any]]] = SampleClock(SAMPLED_KEYS, FILE_CLOCK)
     rejected = 0
     first_error = ""
-    for log_time, _, key, data in raw:
+    for log_time, _, key, data, encoding in raw:
         try:
-            msg = decode_sample(key, data)
+            msg = decode_sample(key, data, encoding)
         except schema.SchemaError as e:
             rejected += 1
             first_error = first_error or f"{key}: {e}"
@@ -513,18 +560,140 @@ def _stream_arrays(key: str, payloads: list[bytes]) -> np.ndarray | None:
     return out
 
 
-def _batch_recording(raw: list[tuple[int, int, str, bytes]], meta: dict[str, Any]) -> Recording | None:
-    """The Recording of a file whose robot streams `_stream_arrays` decodes and whose every stream keeps its
-    time line (each sample after its stream's last by at most FILE_CLOCK's step: the clock would take all);
-    the other messages decoded one by one. None for any other file."""
-    payloads: dict[str, list[bytes]] = {k: [] for k in SAMPLED_KEYS}
+#: a number of the robot streams' JSON payloads: 17 significant digits (every float 64 reads back exactly), a space
+#: for the sign of a positive one (JSON allows white space before a value): 23 characters for every value whose
+#: exponent has two digits, so that every payload of a stream has the same layout (`_json_stream_arrays`)
+_FLOAT_FORMAT = " .16e"
+_FLOAT_WIDTH = 23
+_STATUS_FORMAT = "2d"
+
+
+def _json_layout(key: str, msg: Mapping[str, Any]) -> tuple[str, list[tuple[int, int]]]:
+    """The JSON text of a robot stream's sample (validated, its fields in the Recording's order) and where each
+    of its values is: [(offset, width)] for t, then the row's values."""
+    parts: list[str] = []
+    slots: list[tuple[int, int]] = []
+    at = 0
+
+    def put(text: str, value: bool = False) -> None:
+        nonlocal at
+        if value:
+            slots.append((at, len(text)))
+        parts.append(text)
+        at += len(text)
+
+    put('{"t":')
+    put(format(msg["t"], _FLOAT_FORMAT), True)
+    for name in _ROW_FIELDS[key]:
+        v = msg[name]
+        put(f',"{name}":')
+        if isinstance(v, list):
+            put("[")
+            for i, x in enumerate(v):
+                put("," if i else "")
+                put(format(x, _FLOAT_FORMAT), True)
+            put("]")
+        else:
+            put(format(v, _STATUS_FORMAT if name == "status" else _FLOAT_FORMAT), True)
+    put(f',"v":{schema.SCHEMA_VERSION}}}')
+    return "".join(parts), slots
+
+
+def encode_json_sample(key: str, msg: Mapping[str, Any]) -> bytes:
+    """`schema.encode_json(key, msg)`, for the robot streams in the fixed layout of `_json_layout` (the same map
+    to any JSON reader; the batch reader takes a stream of them at the speed of the msgpack one)."""
+    if key not in SAMPLED_KEYS:
+        return schema.encode_json(key, msg)
+    m = schema.checked(key, msg)
+    if key == keys.ROBOT_GRIPPER:
+        m["status"] = int(m["status"])
+    return _json_layout(key, m)[0].encode()
+
+
+def _digits(a: np.ndarray) -> np.ndarray:
+    """Which bytes of `a` (uint8) are ASCII digits (one subtraction: below '0' wraps around)."""
+    return (a - np.uint8(ord("0"))) < 10
+
+
+def _json_stream_arrays(key: str, payloads: list[bytes]) -> np.ndarray | None:
+    """The (n, 1 + columns) rows [t, values...] of a robot stream's JSON payloads if every one has the layout of
+    the first, which must be what `encode_json_sample` writes for its map (so every value a number of the
+    fixed format); else None (the message-by-message read then judges each, and says what is wrong).
+
+    Checked as the message-by-message read would judge each: the layout's fixed bytes equal, each value's
+    characters those of the format (sign or space, digit, point, 16 digits, `e`, sign, two digits), values
+    finite, t in [0, 1e10], a gripper's width in [0, 1] and status -1, 0 or 1. The numbers are parsed all at
+    once by Arrow (correctly rounded, as `json.loads`)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    first = payloads[0]
+    size = len(first)
+    if (np.fromiter(map(len, payloads), dtype=np.int64, count=len(payloads)) != size).any():
+        return None
+    try:
+        text, slots = _json_layout(key, schema.decode_json(key, first))
+    except (schema.SchemaError, ValueError):
+        return None
+    if text.encode() != first:
+        return None
+    n = len(payloads)
+    rows = np.frombuffer(b"".join(payloads), dtype=np.uint8).reshape(n, size)
+    fixed = np.ones(size, dtype=bool)
+    for at, width in slots:
+        fixed[at:at + width] = False
+    if not (rows[:, fixed] == rows[0, fixed]).all():
+        return None
+    out = np.empty((n, len(slots)))
+    floats = [j for j, (_, width) in enumerate(slots) if width == _FLOAT_WIDTH]
+    if len(floats) != len(slots) - (key == keys.ROBOT_GRIPPER):
+        return None  # a float written with a three-digit exponent (below 1e-99): another layout
+    starts = np.array([slots[j][0] for j in floats])
+    cells = rows[:, (starts[:, None] + np.arange(_FLOAT_WIDTH)).ravel()].reshape(n, len(floats), _FLOAT_WIDTH)
+    sign, exp_sign = cells[:, :, 0], cells[:, :, 20]
+    if not (((sign == ord(" ")) | (sign == ord("-"))).all() and _digits(cells[:, :, 1]).all()
+            and (cells[:, :, 2] == ord(".")).all() and _digits(cells[:, :, 3:19]).all()
+            and (cells[:, :, 19] == ord("e")).all() and ((exp_sign == ord("+")) | (exp_sign == ord("-"))).all()
+            and _digits(cells[:, :, 21:]).all()):
+        return None
+    cells[:, :, 0][sign == ord(" ")] = ord("+")
+    values = pa.FixedSizeBinaryArray.from_buffers(pa.binary(_FLOAT_WIDTH), cells.shape[0] * cells.shape[1],
+                                                  [None, pa.py_buffer(cells.tobytes())])
+    out[:, floats] = pc.cast(pc.cast(values, pa.binary()), pa.float64()).to_numpy().reshape(n, len(floats))
+    if key == keys.ROBOT_GRIPPER:
+        at, _ = slots[-1]
+        status = rows[:, at:at + 2]
+        negative = status[:, 0] == ord("-")
+        if not ((negative | (status[:, 0] == ord(" "))).all() and _digits(status[:, 1]).all()):
+            return None
+        value = (status[:, 1].astype(float) - ord("0")) * np.where(negative, -1.0, 1.0)
+        if not np.isin(value, (-1.0, 0.0, 1.0)).all():
+            return None
+        out[:, -1] = value
+    t = out[:, 0]
+    if not (np.isfinite(out).all() and (t >= 0.0).all() and (t <= 1e10).all()):
+        return None
+    if key == keys.ROBOT_GRIPPER and not ((out[:, 1] >= 0.0) & (out[:, 1] <= 1.0)).all():
+        return None
+    return out
+
+
+def _batch_recording(raw: list[RawMessage], meta: dict[str, Any]) -> Recording | None:
+    """The Recording of a file whose robot streams `_stream_arrays` (msgpack) or `_json_stream_arrays` (JSON)
+    decodes, each stream in one encoding, and whose every stream keeps its time line (each sample after its
+    stream's last by at most FILE_CLOCK's step: the clock would take all); the other messages decoded one by
+    one. None for any other file."""
+    streams: dict[tuple[str, str], list[bytes]] = {(k, e): [] for k in SAMPLED_KEYS for e in MESSAGE_ENCODINGS}
     others: list[tuple[str, float, dict[str, Any]]] = []
-    for log_time, _, key, data in raw:
-        if key in payloads:
-            payloads[key].append(data)
+    for log_time, _, key, data, encoding in raw:
+        stream = streams.get((key, encoding))
+        if stream is not None:
+            stream.append(data)
             continue
+        if key in SAMPLED_KEYS:
+            return None  # a robot stream in an encoding the batch reader does not take
         try:
-            msg = decode_sample(key, data)
+            msg = decode_sample(key, data, encoding)
         except schema.SchemaError:
             return None
         if "t" not in msg and key not in _TIMED_BY_RECORDING:
@@ -532,7 +701,15 @@ def _batch_recording(raw: list[tuple[int, int, str, bytes]], meta: dict[str, Any
         others.append((key, log_time / 1e9, msg))
     arrays: dict[str, np.ndarray] = {}
     for key, width in ((keys.ROBOT_FT, 6), (keys.ROBOT_POSE, 7), (keys.ROBOT_GRIPPER, 2)):
-        a = _stream_arrays(key, payloads[key]) if payloads[key] else np.empty((0, 1 + width))
+        as_json, as_msgpack = streams[key, MESSAGE_ENCODING], streams[key, MSGPACK_ENCODING]
+        if as_json and as_msgpack:
+            a: np.ndarray | None = None  # one stream in two encodings: read message by message
+        elif as_json:
+            a = _json_stream_arrays(key, as_json)
+        elif as_msgpack:
+            a = _stream_arrays(key, as_msgpack)
+        else:
+            a = np.empty((0, 1 + width))
         if a is None or a.shape[1] != 1 + width:
             return None
         step = np.diff(a[:, 0])

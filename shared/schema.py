@@ -13,6 +13,7 @@ fast path never decides on its own (tests/test_schema_fast_paths.py fuzzes both 
 
 from __future__ import annotations
 
+import json
 import math
 import re
 from collections.abc import Callable, Mapping
@@ -84,7 +85,17 @@ def number(lo: float = -math.inf, hi: float = math.inf) -> Check:
             raise SchemaError(f"{where}: {f:g} is outside [{lo:g}, {hi:g}]")
         return f
     check.from_text = _number_from_text
+    check.json_schema = _bounded({"type": "number"}, lo, hi)
     return check
+
+
+def _bounded(out: dict[str, Any], lo: float, hi: float) -> dict[str, Any]:
+    """A JSON Schema of a number with the bounds that are finite."""
+    if math.isfinite(lo):
+        out["minimum"] = lo
+    if math.isfinite(hi):
+        out["maximum"] = hi
+    return out
 
 
 def integer(lo: int = -(2**62), hi: int = 2**62) -> Check:
@@ -95,6 +106,7 @@ def integer(lo: int = -(2**62), hi: int = 2**62) -> Check:
             raise SchemaError(f"{where}: {v} is outside [{lo}, {hi}]")
         return v
     check.from_text = _integer_from_text
+    check.json_schema = _bounded({"type": "integer"}, lo, hi)
     return check
 
 
@@ -103,6 +115,7 @@ def vector(n: int) -> Check:
         if not isinstance(v, list | tuple) or len(v) != n:
             raise SchemaError(f"{where}: expected a list of {n} numbers")
         return [_finite(x, f"{where}[{i}]") for i, x in enumerate(v)]
+    check.json_schema = {"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n}
     return check
 
 
@@ -111,6 +124,7 @@ def one_of(*values: Any) -> Check:
         if v not in values or isinstance(v, bool) != isinstance(values[0], bool):
             raise SchemaError(f"{where}: {v!r} is not one of {', '.join(map(repr, values))}")
         return v
+    check.json_schema = {"enum": list(values)}
     return check
 
 
@@ -119,6 +133,7 @@ def text(max_len: int = 256) -> Check:
         if not isinstance(v, str) or len(v) > max_len:
             raise SchemaError(f"{where}: expected a string of at most {max_len} characters")
         return v
+    check.json_schema = {"type": "string", "maxLength": max_len}
     return check
 
 
@@ -147,6 +162,7 @@ def list_of(item: Check, max_len: int = 1_000_000) -> Check:
         if not isinstance(v, list | tuple) or len(v) > max_len:
             raise SchemaError(f"{where}: expected a list of at most {max_len} items")
         return [item(x, f"{where}[{i}]") for i, x in enumerate(v)]
+    check.json_schema = {"type": "array", "items": json_schema_of(item), "maxItems": max_len}
     return check
 
 
@@ -179,11 +195,30 @@ class Schema:
             out[name] = v[name]
         return out
 
+    def json_schema(self) -> dict[str, Any]:
+        """This schema as a JSON Schema (draft 2020-12) of the map, its version field `v` included: what the MCAP
+        recordings declare for their JSON channels (`shared.recording_files`), so other tools know the fields."""
+        props = {name: json_schema_of(check) for name, check in {**self.required, **self.optional}.items()}
+        props["v"] = {"const": SCHEMA_VERSION}
+        return {"type": "object", "properties": props, "required": list(self.required),
+                "additionalProperties": self.extra}
+
     def from_text(self, name: str, text: str) -> Any:
         """A selector parameter (text) as field `name` takes it: numbers parsed for number and integer fields."""
         check = self.required.get(name) or self.optional.get(name)
         parse = getattr(check, "from_text", None)
         return text if parse is None else parse(text)
+
+
+def json_schema_of(check: Check | Schema) -> dict[str, Any]:
+    """The JSON Schema of one field's check (`{}`, any value, for a check that declares none)."""
+    if isinstance(check, Schema):
+        return check.json_schema()
+    return dict(getattr(check, "json_schema", {}))
+
+
+boolean.json_schema = {"type": "boolean"}  # type: ignore[attr-defined]
+key_chunk.json_schema = {"type": "string", "pattern": f"^{_KEY_CHUNK.pattern}$"}  # type: ignore[attr-defined]
 
 
 def _names(names: set[Any], most: int = 8) -> str:
@@ -201,6 +236,8 @@ def scores_map(max_len: int = 32) -> Check:
         if not isinstance(v, Mapping) or len(v) > max_len:
             raise SchemaError(f"{where}: expected a map of at most {max_len} names to scores")
         return {text(64)(k, f"{where} key"): unit(x, f"{where}.{k}") for k, x in v.items()}
+    check.json_schema = {"type": "object", "maxProperties": max_len, "propertyNames": {"maxLength": 64},
+                         "additionalProperties": unit.json_schema}
     return check
 
 
@@ -442,6 +479,60 @@ def decode(key: str, data: bytes | bytearray | memoryview) -> dict[str, Any]:
                 return out
     schema = _schema(key)
     return schema(unpack(data, schema.max_bytes))
+
+
+def checked(key: str, msg: Mapping[str, Any]) -> dict[str, Any]:
+    """`validate(key, msg)`, through the fast path of the high-rate streams where `msg` has its exact form."""
+    fast = _FAST.get(key)
+    if fast is not None and type(msg) is dict:
+        out = fast(msg)
+        if out is not None:
+            return out
+    return validate(key, msg)
+
+
+def to_json(msg: Mapping[str, Any]) -> bytes:
+    """Any map as compact JSON text (UTF-8, schema version added): the text form of a payload for tools that
+    print `payload.to_string()` (query replies with `format=json`, the `json/<key>` mirror, MCAP recordings).
+    Non-finite numbers are refused (JSON has none); a bytes value becomes its hex text."""
+    try:
+        return json.dumps({**msg, "v": SCHEMA_VERSION}, separators=(",", ":"), allow_nan=False,
+                          ensure_ascii=False, default=_json_default).encode()
+    except ValueError as e:
+        raise SchemaError(f"payload cannot be JSON: {e}") from None
+
+
+def _json_default(v: Any) -> Any:
+    if isinstance(v, bytes | bytearray | memoryview):
+        return bytes(v).hex()
+    if isinstance(v, tuple | set | frozenset):
+        return list(v)
+    item = getattr(v, "tolist", None)  # numpy scalars and arrays
+    if item is not None:
+        return item()
+    raise TypeError(f"{type(v).__name__} is not JSON serialisable")
+
+
+def encode_json(key: str, msg: Mapping[str, Any]) -> bytes:
+    """Validate `msg` for `key` and write it as JSON text (the version field included)."""
+    return to_json(checked(key, msg))
+
+
+def decode_json(key: str, data: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """Read a JSON payload written by `encode_json` (or any JSON map): size cap, map, version, schema."""
+    schema = _schema(key)
+    if len(data) > schema.max_bytes:
+        raise SchemaError(f"payload of {len(data)} bytes exceeds the limit of {schema.max_bytes}")
+    try:
+        obj = json.loads(bytes(data))
+    except (ValueError, RecursionError) as e:  # UnicodeDecodeError is a ValueError
+        raise SchemaError(f"undecodable JSON payload: {type(e).__name__}: {str(e)[:120]}") from None
+    if not isinstance(obj, dict):
+        raise SchemaError(f"payload: expected a map, got {type(obj).__name__}")
+    version = obj.get("v", SCHEMA_VERSION)
+    if version != SCHEMA_VERSION or isinstance(version, bool):
+        raise SchemaError(f"payload has schema version {version!r}; this build speaks {SCHEMA_VERSION}")
+    return schema(obj)
 
 
 def _time_ok(t: Any) -> bool:

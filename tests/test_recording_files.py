@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import struct
 from pathlib import Path
@@ -21,8 +22,9 @@ from shared.recording_files import (
     _csv_checked_rows,
     _csv_columns,
     _csv_rows,
-    chunk_records,
     decode_sample,
+    encode_json_sample,
+    read_chunk,
     read_csv,
     read_labels_csv,
     read_mcap,
@@ -83,8 +85,9 @@ def test_mcap_round_trip(tmp_path: Path) -> None:
 
 
 def test_chunks_are_read_as_the_mcap_library_reads_them(tmp_path: Path) -> None:
-    """`chunk_records` (messages parsed with struct) against the library's `breakup_chunk`, record by record."""
-    from mcap.records import Chunk, Message
+    """`read_chunk` (messages parsed with struct) against the library's `breakup_chunk`, record by record."""
+    from mcap.records import Channel, Chunk, Message
+    from mcap.records import Schema as McapSchema
     from mcap.stream_reader import StreamReader, breakup_chunk
 
     path = tmp_path / "r.mcap"
@@ -92,11 +95,15 @@ def test_chunks_are_read_as_the_mcap_library_reads_them(tmp_path: Path) -> None:
     with open(path, "rb") as f:
         chunks = [r for r in StreamReader(f, emit_chunks=True).records if isinstance(r, Chunk)]
     assert len(chunks) >= 2
+    channels: dict[int, Channel] = {}
     for chunk in chunks:
-        ours, theirs = chunk_records(chunk), breakup_chunk(chunk, validate_crc=True)
-        assert ours == [(r.channel_id, r.sequence, r.log_time, r.publish_time, r.data) if isinstance(r, Message)
-                        else r for r in theirs]
-        assert any(isinstance(r, Message) for r in theirs)
+        raw: list = []
+        theirs = breakup_chunk(chunk, validate_crc=True)
+        records = read_chunk(chunk, channels, raw)
+        assert records == [r for r in theirs if isinstance(r, Channel | McapSchema)]
+        assert raw == [(r.log_time, i, channels[r.channel_id].topic, r.data, "json")
+                       for i, r in enumerate(r for r in theirs if isinstance(r, Message))]
+        assert raw
 
 
 def test_the_batch_read_of_an_mcap_file_agrees_with_the_message_by_message_read(tmp_path: Path) -> None:
@@ -106,12 +113,21 @@ def test_the_batch_read_of_an_mcap_file_agrees_with_the_message_by_message_read(
 
     good = tmp_path / "good.mcap"
     write_mcap(make_recording(seconds=10.0, seed=4), good)
+    old = tmp_path / "old.mcap"  # as earlier versions wrote: msgpack, no schema
+    with McapRecordingWriter(old, encoding="msgpack") as w:
+        for key, t, msg in make_recording(seconds=3.0, seed=5).messages():
+            w.write(key, msg, t)
     odd = tmp_path / "odd.mcap"  # one robot/ft sample with integers where the writer puts floats
-    with McapRecordingWriter(odd) as w:
+    with McapRecordingWriter(odd, encoding="msgpack") as w:
         for key, t, msg in make_recording(seconds=2.0).messages():
             w.write_packed(key, msgpack.packb({"t": t, "f": [1, 2, 3], "tau": [0, 0, 0]}) if
                            key == keys.ROBOT_FT and t == 1.0 else schema.encode(key, msg), t)
-    for path, batched in ((good, True), (odd, False)):
+    odd_json = tmp_path / "odd-json.mcap"  # the same in JSON: another layout
+    with McapRecordingWriter(odd_json) as w:
+        for key, t, msg in make_recording(seconds=2.0).messages():
+            w.write_packed(key, b'{"t":%r,"f":[1,2,3],"tau":[0,0,0]}' % t if key == keys.ROBOT_FT and t == 1.0
+                           else encode_json_sample(key, msg), t)
+    for path, batched in ((good, True), (old, True), (odd, False), (odd_json, False)):
         raw, meta, truncated = _raw_messages(path)
         assert (_batch_recording(raw, meta) is not None) == batched, path
         slow = _recording_of(_decoded(path, raw, meta, truncated))
@@ -230,7 +246,7 @@ def test_missing_file_is_a_clear_error(tmp_path: Path) -> None:
 def test_invalid_messages_are_counted_and_skipped(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     path = tmp_path / "bad.mcap"
     good = {"f": [1.0, 2.0, 3.0], "tau": [0.0, 0.0, 0.0]}
-    with McapRecordingWriter(path) as w:
+    with McapRecordingWriter(path, encoding="msgpack") as w:
         w.write(keys.ROBOT_FT, {"t": 0.0, **good})
         nan = {"t": 0.002, "f": [float("nan"), 0, 0], "tau": [0, 0, 0]}
         w.write_packed(keys.ROBOT_FT, schema.pack(nan), 0.002)
@@ -244,6 +260,70 @@ def test_invalid_messages_are_counted_and_skipped(tmp_path: Path, caplog: pytest
     np.testing.assert_array_equal(rec.ft_t, [0.0, 0.006])
     assert not rec.has_gripper
     assert "skipped 4 invalid" in caplog.text
+
+
+def test_invalid_json_messages_are_counted_and_skipped(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    path = tmp_path / "bad.mcap"
+    good = {"f": [1.0, 2.0, 3.0], "tau": [0.0, 0.0, 0.0]}
+    with McapRecordingWriter(path) as w:
+        w.write(keys.ROBOT_FT, {"t": 0.0, **good})
+        w.write_packed(keys.ROBOT_FT, b'{"t":0.002,"f":[NaN,0,0],"tau":[0,0,0]}', 0.002)
+        w.write_packed(keys.ROBOT_FT, b"\xc1 not json", 0.003)
+        w.write_packed(keys.ROBOT_FT, encode_json_sample(keys.ROBOT_FT, {"t": 0.0, **good}), 0.004)  # duplicate
+        w.write_packed(keys.ROBOT_GRIPPER, b'{"t":0.004,"width":2.0,"status":1}', 0.004)
+        w.write_packed(keys.ROBOT_POSE, b'[1, 2]', 0.005)
+        w.write(keys.ROBOT_FT, {"t": 0.006, **good})
+    with caplog.at_level(logging.WARNING):
+        rec = read_mcap(path)
+    assert rec.meta["rejected"] == 5
+    np.testing.assert_array_equal(rec.ft_t, [0.0, 0.006])
+    assert not rec.has_gripper and not len(rec.pose_t)
+    assert "skipped 5 invalid" in caplog.text
+
+
+def test_an_mcap_recording_declares_json_schemas_its_messages_validate_against(tmp_path: Path) -> None:
+    """Every channel of a recording is JSON with the JSON Schema of its key (what Foxglove needs to decode and
+    plot it); every message validates against its channel's schema; the metadata are plain texts."""
+    import json
+
+    import jsonschema
+    from mcap.reader import make_reader
+
+    rec = make_recording(seconds=3.0)
+    rec.extra.append((keys.EXECUTOR_STATUS, 1.0, {"t": 1.0, "state": "running", "skill_index": 2, "label": "press"}))
+    rec.meta["source"] = "intap record"
+    path = tmp_path / "r.mcap"
+    write_mcap(rec, path)
+    seen: dict[str, int] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        validators: dict[int, jsonschema.Draft202012Validator] = {}
+        for sch, channel, message in reader.iter_messages():
+            assert channel.message_encoding == "json" and sch is not None and sch.encoding == "jsonschema"
+            if sch.id not in validators:
+                doc = json.loads(sch.data)
+                jsonschema.Draft202012Validator.check_schema(doc)
+                validators[sch.id] = jsonschema.Draft202012Validator(doc)
+            validators[sch.id].validate(json.loads(message.data))
+            seen[channel.topic] = seen.get(channel.topic, 0) + 1
+        (meta,) = [m for m in reader.iter_metadata() if m.name == "intap"]
+    assert set(seen) >= {keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.ROBOT_TOOL, keys.SIM_TRUTH,
+                         keys.EXECUTOR_STATUS}
+    assert seen[keys.ROBOT_FT] == len(rec.ft_t)
+    assert meta.metadata["source"] == "intap record" and meta.metadata["scenario"] == "stamping"
+    # and a schema refuses what the reader refuses
+    ft_schema = next(v for v in validators.values() if v.schema["title"] == "intap/robot/ft")
+    assert not ft_schema.is_valid({"t": -1.0, "f": [0, 0, 0], "tau": [0, 0, 0]})
+    assert not ft_schema.is_valid({"t": 1.0, "f": [0, 0], "tau": [0, 0, 0]})
+
+
+def test_old_msgpack_recordings_still_read(tmp_path: Path) -> None:
+    rec = make_recording()
+    path = tmp_path / "old.mcap"
+    with McapRecordingWriter(path, rec.meta, encoding="msgpack") as w:
+        for key, t, msg in rec.messages():
+            w.write(key, msg, t)
+    assert_same(rec, read_mcap(path))
 
 
 # ------------------------------------------------------------------------------------------------- CSV
@@ -423,6 +503,37 @@ def _variants(valid: dict[str, object]) -> list[dict[str, object]]:
             out += [{**valid, name: [odd if j == i else x for j, x in enumerate(value)]}
                     for i in range(len(value)) for odd in ODD]
     return out
+
+
+@pytest.mark.parametrize("key", SAMPLED_KEYS)
+def test_the_json_batch_decoding_agrees_with_the_schema(key: str) -> None:
+    """A stream of JSON payloads: the batch reader takes one only if each payload decodes, by the schema, to
+    the same values; a stream with one odd payload is left to the message-by-message read."""
+    from shared.recording_files import _json_stream_arrays
+
+    rng = np.random.default_rng(3)
+    base = [dict(VALID[key], t=float(i) * 0.002) for i in range(1, 6)]
+    for m in base:
+        for name, v in m.items():
+            if isinstance(v, list):
+                m[name] = [float(x) for x in rng.normal(0, 1, len(v))]
+    payloads = [encode_json_sample(key, m) for m in base]
+    rows = _json_stream_arrays(key, payloads)
+    assert rows is not None
+    for row, p in zip(rows, payloads, strict=True):
+        m = schema.decode_json(key, p)
+        assert row.tolist() == [m["t"], *(x for name in m if name != "t"
+                                         for x in (m[name] if isinstance(m[name], list) else [m[name]]))]
+    for variant in _variants(VALID[key]):
+        try:
+            text = encode_json_sample(key, {**variant, "t": 0.01}) if variant.keys() == VALID[key].keys() else None
+        except (schema.SchemaError, ValueError, TypeError):
+            text = None
+        odd = text if text is not None else json.dumps(variant).encode()
+        got = _json_stream_arrays(key, [*payloads, odd])
+        if got is not None:
+            m = schema.decode_json(key, odd)
+            assert got[-1, 0] == m["t"], variant
 
 
 @pytest.mark.parametrize("key", SAMPLED_KEYS)
