@@ -69,3 +69,12 @@ def teach_samples(service: str) -> str:
 
 def operator_token(operator_id: str) -> str:
     return f"{OPERATOR}/{operator_id}"
+
+
+#: the JSON mirror of the key space: `json/<key>` carries the JSON text of each payload published on `<key>`
+#: (shared.service.JsonMirror), for generic tools that print `sample.payload.to_string()`
+JSON_MIRROR = "json"
+
+
+def json_mirror(key: str) -> str:
+    return f"{JSON_MIRROR}/{key}"

@@ -40,6 +40,11 @@ from shared.session import SessionSettings, open_session, settings_from_args
 log = logging.getLogger(__name__)
 
 MSGPACK = zenoh.Encoding("application/msgpack")
+JSON = zenoh.Encoding("application/json")
+#: the selector parameter that asks for a JSON reply (`graph/current?format=json`), for generic Zenoh tools that
+#: print `reply.ok.payload.to_string()`; its values
+FORMAT_PARAMETER = "format"
+REPLY_FORMATS = ("msgpack", "json")
 #: how long a service may miss a service it needs before it refuses to act (ARCHITECTURE.md section 9)
 PRESENCE_GRACE_S = 3.0
 
@@ -62,14 +67,62 @@ class RemoteError(Exception):
         self.message = message
 
 
+def reply_payload(msg: Mapping[str, Any], as_json: bool = False) -> tuple[bytes, zenoh.Encoding]:
+    """A reply's payload and encoding: a msgpack map, or (`format=json`) its JSON text."""
+    return (schema.to_json(msg), JSON) if as_json else (schema.pack(msg), MSGPACK)
+
+
+def wants_json(query: zenoh.Query) -> bool:
+    """Whether a query asks for a JSON reply: its selector has `format=json` (separated from the other
+    parameters by `;` or `&`), or a `format` this service does not know (whose refusal a person then reads).
+    Read before the arguments are checked, so that a refusal is JSON too."""
+    params = query.parameters
+    if not params:
+        return False
+    text = str(params)
+    if len(text) > schema.SELECTOR_BYTES:
+        return False
+    return dict(selector_pairs(text)).get(FORMAT_PARAMETER, "msgpack") != "msgpack"
+
+
+class JsonMirror:
+    """The JSON text of what one publisher sends, put on `json/<key>` only while something subscribes to it.
+
+    The wire format of the key space stays msgpack (ARCHITECTURE.md section 3); the mirror is for tools that
+    print `sample.payload.to_string()` (zenoh-python's `z_sub.py -k 'intap/cell0/json/robot/ft'`). A matching
+    listener keeps `matching` current, so with no subscriber a publication costs one attribute test."""
+
+    def __init__(self, session: zenoh.Session, key: str,
+                 congestion_control: zenoh.CongestionControl = zenoh.CongestionControl.DROP) -> None:
+        self.publisher = session.declare_publisher(keys.json_mirror(key), encoding=JSON,
+                                                   congestion_control=congestion_control)
+        self.matching = False
+        self._listener = self.publisher.declare_matching_listener(self._on_status)
+        self.matching = self.publisher.matching_status.matching  # after the listener: no change is missed
+
+    def _on_status(self, status: zenoh.MatchingStatus) -> None:  # Zenoh's thread: one assignment
+        self.matching = status.matching
+
+    def put(self, msg: Mapping[str, Any]) -> None:
+        """Publish `msg` (already validated) as JSON if anything subscribes to the mirror."""
+        if self.matching:
+            self.publisher.put(schema.to_json(msg))
+
+    def undeclare(self) -> None:
+        self._listener.undeclare()
+        self.publisher.undeclare()
+
+
 class Responder:
     """A query answered later (by a deferred queryable): call `reply(map)` or `fail(code, message)` once."""
 
-    def __init__(self, query: zenoh.Query, counters: Counter[str], key: str, reply_key: str) -> None:
+    def __init__(self, query: zenoh.Query, counters: Counter[str], key: str, reply_key: str,
+                 as_json: bool = False) -> None:
         self._query: zenoh.Query | None = query
         self._counters = counters
         self._key = key
         self._reply_key = reply_key
+        self._as_json = as_json
 
     @property
     def pending(self) -> bool:
@@ -77,13 +130,15 @@ class Responder:
 
     def reply(self, msg: dict[str, Any]) -> None:
         if self._query is not None:
-            self._query.reply(self._reply_key, schema.pack(msg), encoding=MSGPACK)
+            payload, encoding = reply_payload(msg, self._as_json)
+            self._query.reply(self._reply_key, payload, encoding=encoding)
             self._counters[f"queries.{self._key}"] += 1
             self._close()
 
     def fail(self, code: str, message: str) -> None:
         if self._query is not None:
-            self._query.reply_err(schema.pack({"error": code, "message": message}), encoding=MSGPACK)
+            payload, encoding = reply_payload({"error": code, "message": message}, self._as_json)
+            self._query.reply_err(payload, encoding=encoding)
             self._counters[f"query_errors.{self._key}"] += 1
             self._close()
 
@@ -186,6 +241,7 @@ class Service:
         self._subs: dict[str, _Sub] = {}
         self._queryables: dict[str, _Queryable] = {}
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._mirrors: dict[str, JsonMirror] = {}
         self._declared: list[Any] = []
         self._stop = threading.Event()
         self._ready = threading.Event()
@@ -292,8 +348,17 @@ class Service:
             cc = zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK
             pub = self.session.declare_publisher(key, congestion_control=cc, encoding=MSGPACK)
             self._publishers[key] = pub
+            if not key.startswith(keys.JSON_MIRROR + "/"):
+                self._mirrors[key] = mirror = JsonMirror(self.session, key)  # never blocks the service
+                self._declared.append(mirror)
         pub.put(schema.encode(key, msg) if check else schema.pack(msg))
         self.counters[f"published.{key}"] += 1
+        mirror = self._mirrors.get(key)
+        if mirror is not None and mirror.matching:
+            try:
+                mirror.put(msg)
+            except (schema.SchemaError, TypeError) as e:  # a payload JSON cannot hold: the msgpack one went out
+                self._rejected(f"json_mirror_errors.{key}", f"no JSON mirror of a payload on {key}: {e}")
 
     def missing(self) -> list[str]:
         """Watched services absent for longer than the grace period."""
@@ -485,25 +550,28 @@ class Service:
         q = self._queryables[key]
         rel = _relative(str(query.key_expr), self.settings.namespace)
         keep = False
+        as_json = wants_json(query)
         try:
             args, reply_key = self._checked_args(q, rel, query)
             if q.deferred:
-                q.handler(args, rel, Responder(query, self.counters, key, reply_key))
+                q.handler(args, rel, Responder(query, self.counters, key, reply_key, as_json))
                 keep = True
                 return
             reply = q.handler(args, rel)
-            query.reply(reply_key, schema.pack(reply), encoding=MSGPACK)
+            payload, encoding = reply_payload(reply, as_json)
+            query.reply(reply_key, payload, encoding=encoding)
             self.counters[f"queries.{key}"] += 1
         except (QueryError, schema.SchemaError) as e:
             code = e.code
             self.counters[f"query_errors.{key}"] += 1
             self.log.info("query %s refused: %s", rel, e)
-            query.reply_err(schema.pack({"error": code, "message": str(e)}), encoding=MSGPACK)
+            payload, encoding = reply_payload({"error": code, "message": str(e)}, as_json)
+            query.reply_err(payload, encoding=encoding)
         except Exception as e:
             self.counters[f"errors.query.{key}"] += 1
             self.log.exception("query %s failed", rel)
-            query.reply_err(schema.pack({"error": "internal", "message": f"{type(e).__name__}: {e}"}),
-                            encoding=MSGPACK)
+            payload, encoding = reply_payload({"error": "internal", "message": f"{type(e).__name__}: {e}"}, as_json)
+            query.reply_err(payload, encoding=encoding)
         finally:
             if not keep:
                 query.drop()
@@ -535,6 +603,11 @@ class Service:
                     raise QueryError("too_large", f"{name}: selector parameters of {len(text)} characters are over "
                                                   f"the limit of {schema.SELECTOR_BYTES}")
                 for k, v in selector_pairs(text):
+                    if k == FORMAT_PARAMETER:  # how to reply (`wants_json`), not an argument
+                        if v not in REPLY_FORMATS:
+                            raise QueryError("bad_request", f"{name}: format={v[:40]!r} is not one of "
+                                                            f"{', '.join(REPLY_FORMATS)}")
+                        continue
                     if k not in args:
                         args[k] = checks.from_text(k, v)
             args = checks(args, name)
