@@ -36,6 +36,8 @@ from shared.recording_files import (
     write_mcap,
     write_recording,
 )
+from shared.ros_mapping import add_topic_args, topics_from_args
+from shared.rosbag import RosbagError, write_rosbag2
 from shared.service import MSGPACK, stop_signals
 from shared.session import add_zenoh_args, open_session, settings_from_args
 from shared.skills import DISPLAY_NAMES, SKILLS
@@ -47,6 +49,7 @@ FLUSH_PERIOD_S = 1.0
 RECORD_QUEUE = 200_000
 #: after teach/state recording=false, keep recording this long for the last messages (e.g. sim/truth)
 LINGER_S = 0.5
+EXPORT_FORMATS = ("mcap", "csv", "rosbag2")
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -65,10 +68,16 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     add_zenoh_args(p)
     p.set_defaults(func=_replay)
 
-    p = sub.add_parser("export", help="convert a recording (MCAP -> CSV + labels CSV, or back)")
-    p.add_argument("file", type=Path, help="the .mcap or .csv recording")
+    p = sub.add_parser("export", help="convert a recording (MCAP, CSV + labels CSV, rosbag2)")
+    p.add_argument("file", type=Path, help="the .mcap or .csv recording, or a ROS 2 bag (rosbag2 folder, .db3)")
     p.add_argument("--out", required=True, type=Path,
-                   help="the .csv or .mcap file to write (a CSV's truth goes to <stem>.labels.csv)")
+                   help="the .csv or .mcap file, or the rosbag2 folder, to write (a CSV's truth goes to "
+                   "<stem>.labels.csv)")
+    p.add_argument("--to", choices=EXPORT_FORMATS,
+                   help="the format to write (default: from --out: .csv, .mcap, else rosbag2). rosbag2: a folder of "
+                   "mcap storage with WrenchStamped, PoseStamped, the gripper's JointState and the skills on "
+                   "/intap/skills (std_msgs/String JSON), for ros2 bag info / play")
+    add_topic_args(p)
     p.set_defaults(func=_export)
 
     _add_dataset_command(sub)
@@ -125,7 +134,7 @@ def _record(args: argparse.Namespace) -> int:
                             log.warning("rejected a payload on %s: %s", key, e)
                         continue
                     last_t = float(msg.get("t", last_t))
-                    writer.write_packed(key, data, last_t)
+                    writer.write(key, msg, last_t)  # validated: written as the file's JSON
                     if key == keys.TEACH_STATE:  # the end of teaching ends the recording
                         if msg["recording"]:
                             teaching_seen = True
@@ -201,9 +210,21 @@ def _replay(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     if args.out.resolve() == args.file.resolve():
         raise CliError("export: --out must differ from the input file")
-    rec = read_recording(args.file)
-    write_recording(rec, args.out)
-    extra = " (+ labels)" if rec.truth and args.out.suffix.lower() == ".csv" else ""
+    suffix = args.out.suffix.lower()
+    to = args.to or {".csv": "csv", ".mcap": "mcap"}.get(suffix, "rosbag2")
+    if to != "rosbag2" and suffix != f".{to}":
+        raise CliError(f"export: --to {to} writes a .{to} file; --out is {args.out}")
+    if to == "rosbag2" and args.out.exists():
+        raise CliError(f"export: {args.out} exists already; a rosbag2 is written as a new folder")
+    rec = read_recording(args.file, topics_from_args(args))
+    if to == "rosbag2":
+        try:
+            write_rosbag2(rec, args.out)
+        except RosbagError as e:
+            raise CliError(f"export: {e}") from None
+    else:
+        write_recording(rec, args.out)
+    extra = " (+ labels)" if rec.truth and to == "csv" else f" ({len(rec.truth)} skills)" if rec.truth else ""
     print(f"intap: wrote {args.out}{extra}: {len(rec.ft_t)} force/torque samples, {rec.duration:.1f} s")
     return 0
 

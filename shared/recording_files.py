@@ -45,6 +45,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from shared import keys, schema
 from shared.clock import ClockSettings, SampleClock
 from shared.recording import Recording
+from shared.rosbag import RosbagError, RosTopics, is_rosbag, read_rosbag
 
 log = logging.getLogger(__name__)
 
@@ -961,10 +962,19 @@ def labels_path(csv_path: str | os.PathLike[str]) -> Path:
 # ------------------------------------------------------------------------------------------ dispatch
 
 
-def read_recording(path: str | os.PathLike[str]) -> Recording:
-    """Read a .mcap or .csv recording; a CSV's sibling `<stem>.labels.csv`, if present, becomes its truth."""
+def read_recording(path: str | os.PathLike[str], topics: RosTopics | None = None) -> Recording:
+    """Read a .mcap or .csv recording, or a ROS 2 bag (a rosbag2 folder, a ROS 2 .mcap or a .db3 file, with
+    `topics` or those its types pick: `shared.rosbag`); a CSV's sibling `<stem>.labels.csv`, if present,
+    becomes its truth."""
     path = Path(path)
     suffix = path.suffix.lower()
+    if is_rosbag(path):
+        try:
+            return read_rosbag(path, topics)
+        except RosbagError as e:
+            raise RecordingError(str(e)) from None
+    if path.is_dir():
+        raise RecordingError(f"{path}: a folder that is not a rosbag2 (no metadata.yaml)")
     if suffix == ".mcap":
         return read_mcap(path)
     if suffix == ".csv":
@@ -974,7 +984,8 @@ def read_recording(path: str | os.PathLike[str]) -> Recording:
             rec.truth = read_labels_csv(labels)
             rec.meta["labels_file"] = labels.name
         return rec
-    raise RecordingError(f"{path}: unknown recording format {path.suffix!r} (expected .mcap or .csv)")
+    raise RecordingError(f"{path}: unknown recording format {path.suffix!r} (expected .mcap, .csv, .db3 or a "
+                         "rosbag2 folder)")
 
 
 def write_recording(rec: Recording, path: str | os.PathLike[str]) -> None:

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from shared.cli import CliError
+from shared.ros_mapping import add_topic_args, topics_from_args
 
 log = logging.getLogger(__name__)
 
@@ -20,6 +21,7 @@ DEFAULT_MODEL = Path(__file__).with_name("default_model.npz")
 def add_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train the segmentation model on labelled recordings")
     p.add_argument("--data", required=True, type=Path, help="folder of .mcap/.csv recordings with ground truth")
+    add_topic_args(p)
     p.add_argument("--out", required=True, type=Path, help="the model file to write (.npz)")
     _variant_args(p)
     p.add_argument("--jobs", type=int, default=2, help="parallel grid-search jobs (default 2)")
@@ -29,7 +31,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_train)
 
     p = sub.add_parser("segment", help="segment one recording into skills")
-    p.add_argument("file", type=Path, help="the .mcap or .csv recording")
+    p.add_argument("file", type=Path, help="the .mcap or .csv recording, or a ROS 2 bag (rosbag2 folder, .db3)")
+    add_topic_args(p)
     _model_arg(p)
     p.add_argument("--json", action="store_true", help='print {"skills": [{"label", "start", "end"}, ...]}')
     p.add_argument("--online", action="store_true",
@@ -49,6 +52,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("eval", help="evaluate the segmentation (thesis section 3.2 metrics)")
     p.add_argument("--data", required=True, type=Path, help="folder of labelled .mcap/.csv recordings")
+    add_topic_args(p)
     p.add_argument("--model", type=Path,
                    help="evaluate this model on the data (default: 5-fold cross-validation, trained per fold)")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
@@ -103,28 +107,32 @@ def _config(args: argparse.Namespace) -> Any:
     return SegmenterConfig.thesis() if args.thesis else SegmenterConfig()
 
 
-def _read_one(path: Path) -> Any:
+def _read_one(path: Path, topics: Any = None) -> Any:
     from shared.recording_files import read_recording
-    rec = read_recording(path)
+    rec = read_recording(path, topics)
     rec.meta.setdefault("file", path.name)
     return rec
 
 
-def _read_dir(folder: Path, jobs: int = 2) -> list[Any]:
-    """Every recording of `folder`, in name order, read by `jobs` processes (decoding MCAP is ~0.3 s a file)."""
+def _read_dir(folder: Path, jobs: int = 2, topics: Any = None) -> list[Any]:
+    """Every recording of `folder` (files, and ROS 2 bags: rosbag2 folders, .db3), in name order, read by `jobs`
+    processes (decoding MCAP is ~0.3 s a file)."""
     from joblib import Parallel, delayed
     from tqdm import tqdm
+
+    from shared.rosbag import is_rosbag
 
     if not folder.is_dir():
         raise CliError(f"{folder} is not a folder")
     if jobs < 1:
         raise CliError(f"--jobs must be at least 1, got {jobs}")
     files = sorted(p for p in folder.iterdir()
-                   if p.suffix.lower() in (".mcap", ".csv") and not p.name.endswith(".labels.csv"))
+                   if (p.suffix.lower() in (".mcap", ".csv", ".db3") and not p.name.endswith(".labels.csv"))
+                   or (p.is_dir() and is_rosbag(p)))
     if not files:
-        raise CliError(f"{folder} holds no .mcap or .csv recordings")
+        raise CliError(f"{folder} holds no .mcap or .csv recordings (nor ROS 2 bags)")
     n = min(jobs, len(files)) if len(files) >= 8 else 1  # a few files: not worth starting processes
-    reads = Parallel(n_jobs=n, return_as="generator")(delayed(_read_one)(p) for p in files)
+    reads = Parallel(n_jobs=n, return_as="generator")(delayed(_read_one)(p, topics) for p in files)
     return list(tqdm(reads, total=len(files), desc="reading", unit="file", leave=False))
 
 
@@ -133,7 +141,7 @@ def _train(args: argparse.Namespace) -> int:
 
     from services.segmenter.model import save_model
     from services.segmenter.training import train_model
-    recs = _read_dir(args.data, args.jobs)
+    recs = _read_dir(args.data, args.jobs, topics_from_args(args))
     from services.segmenter.evaluate import labelled
     labelled(recs)
     answers = _answers(args.answers)
@@ -264,7 +272,7 @@ def _segment(args: argparse.Namespace) -> int:
     from shared.recording_files import read_recording
     from shared.skills import DISPLAY_NAMES
     model = _load(args.model)
-    rec = read_recording(args.file)
+    rec = read_recording(args.file, topics_from_args(args))
     config = _config(args)
     extra: dict[str, Any] = {}
     if args.online:
@@ -315,7 +323,7 @@ def _eval(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from services.segmenter.evaluate import cross_validate, evaluate_model, write_plots
-    recs = _read_dir(args.data, args.jobs)
+    recs = _read_dir(args.data, args.jobs, topics_from_args(args))
     config = _config(args)
     if args.model is not None:
         model = _load(args.model)
