@@ -241,6 +241,28 @@ def scores_map(max_len: int = 32) -> Check:
     return check
 
 
+def params_map(max_len: int = 16) -> Check:
+    """A skill's parameters (shared.skills.PARAMETERS): names to a number or three numbers (the store checks
+    names and ranges per label)."""
+    value = {"oneOf": [{"type": "number"}, {"type": "array", "items": {"type": "number"}, "minItems": 3,
+                                              "maxItems": 3}]}
+
+    def check(v: Any, where: str) -> dict[str, Any]:
+        if not isinstance(v, Mapping) or len(v) > max_len:
+            raise SchemaError(f"{where}: expected a map of at most {max_len} parameter names to values")
+        out: dict[str, Any] = {}
+        for k, x in v.items():
+            name = text(32)(k, f"{where} key")
+            if isinstance(x, list | tuple) and len(x) == 3:
+                out[name] = [_finite(e, f"{where}.{k}") for e in x]
+            else:
+                out[name] = _finite(x, f"{where}.{k}")
+        return out
+    check.json_schema = {"type": "object", "maxProperties": max_len, "propertyNames": {"maxLength": 32},
+                         "additionalProperties": value}
+    return check
+
+
 TIME = number(0.0, 1e10)
 SKILL = Schema(
     {
@@ -254,7 +276,9 @@ SKILL = Schema(
         "demo_id": text(),
     },
     # unknown: the segmenter's features of it lie far from its training data (its label is a guess)
-    optional={"score": number(0.0, 1.0), "scores": scores_map(), "truth": any_value, "unknown": boolean},
+    # params: set by hand (issue 21), only on stored skills (graph/current)
+    optional={"score": number(0.0, 1.0), "scores": scores_map(), "truth": any_value, "unknown": boolean,
+              "params": params_map()},
 )
 SKILL_LIST = list_of(SKILL, 100_000)
 
@@ -339,7 +363,7 @@ _EDIT_KEY = {"id": text(128)}  # the optional idempotency key of an edit (the st
 #: other fields of a full Skill map (as graph/current gives it) are accepted and ignored
 _INSERTED_SKILL = Schema({"label": any_value}, optional={
     "t_start": TIME, "t_end": TIME, "demo_id": text(), "index": any_value, "id": any_value, "status": any_value,
-    "score": any_value, "scores": any_value, "truth": any_value})
+    "score": any_value, "scores": any_value, "truth": any_value, "params": any_value})
 _INDEX = integer(0)
 #: a relabel's label: any value, the store names one it does not know (error `unknown_label`)
 _LABEL = any_value
@@ -368,6 +392,9 @@ QUERY_ARGS: dict[str, Schema | Mapping[str, Schema]] = {
         "delete_from": _query({"index": _INDEX}, _EDIT_KEY),
         "remove": _query({"index": _INDEX}, _EDIT_KEY),
         "insert": _query({"index": _INDEX, "skill": _INSERTED_SKILL}, _EDIT_KEY),
+        # a parameter of a skill (shared.skills.PARAMETERS); value: a number, [x, y, z] or null (taken away),
+        # or its JSON text from a selector; the store checks name and range per label
+        "set": _query({"index": _INDEX, "name": text(32), "value": any_value}, _EDIT_KEY),
         "merge": _query(optional=_EDIT_KEY),
         "clear": _query(optional=_EDIT_KEY),
         "undo": _query(optional=_EDIT_KEY),

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 MOVE = "move"
 PICK = "pick"
 PLACE = "place"
@@ -134,3 +137,79 @@ def check_label(label: object) -> str:
     if not isinstance(label, str) or label not in SKILLS:
         raise ValueError(f"unknown skill {label!r}; expected one of: {', '.join(SKILLS)}")
     return label
+
+
+# ---- parameters: what shapes a skill's execution, set by hand (issue 21) ----------------------------------
+#: the largest push a parameter may ask for (N); the executor's contact-force limit (48 N) applies on top
+MAX_PARAM_FORCE_N = 40.0
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One parameter of a skill: a number in [lo, hi] or a 3-vector (each component in [lo, hi]; `unit`: a
+    direction, normalised)."""
+
+    name: str
+    kind: str  # "number" / "vector"
+    unit: str  # for people: "m", "N", "s"
+    lo: float
+    hi: float
+    text: str
+    direction: bool = False
+
+    def check(self, value: object) -> float | tuple[float, float, float]:
+        """The value, checked and normalised; ValueError saying what is wrong and what is allowed."""
+        if self.kind == "number":
+            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+                raise ValueError(f"{self.name} must be a number ({self.unit}), got {value!r}")
+            if not self.lo <= value <= self.hi:
+                raise ValueError(f"{self.name} {value:g} {self.unit} is outside {self.lo:g}..{self.hi:g} {self.unit}"
+                                 f" ({self.text})")
+            return float(value)
+        if (not isinstance(value, list | tuple) or len(value) != 3
+                or any(isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x) for x in value)):
+            raise ValueError(f"{self.name} must be three numbers [x, y, z] ({self.unit}), got {value!r}")
+        if self.direction:
+            norm = math.sqrt(sum(float(x) ** 2 for x in value))
+            if norm < 1e-6:
+                raise ValueError(f"{self.name} must not be zero: it is a direction")
+            return tuple(float(x) / norm for x in value)  # type: ignore[return-value]
+        if any(not self.lo <= x <= self.hi for x in value):
+            raise ValueError(f"{self.name} {list(value)} {self.unit} is outside {self.lo:g}..{self.hi:g} {self.unit} "
+                             f"per axis ({self.text})")
+        return tuple(float(x) for x in value)  # type: ignore[return-value]
+
+
+_TARGET = Parameter("target", "vector", "m", -2.0, 2.0, "where the tool goes, in the robot's base frame; the "
+                    "executor's workspace box applies on top")
+_DURATION = Parameter("duration", "number", "s", 0.1, 120.0, "how long the skill takes; for a Move without "
+                      "target: a wait in place")
+_FORCE = Parameter("force", "number", "N", 0.5, MAX_PARAM_FORCE_N, "the push on the surface")
+_DIRECTION = Parameter("direction", "vector", "", -1.0, 1.0, "where the push points, base frame (default down)",
+                       direction=True)
+_DEPTH = Parameter("depth", "number", "m", 0.0, 0.2, "how deep the peg goes past where it touches")
+_TIMEOUT = Parameter("timeout", "number", "s", 1.0, 600.0, "how long the robot waits for the person")
+
+#: the parameters of each skill (a taught skill is learned from its demonstration; a parameter set by hand
+#: replaces what was learned, and an inserted skill runs from its parameters alone)
+PARAMETERS: dict[str, dict[str, Parameter]] = {
+    MOVE: {p.name: p for p in (_TARGET, _DURATION)},
+    PICK: {p.name: p for p in (_TARGET, _DURATION)},
+    PLACE: {p.name: p for p in (_TARGET, _DURATION)},
+    OPEN_GRIPPER: {p.name: p for p in (_DURATION,)},
+    CLOSE_GRIPPER: {p.name: p for p in (_DURATION,)},
+    PRESS: {p.name: p for p in (_TARGET, _FORCE, _DIRECTION, _DURATION)},
+    SLIDE: {p.name: p for p in (_FORCE, _DURATION)},
+    CONTOUR: {p.name: p for p in (_FORCE, _DURATION)},
+    PEG_IN_HOLE: {p.name: p for p in (_DEPTH, _DURATION)},
+    USER: {p.name: p for p in (_TIMEOUT,)},
+}
+
+
+def check_parameter(label: str, name: object, value: object) -> float | tuple[float, float, float]:
+    """`value` of parameter `name` of a `label` skill, checked (ValueError naming the skill's parameters)."""
+    known = PARAMETERS.get(label, {})
+    if name not in known:
+        names = ", ".join(known) or "none"
+        raise ValueError(f"{DISPLAY_NAMES.get(label, label)} has no parameter {name!r}; its parameters: {names}")
+    return known[name].check(value)  # type: ignore[index]

@@ -145,6 +145,32 @@ def test_rows_round_trip(graph):
     assert all(s["status"] == "final" for s in msg["skills"])
 
 
+def test_parameters_are_checked_per_skill_stored_and_undone(graph):
+    """Issue 21: a skill's parameters (shared.skills.PARAMETERS) are set by hand, checked against the skill's
+    own list and ranges, kept through rows, and an edit like any other (its inverse restores the old ones)."""
+    new, inverse = g.apply_edit(graph, "set", {"index": 1, "name": "force", "value": "15"})
+    assert new[1].params == (("force", 15.0),) and new[1].id == graph[1].id and new[1].data == graph[1].data
+    assert undone(new, inverse) == graph
+    new, _ = g.apply_edit(new, "set", {"index": 1, "name": "direction", "value": [0, 0, -2]})
+    assert dict(new[1].params)["direction"] == (0.0, 0.0, -1.0), "a direction is normalised"
+    assert g.Skill.from_row(new[1].to_row()) == new[1]
+    assert g.graph_msg(new, 3)["skills"][1]["params"] == {"direction": [0.0, 0.0, -1.0], "force": 15.0}
+    for args, words in (({"name": "force", "value": 100}, "force 100 N is outside 0.5..40 N"),
+                        ({"name": "speed", "value": 1}, "Press has no parameter 'speed'"),
+                        ({"name": "target", "value": "abc"}, r"must be a number, \[x, y, z\] or null"),
+                        ({"name": "direction", "value": [0, 0, 0]}, "must not be zero")):
+        with pytest.raises(g.EditError, match=words) as e:
+            g.apply_edit(new, "set", {"index": 1, **args})
+        assert e.value.code == "bad_value"
+    cleared, _ = g.apply_edit(new, "set", {"index": 1, "name": "force", "value": None})
+    assert dict(cleared[1].params) == {"direction": (0.0, 0.0, -1.0)}
+    relabelled, _ = g.apply_edit(new, "relabel", {"index": 1, "label": "slide"})
+    assert relabelled[1].params == (("force", 15.0),), "Slide takes a force, not a direction"
+    inserted, _ = g.apply_edit(graph, "insert", {"index": 0, "skill": {"label": "Move",
+                                                                       "params": {"target": "0.4,0,0.3"}}})
+    assert inserted[0].params == (("target", (0.4, 0.0, 0.3)),) and inserted[0].data == ()
+
+
 # ---- property: random edit sequences, undo all, redo all -----------------------------------------------
 LABELS = ("move", "press", "pick")
 skills_st = st.lists(st.tuples(st.sampled_from(LABELS), st.booleans()), max_size=8).map(
@@ -157,6 +183,9 @@ edit_st = st.one_of(
     st.tuples(st.sampled_from(["merge", "clear"]), st.just({})),
     st.tuples(st.just("insert"), st.fixed_dictionaries(
         {"index": index_st, "skill": st.fixed_dictionaries({"label": st.sampled_from(LABELS)})})),
+    st.tuples(st.just("set"), st.fixed_dictionaries(
+        {"index": index_st, "name": st.sampled_from(["force", "duration", "target", "depth"]),
+         "value": st.one_of(st.none(), st.floats(-5, 50), st.just([0.4, 0.0, 0.3]), st.just("1.5"))})),
 )
 
 

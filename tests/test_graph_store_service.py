@@ -359,6 +359,18 @@ def test_cli_show_and_edit(store, zsettings, capsys):
     rows = table.splitlines()
     assert rows[1].split()[:2] == ["1", "Peg-in-hole"] and rows[2].split()[:3] == ["2", "Close", "Gripper"], \
         "skills are numbered from 1, as on the page"
+    # parameters (issue 21): set, shown, refused with the reason, taken away; an inserted skill takes some too
+    assert intap(["graph", "set", "1", "depth", "0.02", *z]) == 0
+    assert intap(["graph", "set", "1", "force", "5", *z]) == 2
+    assert "skill 1 (Peg-in-hole): Peg-in-hole has no parameter 'force'; its parameters: depth, duration" \
+        in capsys.readouterr().err
+    assert intap(["graph", "insert", "3", "press", "--param", "force=15", "--param", "direction=0,0,-1", *z]) == 0
+    capsys.readouterr()
+    assert intap(["graph", "show", *z]) == 0
+    rows = capsys.readouterr().out.splitlines()
+    assert rows[1].endswith("depth=0.02") and rows[3].endswith("direction=0,0,-1 force=15"), rows
+    for argv in (["set", "1", "depth", "none"], ["remove", "3"]):
+        assert intap(["graph", *argv, *z]) == 0
     for argv in (["merge"], ["undo"], ["redo"], ["delete-from", "2"], ["remove", "1"], ["undo"], ["clear"]):
         assert intap(["graph", *argv, *z]) == 0, argv
     assert intap(["graph", "show", *z]) == 0

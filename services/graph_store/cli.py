@@ -15,7 +15,7 @@ from shared import keys
 from shared.cli import CliError
 from shared.service import RemoteError, call
 from shared.session import add_zenoh_args, open_session
-from shared.skills import DISPLAY_NAMES, label_from_text, skill_index, skill_number
+from shared.skills import DISPLAY_NAMES, PARAMETERS, label_from_text, skill_index, skill_number
 
 #: attempts of one edit (same idempotency key) when no reply came
 ATTEMPTS = 3
@@ -54,7 +54,17 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     a.add_argument("label", help="skill id or display name")
     a.add_argument("--start", type=float, help="start time in s (default: where the previous skill ends)")
     a.add_argument("--end", type=float, help="end time in s (default: the start)")
+    a.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="a parameter it runs from (repeatable), e.g. target=0.4,0,0.3 or force=15; "
+                        "`intap graph params` lists them")
     a.set_defaults(func=_edit, op="insert")
+    a = action("set", "set a parameter of a skill (it replaces what was learned); VALUE none takes it away")
+    a.add_argument("index", type=_skill_number, metavar="N", help="the skill's number (from 1)")
+    a.add_argument("name", help="the parameter, e.g. target, force, direction, duration, depth, timeout")
+    a.add_argument("value", help="a number, x,y,z (e.g. 0.4,0,0.3), or none")
+    a.set_defaults(func=_edit, op="set")
+    p_params = gsub.add_parser("params", help="the parameters each skill takes, with their units and ranges")
+    p_params.set_defaults(func=_params)
     for name, text in (("undo", "undo the last change"), ("redo", "redo the last undone change")):
         a = action(name, text)
         a.set_defaults(func=_edit, op=name)
@@ -94,13 +104,34 @@ def _skill_number(text: str) -> int:
 
 def _request(args: argparse.Namespace) -> dict[str, Any]:
     req: dict[str, Any] = {"id": uuid.uuid4().hex}
-    if args.op in ("relabel", "delete_from", "remove", "insert"):
+    if args.op in ("relabel", "delete_from", "remove", "insert", "set"):
         req["index"] = args.index
     if args.op == "relabel":
         req["label"] = skill_id(args.label)
     if args.op == "insert":
         req["skill"] = {"label": skill_id(args.label), "t_start": args.start, "t_end": args.end}
+        if args.param:
+            req["skill"]["params"] = dict(_param_pair(text) for text in args.param)
+    if args.op == "set":
+        req["name"], req["value"] = args.name, None if args.value.lower() == "none" else args.value
     return req
+
+
+def _param_pair(text: str) -> tuple[str, str]:
+    name, sep, value = text.partition("=")
+    if not sep or not name or not value:
+        raise CliError(f"graph insert: --param takes NAME=VALUE (e.g. force=15), got {text!r}")
+    return name.strip(), value.strip()
+
+
+def _params(args: argparse.Namespace) -> int:
+    for label, params in PARAMETERS.items():
+        print(f"{DISPLAY_NAMES[label]}:")
+        for p in params.values():
+            rng = "a direction" if p.direction else (f"{p.lo:g}..{p.hi:g} {p.unit}" if p.kind == "number"
+                                                     else f"x,y,z each {p.lo:g}..{p.hi:g} {p.unit}")
+            print(f"  {p.name:<10} {rng:<24} {p.text}")
+    return 0
 
 
 def _edit(args: argparse.Namespace) -> int:
@@ -126,8 +157,14 @@ def format_table(graph: dict[str, Any]) -> str:
     for s in graph["skills"]:
         rows.append(f"{skill_number(s['index']):>3}  {DISPLAY_NAMES.get(s['label'], s['label']):<16} "
                     f"{s['t_start']:>9.2f} {s['t_end']:>9.2f} {s['t_end'] - s['t_start']:>7.2f}  {s['demo_id']}")
+        if s.get("params"):
+            rows[-1] += "  " + " ".join(f"{k}={_shown(v)}" for k, v in s["params"].items())
     rows.append(f"{len(graph['skills'])} skills, rev {graph['rev']}")
     return "\n".join(rows)
+
+
+def _shown(value: Any) -> str:
+    return ",".join(f"{x:g}" for x in value) if isinstance(value, list) else f"{value:g}"
 
 
 def _show(args: argparse.Namespace) -> int:

@@ -9,6 +9,7 @@ and dispatches. No SQL, no network: the store persists splices, the tests run th
 
 from __future__ import annotations
 
+import json
 import re
 import uuid
 from collections.abc import Callable, Mapping
@@ -16,12 +17,12 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from shared import schema
-from shared.skills import label_from_text, skill_number
+from shared.skills import PARAMETERS, check_parameter, label_from_text, skill_number, skill_ref
 
 #: `demo_id` of skills a person inserted by hand
 MANUAL_DEMO = "manual"
 #: ops whose arguments `apply_edit` checks (undo and redo are the store's: they walk its history)
-EDIT_OPS: tuple[str, ...] = ("relabel", "delete_from", "merge", "clear", "remove", "insert")
+EDIT_OPS: tuple[str, ...] = ("relabel", "delete_from", "merge", "clear", "remove", "insert", "set")
 #: every op `graph/edit/<op>` accepts
 ALL_OPS: tuple[str, ...] = (*EDIT_OPS, "undo", "redo")
 #: longest idempotency key accepted
@@ -48,20 +49,29 @@ class Skill:
     t_end: float
     demo_id: str
     data: tuple[str, ...] = ()
+    #: parameters set by hand (shared.skills.PARAMETERS), sorted by name: they replace what is learned
+    params: tuple[tuple[str, Any], ...] = ()
 
     def to_msg(self, index: int) -> dict[str, Any]:
-        """The contract's `Skill` map (stored skills are `final`)."""
-        return {"index": index, "id": self.id, "label": self.label, "t_start": self.t_start,
-                "t_end": self.t_end, "status": "final", "demo_id": self.demo_id}
+        """The contract's `Skill` map (stored skills are `final`); `params` only when some are set."""
+        msg = {"index": index, "id": self.id, "label": self.label, "t_start": self.t_start,
+               "t_end": self.t_end, "status": "final", "demo_id": self.demo_id}
+        if self.params:
+            msg["params"] = {k: list(v) if isinstance(v, tuple) else v for k, v in self.params}
+        return msg
 
     def to_row(self) -> dict[str, Any]:
-        return {"id": self.id, "label": self.label, "t_start": self.t_start, "t_end": self.t_end,
-                "demo_id": self.demo_id, "data": list(self.data)}
+        row = {"id": self.id, "label": self.label, "t_start": self.t_start, "t_end": self.t_end,
+               "demo_id": self.demo_id, "data": list(self.data)}
+        if self.params:
+            row["params"] = {k: list(v) if isinstance(v, tuple) else v for k, v in self.params}
+        return row
 
     @classmethod
     def from_row(cls, row: Mapping[str, Any]) -> Skill:
+        params = tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in row.get("params", {}).items()))
         return cls(row["id"], row["label"], float(row["t_start"]), float(row["t_end"]), row["demo_id"],
-                   tuple(row["data"]))
+                   tuple(row["data"]), params)
 
 
 Graph = tuple[Skill, ...]
@@ -116,12 +126,46 @@ def _check_index(graph: Graph, index: int, *, allow_end: bool = False) -> None:
 
 
 def relabel(graph: Graph, index: int, label: str) -> Edit:
-    """Give skill `index` a new label (same id, same data)."""
+    """Give skill `index` a new label (same id, same data; the parameters the new label has too)."""
     _check_index(graph, index)
     old = graph[index]
     if old.label == label:
         return graph, Splice(index)
-    return _change(graph, Splice(index, (old,), (replace(old, label=label),)))
+    kept = tuple((k, v) for k, v in old.params if k in PARAMETERS.get(label, {}))
+    return _change(graph, Splice(index, (old,), (replace(old, label=label, params=kept),)))
+
+
+def set_parameter(graph: Graph, index: int, name: str, value: Any) -> Edit:
+    """Set parameter `name` of skill `index` to `value` (checked: shared.skills.check_parameter), or take it
+    away (`value` None: the skill runs as learned again)."""
+    _check_index(graph, index)
+    old = graph[index]
+    params = dict(old.params)
+    if value is None:
+        if name not in params:
+            return graph, Splice(index)
+        del params[name]
+    else:
+        try:
+            params[name] = check_parameter(old.label, name, value)
+        except ValueError as e:
+            raise EditError("bad_value", f"{skill_ref(index, old.label)}: {e}") from None
+    new = replace(old, params=tuple(sorted(params.items())))
+    if new == old:
+        return graph, Splice(index)
+    return _change(graph, Splice(index, (old,), (new,)))
+
+
+def parse_value(value: Any) -> Any:
+    """A parameter's value as given: a number or list, or (from a selector) its JSON text ("20", "[0.4,0,0.3]",
+    "null"; bare "0.4,0,0.3" too)."""
+    if not isinstance(value, str):
+        return value
+    text = value.strip()
+    try:
+        return json.loads(text if not ("," in text and not text.startswith("[")) else f"[{text}]")
+    except ValueError:
+        raise EditError("bad_value", f"'value' must be a number, [x, y, z] or null, got {value!r}") from None
 
 
 def delete_from(graph: Graph, index: int) -> Edit:
@@ -248,7 +292,8 @@ def _fields(op: str, args: Mapping[str, Any], required: tuple[str, ...]) -> None
 
 
 #: fields of `insert`'s skill map; index, id and status of a full Skill are accepted and ignored
-_INSERT_FIELDS = {"label", "t_start", "t_end", "demo_id", "index", "id", "status", "score", "scores", "truth"}
+_INSERT_FIELDS = {"label", "t_start", "t_end", "demo_id", "index", "id", "status", "score", "scores", "truth",
+                  "params"}
 
 
 def parse_skill(graph: Graph, index: int, value: Any, make_id: Callable[[], str] = new_id) -> Skill:
@@ -272,7 +317,16 @@ def parse_skill(graph: Graph, index: int, value: Any, make_id: Callable[[], str]
     demo = value.get("demo_id", MANUAL_DEMO)
     if not isinstance(demo, str) or not 0 < len(demo) <= 256:
         raise EditError("bad_request", "insert: 'demo_id' must be a non-empty string")
-    return Skill(make_id(), label, t_start, t_end, demo)
+    given = value.get("params") or {}
+    if not isinstance(given, Mapping):
+        raise EditError("bad_request", f"insert: 'params' must be a map of names to values, got {given!r}")
+    params = {}
+    for name, v in given.items():
+        try:
+            params[name] = check_parameter(label, name, parse_value(v))
+        except ValueError as e:
+            raise EditError("bad_value", f"insert: {e}") from None
+    return Skill(make_id(), label, t_start, t_end, demo, (), tuple(sorted(params.items())))
 
 
 def apply_edit(graph: Graph, op: str, args: Mapping[str, Any], make_id: Callable[[], str] = new_id) -> Edit:
@@ -286,6 +340,11 @@ def apply_edit(graph: Graph, op: str, args: Mapping[str, Any], make_id: Callable
     if op in ("merge", "clear"):
         _fields(op, args, ())
         return (merge if op == "merge" else clear)(graph)
+    if op == "set":
+        _fields(op, args, ("index", "name", "value"))
+        if not isinstance(args["name"], str):
+            raise EditError("bad_request", f"set: 'name' must be a parameter's name, got {args['name']!r}")
+        return set_parameter(graph, parse_index(args["index"]), args["name"], parse_value(args["value"]))
     if op == "insert":
         _fields(op, args, ("index", "skill"))
         index = parse_index(args["index"])
