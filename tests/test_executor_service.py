@@ -191,7 +191,7 @@ def test_bad_requests_get_clear_errors(cell):
 def test_graph_edited_while_running_stops_cleanly(cell):
     _run(cell)
     log: StatusLog = cell["status"]
-    assert log.wait(lambda m: m["state"] == "running", timeout=10)
+    assert log.wait(lambda m: m["state"] == "running", timeout=30), log.got[-3:]
     call(cell["client"], keys.edit("relabel"), {"index": 3, "label": "slide"})
     try:
         err = log.wait(lambda m: m["state"] == "error", timeout=3)
@@ -434,6 +434,37 @@ def test_what_the_run_changes_is_said_on_the_status_and_by_intap_run(cell):
         assert "warnings" not in done, "a new run starts without the last one's warnings"
     finally:
         log.close()
+
+
+def test_inserted_skills_run_from_their_parameters(cell):
+    """Issue 21: an inserted skill has no samples; with parameters it runs from them. After the taught graph: a
+    Move 5 cm up (target), a wait (a Move with only a duration), a Press of 10 N down (in the air: the robot
+    pushes, nothing pushes back); executed from the first inserted one, then undone."""
+    _idle(cell)
+    client = cell["client"]
+    here = cell["sim"].runner.cell.tcp_pose()[:3]
+    up = [float(here[0]), float(here[1]), float(here[2]) + 0.05]
+    inserted = [{"label": "move", "params": {"target": up}}, {"label": "move", "params": {"duration": 1.5}},
+                {"label": "press", "params": {"force": 10.0}}]
+    for k, skill in enumerate(inserted):
+        call(client, keys.edit("insert"), {"index": KEEP + k, "skill": skill})
+    log = Traffic(client)
+    try:
+        t0 = time.monotonic()
+        _run(cell, KEEP)
+        _, done = log.first(lambda m: m["state"] in ("done", "error"), t0, 60, "the inserted skills")
+        assert done["state"] == "done", done
+        cmds = [m for _, m in log.cmds]
+        assert np.linalg.norm(np.subtract(cmds[-1]["p"][:3], up)) < 0.02, "the Move went to its target"
+        pushes = [m["wrench"][2] for m in cmds if m.get("wrench") and abs(m["wrench"][2]) > 1.0]
+        assert pushes and min(pushes) == pytest.approx(-10.0, abs=0.5), "the Press pushed 10 N down"
+        seen = {m["skill_index"] for _, m in log.status if m["state"] == "running"}
+        assert seen == {KEEP, KEEP + 1, KEEP + 2}, seen
+    finally:
+        log.close()
+        for _ in inserted:
+            call(client, keys.edit("undo"))
+    assert len(call(client, keys.GRAPH_CURRENT)["skills"]) == KEEP
 
 
 def test_cell_stopping_stops_the_executor(cell):

@@ -12,6 +12,7 @@ anything moves.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -295,7 +296,8 @@ def _pushes(wrench: np.ndarray) -> bool:
     return float(np.linalg.norm(wrench[:3])) > EASE_N
 
 
-def plan_graph(skills: list[tuple[int, str, SkillPlan]], start_pose: np.ndarray, limits: Limits) -> list[SkillPlan]:
+def plan_graph(skills: list[tuple[int, str, SkillPlan | Callable[[np.ndarray], SkillPlan]]], start_pose: np.ndarray,
+               limits: Limits) -> list[SkillPlan]:
     """Chain skill plans `(graph index, label, plan)` from the robot's pose, with transitions between them,
     and check the whole stream (workspace, speeds): a plan that would leave the limits is refused here,
     before the robot moves, with a `SafetyError` naming the skill.
@@ -303,8 +305,13 @@ def plan_graph(skills: list[tuple[int, str, SkillPlan]], start_pose: np.ndarray,
     The contact force is continuous: a contact that goes on from one skill into the next is pushed through
     their transition; a contact skill that starts or ends pushing (its span cut while the person still
     pushed) eases its push in or out at its first or last pose (`_eased`), as a person's hand does. Every
-    plan's targets lead the tool by its impedance lag (`lead_targets`)."""
-    plans = [p for _, _, p in skills]
+    plan's targets lead the tool by its impedance lag (`lead_targets`). A plan may be given as a function of
+    the pose the robot will have reached when it starts (a skill run from its parameters)."""
+    plans: list[SkillPlan] = []
+    here = np.asarray(start_pose, float)
+    for _, _, p in skills:  # a skill run from its parameters is planned from where the robot will be then
+        plans.append(p if isinstance(p, SkillPlan) else p(here))
+        here = plans[-1].pose[-1]
     for k, plan in enumerate(plans):
         if plan.wrench is None:
             continue

@@ -29,6 +29,7 @@ import numpy as np
 
 from services.executor.execution import Execution, RobotState, hold_command
 from services.executor.learning import LearnedSkill, LearningError, learn_parts
+from services.executor.parametric import ParametricSkill, with_parameters
 from services.executor.plan import plan_graph, plan_skill
 from services.executor.safety import Limits, RobotPresence, SafetyError
 from shared import keys
@@ -43,6 +44,8 @@ QUERY_TIMEOUT_S = 5.0
 #: how long `executor/run` looks for its operator's token when its own watch has not seen it yet (s): the client
 #: declares the token just before the query, whose route to this executor may be faster
 OPERATOR_LOOKUP_S = 1.0
+#: learned skills kept (an undo brings an edited-away skill back: it is not learned again)
+MAX_LEARNED = 200
 #: how long closing waits for the learning ahead to stop (s; it stops between skills)
 AHEAD_JOIN_S = 3.0
 #: the most warnings one status message carries (the schema's bound)
@@ -66,8 +69,9 @@ def _skill_key(skill: dict[str, Any]) -> tuple[Any, ...]:
     return skill["id"], skill["label"], skill["t_start"], skill["t_end"]
 
 
-#: what a learning job gives the command loop: per skill its graph index, cache key and learned parts, in order
-LearnedGraph = list[tuple[int, tuple[Any, ...], list[LearnedSkill]]]
+#: what a learning job gives the command loop: per skill its graph index, its Skill map (graph/current) and its
+#: learned parts in order (none: it runs from its parameters)
+LearnedGraph = list[tuple[int, dict[str, Any], list[LearnedSkill]]]
 
 
 class ExecutorService(Service):
@@ -91,6 +95,7 @@ class ExecutorService(Service):
         self.warnings: list[str] = []  # of the current run
         self._operators: set[str] = set()  # ids of the operator tokens alive
         self._learned: dict[tuple[Any, ...], list[LearnedSkill]] = {}  # a skill's parts, in order
+        self._graph_keys: set[tuple[Any, ...]] = set()  # the skills of the newest graph/current
         self._learned_lock = threading.Lock()  # the command loop, the run's learning and the learning ahead
         self._results: queue.Queue[tuple[int, LearnedGraph | str]] = queue.Queue()
         self._job = 0  # number of the current learning job (a stopped one's result is ignored)
@@ -122,8 +127,10 @@ class ExecutorService(Service):
         self._status("idle")
 
     def health_details(self) -> dict[str, Any]:
+        with self._learned_lock:
+            learned = len(self._graph_keys & self._learned.keys())  # of the current graph's skills
         return {"state": self.state, "skill_index": self.skill_index, "label": self.label, "rev": self.rev,
-                "learned_skills": len(self._learned), "reduced": self.limits.reduced,
+                "learned_skills": learned, "reduced": self.limits.reduced,
                 "stalls": self.execution.stalls if self.execution is not None else 0,
                 "operator": self.operator, "operators": len(self._operators), "warnings": len(self.warnings),
                 "robot_silence_max_s": round(self.presence.longest_silence_s, 3)}
@@ -181,8 +188,9 @@ class ExecutorService(Service):
         if self._active and self.rev is not None and msg["rev"] != self.rev:
             self._fail(f"the task graph changed while {self.state} (rev {self.rev} -> {msg['rev']}); stopped")
         wanted = {_skill_key(x) for x in msg.get("skills", [])}
-        with self._learned_lock:  # skills edited away are forgotten
-            for key in [k for k in self._learned if k not in wanted]:
+        self._graph_keys = wanted
+        with self._learned_lock:  # skills edited away are forgotten, the oldest first, beyond MAX_LEARNED
+            for key in [k for k in self._learned if k not in wanted][:max(0, len(self._learned) - MAX_LEARNED)]:
                 del self._learned[key]
         try:
             self._ahead.get_nowait()  # an older graph not learned yet: this one replaces it
@@ -289,10 +297,13 @@ class ExecutorService(Service):
             return parts
         reply = call(self.session, keys.skill(s["index"]), {"rev": rev}, timeout=QUERY_TIMEOUT_S)
         if not reply.get("has_data"):
+            if s.get("params"):
+                return []  # it runs from its parameters (`_start`)
             raise LearningError(
                 f"{skill_ref(s['index'], s['label'])} has no samples to learn from: it was inserted by an "
                 "edit, or the graph store got none of its demonstration's samples (its log says "
-                "why); teach it again, or remove it")
+                "why); give it parameters to run from (`intap graph params`; e.g. `intap graph set "
+                f"{skill_number(s['index'])} target X,Y,Z`), teach it again, or remove it")
         try:
             parts = learn_parts(s["label"], samples_from_reply(reply))
         except LearningError as e:
@@ -306,7 +317,7 @@ class ExecutorService(Service):
         out: LearnedGraph = []
         try:
             for s in skills:
-                out.append((s["index"], _skill_key(s), self._learned_parts(s, rev, "run")))
+                out.append((s["index"], s, self._learned_parts(s, rev, "run")))
                 if job != self._job:
                     return
             self._results.put((job, out))
@@ -345,11 +356,32 @@ class ExecutorService(Service):
                     self.log.exception("learning ahead failed")
                     break
 
+    def _skill_plans(self, index: int, skill: dict[str, Any], parts: list[LearnedSkill]) -> list[tuple[Any, ...]]:
+        """The plans of one skill for `plan_graph`: its learned parts with the parameters set by hand, or (no
+        samples) a plan from its parameters made from where the robot will be."""
+        params = skill.get("params") or {}
+        if not parts:
+            made = ParametricSkill(index, skill["label"], params)
+            return [(index, skill["label"], lambda here: made.plan(here, self.limits))]
+        scale = None
+        if "duration" in params:
+            scale = float(params["duration"]) / max(sum(p.duration for p in parts), 1e-9)
+        out = []
+        for k, part in enumerate(parts):
+            plan = plan_skill(index, part, self.limits)
+            if params:
+                plan = with_parameters(plan, params, last=k == len(parts) - 1, time_scale=scale)
+            out.append((index, part.label, plan))
+        return out
+
     def _start(self, learned: LearnedGraph) -> None:
         obs = self.robot.observation()
         try:
-            plans = plan_graph([(i, p.label, plan_skill(i, p, self.limits)) for i, _, parts in learned
-                                for p in parts], obs.pose, self.limits)
+            plans = plan_graph([p for i, skill, parts in learned for p in self._skill_plans(i, skill, parts)],
+                               obs.pose, self.limits)
+        except LearningError as e:
+            self._status("error", message=f"learning failed: {e}")
+            return
         except SafetyError as e:
             self._status("error", message=f"refused: {e}")
             return
