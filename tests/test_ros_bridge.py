@@ -13,8 +13,10 @@ import os
 import signal
 import struct
 import subprocess
+import threading
 import time
 from collections.abc import Callable, Iterator
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -38,10 +40,16 @@ WRENCH_HASH = "RIHS01_8dc3deaf06b2ab281f9f9a742a8961c328ca7cec16e3fd6586d3a5c83f
 POSE_HASH = "RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8"
 JOINT_STATE_HASH = "RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e"
 STRING_HASH = "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
+#: std_msgs/Bool and sensor_msgs/Joy: rosbags' RIHS01 (the Bool's equals the hash in published rmw_zenoh keys of
+#: Jazzy systems)
+BOOL_HASH = "RIHS01_feb91e995ff9ebd09c0cb3d2aed18b11077585839fb5db80193b62d74528f6c9"
+JOY_HASH = "RIHS01_0d356c79cad3401e35ffeb75a96a96e08be3ef896b8b83841d73e890989372c5"
 #: the default topics' keys, as rmw_zenoh spells them (domain 0)
 FT_KEY = f"0/force_torque_sensor_broadcaster/wrench/geometry_msgs::msg::dds_::WrenchStamped_/{WRENCH_HASH}"
 POSE_KEY = f"0/franka_robot_state_broadcaster/current_pose/geometry_msgs::msg::dds_::PoseStamped_/{POSE_HASH}"
 CMD_POSE_KEY = f"0/cartesian_compliance_controller/target_frame/geometry_msgs::msg::dds_::PoseStamped_/{POSE_HASH}"
+TEACH_KEY = f"0/intap/teaching/std_msgs::msg::dds_::Bool_/{BOOL_HASH}"
+JOY_KEY = f"0/pedal/joy/sensor_msgs::msg::dds_::Joy_/{JOY_HASH}"
 CMD_WRENCH_KEY = (f"0/cartesian_compliance_controller/target_wrench/geometry_msgs::msg::dds_::WrenchStamped_/"
                   f"{WRENCH_HASH}")
 #: skill boundaries through ROS against those from InTAP's own keys (s): the same samples, only their arrival
@@ -79,13 +87,25 @@ def pose_cdr(msg: dict[str, Any]) -> bytes:
                                   "geometry_msgs/msg/PoseStamped"))
 
 
+def bool_cdr(on: bool) -> bytes:
+    return bytes(TS.serialize_cdr(TS.types["std_msgs/msg/Bool"](data=on), "std_msgs/msg/Bool"))
+
+
+def joy_cdr(t: float, buttons: list[int]) -> bytes:
+    import numpy as np
+    return bytes(TS.serialize_cdr(TS.types["sensor_msgs/msg/Joy"](
+        header=header(t, "joy"), axes=np.array([], dtype=np.float32), buttons=np.array(buttons, dtype=np.int32)),
+        "sensor_msgs/msg/Joy"))
+
+
 def attachment(seq: int, gid: bytes) -> bytes:
     """rmw_zenoh's attachment, byte by byte as its design document lists it."""
     return struct.pack("<qqB", seq, time.time_ns(), len(gid)) + gid
 
 
 class RosRobot:
-    """A ROS 2 robot driver on rmw_zenoh: a node `franka` publishing the wrench and the pose."""
+    """A ROS 2 robot driver on rmw_zenoh: a node `franka` publishing the wrench, the pose and the teach button
+    (`/intap/teaching`, std_msgs/Bool)."""
 
     def __init__(self, session: zenoh.Session, domain: int = 0) -> None:
         zid = str(session.info.zid())
@@ -96,17 +116,25 @@ class RosRobot:
             for i, (topic, dds, h) in enumerate((
                 ("/force_torque_sensor_broadcaster/wrench", "geometry_msgs::msg::dds_::WrenchStamped_", WRENCH_HASH),
                 ("/franka_robot_state_broadcaster/current_pose", "geometry_msgs::msg::dds_::PoseStamped_",
-                 POSE_HASH)), start=1)]
+                 POSE_HASH),
+                ("/intap/teaching", "std_msgs::msg::dds_::Bool_", BOOL_HASH)), start=1)]
         block = zenoh.CongestionControl.BLOCK
         self.pubs = {keys.ROBOT_FT: session.declare_publisher(FT_KEY, congestion_control=block),
-                     keys.ROBOT_POSE: session.declare_publisher(POSE_KEY, congestion_control=block)}
-        self.gids = {keys.ROBOT_FT: bytes(range(16)), keys.ROBOT_POSE: bytes(range(16, 32))}
+                     keys.ROBOT_POSE: session.declare_publisher(POSE_KEY, congestion_control=block),
+                     "teaching": session.declare_publisher(TEACH_KEY, congestion_control=block)}
+        self.gids = {keys.ROBOT_FT: bytes(range(16)), keys.ROBOT_POSE: bytes(range(16, 32)),
+                     "teaching": bytes(range(32, 48))}
         self.seq = {k: 0 for k in self.pubs}
 
     def put(self, key: str, msg: dict[str, Any]) -> None:
         self.seq[key] += 1
         payload = wrench_cdr(msg) if key == keys.ROBOT_FT else pose_cdr(msg)
         self.pubs[key].put(payload, attachment=attachment(self.seq[key], self.gids[key]))
+
+    def teaching(self, on: bool) -> None:
+        """The teach button: true while the person teaches."""
+        self.seq["teaching"] += 1
+        self.pubs["teaching"].put(bool_cdr(on), attachment=attachment(self.seq["teaching"], self.gids["teaching"]))
 
     def close(self) -> None:
         for t in self.tokens:
@@ -243,21 +271,54 @@ def test_cmd_goes_out_as_a_pose_target_and_a_wrench_feed_forward() -> None:
 def test_config_from_yaml_and_its_errors(tmp_path: Path) -> None:
     f = tmp_path / "ur.yaml"
     f.write_text("robot: ur5e\ndomain_id: 7\nft_topic: /ur/wrench\npose_topic: null\ntf_base: base\n"
-                 "tf_tool: tool0\ngripper_topic: none\ngripper_joints: [a, b]\nsilence_s: 1\n")
+                 "tf_tool: tool0\ngripper_topic: none\ngripper_joints: [a, b]\nsilence_s: 1\nteach_topic: null\n"
+                 "teach_joy_topic: pedal\nteach_joy_button: 3\nros_namespace: /ur\n")
     c = core.make_config(core.load_map(f))
-    assert (c.robot, c.domain_id, c.uses_tf, c.gripper_topic, c.gripper_joints, c.silence_s) == \
-        ("ur5e", 7, True, None, ("a", "b"), 1.0)
-    assert c.topics() == {"ft": "/ur/wrench", "cmd_pose": "/cartesian_compliance_controller/target_frame",
+    assert (c.robot, c.domain_id, c.uses_tf, c.gripper_topic, c.gripper_joints, c.silence_s, c.teach_joy_button) == \
+        ("ur5e", 7, True, None, ("a", "b"), 1.0, 3)
+    assert c.topics() == {"ft": "/ur/wrench", "teach_joy": "/ur/pedal",
+                          "cmd_pose": "/cartesian_compliance_controller/target_frame",
                           "cmd_wrench": "/cartesian_compliance_controller/target_wrench"}
     for values, match in (({"ft_topik": "/x"}, "unknown field.*ft_topik.*accepted"),
                           ({"domain_id": "7"}, "domain_id expects int"), ({"domain_id": 300}, "0..232"),
                           ({"distro": "noetic"}, "noetic"), ({"tf_base": "base"}, "both tf_base and tf_tool"),
-                          ({"ft_topic": "a//b"}, "topic name"), ({"silence_s": 0}, "positive")):
+                          ({"ft_topic": "a//b"}, "topic name"), ({"silence_s": 0}, "positive"),
+                          ({"teach_joy_button": -1}, "index into Joy.buttons")):
         with pytest.raises(ValueError, match=match):
             core.make_config(values)
     f.write_text("- just\n- a list\n")
     with pytest.raises(ValueError, match="expected a mapping"):
         core.load_map(f)
+
+
+def test_teach_switch_starts_and_stops_on_edges_presses_and_silence() -> None:
+    sw = core.TeachSwitch("franka", every_s=1.0)
+    noon = datetime(2025, 3, 4, 12, 0, 5, tzinfo=UTC)
+    with pytest.raises(core.TeachRefused, match="no robot time") as e:
+        sw.level(True, None, noon)  # the button before the robot streams
+    assert e.value.reason == "no_robot" and not sw.recording
+    assert sw.level(True, 10.0, noon) is None  # that edge is spent: still true is no new edge
+    assert sw.level(False, 10.1, noon) is None  # falling while not recording: nothing
+    start = sw.level(True, 10.2, noon)
+    assert start == {"t": 10.2, "recording": True, "demo_id": "franka-20250304T120005Z", "t_start": 10.2}
+    assert sw.level(True, 10.3, noon) is None  # repeated at a rate: nothing
+    assert sw.due(10.9) is None and sw.due(11.2) == {**start, "t": 11.2}  # once a second of robot time
+    assert sw.due(11.5) is None
+    assert sw.toggle(11.6, noon) == {"t": 11.6, "recording": False, "demo_id": "franka-20250304T120005Z"}
+    assert sw.level(False, 11.7, noon) is None  # the pedal ended it: the Bool's fall changes nothing
+    again = sw.toggle(12.0, noon)  # a pedal press in the same second: a demonstration of its own
+    assert again["demo_id"] == "franka-20250304T120005Z-2" and again["t_start"] == 12.0
+    assert sw.button(True, 12.5, noon) == {"t": 12.5, "recording": False, "demo_id": again["demo_id"]}
+    assert sw.button(True, 12.6, noon) is None  # held down: one press
+    assert sw.button(False, 12.7, noon) is None
+    later = datetime(2025, 3, 4, 12, 0, 9, tzinfo=UTC)
+    assert sw.button(True, 13.0, later)["demo_id"] == "franka-20250304T120009Z"
+    assert sw.stop(13.4) == {"t": 13.4, "recording": False, "demo_id": "franka-20250304T120009Z"}  # silence
+    assert sw.stop(13.5) is None and sw.due(20.0) is None
+    joy = TS.deserialize_cdr(joy_cdr(1.0, [0, 1]), "sensor_msgs/msg/Joy")
+    assert core.joy_pressed(joy, 1) and not core.joy_pressed(joy, 0)
+    with pytest.raises(core.BadSample, match="no button 2"):
+        core.joy_pressed(joy, 2)
 
 
 # ---- the bridge live: presence, bad samples, commands ------------------------------------------------------------
@@ -322,13 +383,15 @@ def test_bridge_presence_bad_samples_and_commands(zsettings: SessionSettings) ->
     assert c["published.robot/ft"] == 23 and c["cmd.not_bridged.stiffness"] == 1
     assert health["ros_lost"] == 1 and health["ros_publishers"] == 1 and health["robot_alive"]
     assert robot_health["name"] == "franka" and robot_health["bridged_by"] == "ros-bridge"
-    # the bridge as a ROS 2 node: its node, three subscriptions and two publishers, as rmw_zenoh announces them
+    # the bridge as a ROS 2 node: its node, four subscriptions (wrench, pose, gripper, teach button) and two
+    # publishers, as rmw_zenoh announces them
     mine = [t for t in tokens if t.endswith("/intap_bridge") or "/intap_bridge/" in t]
-    assert len(mine) == 6 and any(t.endswith("/0/0/NN/%/%/intap_bridge") for t in mine)
+    assert len(mine) == 7 and any(t.endswith("/0/0/NN/%/%/intap_bridge") for t in mine)
     assert any(f"/MP/%/%/intap_bridge/%cartesian_compliance_controller%target_frame/geometry_msgs::msg::dds_::"
                f"PoseStamped_/{POSE_HASH}/" in t for t in mine)
     assert any(f"/MS/%/%/intap_bridge/%force_torque_sensor_broadcaster%wrench/geometry_msgs::msg::dds_::"
                f"WrenchStamped_/{WRENCH_HASH}/" in t for t in mine)
+    assert any(f"/MS/%/%/intap_bridge/%intap%teaching/std_msgs::msg::dds_::Bool_/{BOOL_HASH}/" in t for t in mine)
     by_key = {k: (p, a) for k, p, a in got}
     pose = TS.deserialize_cdr(by_key[CMD_POSE_KEY][0], "geometry_msgs/msg/PoseStamped")
     assert (pose.header.stamp.sec, pose.header.stamp.nanosec, pose.header.frame_id) == (11, 200_000_000, "fr3_link0")
@@ -338,6 +401,108 @@ def test_bridge_presence_bad_samples_and_commands(zsettings: SessionSettings) ->
     for _, a in by_key.values():
         seq, stamp, n = struct.unpack_from("<qqB", a)
         assert (seq, n, len(a)) == (1, 16, 33) and abs(stamp - time.time_ns()) < 60e9
+
+
+class Streaming:
+    """The robot's wrench at 100 Hz of robot time (from t=100 s) in a thread, while `on`; `sent` its times."""
+
+    def __init__(self, robot: RosRobot) -> None:
+        self.robot = robot
+        self.sent: list[float] = []
+        self.on = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        t = 100.0
+        while not self._stop.wait(0.01):
+            if self.on.is_set():
+                t = round(t + 0.01, 6)
+                self.robot.put(keys.ROBOT_FT, {"t": t, "f": [0.0, 0.0, 1.0], "tau": [0.0] * 3})
+                self.sent.append(t)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+
+def test_teaching_from_the_ros_button_the_pedal_and_silence(zsettings: SessionSettings) -> None:
+    """A std_msgs/Bool and a Joy button on the ROS side, and InTAP's teach/pedal, start and stop demonstrations
+    (teach/state at the robot time of the newest sample); silence of the robot ends one."""
+    ros_settings = SessionSettings(mode="client", connect=zsettings.connect, namespace="")
+    config = core.make_config({"robot": "franka", "teach_joy_topic": "/pedal/joy", "teach_joy_button": 2})
+    bridge = RosBridgeService(zsettings, config)
+    states: list[dict[str, Any]] = []
+    with serving(bridge), open_session(ros_settings) as ros, open_session(zsettings) as cell:
+        sub = cell.declare_subscriber(keys.TEACH_STATE, lambda s: states.append(
+            schema.decode(keys.TEACH_STATE, s.payload.to_bytes())))
+        robot = RosRobot(ros)
+        stream = Streaming(robot)
+        time.sleep(0.3)
+
+        def changes() -> list[dict[str, Any]]:  # the starts and stops, without the repeated states
+            out: list[dict[str, Any]] = []
+            for m in states:
+                if not out or (m["recording"], m["demo_id"]) != (out[-1]["recording"], out[-1]["demo_id"]):
+                    out.append(m)
+            return out
+
+        def pedal(which: str = "teach") -> None:
+            cell.put(keys.TEACH_PEDAL, schema.encode(keys.TEACH_PEDAL, {"t": time.time(), "pedal": which}))
+
+        robot.teaching(True)  # the robot does not stream yet: refused
+        wait(lambda: bridge.counters["teach.refused.no_robot"] == 1, 5, "the refusal")
+        stream.on.set()
+        wait(lambda: "franka" in alive_services(cell), 5, "the robot to stream")
+        robot.teaching(False)
+        robot.teaching(True)  # a rising edge: teaching starts
+        first = wait(lambda: changes()[:1], 5, "teach/state recording")[0]
+        robot.teaching(True)  # a Bool repeated: nothing new
+        time.sleep(1.3)  # over a second of robot time: the state is repeated, with its start
+        robot.teaching(False)
+        wait(lambda: len(changes()) == 2, 5, "teach/state stopped")
+        repeated = [m for m in states if m["recording"] and m["t"] > first["t"]]
+        pedal()
+        wait(lambda: len(changes()) == 3, 5, "the pedal to start teaching")
+        pedal("gripper")  # not bridged
+        pedal()
+        wait(lambda: len(changes()) == 4, 5, "the pedal to stop teaching")
+        joy = ros.declare_publisher(JOY_KEY)
+        for buttons in ([0, 0, 1], [0, 0, 1], [0, 0, 0], [0, 0, 1], [1]):  # press, held, release, press, bad
+            joy.put(joy_cdr(stream.sent[-1], buttons))
+            time.sleep(0.1)
+        wait(lambda: len(changes()) == 6, 5, "the Joy button to start and stop teaching")
+        pedal()
+        wait(lambda: len(changes()) == 7, 5, "the pedal to start teaching")
+        stream.on.clear()  # the robot goes silent mid-demonstration
+        wait(lambda: len(changes()) == 8, 5, "silence to end the demonstration")
+        last_sent = stream.sent[-1]
+        wait(lambda: "franka" not in alive_services(cell), 5, "the robot's token to go")
+        pedal()  # while the robot is silent: refused
+        wait(lambda: bridge.counters["teach.refused.no_robot"] == 2, 5, "the second refusal")
+        health = call(cell, keys.service_health(bridge.name))
+        stream.close()
+        joy.undeclare()
+        robot.close()
+        sub.undeclare()
+    seen = changes()
+    assert [m["recording"] for m in seen] == [True, False] * 4
+    assert all(m["demo_id"].startswith("franka-20") and m["demo_id"].endswith(("Z", "Z-2", "Z-3", "Z-4"))
+               for m in seen)
+    assert len({m["demo_id"] for m in seen}) == 4  # each start a demonstration of its own
+    for start, stop in zip(seen[::2], seen[1::2], strict=True):
+        assert start["demo_id"] == stop["demo_id"] and start["t_start"] == start["t"] <= stop["t"]
+        assert start["t"] in stream.sent and stop["t"] in stream.sent  # robot times, of samples sent
+    assert seen[-1]["t"] == last_sent  # silence ends the demonstration at its last sample
+    assert repeated and all(m["t_start"] == first["t"] and m["demo_id"] == first["demo_id"] for m in repeated)
+    c = health["counters"]
+    assert (c["teach.started.ros.teach"], c["teach.stopped.ros.teach"]) == (1, 1)
+    assert (c["teach.started.pedal"], c["teach.stopped.pedal"]) == (2, 1)
+    assert (c["teach.started.ros.teach_joy"], c["teach.stopped.ros.teach_joy"]) == (1, 1)
+    assert c["teach.stopped.silence"] == 1 and c["pedal.not_bridged.gripper"] == 1
+    assert c["rejected.ros.teach_joy.button"] == 1 and c["teach.refused.no_robot"] == 2
+    assert health["teach"] == {"recording": False, "demo_id": seen[-1]["demo_id"], "t_start": seen[-2]["t"]}
 
 
 # ---- the done criterion: the same task graph through ROS as from InTAP's own keys -----------------------------
@@ -387,8 +552,9 @@ def procs(router: str, tmp_path: Path) -> Iterator[Procs]:
 def test_task_graph_through_ros_equals_the_one_from_intap_keys(router: str, procs: Procs, demonstration,
                                                                record_property) -> None:
     """One simulated stamping demonstration, published at once on a cell's own keys and, for a second cell, the
-    wrench and pose as CDR on rmw_zenoh's keys through `intap ros-bridge` (the gripper, tool and teach state
-    on InTAP's keys: the sim's gripper status comes from contact, which a JointState does not carry)."""
+    wrench and pose as CDR on rmw_zenoh's keys through `intap ros-bridge`, and the teaching as the robot's
+    std_msgs/Bool, which the bridge turns into teach/state (the gripper and the tool on InTAP's keys: the sim's
+    gripper status comes from contact, which a JointState does not carry)."""
     messages, meta = demonstration
     direct, bridged = "intap/ros-direct", "intap/ros-bridged"
     for ns in (direct, bridged):
@@ -410,18 +576,33 @@ def test_task_graph_through_ros_equals_the_one_from_intap_keys(router: str, proc
         ended = [(k, m) for k, m in messages if k == keys.TEACH_STATE and not m["recording"]]
         wall0, t0 = time.monotonic(), messages[0][1]["t"]
         seen_robot = False
+        teaching = "off"  # the ROS button: off, pressed (at the robot's next sample: a start needs robot time), on
+        streamed = False
         for n, (key, msg) in enumerate(messages):
-            if key == keys.SIM_TRUTH or (key, msg) in ended:
+            if key == keys.SIM_TRUTH:
                 continue
             ahead = (msg["t"] - t0) / SPEED - (time.monotonic() - wall0)
             if ahead > 0.002:
                 time.sleep(ahead)
-            payload = schema.encode(key, msg)
-            pubs[(direct, key)].put(payload)
-            if key in (keys.ROBOT_FT, keys.ROBOT_POSE):
+            if key == keys.TEACH_STATE:  # for the bridged cell, the button's edges; the bridge repeats the state
+                if msg["recording"] and teaching == "off":
+                    teaching = "pressed"
+                    if streamed:
+                        robot.teaching(True)
+                        teaching = "on"
+                elif not msg["recording"] and teaching == "on":
+                    robot.teaching(False)
+                    teaching = "off"
+            elif key in (keys.ROBOT_FT, keys.ROBOT_POSE):
                 robot.put(key, msg)
-            else:
-                pubs[(bridged, key)].put(payload)
+                streamed = True
+                if teaching == "pressed":
+                    robot.teaching(True)
+                    teaching = "on"
+            elif key != keys.TEACH_PEDAL:  # a pedal would toggle the bridge's teaching
+                pubs[(bridged, key)].put(schema.encode(key, msg))
+            if (key, msg) not in ended:
+                pubs[(direct, key)].put(schema.encode(key, msg))
             if n == len(messages) // 2:  # mid-demonstration: the ROS robot is an InTAP robot
                 seen_robot = "franka" in alive_services_in(s, bridged)
         sent = robot.seq[keys.ROBOT_FT]
@@ -435,8 +616,7 @@ def test_task_graph_through_ros_equals_the_one_from_intap_keys(router: str, proc
         wait(passed_on, 60, f"the bridge to pass on all {sent} robot/ft")
         time.sleep(0.3)
         for key, msg in ended:
-            for ns in (direct, bridged):
-                pubs[(ns, key)].put(schema.encode(key, msg))
+            pubs[(direct, key)].put(schema.encode(key, msg))
 
         def stored(ns: str) -> list[dict[str, Any]]:
             try:
@@ -458,10 +638,17 @@ def test_task_graph_through_ros_equals_the_one_from_intap_keys(router: str, proc
           f"bridge counters {health['counters']}")
     assert seen_robot and gone
     assert [k["label"] for k in b] == [k["label"] for k in a], (procs.log("bridge"), a, b)
-    assert shift <= BOUNDARY_TOLERANCE_S
+    assert len({k["demo_id"] for k in b}) == 1 and b[0]["demo_id"].startswith("franka-")  # the bridge's demonstration
+    assert shift <= BOUNDARY_TOLERANCE_S, [(x["label"], x["t_start"], y["t_start"], x["t_end"], y["t_end"])
+                                           for x, y in zip(a, b, strict=True)]
     c = health["counters"]
     assert (c["published.robot/ft"], c["published.robot/pose"]) == (sent, robot.seq[keys.ROBOT_POSE])
-    assert not [k for k in c if k.startswith(("rejected", "errors", "dropped", "ros.no_attachment"))], c
+    losses = ("rejected", "errors", "dropped", "ros.no_attachment", "teach.refused")
+    assert not [k for k in c if k.startswith(losses)], c
+    starts = [m for k, m in messages if k == keys.TEACH_STATE and m["recording"]]
+    assert len(ended) == 1 and (c["teach.started.ros.teach"], c["teach.stopped.ros.teach"]) == (1, 1)
+    # the bridge repeats the state once a second of robot time, as the simulator does
+    assert c["teach.repeated"] >= int(ended[-1][1]["t"] - starts[0]["t"]) - 1
     assert health["ros_lost"] == 0
     assert len(a) >= 5, a  # a stamping demonstration: move, pick, ..., place
 

@@ -6,7 +6,8 @@ transform between two named frames) -> `robot/pose {t, p, q: [w, x, y, z]}`; a g
 `sensor_msgs/JointState` -> `robot/gripper {t, width 0..1, status}`. `t` is the header stamp: the robot's
 clock is ROS time. InTAP -> ROS: `robot/cmd {t, p, q, wrench?}` -> a `PoseStamped` target and a
 `WrenchStamped` feed-forward (the topics of a Cartesian impedance controller such as cartesian_controllers'
-`cartesian_compliance_controller`).
+`cartesian_compliance_controller`). Teaching: a `std_msgs/Bool` (true while teaching) or a `sensor_msgs/Joy`
+button (a press toggles), and InTAP's own `teach/pedal`, -> `teach/state` (`TeachSwitch`).
 
 Knows nothing of Zenoh; `rmw.py` holds rmw_zenoh's key and token conventions.
 """
@@ -17,6 +18,7 @@ import math
 import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields, replace
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +32,8 @@ WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 JOINT_STATE = "sensor_msgs/msg/JointState"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+BOOL = "std_msgs/msg/Bool"
+JOY = "sensor_msgs/msg/Joy"
 #: ROS 2 distributions and their type stores; Humble's rmw_zenoh writes no type hashes
 DISTROS = {"humble": Stores.ROS2_HUMBLE, "jazzy": Stores.ROS2_JAZZY, "kilted": Stores.ROS2_KILTED}
 NO_HASH_DISTROS = ("humble",)
@@ -70,6 +74,12 @@ class BridgeConfig:
     cmd_pose_topic: str | None = "/cartesian_compliance_controller/target_frame"
     cmd_wrench_topic: str | None = "/cartesian_compliance_controller/target_wrench"
     frame_id: str = "fr3_link0"  # the base frame named in the headers of the commands
+    #: std_msgs/Bool of the teach button or pedal: true while the person teaches (a rising edge starts a
+    #: demonstration, a falling edge ends it)
+    teach_topic: str | None = "/intap/teaching"
+    #: or sensor_msgs/Joy (a foot pedal or joystick): each press of button teach_joy_button toggles teaching
+    teach_joy_topic: str | None = None
+    teach_joy_button: int = 0  # the index into Joy.buttons, from 0 as ROS counts them
 
     def __post_init__(self) -> None:
         if not 0 <= self.domain_id <= 232:
@@ -82,15 +92,19 @@ class BridgeConfig:
             raise ValueError(f"gripper_max_width must be positive (m), got {self.gripper_max_width}")
         if (self.tf_base is None) != (self.tf_tool is None):
             raise ValueError("the pose from TF needs both tf_base and tf_tool")
+        if self.teach_joy_button < 0:
+            raise ValueError(f"teach_joy_button is an index into Joy.buttons (0, 1, ...), got {self.teach_joy_button}")
         if not self.node or "/" in self.node or not self.robot or "/" in self.robot or "*" in self.robot:
             raise ValueError(f"node and robot are single names without / or *: {self.node!r}, {self.robot!r}")
         for name in self.topics().values():
             rmw.qualified_name(name, self.ros_namespace)  # a clear error for a bad topic name
 
     def topics(self) -> dict[str, str]:
-        """The bridged topics by role (ft, pose, gripper, cmd_pose, cmd_wrench), fully qualified."""
+        """The bridged topics by role (ft, pose, gripper, teach, teach_joy, cmd_pose, cmd_wrench), fully
+        qualified."""
         roles = {"ft": self.ft_topic, "pose": None if self.uses_tf else self.pose_topic,
-                 "gripper": self.gripper_topic, "cmd_pose": self.cmd_pose_topic, "cmd_wrench": self.cmd_wrench_topic}
+                 "gripper": self.gripper_topic, "teach": self.teach_topic, "teach_joy": self.teach_joy_topic,
+                 "cmd_pose": self.cmd_pose_topic, "cmd_wrench": self.cmd_wrench_topic}
         return {role: rmw.qualified_name(t, self.ros_namespace) for role, t in roles.items() if t}
 
     @property
@@ -363,6 +377,103 @@ class SequenceCheck:
     @property
     def publishers(self) -> int:
         return len(self._last)
+
+
+# ---- teaching ---------------------------------------------------------------------------------------------
+#: teach/state is repeated this often (robot time) while recording, as the simulator does: a service that
+#: (re)starts mid-demonstration learns of it, and of its start (`t_start`)
+STATE_EVERY_S = 1.0
+
+
+class TeachRefused(ValueError):
+    """A start of teaching the bridge cannot honour; `reason` names its counter (`teach.refused.<reason>`)."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+def joy_pressed(msg: Any, button: int) -> bool:
+    """Whether button `button` of a sensor_msgs/Joy is down; BadSample when the Joy has no such button."""
+    if button >= len(msg.buttons):
+        raise BadSample("button", f"a Joy with {len(msg.buttons)} buttons has no button {button} (counted from "
+                        "0): set teach_joy_button to the pedal's button")
+    return bool(msg.buttons[button])
+
+
+class TeachSwitch:
+    """`teach/state` of a ROS robot: a demonstration spans from a start to a stop, each at the robot time of the
+    newest robot sample (`t`): a Bool has no header, a Joy's stamp is the joystick computer's clock, InTAP's
+    `teach/pedal` carries wall time.
+
+    A Bool acts by its edges only (a Bool repeated at a rate changes nothing, so a pedal press in between is not
+    undone by the next sample); presses (a Joy button going down, `teach/pedal`) toggle; `stop` also ends a
+    demonstration when the robot goes silent. Each start is a new demonstration `<robot>-<UTC time>`. Each method
+    returns the `teach/state` to publish, or None when nothing changes."""
+
+    def __init__(self, robot: str, every_s: float = STATE_EVERY_S) -> None:
+        self.robot = robot
+        self.every_s = every_s
+        self.recording = False
+        self.demo_id = ""
+        self.t_start: float | None = None
+        self._level = False  # the Bool's last value
+        self._button = False  # the Joy button's last state
+        self._next = math.inf  # robot time of the next periodic teach/state: on a grid from the start
+        self._last_base = ""  # the last demo_id's time part, and how many demonstrations began in that second
+        self._same = 0
+
+    def level(self, on: bool, t: float | None, now: datetime) -> dict[str, Any] | None:
+        """The Bool said `on`. TeachRefused for a start without robot time (the edge is spent all the same: the
+        next start needs the next rising edge)."""
+        changed, self._level = on != self._level, on
+        if not changed:
+            return None
+        return self.start(t, now) if on else self.stop(t)
+
+    def button(self, pressed: bool, t: float | None, now: datetime) -> dict[str, Any] | None:
+        """A Joy button's state: going down toggles."""
+        down, self._button = pressed and not self._button, pressed
+        return self.toggle(t, now) if down else None
+
+    def toggle(self, t: float | None, now: datetime) -> dict[str, Any] | None:
+        """A press (`teach/pedal`, a Joy button)."""
+        return self.stop(t) if self.recording else self.start(t, now)
+
+    def start(self, t: float | None, now: datetime) -> dict[str, Any] | None:
+        if self.recording:
+            return None
+        if t is None:
+            raise TeachRefused("no_robot", f"teaching not started: no sample of robot {self.robot}'s streams "
+                               "within silence_s, so there is no robot time to start at (is its driver running, "
+                               "are the topics right? `intap status`); press again once it streams")
+        base = f"{self.robot}-{now.astimezone(UTC):%Y%m%dT%H%M%SZ}"
+        self._same = self._same + 1 if base == self._last_base else 1
+        self._last_base = base
+        self.recording, self.t_start, self._next = True, t, t + self.every_s
+        self.demo_id = base if self._same == 1 else f"{base}-{self._same}"
+        return self._state(t)
+
+    def stop(self, t: float | None) -> dict[str, Any] | None:
+        if not self.recording:
+            return None
+        self.recording = False
+        return self._state(self.t_start if t is None else t)
+
+    def due(self, t: float | None) -> dict[str, Any] | None:
+        """The periodic `teach/state` while recording: once every `every_s` of robot time since the start."""
+        if not self.recording or t is None:
+            return None
+        if t < self._next - self.every_s:  # the robot's clock went back: its grid starts again here
+            self._next = t
+        if t < self._next:
+            return None
+        self._next += self.every_s * (math.floor((t - self._next) / self.every_s) + 1)
+        return self._state(t)
+
+    def _state(self, t: float) -> dict[str, Any]:
+        msg: dict[str, Any] = {"t": t, "recording": self.recording, "demo_id": self.demo_id}
+        return {**msg, "t_start": self.t_start} if self.recording else msg
 
 
 # ---- InTAP -> ROS -----------------------------------------------------------------------------------------

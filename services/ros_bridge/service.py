@@ -9,6 +9,11 @@ namespace, each with the robot time of its header stamp. `robot/cmd` goes out as
 held only while ROS samples arrive: it goes after `--silence-s` (0.5 s) without one and comes back with the
 next, so the executor (`intap executor --robot NAME`) never moves a robot whose driver went quiet. Samples the
 bridge cannot map (bad CDR, no stamp, a foreign type definition) are counted in its health and logged.
+
+Teaching: the robot's teach button (`--teach-topic`, a `std_msgs/Bool`, true while teaching; or a
+`sensor_msgs/Joy` button, `--teach-joy-topic`) and InTAP's own `teach/pedal` (the page, `intap teach`) start
+and stop demonstrations: the bridge publishes `teach/state` at the robot time of the newest robot sample, every
+second while recording, and ends a demonstration when the robot goes silent (`core.TeachSwitch`).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from __future__ import annotations
 import argparse
 import time
 from dataclasses import fields, replace
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +38,8 @@ INPUTS = {"ft": (core.WRENCH_STAMPED, keys.ROBOT_FT), "pose": (core.POSE_STAMPED
           "gripper": (core.JOINT_STATE, keys.ROBOT_GRIPPER)}
 OUTPUTS = {"cmd_pose": core.POSE_STAMPED, "cmd_wrench": core.WRENCH_STAMPED}
 TF_TOPICS = {"tf": "/tf", "tf_static": "/tf_static"}
+#: the teach button or pedal: its ROS type by role
+TEACH_INPUTS = {"teach": core.BOOL, "teach_joy": core.JOY}
 
 
 class RosBridgeService(Service):
@@ -54,6 +62,8 @@ class RosBridgeService(Service):
         self._mappers: dict[str, Any] = {}
         self._tf = core.TfChain(self.config.tf_base, self.config.tf_tool) if self.config.uses_tf else None
         self.keys: dict[str, str] = {}  # role -> its ROS key expression
+        self.teach = core.TeachSwitch(self.config.robot)
+        self._robot_t: float | None = None  # robot time of the newest robot sample passed on
 
     # ---- flags ---------------------------------------------------------------------------------------------
     @classmethod
@@ -95,6 +105,10 @@ class RosBridgeService(Service):
             if role in topics:
                 entity += 1
                 self._ros_input(node, entity, role, topics[role], msgtype, put)
+        for role, msgtype in TEACH_INPUTS.items():
+            if role in topics:
+                entity += 1
+                self._ros_input(node, entity, role, topics[role], msgtype, put)
         if self._tf is not None:
             for role, topic in TF_TOPICS.items():
                 entity += 1
@@ -112,6 +126,7 @@ class RosBridgeService(Service):
                 self._ros_declared.append(pub)
                 self._pubs[role] = (pub, rmw.gid(token))
         self.subscribe(keys.ROBOT_CMD, self._on_cmd)
+        self.subscribe(keys.TEACH_PEDAL, self._on_pedal)
         self.queryable(keys.service_health(c.robot), lambda args, key: self.robot_health())
         self.log.info("ROS 2 domain %d (%s) as node %s: %s", c.domain_id, c.distro, c.node,
                       ", ".join(f"{r} {k}" for r, k in self.keys.items()))
@@ -128,6 +143,12 @@ class RosBridgeService(Service):
             put(("ros", r, (str(s.key_expr), s.payload.to_bytes(),
                             None if s.attachment is None else s.attachment.to_bytes())))
 
+        # on Zenoh's own thread, not one Python thread per subscriber (zenoh-python's default): so the worker
+        # takes the ROS samples in the order they arrive across topics, and a press of the teach button is
+        # stamped with the robot time of the sample that came just before it (with a thread per subscriber,
+        # the button's sample was taken up to 130 ms of robot time late, behind the wrench's)
+        on_sample = zenoh.handlers.Callback(on_sample, indirect=False)
+
         if history:  # TRANSIENT_LOCAL (tf_static): rmw_zenoh keeps it in an advanced publisher's cache
             sub = declare_advanced_subscriber(self._ros, self.keys[role], on_sample,
                                               history=HistoryConfig(detect_late_publishers=True))
@@ -139,6 +160,11 @@ class RosBridgeService(Service):
         self._ros_declared.append(self._ros.liveliness().declare_token(key))
 
     def teardown(self) -> None:
+        ended = self.teach.stop(self._robot_t)
+        if ended is not None:
+            self._teach(ended, "stopped.bridge_stop")
+            self.log.warning("the bridge stops: demonstration %s ended at robot time %.3f s", ended["demo_id"],
+                             ended["t"])
         self._set_robot_alive(False)
         for d in reversed(self._ros_declared):
             try:
@@ -154,6 +180,8 @@ class RosBridgeService(Service):
         return {"robot": c.robot, "robot_alive": self._robot_token is not None,
                 "last_ros_sample_s": round(age, 3) if age < 1e8 else None,
                 "ros": {"domain_id": c.domain_id, "distro": c.distro, "node": c.node, "keys": dict(self.keys)},
+                "teach": {"recording": self.teach.recording, "demo_id": self.teach.demo_id,
+                          "t_start": self.teach.t_start},
                 "ros_publishers": self.seq.publishers, "ros_lost": self.seq.lost, "ros_repeated": self.seq.repeated}
 
     def robot_health(self) -> dict[str, Any]:
@@ -171,7 +199,7 @@ class RosBridgeService(Service):
     def _on_ros(self, role: str, key: str, payload: bytes, attachment: bytes | None) -> None:
         self.counters[f"received.ros.{role}"] += 1
         self._check_attachment(role, attachment)  # whatever the payload: a gap in the sequence is a loss
-        msgtype = core.TF_MESSAGE if role in TF_TOPICS else INPUTS[role][0]
+        msgtype = core.TF_MESSAGE if role in TF_TOPICS else TEACH_INPUTS.get(role) or INPUTS[role][0]
         try:
             type_hash = key.rsplit("/", 1)[-1]
             if not self.codec.accepts_hash(msgtype, type_hash):
@@ -179,6 +207,9 @@ class RosBridgeService(Service):
                                      f"{msgtype} ({self.codec.type_hash(msgtype)}): the robot's message "
                                      "definition differs; set --distro to the robot's ROS 2 distribution")
             msg = self.codec.decode(payload, msgtype)
+            if role in TEACH_INPUTS:
+                self._on_teach_input(role, msg)
+                return
             if role in TF_TOPICS:
                 out = self._tf.offer(msg, static=role == "tf_static")
                 target = keys.ROBOT_POSE
@@ -196,6 +227,8 @@ class RosBridgeService(Service):
             self.publish(target, out, drop=True)
         except schema.SchemaError as e:
             self._rejected(f"rejected.ros.{role}.value", f"rejected a ROS sample on {key}: as {target}: {e}")
+            return
+        self._robot_t = out["t"]
 
     def _check_attachment(self, role: str, attachment: bytes | None) -> None:
         if attachment is None:
@@ -214,6 +247,13 @@ class RosBridgeService(Service):
             self.log.warning("no ROS sample for %.2f s: the robot %s is gone (its token withdrawn) until they "
                              "resume", self.config.silence_s, self.config.robot)
             self._set_robot_alive(False)
+            ended = self.teach.stop(self._robot_t)
+            if ended is not None:
+                self._teach(ended, "stopped.silence")
+                self.log.warning("demonstration %s ended at robot time %.3f s: the robot's ROS streams went silent "
+                                 "mid-demonstration (what it recorded up to there is kept); teach again once they "
+                                 "resume", ended["demo_id"], ended["t"])
+        self._teach(self.teach.due(self._robot_time()), "repeated")
 
     def _set_robot_alive(self, alive: bool) -> None:
         if alive:
@@ -229,6 +269,51 @@ class RosBridgeService(Service):
             except Exception:  # already gone with a closing session
                 pass
             self.counters["robot_token.withdrawn"] += 1
+
+    # ---- teaching ------------------------------------------------------------------------------------------
+    def _robot_time(self) -> float | None:
+        """The robot time to stamp teaching with: the newest robot sample's, while the robot streams."""
+        return self._robot_t if self._robot_token is not None else None
+
+    def _on_teach_input(self, role: str, msg: Any) -> None:
+        now = datetime.now(UTC)
+        try:
+            if role == "teach":
+                state = self.teach.level(bool(msg.data), self._robot_time(), now)
+            else:
+                state = self.teach.button(core.joy_pressed(msg, self.config.teach_joy_button), self._robot_time(),
+                                          now)
+        except core.TeachRefused as e:
+            self._rejected(f"teach.refused.{e.reason}", f"{role} on ROS: {e}")
+            return
+        self._teach_changed(state, f"ros.{role}")
+
+    def _on_pedal(self, msg: dict[str, Any]) -> None:
+        if msg["pedal"] != "teach":
+            self.counters[f"pedal.not_bridged.{msg['pedal']}"] += 1
+            if self.counters[f"pedal.not_bridged.{msg['pedal']}"] == 1:
+                self.log.warning("teach/pedal %r has no ROS counterpart: the robot's own gripper control keeps it",
+                                 msg["pedal"])
+            return
+        try:
+            state = self.teach.toggle(self._robot_time(), datetime.now(UTC))
+        except core.TeachRefused as e:
+            self._rejected(f"teach.refused.{e.reason}", f"teach/pedal: {e}")
+            return
+        self._teach_changed(state, "pedal")
+
+    def _teach_changed(self, state: dict[str, Any] | None, source: str) -> None:
+        if state is not None:
+            what = "started" if state["recording"] else "stopped"
+            self._teach(state, f"{what}.{source}")
+            self.log.info("demonstration %s %s (%s) at robot time %.3f s", state["demo_id"], what, source,
+                          state["t"])
+
+    def _teach(self, state: dict[str, Any] | None, counter: str) -> None:
+        """Publish a `teach/state` (None: nothing changed) and count it as `teach.<counter>`."""
+        if state is not None:
+            self.publish(keys.TEACH_STATE, state)
+            self.counters[f"teach.{counter}"] += 1
 
     # ---- InTAP -> ROS --------------------------------------------------------------------------------------
     def _on_cmd(self, msg: dict[str, Any]) -> None:
