@@ -12,6 +12,7 @@
 #   --passwords   also write users.txt (the router's usrpwd dictionary) and IDENTITY.password for each identity
 #   -f            replace existing certificates and passwords of the named identities (the CA is always kept)
 #   IDENTITY...   default: router sim segmenter graph-store tool-estimator executor viewer gui operator
+#                 ros-bridge (intap ros-bridge) ros (the ROS 2 nodes of the robot, on rmw_zenoh: docs/ros2.md)
 #
 # An existing DIR/ca.key is reused, so running again adds identities under the same CA. Needs openssl >= 1.1.1.
 set -euo pipefail
@@ -34,7 +35,7 @@ while [ $# -gt 0 ]; do
     *) names+=("$1"); shift ;;
   esac
 done
-[ ${#names[@]} -gt 0 ] || names=(router sim segmenter graph-store tool-estimator executor viewer gui operator)
+[ ${#names[@]} -gt 0 ] || names=(router sim segmenter graph-store tool-estimator executor viewer gui operator ros-bridge ros)
 command -v openssl >/dev/null || { echo "make-certs.sh: openssl not found" >&2; exit 1; }
 case "$days" in ''|*[!0-9]*) echo "make-certs.sh: -d needs a number of days, got '$days'" >&2; exit 2 ;; esac
 for n in "${names[@]}"; do

@@ -4,7 +4,9 @@ Each router is deploy/zenoh/router.json5 (usrpwd) or router-tls.json5 (mutual TL
 the folder of its secrets, which scripts/make-certs.sh makes once per test session; every client logs in through
 `SessionSettings(user=..., secrets=...)`. `PUTS` and `QUERIES` below are the intended policy, written apart from
 the config: the matrix tests try every identity on every key and compare what was delivered with the policy.
-`unauthorised` counts deliveries the policy does not allow (goal 0); `-s` prints the counts.
+`unauthorised` counts deliveries the policy does not allow (goal 0); `-s` prints the counts. The ROS 2 side
+(rmw_zenoh's keys at the root, outside the cell) is tried the same way, and the bridge between the two runs as a
+real `intap ros-bridge` under both routers.
 """
 
 from __future__ import annotations
@@ -31,23 +33,29 @@ MAKE_CERTS = REPO / "scripts/make-certs.sh"
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make test secrets")
 
 OPERATORS = frozenset({"gui", "operator"})
-SERVICES = ("sim", "segmenter", "graph-store", "tool-estimator", "executor", "viewer", "gui")
+SERVICES = ("sim", "segmenter", "graph-store", "tool-estimator", "executor", "viewer", "gui", "ros-bridge")
 IDENTITIES = (*SERVICES, "operator")
+#: the ROS 2 side: the robot's own nodes (on rmw_zenoh) log in as `ros`, a node of domain 0 only
+ROS_NODES = frozenset({"ros", "ros-bridge"})
 EVERYONE = frozenset(IDENTITIES)
 EDIT_OPS = ("relabel", "delete_from", "merge", "clear", "remove", "insert", "undo", "redo")
 
+#: the robot's streams: the simulator (or a driver as `robot`), or a ROS 2 robot through the bridge
+ROBOT = frozenset({"sim", "ros-bridge"})
 #: key -> the identities that may put it (everything else is only read)
-PUTS: dict[str, frozenset[str]] = {
+OWN_PUTS: dict[str, frozenset[str]] = {
     keys.ROBOT_CMD: frozenset({"executor"}),
-    keys.ROBOT_FT: frozenset({"sim"}), keys.ROBOT_GRIPPER: frozenset({"sim"}), keys.ROBOT_POSE: frozenset({"sim"}),
+    keys.ROBOT_FT: ROBOT, keys.ROBOT_GRIPPER: ROBOT, keys.ROBOT_POSE: ROBOT,
     keys.ROBOT_TOOL: frozenset({"sim", "tool-estimator"}),
-    keys.TEACH_PEDAL: frozenset({"sim"}) | OPERATORS, keys.TEACH_STATE: frozenset({"sim"}),
+    keys.TEACH_PEDAL: frozenset({"sim"}) | OPERATORS, keys.TEACH_STATE: ROBOT,
     keys.SIM_TRUTH: frozenset({"sim"}),
     keys.GRAPH_PRELIMINARY: frozenset({"segmenter"}), keys.GRAPH_FINAL: frozenset({"segmenter"}),
     keys.GRAPH_CURRENT: frozenset({"graph-store"}), keys.GRAPH_QUESTIONS: frozenset({"graph-store"}),
     "graph/labelled": frozenset({"graph-store"}),
     keys.EXECUTOR_STATUS: frozenset({"executor"}),
 }
+#: and each publisher's JSON mirror `json/<key>` (shared/service.py), by the same identities
+PUTS = {**OWN_PUTS, **{keys.json_mirror(k): whos for k, whos in OWN_PUTS.items()}}
 #: key -> (the identity that serves it, the identities that may query it)
 QUERIES: dict[str, tuple[str, frozenset[str]]] = {
     keys.EXECUTOR_RUN: ("executor", OPERATORS), keys.EXECUTOR_STOP: ("executor", OPERATORS),
@@ -58,6 +66,7 @@ QUERIES: dict[str, tuple[str, frozenset[str]]] = {
     keys.GRAPH_CURRENT: ("graph-store", EVERYONE), keys.GRAPH_QUESTIONS: ("graph-store", EVERYONE),
     keys.skill(0): ("graph-store", EVERYONE), "tool/current": ("tool-estimator", EVERYONE),
     **{keys.service_health(n): (n, EVERYONE) for n in SERVICES},
+    keys.service_health("robot"): ("ros-bridge", EVERYONE),  # the robot the bridge stands for (`--robot robot`)
     # the raw samples of a demonstration in progress, for a service that joined it late (as readable as the streams)
     keys.teach_samples("graph-store"): ("graph-store", EVERYONE),
     keys.teach_samples("segmenter"): ("segmenter", EVERYONE),
@@ -253,6 +262,168 @@ def test_the_access_control_sees_full_keys_so_another_cell_is_denied(secrets, tm
     assert got["intap/cell1"] == [] and set(got[""]) == {b"full key"}
 
 
+# ---- the ROS 2 side ----------------------------------------------------------------------------------------------
+#: rmw_zenoh's keys of domain 0 (services/ros_bridge/rmw.py): a command topic, a ROS service, a TRANSIENT_LOCAL topic
+ROS_CMD = "0/cartesian_compliance_controller/target_frame/geometry_msgs::msg::dds_::PoseStamped_/RIHS01_x"
+ROS_SERVICE = "0/add_two_ints/example_interfaces::srv::dds_::AddTwoInts_/RIHS01_x"
+ROS_STATIC = "0/tf_static/tf2_msgs::msg::dds_::TFMessage_/RIHS01_x"
+
+
+def raw_login(endpoint: str, user: str, folder: Path, timestamping: bool = False) -> zenoh.Session:
+    """A session without the cell's namespace, as the bridge's ROS side and rmw_zenoh's nodes have."""
+    conf = build_config(SessionSettings(mode="client", connect=[endpoint], user=user, secrets=str(folder),
+                                        namespace=""))
+    if timestamping:  # zenoh-ext's advanced publisher needs it (rmw_zenoh's config enables it)
+        conf.insert_json5("timestamping", json.dumps({"enabled": True}))
+    return zenoh.open(conf)
+
+
+def test_only_ros_nodes_and_the_bridge_are_on_the_ros_side_and_ros_nodes_reach_nothing_of_the_cell(cell, secrets):
+    """ROS 2 keys lie at the root, outside the cell: only `ros` (the robot's nodes) and `ros-bridge` may put,
+    subscribe, serve, query, use advanced publishers' caches and hold graph tokens there (domain 0 only). No InTAP
+    identity reaches the robot's ROS topics (the executor moves it through robot/cmd and the bridge only); `ros`
+    reaches nothing of the cell, not even to read."""
+    from zenoh.ext import CacheConfig, HistoryConfig, declare_advanced_publisher, declare_advanced_subscriber
+
+    name, endpoint = cell
+    good = secrets["good"]
+    everyone = (*IDENTITIES, "ros")
+    got: list[str] = []
+    other_domain: list[str] = []
+    served: list[str] = []
+    with contextlib.ExitStack() as stack:
+        listener = stack.enter_context(raw_login(endpoint, "ros", good, timestamping=True))
+        s = {who: stack.enter_context(raw_login(endpoint, who, good)) for who in everyone}
+        declared = [listener.declare_subscriber("0/**", lambda x: got.append(x.payload.to_bytes().decode())),
+                    # domain 1 has no rule: neither this subscription nor a put there passes
+                    listener.declare_subscriber("1/**", lambda x: other_domain.append(x.payload.to_bytes().decode()))]
+        declared.append(listener.declare_queryable(ROS_SERVICE, lambda q: (
+            served.append(q.payload.to_bytes().decode()), q.reply(q.key_expr, b"3"))))
+        cache = declare_advanced_publisher(listener, ROS_STATIC, cache=CacheConfig(max_samples=1),
+                                           publisher_detection=True)
+        declared.append(cache)
+        cache.put(b"static")
+        assert delivered_eventually(s["ros"], ROS_CMD, "probe", got)
+        for who, session in s.items():
+            session.put(ROS_CMD, who)
+            session.put(ROS_CMD.replace("0/", "1/", 1), who)  # domain 1: no rule
+        tokens = [session.liveliness().declare_token(f"@ros2_lv/0/{session.info.zid()}/0/0/NN/%/%/{who}")
+                  for who, session in s.items()]
+        replies = {who: [r.ok.payload.to_bytes() for r in session.get(ROS_SERVICE, payload=who,
+                                                                      timeout=QUERY_TIMEOUT_S) if r.ok]
+                   for who, session in s.items()}
+        history: dict[str, list[bytes]] = {"ros-bridge": [], "viewer": []}
+        declared += [declare_advanced_subscriber(s[who], ROS_STATIC, lambda x, w=who: history[w].append(
+            x.payload.to_bytes()), history=HistoryConfig(detect_late_publishers=True)) for who in history]
+        nodes = eventually(lambda: sorted({str(r.ok.key_expr).rsplit("/", 1)[-1] for r in listener.liveliness().get(
+            "@ros2_lv/0/**", timeout=1.0) if r.ok}), sorted(ROS_NODES))
+        eventually(lambda: history["ros-bridge"], [b"static"])
+        # `ros` in the cell: it reads nothing there (the executor's command reaches the viewer, not it), and
+        # none of its puts or tokens arrive
+        cell_got: dict[str, list[bytes]] = {"ros": [], "viewer": []}
+        viewer = stack.enter_context(login(endpoint, "viewer", good))
+        executor = stack.enter_context(login(endpoint, "executor", good))
+        ros_in_cell = stack.enter_context(login(endpoint, "ros", good))
+        declared += [ros_in_cell.declare_subscriber(keys.ROBOT_CMD, lambda x: cell_got["ros"].append(
+                         x.payload.to_bytes()), allowed_origin=zenoh.Locality.REMOTE),  # not its own puts
+                     viewer.declare_subscriber("**", lambda x: cell_got["viewer"].append(x.payload.to_bytes()))]
+        assert delivered_eventually(executor, keys.ROBOT_CMD, b"from the executor", cell_got["viewer"])
+        for key in (keys.ROBOT_FT, keys.TEACH_STATE, keys.ROBOT_CMD):
+            ros_in_cell.put(key, b"from ros")
+        declared.append(ros_in_cell.liveliness().declare_token(keys.service_token("robot")))
+        time.sleep(SETTLE_S)
+        ros_alive = "robot" in alive_services(viewer)
+        for d in [*declared, *tokens]:
+            d.undeclare()
+    senders = set(got) - {"probe", "static"}  # "static": the listener's own cache's put
+    answered = {who for who, r in replies.items() if r}
+    outsiders = len(everyone) - len(ROS_NODES)
+    report(f"ROS topic puts via {name}", len(senders - ROS_NODES) + len(other_domain), outsiders + len(everyone))
+    report(f"ROS service queries via {name}", len(answered - ROS_NODES), outsiders)
+    report(f"ROS graph tokens and caches via {name}", len(set(nodes) - ROS_NODES) + len(history["viewer"]),
+           outsiders + 1)
+    report(f"ros in the cell via {name}", len(cell_got["ros"]) + cell_got["viewer"].count(b"from ros") + ros_alive, 5)
+    assert (senders, other_domain) == (set(ROS_NODES), [])
+    assert answered == ROS_NODES and set(served) == ROS_NODES
+    assert nodes == sorted(ROS_NODES)
+    assert (history["ros-bridge"], history["viewer"]) == ([b"static"], [])
+    assert (cell_got["ros"], cell_got["viewer"].count(b"from ros"), ros_alive) == ([], 0, False), cell_got
+
+
+def test_the_ros_bridge_serves_under_the_shipped_access_control_and_mirrors_reach_readers(cell, secrets, tmp_path):
+    """`intap ros-bridge` logged in as `ros-bridge`, the robot's nodes as `ros`: the wrench reaches a reader as
+    robot/ft and as its JSON mirror json/robot/ft (the mirror goes out only while a subscriber matches, which the
+    router must let the bridge learn), the robot and the bridge are present and answer their health, the robot's
+    teach button gives teach/state, an operator's pedal reaches the bridge, and the executor's robot/cmd reaches
+    the ROS side; a viewer's command put straight on the ROS topic does not."""
+    from services.ros_bridge import core
+    from services.ros_bridge.service import RosBridgeService
+    from shared import schema
+
+    name, endpoint = cell
+    good = secrets["good"]
+    codec = core.Codec("jazzy")
+    ft_key = (f"0/force_torque_sensor_broadcaster/wrench/geometry_msgs::msg::dds_::WrenchStamped_/"
+              f"{codec.type_hash(core.WRENCH_STAMPED)}")
+    teach_key = f"0/intap/teaching/std_msgs::msg::dds_::Bool_/{codec.type_hash(core.BOOL)}"
+    cmd_key = (f"0/cartesian_compliance_controller/target_frame/geometry_msgs::msg::dds_::PoseStamped_/"
+               f"{codec.type_hash(core.POSE_STAMPED)}")
+    bridge = RosBridgeService(SessionSettings(mode="client", connect=[endpoint], user="ros-bridge", secrets=str(good)),
+                              core.make_config({"silence_s": 2.0}))
+    got: dict[str, list[Any]] = {"ft": [], "json": [], "state": [], "cmd": [], "forged": []}
+    with serving(bridge), raw_login(endpoint, "ros", good) as ros, login(endpoint, "viewer", good) as viewer, \
+            login(endpoint, "operator", good) as operator, login(endpoint, "executor", good) as executor, \
+            raw_login(endpoint, "viewer", good) as viewer_raw:
+        subs = [viewer.declare_subscriber(keys.ROBOT_FT, lambda x: got["ft"].append(
+                    schema.decode(keys.ROBOT_FT, x.payload.to_bytes()))),
+                viewer.declare_subscriber(keys.json_mirror(keys.ROBOT_FT), lambda x: got["json"].append(
+                    (json.loads(x.payload.to_string()), str(x.encoding)))),
+                viewer.declare_subscriber(keys.TEACH_STATE, lambda x: got["state"].append(
+                    schema.decode(keys.TEACH_STATE, x.payload.to_bytes()))),
+                ros.declare_subscriber(cmd_key, lambda x: got["cmd"].append(
+                    codec.store.deserialize_cdr(x.payload.to_bytes(), core.POSE_STAMPED)))]
+        t = [100.0]
+
+        def wrench() -> None:
+            t[0] = round(t[0] + 0.01, 6)
+            ros.put(ft_key, codec.encode(codec.wrench_stamped(t[0], "ft", [1.0, 2.0, 3.0], [0.0, 0.0, 0.5])))
+
+        def until(what: str, cond: Any, timeout: float = 8.0) -> None:
+            end = time.monotonic() + timeout
+            while not cond():
+                assert time.monotonic() < end, f"{what} within {timeout} s via {name}"
+                wrench()
+                time.sleep(0.05)
+        until("robot/ft and its JSON mirror", lambda: got["ft"] and got["json"])
+        until("the robot and the bridge present", lambda: {"robot", "ros-bridge"} <= set(alive_services(viewer)))
+        robot_health = call(viewer, keys.service_health("robot"))
+        ros.put(teach_key, codec.encode(codec.types[core.BOOL](data=True)))
+        until("teach/state from the robot's button", lambda: any(m["recording"] for m in got["state"]))
+        operator.put(keys.TEACH_PEDAL, schema.encode(keys.TEACH_PEDAL, {"t": time.time(), "pedal": "teach"}))
+        until("teach/state from the operator's pedal", lambda: not got["state"][-1]["recording"])
+        cmd = {"t": t[0], "p": [0.4, 0.0, 0.3], "q": [1.0, 0.0, 0.0, 0.0]}
+        executor.put(keys.ROBOT_CMD, schema.encode(keys.ROBOT_CMD, cmd))
+        until("the executor's command on the ROS side", lambda: got["cmd"])
+        forged = codec.encode(codec.pose_stamped(t[0], "fr3_link0", [9.0, 9.0, 9.0], [1.0, 0.0, 0.0, 0.0]))
+        viewer_raw.put(cmd_key, forged)
+        time.sleep(SETTLE_S)
+        health = call(viewer, keys.service_health("ros-bridge"))
+        for sub in subs:
+            sub.undeclare()
+    forged_cmds = [c for c in got["cmd"] if c.pose.position.x == 9.0]
+    report(f"a viewer's command on the robot's ROS topic via {name}", len(forged_cmds), 1)
+    assert got["ft"][0]["f"] == [1.0, 2.0, 3.0] and got["ft"][0]["t"] > 100.0
+    mirrored, encoding = got["json"][0]
+    assert encoding == "application/json" and mirrored["f"] == [1.0, 2.0, 3.0]
+    assert robot_health["bridged_by"] == "ros-bridge"
+    start, stop = next(m for m in got["state"] if m["recording"]), got["state"][-1]
+    assert start["demo_id"] == stop["demo_id"] and start["demo_id"].startswith("robot-")
+    assert (got["cmd"][0].pose.position.x, forged_cmds) == (0.4, [])
+    c = health["counters"]
+    assert (c["teach.started.ros.teach"], c["teach.stopped.pedal"], c["published.ros.cmd_pose"]) == (1, 1, 1)
+    assert not [k for k in c if k.startswith(("rejected", "errors", "json_mirror_errors", "teach.refused"))], c
+
+
 # ---- authentication --------------------------------------------------------------------------------------------
 def test_wrong_password_or_no_login_is_refused(secrets, tmp_path):
     bad = tmp_path / "bad"
@@ -399,7 +570,15 @@ def test_both_routers_carry_the_same_default_deny_access_control_over_every_cont
     uncovered = [k for k in contract if not any(r.includes(zenoh.KeyExpr(f"{keys.DEFAULT_NAMESPACE}/{k}"))
                                                 for r in rule_keys)]
     assert uncovered == [], "contract keys without any rule: add them to deploy/zenoh/router*.json5"
-    assert all(str(k).startswith(keys.DEFAULT_NAMESPACE + "/") for k in rule_keys)
+    ns = keys.DEFAULT_NAMESPACE
+    ros = [k for k in rule_keys if not str(k).startswith(ns + "/")]
+    assert {str(k) for k in ros} == {"0/**", "0/**/@adv/**", "@ros2_lv/0/**"}, "only the cell's and ROS domain 0's"
+    assert not [k for k in ros if k.intersects(zenoh.KeyExpr(f"{ns}/**"))], "a ROS rule reaches into the cell"
+    for rule in a["rules"]:  # whoever puts a key puts its JSON mirror
+        if "put" in rule["messages"] and rule["flows"] == ["ingress"]:
+            mirrors = {f"{ns}/{keys.json_mirror(k.removeprefix(ns + '/'))}" for k in rule["key_exprs"]
+                       if not k.startswith(f"{ns}/{keys.JSON_MIRROR}/")}
+            assert mirrors <= set(rule["key_exprs"]), (rule["id"], mirrors - set(rule["key_exprs"]))
 
 
 def test_the_local_router_listens_on_loopback_only_and_the_tls_router_on_tls_only():
