@@ -64,6 +64,15 @@ services:
     environment: {<<: *env, INTAP_USER: tool-estimator}
     secrets: [{source: tool-estimator, target: tool-estimator.password}]
 
+  # a ROS 2 robot (rmw_zenoh) instead of the simulator: `docker compose --profile ros up` (docs/ros2.md); the
+  # router's rules allow its robot the name `robot`, which the executor then watches (`--robot robot`)
+  ros-bridge:
+    <<: *intap
+    profiles: ["ros"]
+    command: ["ros-bridge", "--robot", "robot"]
+    environment: {<<: *env, INTAP_USER: ros-bridge}
+    secrets: [{source: ros-bridge, target: ros-bridge.password}]
+
   executor:
     <<: *intap
     command: ["executor"]
@@ -99,6 +108,7 @@ secrets:
   viewer: {file: ./secrets/viewer.password}
   gui: {file: ./secrets/gui.password}
   tool-estimator: {file: ./secrets/tool-estimator.password}
+  ros-bridge: {file: ./secrets/ros-bridge.password}
 
 volumes:
   graph-data:
