@@ -22,6 +22,8 @@ GRAPH_LABELLED = "graph/labelled"
 SKILLS = "skills"  # skills/<index>
 EXECUTOR_RUN = "executor/run"
 EXECUTOR_STOP = "executor/stop"
+#: the person is done with a User Interaction hand-over (as the teach pedal is): the run goes on
+EXECUTOR_CONTINUE = "executor/continue"
 EXECUTOR_STATUS = "executor/status"
 SIM_TRUTH = "sim/truth"
 SIM_TEACHER = "sim/teacher"

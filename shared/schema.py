@@ -276,6 +276,9 @@ QUESTION = Schema(
               "choice": text(64)},
 )
 
+#: the executor's states (`executor/status`); the run is under way while learning, running or waiting
+EXECUTOR_STATES: tuple[str, ...] = ("idle", "learning", "running", "waiting", "done", "error")
+
 #: key -> schema of its payload (keys relative to the cell namespace)
 SCHEMAS: dict[str, Schema] = {
     keys.ROBOT_FT: Schema({"t": TIME, "f": vector(3), "tau": vector(3)}),
@@ -305,7 +308,8 @@ SCHEMAS: dict[str, Schema] = {
                              max_bytes=GRAPH),
     keys.GRAPH_CURRENT: Schema({"rev": integer(0), "skills": SKILL_LIST}, max_bytes=GRAPH),
     keys.EXECUTOR_STATUS: Schema(
-        {"t": TIME, "state": one_of("idle", "learning", "running", "done", "error")},
+        # waiting: a User Interaction hands the robot over (it holds softly) until the person says done
+        {"t": TIME, "state": one_of(*EXECUTOR_STATES)},
         # warnings: what the run changed from what was taught (a force clamped to a limit), in words
         optional={"skill_index": integer(-1), "label": text(), "message": text(1024),
                   "warnings": list_of(text(300), 32)},
@@ -359,6 +363,8 @@ QUERY_ARGS: dict[str, Schema | Mapping[str, Schema]] = {
     # that commands the run (the executor requires it)
     keys.EXECUTOR_RUN: _query(optional={"from_index": _INDEX, "operator": key_chunk}),
     keys.EXECUTOR_STOP: _query(),
+    # operator: a live operator/<id> token's id (the page's, `intap run`'s): who says the hand-over is done
+    keys.EXECUTOR_CONTINUE: _query({"operator": key_chunk}),
     keys.GRAPH_CURRENT: _query(),
     keys.teach_samples("*"): _query({"demo_id": text(128)}),
     keys.GRAPH_QUESTIONS: _query(),

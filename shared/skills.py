@@ -78,6 +78,8 @@ _PATH = "follows the taught path"
 EXECUTION: dict[str, str] = {
     MOVE: _PATH,
     **{s: f"{_PATH} and pushes as taught" for s in CONTACT_SKILLS},
+    # a User Interaction is the person's: the robot hands itself over where it began (services/executor)
+    USER: "goes to where the skill began, then holds softly and waits for the person to guide it and say done",
     PICK: f"{_PATH}, then closes the gripper", CLOSE_GRIPPER: f"{_PATH}, then closes the gripper",
     PLACE: f"{_PATH}, then opens the gripper", OPEN_GRIPPER: f"{_PATH}, then opens the gripper",
 }

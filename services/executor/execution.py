@@ -13,6 +13,12 @@ checks every command and the measured force (`safety`), waits for the gripper to
 and queues `executor/status` events whenever the skill (or the state) changes. A stop holds the last
 commanded target (the tool comes to rest where it was going); a stop for too much force holds the measured
 pose. The live service and the offline `run_on_runner` both use it.
+
+A hand-over (plan kind "handover", a User Interaction) is the robot's turn to wait: it holds softly where the
+skill began (the plan's `stiffness`, no feed-forward) and says `waiting` with what the person is to do, until
+`hand_back` (the teach pedal, CONTINUE on the page) or `handover_timeout_s` of robot time (then it stops,
+saying so). Force checks go on meanwhile. The person may move the robot: the next skill is joined from where
+it is when they are done (`plan.rejoin`), and a stop during the hand-over holds the robot where it is.
 """
 
 from __future__ import annotations
@@ -26,10 +32,10 @@ from typing import Any
 import numpy as np
 
 from services.executor.learning import contact_force
-from services.executor.plan import RATE_HZ, SkillPlan
+from services.executor.plan import RATE_HZ, SkillPlan, rejoin
 from services.executor.safety import ForceLimitError, Limits, SafetyError, check_force, check_step
 from shared import keys
-from shared.skills import skill_ref
+from shared.skills import skill_number, skill_ref
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +52,8 @@ MAX_PLAN_STEP_S = 0.05
 MAX_TARGET_STEP_M = 0.01
 #: robot/ft readings kept between two observations for the force check (500 Hz: 1 s)
 UNSEEN_FT = 500
+#: how long a hand-over waits for the person to say done before the run stops (s of robot time)
+HANDOVER_TIMEOUT_S = 60.0
 
 
 @dataclass
@@ -114,10 +122,12 @@ class Span:
 
 @dataclass
 class Execution:
-    """Sends the targets of `plans` in order; `state` running / done / error / stopped."""
+    """Sends the targets of `plans` in order; `state` running / done / error / stopped (`waiting`: running, in a
+    hand-over)."""
 
     plans: list[SkillPlan]
     limits: Limits = field(default_factory=Limits)
+    handover_timeout_s: float = HANDOVER_TIMEOUT_S
     state: str = "running"
     message: str = ""
     events: list[dict[str, Any]] = field(default_factory=list)  # executor/status payloads without t
@@ -132,6 +142,7 @@ class Execution:
     _gripper: str | None = None
     _seen_moving: bool = False
     _reported: int = -2
+    _handed_back: str | None = None  # who said the current hand-over is done
 
     def __post_init__(self) -> None:
         if not self.plans:
@@ -144,6 +155,22 @@ class Execution:
     @property
     def current(self) -> SkillPlan | None:
         return self.plans[self._i] if self._i < len(self.plans) else None
+
+    @property
+    def waiting(self) -> bool:
+        """In a hand-over, waiting for the person (it has begun and nobody has said done yet)."""
+        plan = self.current
+        return (not self.finished and plan is not None and plan.kind == "handover" and self._t0 is not None
+                and self._handed_back is None)
+
+    def hand_back(self, by: str) -> bool:
+        """The person is done with the hand-over (`by`: the teach pedal, CONTINUE on the page): the run goes on
+        at the next update, from where the robot is. False (nothing changes) when no hand-over waits."""
+        if not self.waiting:
+            return False
+        self._handed_back = by
+        log.info("%s: done, said by %s", skill_ref(self.current.skill_index, self.current.label), by)
+        return True
 
     def update(self, obs: Observation) -> dict[str, Any] | None:
         """The command for this control period (None once finished; the last one ends the execution)."""
@@ -177,6 +204,8 @@ class Execution:
         self._close_span(obs.t if obs is not None else None)
         self.state, self.message = state, message
         plan = self.current
+        if plan is not None and plan.kind == "handover" and self._t0 is not None:
+            at_target = False  # the person may have moved the robot: it is not pulled back stiffly out of their hand
         self._event(state, plan, message)
         log.log(logging.WARNING if state == "error" else logging.INFO, "execution %s: %s", state, message)
         if obs is None:
@@ -212,6 +241,9 @@ class Execution:
             if plan.skill_index != self._reported:
                 self._reported = plan.skill_index
                 self._event("running", plan)
+            if plan.kind == "handover":
+                self._handed_back = None
+                self._event("waiting", plan, handover_message(plan, self.handover_timeout_s))
         else:
             self._tau += step
         tau = self._tau
@@ -219,6 +251,10 @@ class Execution:
                     skill_ref(plan.skill_index, plan.label, "transition" if plan.kind == "transition" else ""))
         if plan.kind == "gripper" and obs.status == 0:
             self._seen_moving = True
+        if plan.kind == "handover" and self._handed_back is None and obs.t - self._t0 > self.handover_timeout_s:
+            last = all(p.skill_index == plan.skill_index for p in self.plans[self._i:])
+            return self._halt("stopped", handover_timeout_message(plan, self.handover_timeout_s, last), obs,
+                              at_target=False)
         if self._plan_over(plan, tau, obs):
             self._close_span(obs.t)
             self._i += 1
@@ -228,12 +264,15 @@ class Execution:
                 self.state = "done"
                 last = self.plans[-1]
                 self._event("done", last, f"executed {len({p.skill_index for p in self.plans})} skills")
-                # the robot stays where the last skill ended, without pushing on
-                end = last.pose[-1]
-                cmd = {"t": obs.t, "p": end[:3].tolist(), "q": end[3:].tolist()}
+                # the robot stays where the last skill ended (where the person left it, after a hand-over),
+                # without pushing on
+                end = obs.pose if last.kind == "handover" else last.pose[-1]
+                cmd = {"t": obs.t, "p": end[:3].tolist(), "q": (end[3:] / np.linalg.norm(end[3:])).tolist()}
                 if self._gripper is not None:
                     cmd["gripper"] = self._gripper
                 return cmd
+            if plan.kind == "handover":
+                self._rejoin(obs)
             return self._update(obs, 0.0)
         pose, wrench = plan.at(tau)
         if self._last is not None and step > 0:
@@ -251,11 +290,30 @@ class Execution:
         cmd: dict[str, Any] = {"t": obs.t, "p": pose[:3].tolist(), "q": pose[3:].tolist()}
         if wrench is not None:
             cmd["wrench"] = wrench.tolist()
+        if plan.stiffness is not None:
+            cmd["stiffness"] = plan.stiffness.tolist()
         if self._gripper is not None:
             cmd["gripper"] = self._gripper
         return cmd
 
+    def _rejoin(self, obs: Observation) -> None:
+        """After a hand-over: the next skill is joined from where the robot is now (the person may have moved
+        it), not from where the hand-over held it; its first status is `running` again."""
+        here = obs.pose.copy()
+        here[3:] /= np.linalg.norm(here[3:])
+        self._last = (here, self._clock)  # the next target starts here: no step from the soft hold's target
+        self._reported = -2
+        nxt = self.current
+        planned = nxt.kind == "transition"
+        move = rejoin(nxt.skill_index, nxt.label, here, nxt.pose[-1] if planned else nxt.pose[0], self.limits)
+        if planned:
+            self.plans[self._i:self._i + 1] = [] if move is None else [move]
+        elif move is not None:
+            self.plans.insert(self._i, move)
+
     def _plan_over(self, plan: SkillPlan, tau: float, obs: Observation) -> bool:
+        if plan.kind == "handover":
+            return self._handed_back is not None
         if tau < plan.duration:
             return False
         if plan.kind != "gripper":
@@ -265,6 +323,21 @@ class Execution:
             log.warning("%s: the gripper did not settle in time; going on", skill_ref(plan.skill_index, plan.label))
             return True
         return settled
+
+
+def handover_message(plan: SkillPlan, timeout_s: float) -> str:
+    """What the person is told while a hand-over waits for them."""
+    return (f"{skill_ref(plan.skill_index, plan.label)}: the robot holds softly; guide it by hand, then press the "
+            f"teach pedal or CONTINUE on the page (within {timeout_s:g} s)")
+
+
+def handover_timeout_message(plan: SkillPlan, timeout_s: float, last: bool) -> str:
+    """Why the run stopped when nobody took the hand-over (`last`: no skill follows it), and how to go on."""
+    nxt = skill_number(plan.skill_index) + 1
+    go_on = ("It was the last skill." if last else f"To go on from the next skill, run from skill {nxt} (`intap run "
+             f"--from {nxt}`, or tap skill {nxt} on the page, then PLAY).")
+    return (f"{skill_ref(plan.skill_index, plan.label)}: nobody said the hand-over was done within {timeout_s:g} s "
+            f"(no teach pedal, no CONTINUE); the run stopped and the robot holds where it is. {go_on}")
 
 
 def hold_command(obs: Observation) -> dict[str, Any]:

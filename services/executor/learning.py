@@ -188,9 +188,14 @@ def fit_bic(x: np.ndarray, max_components: int = MAX_COMPONENTS, seed: int = 0) 
 
 # ---- a learned skill ---------------------------------------------------------------------------------
 def skill_kind(label: str) -> str:
-    """'gripper', 'contact' or 'motion': what the executor reproduces besides the path."""
+    """'gripper', 'contact', 'handover' or 'motion': what the executor reproduces besides the path.
+
+    A User Interaction is the person's push (thesis table 3.1), which the robot cannot reproduce into free
+    space: it is a hand-over, the robot holding softly where the skill began until the person says done."""
     if label in sk.GRIPPER_SKILLS:
         return "gripper"
+    if label == sk.USER:
+        return "handover"
     return "contact" if label in sk.CONTACT_SKILLS else "motion"
 
 
@@ -241,7 +246,7 @@ class LearnedSkill:
     components, so a still orientation costs no parameters that a curved path needs)."""
 
     label: str
-    kind: str  # gripper / contact / motion
+    kind: str  # gripper / contact / motion / handover
     duration: float  # s, mean of the demonstrations'
     models: dict[str, TimeModel]  # "pos" (x, y, z), "quat" (qw, qx, qy, qz), "force" (contact skills)
     n_demos: int
@@ -342,6 +347,10 @@ def learn_parts(label: str, samples: Recording, seed: int = 0) -> list[LearnedSk
     or a merge answer) holds the end of one and the start of the next, with the gap between them. The thesis
     executes a merged skill as one continuous execution of its parts (section 4.4), so the parts are
     reproduced one after the other, never averaged into a motion nobody taught; the plan joins them at the
-    seam. A gripper skill's command comes once, at the end of its last part."""
-    parts = [learn_skill(label, [demo], seed) for demo in demos_from_samples(samples)]
+    seam. A gripper skill's command comes once, at the end of its last part. A hand-over (User Interaction)
+    is handed over once, where its first part began: it is its first part alone."""
+    demos = demos_from_samples(samples)
+    if skill_kind(label) == "handover":
+        demos = demos[:1]
+    parts = [learn_skill(label, [demo], seed) for demo in demos]
     return [replace(p, kind="motion", gripper=None) if p.kind == "gripper" else p for p in parts[:-1]] + parts[-1:]

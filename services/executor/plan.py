@@ -5,9 +5,10 @@ gripper command, the contact force allowed). `plan_skill` samples a learned skil
 down where it would exceed the speed limits and limits its push; each such change from what was taught is a
 warning in words on the plan (`SkillPlan.warnings`, shown on `executor/status`). `plan_demo` does the same
 from a demonstration's own samples (the replay of thesis section 4.1); `transition` joins the robot's pose to
-a skill's start (lift, travel, lower when far). `plan_graph` chains them, keeps the contact force continuous
-across them, makes the targets lead the tool by its impedance lag, and checks the whole stream before
-anything moves.
+a skill's start (lift, travel, lower when far); `plan_handover` is a User Interaction's soft hold where it
+began, `rejoin` the transition from wherever the person then left the robot. `plan_graph` chains them,
+keeps the contact force continuous across them, makes the targets lead the tool by its impedance lag, and
+checks the whole stream before anything moves.
 """
 
 from __future__ import annotations
@@ -50,6 +51,10 @@ PUSH_N = 5.0
 #: the feed-forward push is at most this share of the skill's contact-force stop (the measured force overshoots
 #: the commanded push when the tool meets the surface)
 PUSH_SHARE = 0.8
+#: the robot/cmd `stiffness` (N/m x3, Nm/rad x3) of a hand-over's soft hold: a person's 6 N push moves the tool
+#: 3 cm, a twist of 0.25 Nm 3 degrees; a quarter of the cell's 800 N/m, 20 Nm/rad, inside the robot side's
+#: 0..3000, 0..300 (docs/robot-side-limits.md); soft enough to guide, stiff enough that the tool does not drift
+HANDOVER_STIFFNESS = (200.0, 200.0, 200.0, 5.0, 5.0, 5.0)
 
 
 @dataclass
@@ -58,7 +63,7 @@ class SkillPlan:
 
     skill_index: int  # index in the task graph of the skill this belongs to
     label: str
-    kind: str  # gripper / contact / motion / transition
+    kind: str  # gripper / contact / motion / transition / handover (holds its one pose until the person is done)
     t: np.ndarray  # (m,) s from the plan's start, increasing, t[0] = 0
     pose: np.ndarray  # (m, 7)
     wrench: np.ndarray | None  # (m, 6) feed-forward the robot applies at the TCP, base frame
@@ -66,6 +71,7 @@ class SkillPlan:
     allowed_force: float  # N: the measured contact force that stops the robot
     slowed: float = 1.0  # how much the plan was slowed to respect the speed limits
     warnings: tuple[str, ...] = ()  # what this plan does differently from what was taught, in words
+    stiffness: np.ndarray | None = None  # (6,) robot/cmd stiffness while it runs; None: the robot's own
 
     @property
     def duration(self) -> float:
@@ -157,8 +163,23 @@ def along_push(p: np.ndarray, f: np.ndarray, threshold: float = PUSH_N) -> np.nd
     return p + w * (line - p)
 
 
+def plan_handover(skill_index: int, label: str, pose: np.ndarray, limits: Limits,
+                  force_peak: float = 0.0) -> SkillPlan:
+    """A hand-over (User Interaction): the robot holds softly (`HANDOVER_STIFFNESS`, no feed-forward) at `pose`,
+    where the skill began, until the person says done; the person's push on the tool is allowed as a contact
+    skill's is (`Limits.allowed_force` of its demonstrated peak). Its two targets are one pose: the
+    execution holds it as long as the person needs, not for a duration."""
+    pose = np.asarray(pose, float).copy()
+    pose[3:] /= np.linalg.norm(pose[3:])
+    return SkillPlan(skill_index, label, "handover", np.array([0.0, 1.0 / RATE_HZ]), np.tile(pose, (2, 1)), None,
+                     None, limits.allowed_force(True, force_peak), stiffness=np.array(HANDOVER_STIFFNESS))
+
+
 def plan_skill(skill_index: int, skill: LearnedSkill, limits: Limits) -> SkillPlan:
-    """The targets of a learned skill: its GMR reference over its mean duration."""
+    """The targets of a learned skill: its GMR reference over its mean duration (a hand-over: its start)."""
+    if skill.kind == "handover":
+        start, _ = skill.reference(np.zeros(1))
+        return plan_handover(skill_index, skill.label, start[0], limits, skill.force_peak)
     n = max(2, int(np.ceil(skill.duration * RATE_HZ)) + 1)
     s = np.linspace(0.0, 1.0, n)
     pose, force = skill.reference(s)
@@ -170,6 +191,8 @@ def plan_demo(skill_index: int, label: str, demo: Demo, limits: Limits) -> Skill
     """The targets that replay one demonstration of a skill as it was shown."""
     kind = skill_kind(label)
     peak = float(np.linalg.norm(demo.force, axis=1).max())
+    if kind == "handover":
+        return plan_handover(skill_index, label, demo.pose[0], limits, peak)
     return plan_reference(skill_index, label, kind, demo.t, demo.pose, demo.force if kind == "contact" else None,
                           limits, peak)
 
@@ -324,11 +347,25 @@ def plan_graph(skills: list[tuple[int, str, SkillPlan]], start_pose: np.ndarray,
         else:
             move = transition(index, label, here, plan.pose[0], limits)
         for p in ([move] if move is not None else []) + [plan]:
-            p = _led_within_limits(p, limits)
-            what = skill_ref(index, label, "transition" if p.kind == "transition" else "")
-            check_workspace(p.pose[:, :3], limits, f"{what}: target")
-            check_speeds(p.t, p.pose, limits, f"{what}: the targets would")
-            out.append(p)
+            out.append(_checked(p, limits))
         here = plan.pose[-1]
         prev = plan
     return out
+
+
+def _checked(plan: SkillPlan, limits: Limits) -> SkillPlan:
+    """The plan's targets led (`_led_within_limits`), refused (`SafetyError` naming the skill) where they would
+    leave the workspace or the speed limits."""
+    p = _led_within_limits(plan, limits)
+    what = skill_ref(p.skill_index, p.label, "transition" if p.kind == "transition" else "")
+    check_workspace(p.pose[:, :3], limits, f"{what}: target")
+    check_speeds(p.t, p.pose, limits, f"{what}: the targets would")
+    return p
+
+
+def rejoin(skill_index: int, label: str, here: np.ndarray, goal: np.ndarray, limits: Limits) -> SkillPlan | None:
+    """The transition from `here`, where a hand-over left the robot (the person may have moved it), to `goal`,
+    the next skill's first target: planned when the person is done, led and checked as `plan_graph`'s
+    (`SafetyError` when it would leave the limits); None when the robot is already there."""
+    move = transition(skill_index, label, here, goal, limits)
+    return None if move is None else _checked(move, limits)

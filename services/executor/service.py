@@ -15,6 +15,11 @@ token `operator/<id>` while the run lasts, its dead-man. The robot is stopped (t
 or its stream stopped for the watchdog time of this process's running time), when a needed service is missing
 for more than 3 s, or when the task graph changes. `executor/stop` only ever stops: in any state it starts
 nothing, and after an error the state is `error`, never left `running`.
+
+A User Interaction is a hand-over: the status says `waiting` (the robot holds softly where the skill began)
+until the person says done, with the teach pedal (`teach/pedal` `{pedal: "teach"}`) or `executor/continue
+{operator}` (the page's CONTINUE; `operator` a live operator token), or until `--handover-timeout` (the run
+then stops, saying so). Every check above stays on while it waits.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from services.executor.execution import Execution, RobotState, hold_command
+from services.executor.execution import HANDOVER_TIMEOUT_S, Execution, RobotState, hold_command
 from services.executor.learning import LearnedSkill, LearningError, learn_parts
 from services.executor.plan import plan_graph, plan_skill
 from services.executor.safety import Limits, RobotPresence, SafetyError
@@ -75,9 +80,12 @@ class ExecutorService(Service):
     tick_period = 0.01
 
     def __init__(self, settings: SessionSettings | None = None, limits: Limits | None = None,
-                 robot: str = "sim") -> None:
+                 robot: str = "sim", handover_timeout_s: float = HANDOVER_TIMEOUT_S) -> None:
         super().__init__(settings)
+        if not handover_timeout_s > 0:
+            raise ValueError(f"--handover-timeout must be > 0 s, got {handover_timeout_s}")
         self.limits = limits or Limits()
+        self.handover_timeout_s = handover_timeout_s
         self.robot_name = robot
         self.robot = RobotState()
         self.state = "idle"
@@ -104,10 +112,14 @@ class ExecutorService(Service):
                             help=f"reduced mode: tool speed at most {Limits.reduced_speed:g} m/s")
         parser.add_argument("--robot", default="sim",
                             help="the service name of the robot (driver or simulator) to watch (default sim)")
+        parser.add_argument("--handover-timeout", type=float, default=HANDOVER_TIMEOUT_S, metavar="S",
+                            help="how long a User Interaction hand-over waits for the person's teach pedal or "
+                                 "CONTINUE before the run stops (s of robot time, default %(default)g)")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> ExecutorService:
-        return cls(settings_from_args(args), Limits(reduced=args.reduced), robot=args.robot)
+        return cls(settings_from_args(args), Limits(reduced=args.reduced), robot=args.robot,
+                   handover_timeout_s=args.handover_timeout)
 
     def setup(self) -> None:
         self._ahead_thread = threading.Thread(target=self._learn_ahead, name="executor-learning-ahead", daemon=True)
@@ -115,8 +127,10 @@ class ExecutorService(Service):
         for key in (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.ROBOT_TOOL):
             self.subscribe(key, self._on_robot)
         self.subscribe(keys.GRAPH_CURRENT, self._on_graph)
+        self.subscribe(keys.TEACH_PEDAL, self._on_pedal)
         self.queryable(keys.EXECUTOR_RUN, self._on_run, acts=True)
         self.queryable(keys.EXECUTOR_STOP, self._on_stop, acts=True)
+        self.queryable(keys.EXECUTOR_CONTINUE, self._on_continue, acts=True)
         self.watch_services([self.robot_name, GRAPH_STORE])
         self.watch_tokens(f"{keys.OPERATOR}/*", self._on_operator)
         self._status("idle")
@@ -126,6 +140,7 @@ class ExecutorService(Service):
                 "learned_skills": len(self._learned), "reduced": self.limits.reduced,
                 "stalls": self.execution.stalls if self.execution is not None else 0,
                 "operator": self.operator, "operators": len(self._operators), "warnings": len(self.warnings),
+                "handover_timeout_s": self.handover_timeout_s,
                 "robot_silence_max_s": round(self.presence.longest_silence_s, 3)}
 
     # ---- status ----------------------------------------------------------------------------------
@@ -168,7 +183,7 @@ class ExecutorService(Service):
 
     @property
     def _active(self) -> bool:
-        return self.state in ("learning", "running")
+        return self.state in ("learning", "running", "waiting")
 
     # ---- inputs ----------------------------------------------------------------------------------
     def _on_robot(self, msg: dict[str, Any]) -> None:
@@ -198,6 +213,25 @@ class ExecutorService(Service):
         self._operators.discard(operator)
         if operator == self.operator and self._active:
             self._fail(self._operator_gone())
+
+    def _on_pedal(self, msg: dict[str, Any]) -> None:
+        """The teach pedal during a hand-over is the person's "done" (at any other time it is the robot's)."""
+        if msg["pedal"] == "teach" and self.execution is not None and self.execution.hand_back("the teach pedal"):
+            self.counters["handover.pedal"] += 1
+
+    def _on_continue(self, args: dict[str, Any], key: str) -> dict[str, Any]:
+        """CONTINUE: the person is done with the hand-over; the run goes on from where the robot is."""
+        operator = args["operator"]  # checked by the base: one key chunk
+        if not self._operator_alive(operator):
+            raise QueryError("no_operator", f"no live operator token {keys.operator_token(operator)}: only a "
+                                            "client that holds one (a page, `intap run`) may say a hand-over is done")
+        ex = self.execution
+        if self.state != "waiting" or ex is None or not ex.hand_back(f"CONTINUE of operator {operator}"):
+            what = f" ({skill_ref(self.skill_index, self.label)})" if self.skill_index >= 0 else ""
+            raise QueryError("not_waiting", f"no hand-over waits for the person: the executor is {self.state}{what}; "
+                                            "CONTINUE answers a User Interaction while the status says waiting")
+        self.counters["handover.continue"] += 1
+        return {"ok": True, "skill_index": self.skill_index}
 
     def _operator_gone(self) -> str:
         return (f"the operator's client went away (its token {keys.operator_token(self.operator or '?')} is gone: "
@@ -360,7 +394,7 @@ class ExecutorService(Service):
             warnings = [*warnings[:MAX_WARNINGS - 1], f"... and {len(warnings) - MAX_WARNINGS + 1} more (see the "
                                                       "executor's log)"]
         self.warnings = [w[:300] for w in warnings]
-        self.execution = Execution(plans, self.limits)
+        self.execution = Execution(plans, self.limits, self.handover_timeout_s)
 
     # ---- the command loop ------------------------------------------------------------------------
     def on_tick(self) -> None:

@@ -12,6 +12,11 @@ a contact skill starts at the first contact between robot and environment, dated
 where MuJoCo's contact count rose (or the first touch of the person's hand on the gripper for User),
 and ends when the contact ends (gaps under `CONTACT_GAP` are bounces), or, when the contact stays (a peg
 left in its hole, an object pushed onto the table), where the gripper starts to open; everything else is Move.
+
+In an execution, a User Interaction is the executor's hand-over (its status says `waiting`; the service
+passes that on, `set_handover`): the teach pedal then means "done", not "record" (a press starts no
+recording), and with `takes_hand` the simulated person takes the hand (`teacher.HandTaker`: pushes the tool
+some centimetres, presses the teach pedal, lets go).
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ from services.sensor_sim.limits import ThrottledLog
 from services.sensor_sim.robot import CommandRefused
 from services.sensor_sim.scenarios import SCENARIOS
 from services.sensor_sim.scenarios import scenario as get_scenario
-from services.sensor_sim.teacher import PROFILES, TICK, Observation, Step, Teacher, TeacherKnobs, profile
+from services.sensor_sim.teacher import PROFILES, TICK, HandTaker, Observation, Step, Teacher, TeacherKnobs, profile
 from shared import keys
 from shared import skills as sk
 
@@ -215,6 +220,11 @@ class CellRunner:
         self._demo_id_spent = False  # the current demo_id's recording has ended
         self._ncon_t: list[tuple[np.ndarray, np.ndarray]] = []  # (t, ncon) of the physics steps since the last tick
         self._ncon_before = 0
+        #: the simulated person takes the executor's hand-overs (User Interaction) when it waits for them
+        self.takes_hand = False
+        self.handover_waiting = False  # the executor waits in a hand-over: the teach pedal means "done"
+        self._hand: HandTaker | None = None
+        self._hand_rng = np.random.default_rng([seed, 21])
 
     # ----- control -----------------------------------------------------------------------------------------
     @property
@@ -284,6 +294,19 @@ class CellRunner:
         msgs = self._pedal(pedal)
         self._pending += msgs
         return msgs
+
+    def set_handover(self, waiting: bool) -> None:
+        """The executor waits in a hand-over (True) or not any more: with `takes_hand` the simulated person
+        takes the hand when it begins, and lets go without pressing when it ends before they pressed."""
+        if waiting and not self.handover_waiting and self.takes_hand and self._hand is None and (
+                self.teacher is None or self.teacher.done):
+            self._hand = HandTaker.draw(self.t, self._hand_rng)
+            self.counters["handover.taken"] += 1
+            log.info("the simulated person takes the hand-over: pushes %.1f N toward %s, then the teach pedal",
+                     self._hand.force, np.round(self._hand.direction, 2).tolist())
+        if not waiting and self._hand is not None and not self._hand.pressed:
+            self._hand.cancel(self.t)
+        self.handover_waiting = waiting
 
     def reset_objects(self) -> None:
         """Put the objects back where the demonstration found them (to execute the taught task)."""
@@ -375,6 +398,7 @@ class CellRunner:
         teacher = self.teacher
         onset = self._contact_onset()
         if teacher is None or teacher.done:
+            self._take_hand(out)
             return
         pose = cell.tcp_pose()
         contact = cell.contact_wrench()
@@ -393,10 +417,25 @@ class CellRunner:
         if teacher.done and not self.recording:
             self.demo_done = True
 
+    def _take_hand(self, out: list[Message]) -> None:
+        hand = self._hand
+        if hand is None:
+            return
+        t = self.cell.t
+        push, pedal = hand.act(t)
+        self.cell.push_gripper(push)
+        if pedal:
+            out += self._pedal("teach")
+        if hand.done(t):
+            self.cell.push_gripper(None)
+            self._hand = None
+
     def _pedal(self, pedal: str) -> list[Message]:
         t = self.cell.t
         msgs: list[Message] = [(keys.TEACH_PEDAL, {"t": t, "pedal": pedal})]
-        if pedal == "teach":
+        if pedal == "teach" and self.handover_waiting and not self.recording:
+            self.counters["handover.pedal"] += 1  # the person's "done" to the executor: no recording begins
+        elif pedal == "teach":
             msgs += self._set_recording(not self.recording)
         else:
             self.cell.toggle_gripper()

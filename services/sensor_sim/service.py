@@ -7,6 +7,8 @@ from people (`teach/pedal`), and answers `sim/teacher` by letting the simulated 
 scenario — the reply comes when the demonstration is over (`calibrate`: the tool calibration motion, no
 demonstration; a `tool` parameter names the tool of the new cell). With `--no-tool-info` the cell does
 not announce its tool on `robot/tool` (as most real robots: the tool estimator finds it from the wrench).
+It follows `executor/status`: while the executor waits in a User Interaction hand-over the teach pedal is the
+person's "done" (it starts no recording), and with `--takes-hand` the simulated person takes the hand.
 """
 
 from __future__ import annotations
@@ -63,9 +65,10 @@ class SimService(Service):
     tick_period = TICK
 
     def __init__(self, settings: SessionSettings | None = None, speed: float = 1.0, seed: int = 0,
-                 tool_info: bool = True) -> None:
+                 tool_info: bool = True, takes_hand: bool = False) -> None:
         super().__init__(settings)
         self.tool_info = tool_info
+        self.takes_hand = takes_hand
         if not speed > 0:
             raise ValueError(f"--speed must be > 0, got {speed}")
         self.speed = speed
@@ -87,10 +90,15 @@ class SimService(Service):
         parser.add_argument("--cells", type=int, default=1, metavar="N",
                             help="simulate N cells in this one process, namespaces counting up from --namespace's "
                                  "(intap/cell0: intap/cell0 .. cell<N-1>), seeds from --seed (default 1)")
+        parser.add_argument("--takes-hand", action="store_true",
+                            help="the simulated person takes the executor's User Interaction hand-overs: pushes "
+                                 "the tool a few cm, then presses the teach pedal (default: waits for a real "
+                                 "person's pedal or the page's CONTINUE)")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> SimService:
-        return cls(settings_from_args(args), speed=args.speed, seed=args.seed, tool_info=not args.no_tool_info)
+        return cls(settings_from_args(args), speed=args.speed, seed=args.seed, tool_info=not args.no_tool_info,
+                   takes_hand=args.takes_hand)
 
     @classmethod
     def instances_from_args(cls, args: argparse.Namespace) -> list[Service]:
@@ -101,15 +109,17 @@ class SimService(Service):
             return [cls.from_args(args)]
         base = settings_from_args(args)
         names = cell_namespaces(base.resolved().namespace or keys.DEFAULT_NAMESPACE, args.cells)
-        return [cls(replace(base, namespace=ns), speed=args.speed, seed=args.seed + i, tool_info=not args.no_tool_info)
-                for i, ns in enumerate(names)]
+        return [cls(replace(base, namespace=ns), speed=args.speed, seed=args.seed + i, tool_info=not args.no_tool_info,
+                    takes_hand=args.takes_hand) for i, ns in enumerate(names)]
 
     def setup(self) -> None:
         self.runner = CellRunner(self.config, seed=self.seed, run_id=secrets.token_hex(3), counters=self.counters)
+        self.runner.takes_hand = self.takes_hand
         self._wall0, self._sim0 = time.monotonic(), self.runner.t
         self._last_tool_t = -1e9
         self.subscribe(keys.ROBOT_CMD, self._on_cmd)
         self.subscribe(keys.TEACH_PEDAL, self._on_pedal, remote_only=True)
+        self.subscribe(keys.EXECUTOR_STATUS, self._on_executor)
         self.queryable(keys.SIM_TEACHER, self._on_teacher, deferred=True, acts=True)
 
     def health_details(self) -> dict[str, Any]:
@@ -118,7 +128,8 @@ class SimService(Service):
                 "demo_id": r.demo_id if r else "", "teaching": self._teacher_reply is not None,
                 "cmd_limits": asdict(self.config.limits), "cmd_age_s": {"last": self._cmd_age[0],
                                                                         "max": self._cmd_age[1]},
-                "last_refusal": r.last_refusal if r else ""}
+                "last_refusal": r.last_refusal if r else "", "takes_hand": self.takes_hand,
+                "handover_waiting": bool(r and r.handover_waiting)}
 
     # ---- inputs ----------------------------------------------------------------------------------------
     def _on_cmd(self, msg: dict[str, Any]) -> None:
@@ -129,6 +140,11 @@ class SimService(Service):
             return  # refused: counted (refused.robot/cmd.<reason>) and logged by the runner; the robot holds
         age = round(self.runner.t - msg["t"], 6)
         self._cmd_age = (age, max(age, self._cmd_age[1]))
+
+    def _on_executor(self, msg: dict[str, Any]) -> None:
+        """The executor's hand-over (state `waiting`): the teach pedal means "done" meanwhile, and the simulated
+        person may take the hand (`--takes-hand`)."""
+        self.runner.set_handover(msg["state"] == "waiting")
 
     def _on_pedal(self, msg: dict[str, Any]) -> None:
         self._publish_all(self.runner.press_pedal(msg["pedal"]))
