@@ -54,6 +54,13 @@ MAX_TARGET_STEP_M = 0.01
 UNSEEN_FT = 500
 #: how long a hand-over waits for the person to say done before the run stops (s of robot time)
 HANDOVER_TIMEOUT_S = 60.0
+#: a hand-over's soft hold follows the tool where the person drags it further than this from the held target (m,
+#: rad): the spring pulls at most stiffness x this (300 N/m: 3 N), so a person pushing harder guides the robot
+#: and, letting go, it springs back by at most this, staying about where they left it; a steady load below that
+#: pull (a held object's weight) does not make it creep. With a fixed target the tool sprang back to where the
+#: hold began, and restoring the robot's stiffness with the tool 6 cm from that target pulled it back: 24.6 N
+HANDOVER_DRAG_M = 0.01
+HANDOVER_DRAG_RAD = 0.1
 
 
 @dataclass
@@ -143,6 +150,7 @@ class Execution:
     _seen_moving: bool = False
     _reported: int = -2
     _handed_back: str | None = None  # who said the current hand-over is done
+    _hold: np.ndarray | None = None  # the current hand-over's target, dragged by the person (`_dragged`)
 
     def __post_init__(self) -> None:
         if not self.plans:
@@ -243,6 +251,7 @@ class Execution:
                 self._event("running", plan)
             if plan.kind == "handover":
                 self._handed_back = None
+                self._hold = plan.pose[0].copy()
                 self._event("waiting", plan, handover_message(plan, self.handover_timeout_s))
         else:
             self._tau += step
@@ -274,8 +283,8 @@ class Execution:
             if plan.kind == "handover":
                 self._rejoin(obs)
             return self._update(obs, 0.0)
-        pose, wrench = plan.at(tau)
-        if self._last is not None and step > 0:
+        pose, wrench = (self._dragged(obs), None) if plan.kind == "handover" else plan.at(tau)
+        if self._last is not None and step > 0 and plan.kind != "handover":
             jump = float(np.linalg.norm(pose[:3] - self._last[0][:3]))
             if jump > MAX_TARGET_STEP_M:
                 # the plan's path is straight over one step: go as far along it as the cap allows
@@ -295,6 +304,23 @@ class Execution:
         if self._gripper is not None:
             cmd["gripper"] = self._gripper
         return cmd
+
+    def _dragged(self, obs: Observation) -> np.ndarray:
+        """The hand-over's target, moved toward the tool where the person holds it further from the target than
+        `HANDOVER_DRAG_M` / `HANDOVER_DRAG_RAD`, by what exceeds that."""
+        hold = self._hold
+        d = obs.pose[:3] - hold[:3]
+        dist = float(np.linalg.norm(d))
+        if dist > HANDOVER_DRAG_M:
+            hold[:3] += d * (1.0 - HANDOVER_DRAG_M / dist)
+        q = obs.pose[3:] / np.linalg.norm(obs.pose[3:])
+        q = q if float(np.dot(q, hold[3:])) >= 0 else -q
+        angle = 2 * float(np.arccos(np.clip(abs(float(np.dot(q, hold[3:]))), 0.0, 1.0)))
+        if angle > HANDOVER_DRAG_RAD:
+            u = 1.0 - HANDOVER_DRAG_RAD / angle  # normalised linear blend: close enough to slerp for one step
+            hold[3:] = hold[3:] + u * (q - hold[3:])
+            hold[3:] /= np.linalg.norm(hold[3:])
+        return hold.copy()
 
     def _rejoin(self, obs: Observation) -> None:
         """After a hand-over: the next skill is joined from where the robot is now (the person may have moved

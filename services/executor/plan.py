@@ -51,10 +51,10 @@ PUSH_N = 5.0
 #: the feed-forward push is at most this share of the skill's contact-force stop (the measured force overshoots
 #: the commanded push when the tool meets the surface)
 PUSH_SHARE = 0.8
-#: the robot/cmd `stiffness` (N/m x3, Nm/rad x3) of a hand-over's soft hold: a person's 6 N push moves the tool
-#: 3 cm, a twist of 0.25 Nm 3 degrees; a quarter of the cell's 800 N/m, 20 Nm/rad, inside the robot side's
-#: 0..3000, 0..300 (docs/robot-side-limits.md); soft enough to guide, stiff enough that the tool does not drift
-HANDOVER_STIFFNESS = (200.0, 200.0, 200.0, 5.0, 5.0, 5.0)
+#: the robot/cmd `stiffness` (N/m x3, Nm/rad x3) of a hand-over's soft hold: 3 N moves the tool 1 cm (beyond
+#: that the hold follows the person's hand: execution.HANDOVER_DRAG_M), 0.8 Nm turns it 0.1 rad; under half the
+#: cell's 800 N/m, 20 Nm/rad, inside the robot side's 0..3000, 0..300 (docs/robot-side-limits.md)
+HANDOVER_STIFFNESS = (300.0, 300.0, 300.0, 8.0, 8.0, 8.0)
 
 
 @dataclass

@@ -160,28 +160,32 @@ def min_jerk(s: float) -> float:
 @dataclass
 class HandTaker:
     """The simulated person taking the robot's hand-over in an execution (a User Interaction: the executor
-    holds softly and waits): after a reaction time they push the gripper sideways, which the soft hold lets
-    go some centimetres (6 N against its 200 N/m: 3 cm), press the teach pedal while still holding it there,
-    and let go. `cancel` (the executor stopped waiting first): they let go without pressing."""
+    holds softly and waits): after a reaction time they push the gripper sideways, which guides the soft hold
+    some centimetres (4-5 N against its 3 N pull), let go, and press the teach pedal.
+    `cancel` (the executor stopped waiting first): they let go without pressing."""
 
     t0: float  # s, robot time the hand-over began
     direction: np.ndarray  # (3,) unit, base frame: where they push the tool
-    force: float = 6.0  # N
+    force: float = 4.5  # N
     react_s: float = 0.6
-    ramp_s: float = 0.5  # the push rises and falls over this long
-    hold_s: float = 1.5  # held pushed before the pedal (the tool settles there)
-    after_s: float = 0.3  # still pushing after the pedal, then letting go
+    ramp_s: float = 0.4  # the push rises and falls over this long
+    hold_s: float = 0.5  # pushing at full force
+    after_s: float = 0.4  # from letting go (the push has fallen) to the pedal
     pressed: bool = False
     _release_t: float | None = None
 
     @classmethod
     def draw(cls, t0: float, rng: np.random.Generator) -> HandTaker:
         a = float(rng.uniform(0.0, 2 * math.pi))
-        return cls(t0, np.array([math.cos(a), math.sin(a), 0.0]), force=float(rng.uniform(5.0, 7.0)))
+        return cls(t0, np.array([math.cos(a), math.sin(a), 0.0]), force=float(rng.uniform(4.0, 5.0)))
+
+    @property
+    def release_t(self) -> float:
+        return self._release_t if self._release_t is not None else self.t0 + self.react_s + self.ramp_s + self.hold_s
 
     @property
     def pedal_t(self) -> float:
-        return self.t0 + self.react_s + self.ramp_s + self.hold_s
+        return self.release_t + self.ramp_s + self.after_s
 
     def cancel(self, t: float) -> None:
         if self._release_t is None:
@@ -189,16 +193,15 @@ class HandTaker:
             self.pressed = True  # no pedal any more
 
     def done(self, t: float) -> bool:
-        end = self._release_t if self._release_t is not None else self.pedal_t + self.after_s
-        return t >= end + self.ramp_s
+        return t >= (self.release_t + self.ramp_s if self._release_t is not None else self.pedal_t)
 
     def act(self, t: float) -> tuple[np.ndarray | None, bool]:
         """The push on the gripper at robot time t ([force, torque] at the TCP, None: hands off) and whether
         the teach pedal is pressed now."""
         pedal = not self.pressed and t >= self.pedal_t
         self.pressed |= pedal
-        release = self._release_t if self._release_t is not None else self.pedal_t + self.after_s
-        level = min_jerk((t - self.t0 - self.react_s) / self.ramp_s) * (1.0 - min_jerk((t - release) / self.ramp_s))
+        level = (min_jerk((t - self.t0 - self.react_s) / self.ramp_s)
+                 * (1.0 - min_jerk((t - self.release_t) / self.ramp_s)))
         if level <= 0.0:
             return None, pedal
         return np.concatenate([self.direction * self.force * level, np.zeros(3)]), pedal
