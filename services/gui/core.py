@@ -35,9 +35,10 @@ SERVICE_NAMES: dict[str, str] = {
     "executor": "robot program runner",
     "sim": "simulated cell",
 }
-EXECUTOR_STATES = ("idle", "learning", "running", "done", "error")
-#: the executor's states while a run is under way (learning its skills, then moving the robot)
-ACTIVE_STATES = ("learning", "running")
+EXECUTOR_STATES = ("idle", "learning", "running", "waiting", "done", "error")
+#: the executor's states while a run is under way (learning its skills, then moving the robot, or holding it
+#: softly for the person in a User Interaction hand-over)
+ACTIVE_STATES = ("learning", "running", "waiting")
 #: most warnings of one run kept (the executor sends up to 32 per message)
 MAX_RUN_WARNINGS = 32
 #: what the page says when the executor vanished in the middle of a run (it cannot say so itself)
@@ -283,7 +284,7 @@ class GuiState:
 
     def nodes(self) -> list[dict[str, Any]]:
         """The row of nodes: the stored skills, then those of the running demonstration."""
-        running = self.executor["state"] == "running"
+        running = self.executor["state"] in ("running", "waiting")
         out = []
         for i, s in enumerate(self.stored):
             status = "executing" if running and self.executor.get("skill_index") == i else "final"
@@ -410,6 +411,7 @@ COMMANDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "reload": (("id",), ()),  # fetch the stored graph again and merge consecutive equal skills
     "play": (("rev",), ("from_index",)),  # execute the stored graph
     "stop": ((), ()),  # stop the execution (never starts one, whatever the executor's state)
+    "continue": ((), ()),  # the person is done with a User Interaction hand-over (executor/continue)
     "pedal": ((), ()),  # press the teach pedal (start/stop recording)
     #: simulation: the simulated person demonstrates; `forceful_setdown` (0..1, the teacher knob) is how often
     #: they push a set-down into the table (a surplus Press before the Place)
@@ -481,6 +483,8 @@ def check_command(state: GuiState, cmd: Command) -> None:
             raise CommandError("There is nothing to run yet. Teach the task first.")
         if a.get("from_index") is not None and a["from_index"] >= n:
             raise CommandError(f"There is no skill {a['from_index'] + 1} to start from.")
+    if cmd.op == "continue" and state.executor["state"] != "waiting":
+        raise CommandError("The robot is not waiting for you now: there is nothing to continue.")
     if cmd.op == "demonstrate" and not state.services.get("sim"):
         raise CommandError("There is no simulated cell: demonstrate by hand.")
     if cmd.op == "answer":
@@ -505,6 +509,7 @@ _SAYINGS = {
     "already_answered": "This question was already answered.",
     "withdrawn": "This question was withdrawn: the task changed meanwhile.",
     "bad_choice": "That answer is not one of those offered: {message}",
+    "not_waiting": "The robot is not waiting for you any more.",
 }
 
 

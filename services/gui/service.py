@@ -4,7 +4,8 @@ Subscriptions (`graph/current`, `graph/preliminary`, `graph/final`, `teach/state
 `graph/questions`) feed a `core.GuiState` on the worker thread; the open questions are also queried from
 `graph/questions` whenever the store comes up (the page may start after they were asked). On each tick the
 worker handles the pages' commands (edits with an idempotency key, RELOAD = fetch + merge, PLAY = teach
-pedal or `executor/run`, STOP, EXIT, ANSWER = `graph/answer/<id>`) and, when something changed, broadcasts
+pedal or `executor/run`, STOP, CONTINUE = `executor/continue` (a User Interaction hand-over is done), EXIT,
+ANSWER = `graph/answer/<id>`) and, when something changed, broadcasts
 the state; a change of the executor's state is broadcast at once, so the page draws every skill the robot
 does, however short. The simulated person's demonstration (`sim/teacher`, answered
 only when it is over) is asked from a thread of its own, so the worker never waits for it.
@@ -222,8 +223,8 @@ class GuiService(Service):
         cmd = item.command
         try:
             core.check_command(self.state, cmd)
-            if cmd.op == "play":  # the one command bound to the page that sent it
-                reply = self._do_play(cmd.args, item.client)
+            if cmd.op in ("play", "continue"):  # the commands bound to the page that sent them
+                reply = getattr(self, f"_do_{cmd.op}")(cmd.args, item.client)
             else:
                 reply = getattr(self, f"_do_{cmd.op}")(cmd.args)
         except core.CommandError as e:
@@ -291,6 +292,16 @@ class GuiService(Service):
         start = a.get("from_index") or 0
         self._call(keys.EXECUTOR_RUN, {"from_index": start, "operator": operator}, "executor")
         return {"from_index": start}
+
+    def _do_continue(self, a: dict[str, Any], page: int) -> dict[str, Any]:
+        """CONTINUE: the person at the robot is done with the User Interaction hand-over; the page that tapped
+        it is who says so (its operator token)."""
+        operator = self.operator_of(page)
+        if operator is None:
+            raise core.CommandError("This page is not connected any more. Reload the page, or press the teach "
+                                    "pedal by the robot.")
+        reply = self._call(keys.EXECUTOR_CONTINUE, {"operator": operator}, "executor")
+        return {"skill_index": reply.get("skill_index", -1)}
 
     def _do_stop(self, a: dict[str, Any]) -> dict[str, Any]:
         """STOP only ever stops: it calls executor/stop, never executor/run, whatever the state shown."""

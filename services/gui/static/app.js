@@ -6,7 +6,11 @@
 const $ = (id) => document.getElementById(id);
 const MODE_NAMES = { menu: "MENU", teach: "TEACHING", execute: "RUNNING", edit: "EDITING" };
 // the badge in execute mode says what the robot is doing now, not only that the page is in that mode
-const RUN_NAMES = { learning: "STARTING", running: "RUNNING", done: "FINISHED", error: "ERROR", idle: "STOPPED" };
+const RUN_NAMES = {
+  learning: "STARTING", running: "RUNNING", waiting: "YOUR TURN", done: "FINISHED", error: "ERROR", idle: "STOPPED",
+};
+// the executor's states while a run is under way (waiting: a User Interaction hands the robot to the person)
+const ACTIVE = ["learning", "running", "waiting"];
 // the main button ignores taps for this long after it changed to anything but STOP: a tap aimed at STOP that
 // lands just after the run ended must not start it again (a change to STOP takes effect at once)
 const CHANGE_GUARD_MS = 1500;
@@ -57,7 +61,7 @@ function makeId() {
 function skillName(label) { return cfg.names[label] || label; }
 function nodeName(i) { return st && st.nodes[i] ? st.nodes[i].name : "?"; }
 function runActive() {
-  return Boolean(st) && (startingFrom !== null || st.executor.state === "running" || st.executor.state === "learning");
+  return Boolean(st) && (startingFrom !== null || ACTIVE.includes(st.executor.state));
 }
 function busy() { return st && (st.recording || st.teaching || runActive()); }
 function sentence(t) { return t ? t[0].toUpperCase() + t.slice(1) : t; }
@@ -124,7 +128,7 @@ function onState(s) {
   wasRecording = s.recording;
   if (s.teaching) mode = "teach";
   if (startingFrom !== null && JSON.stringify(s.executor) !== startingFrom) startingFrom = null;
-  if (s.executor.state === "running" || s.executor.state === "learning") mode = "execute";
+  if (ACTIVE.includes(s.executor.state)) mode = "execute";
   if (selected !== null && selected >= s.stored) selected = null;
   render();
 }
@@ -421,6 +425,14 @@ function panelParts() {
     if (startingFrom !== null) return ["Starting the robot…", "Tap STOP to cancel.", [stop, menu]];
     if (ex.state === "running") {
       return [`The robot is doing skill ${ex.skill_index + 1} of ${n}: ${nodeName(ex.skill_index)}.`, "Tap STOP to stop the robot.", [stop]];
+    }
+    if (ex.state === "waiting") {
+      // a User Interaction: the robot holds softly for the person; CONTINUE (or the teach pedal) says done
+      const go = el("button", { className: "act primary continue", id: "continue-run", text: "✓ CONTINUE",
+        onclick: () => send("continue", {}, () => toast("The robot goes on.")) });
+      return [`Your turn: skill ${ex.skill_index + 1} of ${n}, ${nodeName(ex.skill_index)}.`,
+        sentence(ex.message) || "The robot holds softly. Guide it by hand, then tap CONTINUE or press the teach pedal.",
+        [go, stop], "waiting"];
     }
     if (ex.state === "done") {
       return ["Finished.", "The robot stays where the last skill ended. You can teach more from here.", [
