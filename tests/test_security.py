@@ -51,6 +51,7 @@ PUTS: dict[str, frozenset[str]] = {
 #: key -> (the identity that serves it, the identities that may query it)
 QUERIES: dict[str, tuple[str, frozenset[str]]] = {
     keys.EXECUTOR_RUN: ("executor", OPERATORS), keys.EXECUTOR_STOP: ("executor", OPERATORS),
+    "executor/continue": ("executor", OPERATORS),
     **{keys.edit(op): ("graph-store", OPERATORS) for op in EDIT_OPS},
     keys.answer("q1"): ("graph-store", OPERATORS),
     keys.SIM_TEACHER: ("sim", OPERATORS),

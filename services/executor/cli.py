@@ -3,7 +3,8 @@
 The command is the run's operator: it holds the liveliness token `operator/<id>` on its session while it
 follows the run, so if it dies (killed, its link lost) the robot holds (the executor's dead-man). Ctrl-C or
 SIGTERM stops the run. What the run does differently from what was taught (a push limited, a skill slowed)
-is printed as a warning.
+is printed as a warning. A User Interaction's hand-over prints `waiting` and what to do (the teach pedal,
+or CONTINUE on the page).
 """
 
 from __future__ import annotations
@@ -84,7 +85,7 @@ def _follow(session: Any, got: queue.Queue[dict[str, Any]], timeout: float) -> i
             msg = got.get(timeout=0.2)
         except queue.Empty:
             continue
-        started |= msg["state"] in ("learning", "running")
+        started |= msg["state"] in ("learning", "running", "waiting")  # waiting: its message says what to do
         line = _describe(msg)
         if line != last:
             print(f"  {line}", flush=True)
