@@ -180,6 +180,10 @@ class Execution:
         log.info("%s: done, said by %s", skill_ref(self.current.skill_index, self.current.label), by)
         return True
 
+    def _wait_s(self, plan: SkillPlan) -> float:
+        """How long a hand-over waits for the person: its `timeout` parameter, else the executor's."""
+        return plan.wait_s if plan.wait_s is not None else self.handover_timeout_s
+
     def update(self, obs: Observation) -> dict[str, Any] | None:
         """The command for this control period (None once finished; the last one ends the execution)."""
         if self.finished:
@@ -252,7 +256,7 @@ class Execution:
             if plan.kind == "handover":
                 self._handed_back = None
                 self._hold = plan.pose[0].copy()
-                self._event("waiting", plan, handover_message(plan, self.handover_timeout_s))
+                self._event("waiting", plan, handover_message(plan, self._wait_s(plan)))
         else:
             self._tau += step
         tau = self._tau
@@ -260,9 +264,9 @@ class Execution:
                     skill_ref(plan.skill_index, plan.label, "transition" if plan.kind == "transition" else ""))
         if plan.kind == "gripper" and obs.status == 0:
             self._seen_moving = True
-        if plan.kind == "handover" and self._handed_back is None and obs.t - self._t0 > self.handover_timeout_s:
+        if plan.kind == "handover" and self._handed_back is None and obs.t - self._t0 > self._wait_s(plan):
             last = all(p.skill_index == plan.skill_index for p in self.plans[self._i:])
-            return self._halt("stopped", handover_timeout_message(plan, self.handover_timeout_s, last), obs,
+            return self._halt("stopped", handover_timeout_message(plan, self._wait_s(plan), last), obs,
                               at_target=False)
         if self._plan_over(plan, tau, obs):
             self._close_span(obs.t)

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from services.executor.learning import LearningError, min_jerk, skill_kind
-from services.executor.plan import RATE_HZ, SkillPlan, plan_reference
+from services.executor.plan import RATE_HZ, SkillPlan, plan_handover, plan_reference
 from services.executor.safety import Limits
 from shared import skills as sk
 from shared.skills import skill_ref
@@ -62,9 +62,8 @@ class ParametricSkill:
             depth = float(p.get("depth", PEG_DEPTH_M))
             return _push(self.index, label, start, start[:3], PEG_FORCE_N, np.asarray(DOWN), depth,
                          float(p.get("duration", max(MIN_MOVE_S, depth / INSERTED_SPEED * 4))), limits)
-        if label == sk.USER:
-            raise LearningError(f"{skill_ref(self.index, label)} was inserted without a demonstration; a User "
-                                "Interaction runs as the person's hand-over")
+        if label == sk.USER:  # the robot hands over where it is
+            return replace(plan_handover(self.index, label, start, limits), wait_s=p.get("timeout"))
         # a motion (Move, and the gripper skills: the command at the end)
         target = np.asarray(p.get("target", start[:3]), float)
         distance = float(np.linalg.norm(target - start[:3]))
@@ -111,6 +110,7 @@ def with_parameters(plan: SkillPlan, params: Mapping[str, Any], last: bool = Tru
             wrench[:, :3] = push[:, None] * d / np.linalg.norm(d)
         if "force" in params and pushing.any():
             wrench[:, :3] *= float(params["force"]) / float(push[pushing].mean())
-    if time_scale is not None:
+    if time_scale is not None and plan.kind != "handover":  # a hand-over lasts as long as the person needs
         t = t * time_scale
-    return replace(plan, t=t, pose=pose, wrench=wrench)
+    wait_s = float(params["timeout"]) if "timeout" in params else plan.wait_s
+    return replace(plan, t=t, pose=pose, wrench=wrench, wait_s=wait_s)

@@ -73,6 +73,7 @@ class SkillPlan:
     slowed: float = 1.0  # how much the plan was slowed to respect the speed limits
     warnings: tuple[str, ...] = ()  # what this plan does differently from what was taught, in words
     stiffness: np.ndarray | None = None  # (6,) robot/cmd stiffness while it runs; None: the robot's own
+    wait_s: float | None = None  # a hand-over's own timeout (its `timeout` parameter); None: the executor's
 
     @property
     def duration(self) -> float:
