@@ -1,6 +1,7 @@
-"""The viewer marks the segment each open question (active learning) is about, and clears the mark when the
-question is answered or withdrawn: the bridge alone (read back from an .rrd), and the service against the
-real graph store over real Zenoh (a question listed at start, then answered)."""
+"""The viewer marks the segment each question (active learning) is about, and labels the mark with what
+became of it when it is answered or withdrawn (the lane keeps what the store asked): the bridge alone (read
+back from an .rrd), and the service against the real graph store over real Zenoh (a question listed at
+start, then answered). Skills are numbered from 1, as a person reads them."""
 
 from __future__ import annotations
 
@@ -47,19 +48,20 @@ def test_open_questions_mark_their_segments_on_the_question_lane(tmp_path):
     assert rrd.states(LANE) == [(1.0, "q1"), (2.0, "q2"), (3.0, "")]
     config = rrd.static["/" + LANE]
     assert config["StateConfiguration:values"] == ["q1", "q2"]
-    assert config["StateConfiguration:labels"] == ["? Slide 52 % or Contour 45 %", "? Merge the short Press?"]
+    assert config["StateConfiguration:labels"] == ["skill 2 Slide ? Slide 52 % or Contour 45 %",
+                                                   "skill 3 Press ? Merge the short Press?"]
     assert config["StateConfiguration:colors"] == [rgba(core.QUESTION_COLOURS["label"]),
                                                    rgba(core.QUESTION_COLOURS["merge"])]
     _, labels = rrd.column(core.GRAPH_NODES, "GraphNodes:labels")
-    assert labels[-1] == ["0 Move", "1 Slide ?", "2 Press ?", "3 Place"]
+    assert labels[-1] == ["1 Move", "2 Slide ?", "3 Press ?", "4 Place"]
     _, docs = rrd.column(core.GRAPH_TABLE, "TextDocument:text")
-    assert "| 1 | 🟦 | Slide ❓ Slide 52 % or Contour 45 % | final |" in docs[-1][0]
+    assert "| 2 | 🟦 | Slide ❓ Slide 52 % or Contour 45 % | final |" in docs[-1][0]
     _, texts = rrd.column(core.EVENTS, "TextLog:text")
-    assert [x[0] for x in texts] == ["question about skill 1 (Slide): ? Slide 52 % or Contour 45 %",
-                                     "question about skill 2 (Press): ? Merge the short Press?"]
+    assert [x[0] for x in texts] == ["question about skill 2 (Slide): ? Slide 52 % or Contour 45 %",
+                                     "question about skill 3 (Press): ? Merge the short Press?"]
 
 
-def test_answered_and_withdrawn_questions_are_cleared(tmp_path):
+def test_answered_and_withdrawn_questions_keep_their_marks_with_the_outcome(tmp_path):
     def log(rec):
         bridge = core.ViewerBridge(rec)
         ask(bridge)
@@ -67,13 +69,14 @@ def test_answered_and_withdrawn_questions_are_cleared(tmp_path):
         bridge.handle(keys.GRAPH_QUESTIONS, {**MERGE_Q, "state": "withdrawn", "skill_index": -1})
 
     rrd = save(tmp_path, log)
-    assert all(state == "" for _, state in rrd.states(LANE)), rrd.states(LANE)
-    assert rrd.static["/" + LANE]["StateConfiguration:values"] == []
+    assert rrd.states(LANE) == [(1.0, "q1"), (2.0, "q2"), (3.0, "")]
+    assert rrd.static["/" + LANE]["StateConfiguration:labels"] == [
+        "skill 2 Slide ? Slide 52 % or Contour 45 % → Contour", "skill 3 Press ? Merge the short Press? withdrawn"]
     _, labels = rrd.column(core.GRAPH_NODES, "GraphNodes:labels")
-    assert labels[-1] == ["0 Move", "1 Slide", "2 Press", "3 Place"]
+    assert labels[-1] == ["1 Move", "2 Slide", "3 Press", "4 Place"]  # no "?": nothing open
     _, texts = rrd.column(core.EVENTS, "TextLog:text")
-    assert [x[0] for x in texts][2:] == ["question about skill 1 (Slide) answered Contour",
-                                         "question about skill -1 (Press) withdrawn"]
+    assert [x[0] for x in texts][2:] == ["question about skill 2 (Slide) answered Contour",
+                                         "question about skill 3 (Press) withdrawn"]
 
 
 def test_the_service_lists_open_questions_at_start_and_clears_answered_ones(zsettings, tmp_path):
@@ -95,7 +98,7 @@ def test_the_service_lists_open_questions_at_start_and_clears_answered_ones(zset
             assert wait_for(lambda: viewer.bridge.counters.get(keys.GRAPH_QUESTIONS) == 2, 10)
     rrd = Rrd(path)
     marks = rrd.column(LANE, "StateChange:state")  # by time, then in the order logged
-    assert [(t, s[0]) for t, s in zip(*marks, strict=True)] == [(2.0, q["id"]), (2.0, ""), (5.0, "")]
-    assert rrd.states(LANE) == [(2.0, "")], "marked while open, cleared when answered"
+    assert [(t, s[0]) for t, s in zip(*marks, strict=True)] == [(2.0, q["id"]), (5.0, "")]
+    assert rrd.static["/" + LANE]["StateConfiguration:labels"][0].endswith("→ Contour"), "marked with the answer"
     _, texts = rrd.column(core.EVENTS, "TextLog:text")
-    assert "question about skill 1 (Slide) answered Contour" in [x[0] for x in texts]
+    assert "question about skill 2 (Slide) answered Contour" in [x[0] for x in texts]

@@ -10,6 +10,7 @@ import urllib.request
 import pytest
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun.chunk import RrdReader
 
 from services.viewer import core, outputs
 from services.viewer.service import ViewerOptions, ViewerService
@@ -58,13 +59,18 @@ def test_service_logs_published_messages(zsettings, tmp_path):
         th.join(10)
     assert not th.is_alive()
     rrd = Rrd(path)
-    t, comp = rrd.column(core.FORCE_COMP, "Scalars:scalars")
-    assert len(t) == 200
-    assert max(abs(f[2]) for f in comp) < 1e-4  # the tool's weight, compensated
-    assert rrd.states(core.LANES["preliminary"]) == [(0.0, "move"), (0.4, "")]
+    t, force = rrd.column(core.FORCE, "Scalars:scalars")
+    assert len(t) == 40  # 0.4 s of 500 Hz wrench at the 100 Hz the plots show
+    assert max(abs(f[2]) for f in force) < 1e-4  # the tool's weight, compensated
+    assert rrd.states(core.LANES["live"].path) == [(0.4, "move")]  # the guess, when it was made
     _, colours = rrd.column(core.GRAPH_NODES, "GraphNodes:colors")
     assert colours[-1] == [rgba((250, 215, 50))]  # predicting: yellow
-    assert rrd.states(core.GRIPPER_STATUS) == [(0.1, "-1")]
+    assert rrd.column(core.GRIPPER_WIDTH, "Scalars:scalars")[1] == [[1.0]]
+    # the file was rewritten for a browser: one layout, the final one, and few chunks
+    reader = RrdReader(path)
+    assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1
+    chunks = [c.entity_path for c in reader.stream().to_chunks()]
+    assert max(chunks.count(e) for e in set(chunks)) <= 2, sorted(chunks)
 
 
 def test_flags_build_the_options():

@@ -6,24 +6,34 @@ functions know nothing of Zenoh: the live service, `log_recording` (a whole reco
 
 Entity paths (the blueprint in `blueprint.py` lays them out):
 
-    robot/force/{raw,compensated}    Scalars fx fy fz [N]      (compensated: tool weight removed)
-    robot/torque/{raw,compensated}   Scalars tx ty tz [Nm]
-    robot/gripper/width              Scalars 0..1
+    robot/force                      Scalars fx fy fz [N] with the tool weight removed, then raw fx fy fz
+    robot/torque                     Scalars tx ty tz [Nm] likewise (NaN where no tool is known yet)
+    robot/gripper/width              Scalars 0..1, logged when it changes
     robot/position                   Scalars x y z [m]
-    lanes/<n>_<lane>                 StateChange per segmentation stage (LANES), in the skill colours;
-                                     numbered because the state-timeline view orders lanes by path
-    lanes/5_questions                StateChange: the segment each open question (graph/questions) is about,
-                                     labelled with the question (amber: which skill, purple: merge?);
-                                     cleared when it is answered or withdrawn
-    lanes/8_gripper                  StateChange no object / moving / holding
+    lanes/<lane>                     StateChange, one lane per stage (LANES), in the skill colours:
+      truth                            what the simulated person did (sim/truth)
+      live_guess                       the segmenter's guess for the current activity, when it made it
+                                       (the newest skill of each graph/preliminary, at its t_data)
+      settled                          the final graph (graph/final), then the stored one (graph/current),
+                                       numbered from 1 as the person reads them
+      questions                        the segment each question (graph/questions) is about, labelled with
+                                       the question and, once answered, the answer
+      executed                         the stored skill the executor runs (executor/status)
+      semantic, data_driven, combined  offline segmentations (`log_segmentations`)
     cell/tcp                         Transform3D of the tool centre (+ axes); cell/path its path by skill
     graph/nodes                      GraphNodes + GraphEdges of the task graph, status colours ("?": asked about)
     graph/table                      TextDocument (markdown) of the task graph
+    stages                           TextDocument (markdown): every stage as one line of skill names
     events                           TextLog of teach, tool, graph, question and executor events
 
-A segmentation that is revised (every `graph/preliminary` may move earlier boundaries) is logged as the
-difference to what its lane shows already: a stale change point is overwritten at its own time with the
-state the new version has there, so the lane always reads as the newest version (`LaneState`).
+What a browser has to load is kept small (the web viewer takes a while for each chunk, whatever its size):
+the 500 Hz robot streams are logged at display rates (`DISPLAY_RATES`) in batches of `send_period` seconds
+of robot time, raw and compensated wrench in one chunk, so an .rrd holds few, large chunks; the graph is
+re-logged only when it changes; styles are static.
+
+A segmentation that is revised (a new stored graph) is logged as the difference to what its lane shows
+already: a stale change point is overwritten at its own time with the state the new version has there, so
+the lane always reads as the newest version (`LaneState`).
 """
 
 from __future__ import annotations
@@ -47,39 +57,51 @@ TIMELINE = "robot_time"
 #: wrench samples wait at most this long (robot time) for the first pose to compensate them with (s)
 POSE_WAIT_S = 0.5
 
-FORCE_RAW = "robot/force/raw"
-FORCE_COMP = "robot/force/compensated"
-TORQUE_RAW = "robot/torque/raw"
-TORQUE_COMP = "robot/torque/compensated"
+FORCE = "robot/force"
+TORQUE = "robot/torque"
 GRIPPER_WIDTH = "robot/gripper/width"
-GRIPPER_STATUS = "lanes/8_gripper"  # a lane too: under the skill lanes
-QUESTION_LANE = "lanes/5_questions"  # right under the final lane
 POSITION = "robot/position"
 CELL = "cell"
 TCP = "cell/tcp"
 PATH = "cell/path"
 GRAPH_NODES = "graph/nodes"
 GRAPH_TABLE = "graph/table"
+STAGES = "stages"
 EVENTS = "events"
 
-#: lane name -> entity path, top to bottom in the state-timeline view
-LANES: dict[str, str] = {
-    "semantic": "lanes/1_semantic",
-    "data-driven": "lanes/2_data_driven",
-    "combined": "lanes/3_combined",
-    "preliminary": "lanes/4_preliminary",
-    "final": "lanes/5_final",
-    "truth": "lanes/6_ground_truth",
-    "executing": "lanes/7_executing",
-    "teaching": "lanes/0_teaching",
+#: samples per second of robot time that are logged for display, per stream (the sensor sends 500 Hz; a
+#: plot a person reads shows no more at the default zoom, and a browser loads 5-10x less)
+DISPLAY_RATES = {"ft": 100.0, "pose": 50.0, "gripper": 20.0}
+
+
+@dataclass(frozen=True)
+class Lane:
+    """One row of the skill lanes: its entity path and the title its view carries."""
+
+    path: str
+    title: str
+    numbered: bool = False  # states are stored skills, shown as "3 Press" (numbered from 1)
+
+
+#: lane name -> Lane, in the order the blueprint stacks them (only lanes that hold data are shown)
+LANES: dict[str, Lane] = {
+    "truth": Lane("lanes/truth", "What the person did (simulation truth)"),
+    "live": Lane("lanes/live_guess", "Live guess: what the segmenter thought while recording"),
+    "settled": Lane("lanes/settled", "Settled skills: the final graph, as stored", numbered=True),
+    "questions": Lane("lanes/questions", "Questions the store asked"),
+    "executed": Lane("lanes/executed", "Executed: the skill the robot ran", numbered=True),
+    "semantic": Lane("lanes/semantic", "Semantic segmentation (offline)"),
+    "data-driven": Lane("lanes/data_driven", "Data-driven segmentation (offline)"),
+    "combined": Lane("lanes/combined", "Combined segmentation (offline)"),
 }
-GRIPPER_STATES = {-1: "no object", 0: "moving", 1: "holding"}
-GRIPPER_STATE_COLOURS = {-1: (150, 150, 150), 0: (250, 215, 50), 1: (90, 190, 90)}
-TEACHING_COLOUR = (220, 40, 40)
+QUESTION_LANE = LANES["questions"].path
+#: lanes whose states are plain skill labels (one static style for all of them); the first two get it at
+#: set-up, the offline ones when they are first logged
+LABEL_LANES = ("truth", "live", "semantic", "data-driven", "combined")
 QUESTION_COLOURS = {"label": (255, 170, 0), "merge": (170, 60, 200)}
 UNLABELLED = (160, 160, 160)
-#: whose colours the tool-centre path takes: the first of these lanes that has skills
-PATH_COLOUR_ORDER = ("final", "preliminary", "combined", "data-driven", "semantic", "truth")
+#: whose colours the tool-centre path takes: the first of these that has skills
+PATH_COLOUR_ORDER = ("settled", "preliminary", "combined", "data-driven", "semantic", "truth")
 #: status -> a coloured square for the markdown table (the text view has no colours of its own)
 STATUS_MARKS = {"predicting": "🟨", "preliminary": "🟩", "final": "🟦", "executing": "🟥"}
 AXIS_COLOURS = ((230, 60, 60), (60, 170, 60), (60, 100, 230))
@@ -108,30 +130,27 @@ def _time(t: np.ndarray | Sequence[float]) -> rr.TimeColumn:
     return rr.TimeColumn(TIMELINE, duration=np.asarray(t, float))
 
 
+def skill_name(label: str) -> str:
+    return DISPLAY_NAMES.get(label, label)
+
+
+def numbered(index: int, label: str) -> str:
+    """A stored skill as a person reads it: "3 Press" for the wire's index 2 (skills count from 1)."""
+    return f"{int(index) + 1} {skill_name(label)}"
+
+
 # ---- static set-up --------------------------------------------------------------------------------
 def log_setup(rec: rr.RecordingStream) -> None:
-    """Series names and colours, lane colours (the thesis's skill colours), the cell's axes: all static."""
+    """Series names and colours, lane styles (the thesis's skill colours), the cell's axes: all static."""
     for path, names, colours in (
-        (FORCE_RAW, ("fx raw", "fy raw", "fz raw"), RAW_AXIS_COLOURS),
-        (FORCE_COMP, ("fx", "fy", "fz"), AXIS_COLOURS),
-        (TORQUE_RAW, ("tx raw", "ty raw", "tz raw"), RAW_AXIS_COLOURS),
-        (TORQUE_COMP, ("tx", "ty", "tz"), AXIS_COLOURS),
+        (FORCE, ("fx", "fy", "fz", "fx raw", "fy raw", "fz raw"), AXIS_COLOURS + RAW_AXIS_COLOURS),
+        (TORQUE, ("tx", "ty", "tz", "tx raw", "ty raw", "tz raw"), AXIS_COLOURS + RAW_AXIS_COLOURS),
         (POSITION, ("x", "y", "z"), AXIS_COLOURS),
     ):
         rec.log(path, rr.SeriesLines(names=list(names), colors=[_rgb(c) for c in colours]), static=True)
     rec.log(GRIPPER_WIDTH, rr.SeriesLines(names=["width"], colors=[_rgb((90, 90, 90))]), static=True)
-    rec.log(GRIPPER_STATUS, rr.StateConfiguration(
-        values=[str(k) for k in GRIPPER_STATES], labels=list(GRIPPER_STATES.values()),
-        colors=[_rgb(GRIPPER_STATE_COLOURS[k]) for k in GRIPPER_STATES]), static=True)
-    states = (*SKILLS, CONTACT)  # the semantic segmentation's general contact class too
-    skill_config = rr.StateConfiguration(values=list(states), labels=[DISPLAY_NAMES[s] for s in states],
-                                         colors=[_rgb(COLOURS[s]) for s in states])
-    for lane, path in LANES.items():
-        if lane == "teaching":
-            rec.log(path, rr.StateConfiguration(values=["recording"], labels=["recording"],
-                                                colors=[_rgb(TEACHING_COLOUR)]), static=True)
-        else:
-            rec.log(path, skill_config, static=True)
+    for lane in LABEL_LANES[:2]:
+        log_skill_style(rec, LANES[lane].path)
     rec.log(CELL, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     rec.log(f"{CELL}/base", rr.TransformAxes3D(0.1, show_frame=False), static=True)
     rec.log(TCP, rr.TransformAxes3D(0.05, show_frame=False), static=True)
@@ -149,24 +168,42 @@ def log_layout(rec: rr.RecordingStream, layout: Mapping[str, Any]) -> None:
 
 
 # ---- robot streams ----------------------------------------------------------------------------------
-def log_wrench(rec: rr.RecordingStream, t: np.ndarray, ft: np.ndarray, *, compensated: bool = False) -> None:
-    """Force and torque samples (n, 6) at times t (n,), raw or tool-compensated."""
-    force, torque = (FORCE_COMP, TORQUE_COMP) if compensated else (FORCE_RAW, TORQUE_RAW)
-    rec.send_columns(force, indexes=[_time(t)], columns=rr.Scalars.columns(scalars=ft[:, :3]))
-    rec.send_columns(torque, indexes=[_time(t)], columns=rr.Scalars.columns(scalars=ft[:, 3:]))
+def decimate(t: np.ndarray, rate: float, next_t: float = -np.inf) -> tuple[np.ndarray, float]:
+    """The indices of the samples at times t (ascending) to log at `rate` per second: the first one at or
+    after `next_t`, then each one at least 1/rate after the previous kept one. Returns (indices, the
+    `next_t` for the following batch)."""
+    if not len(t):
+        return np.empty(0, int), next_t
+    dt = 1.0 / rate
+    keep = []
+    for i, ti in enumerate(t.tolist()):
+        if ti >= next_t:
+            keep.append(i)
+            next_t = ti + dt - 1e-9
+    return np.asarray(keep, int), next_t
 
 
-def log_gripper(rec: rr.RecordingStream, t: np.ndarray, grip: np.ndarray,
-                last_status: int | None = None) -> int:
-    """Gripper width and status (n, 2); the status lane gets only its changes. Returns the last status."""
+def log_wrench(rec: rr.RecordingStream, t: np.ndarray, ft: np.ndarray, comp: np.ndarray | None = None) -> None:
+    """Force and torque samples (n, 6) at times t (n,), raw, with the tool-compensated ones `comp` (n, 6) in
+    front of them (NaN: not known)."""
+    comp = np.full_like(ft, np.nan) if comp is None else comp
+    for path, axes in ((FORCE, slice(0, 3)), (TORQUE, slice(3, 6))):
+        values = np.hstack([comp[:, axes], ft[:, axes]])
+        rec.send_columns(path, indexes=[_time(t)], columns=rr.Scalars.columns(scalars=values))
+
+
+def changes(values: np.ndarray, last: float | None = None, tol: float = 1e-3) -> np.ndarray:
+    """The indices where `values` differ by more than `tol` from the previous one (`last` before the first),
+    and the last index (where the plot's line is to end)."""
+    prev = np.concatenate([[np.nan if last is None else last], values[:-1]])
+    keep = ~(np.abs(values - prev) <= tol)
+    keep[-1] = True
+    return np.flatnonzero(keep)
+
+
+def log_gripper(rec: rr.RecordingStream, t: np.ndarray, grip: np.ndarray) -> None:
+    """Gripper widths (n, 2) [width, status] at times t: the width plot."""
     rec.send_columns(GRIPPER_WIDTH, indexes=[_time(t)], columns=rr.Scalars.columns(scalars=grip[:, 0]))
-    status = grip[:, 1].astype(int)
-    prev = np.concatenate([[last_status if last_status is not None else 2], status[:-1]])
-    changed = np.flatnonzero(status != prev)
-    if len(changed):
-        rec.send_columns(GRIPPER_STATUS, indexes=[_time(t[changed])],
-                         columns=rr.StateChange.columns(state=[str(s) for s in status[changed]]))
-    return int(status[-1])
 
 
 def log_pose(rec: rr.RecordingStream, t: np.ndarray, pose: np.ndarray) -> None:
@@ -177,10 +214,12 @@ def log_pose(rec: rr.RecordingStream, t: np.ndarray, pose: np.ndarray) -> None:
                      columns=rr.Transform3D.columns(translation=pose[:, :3], quaternion=xyzw))
 
 
-def labels_at(skills: Sequence[Mapping[str, Any]], t: np.ndarray) -> list[str]:
-    """The label of the skill covering each time (t_start <= t < t_end), "" where none does."""
+def labels_at(skills: Sequence[Mapping[str, Any]], t: np.ndarray, state: Callable[[Mapping[str, Any]], str]
+              | None = None) -> list[str]:
+    """The state (default: the label) of the skill covering each time (t_start <= t < t_end), "" where none
+    does."""
     out = [""] * len(t)
-    for s in sorted(_spans(skills), key=lambda s: s[0]):
+    for s in sorted(_spans(skills, state), key=lambda s: s[0]):
         a, b = np.searchsorted(t, [s[0], s[1]], side="left")
         out[a:b] = [s[2]] * (b - a)
     return out
@@ -204,35 +243,46 @@ def log_path(rec: rr.RecordingStream, t_now: float, t: np.ndarray, pos: np.ndarr
 
 
 # ---- segmentations -------------------------------------------------------------------------------------
-def _spans(skills: Iterable[Mapping[str, Any]]) -> list[tuple[float, float, str]]:
-    """(start, end, label) of skills given as contract `Skill`s or as `{label, start, end}` rows."""
+def _label(s: Mapping[str, Any]) -> str:
+    return str(s["label"])
+
+
+def _numbered_state(s: Mapping[str, Any]) -> str:
+    """The state value of a stored skill on a numbered lane: "<index>:<label>" (wire index, 0-based)."""
+    return f"{int(s['index'])}:{s['label']}"
+
+
+def _spans(skills: Iterable[Mapping[str, Any]], state: Callable[[Mapping[str, Any]], str] | None = None,
+           ) -> list[tuple[float, float, str]]:
+    """(start, end, state) of skills given as contract `Skill`s or as `{label, start, end}` rows."""
     out = []
-    for s in skills:
+    for i, s in enumerate(skills):
         try:
             start = float(s["t_start"] if "t_start" in s else s["start"])
             end = float(s["t_end"] if "t_end" in s else s["end"])
-            label = str(s["label"])
+            value = (state or _label)({"index": i, **s})
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"a skill needs label and t_start/t_end (or start/end): {dict(s)!r} ({e})"
                              ) from None
         if end > start:
-            out.append((start, end, label))
+            out.append((start, end, value))
     return out
 
 
-def lane_points(skills: Sequence[Mapping[str, Any]]) -> dict[float, str]:
-    """The state changes a segmentation makes on its lane: the label at each start, "" (a gap) at each end
+def lane_points(skills: Sequence[Mapping[str, Any]], state: Callable[[Mapping[str, Any]], str] | None = None,
+                ) -> dict[float, str]:
+    """The state changes a segmentation makes on its lane: the state at each start, "" (a gap) at each end
     not followed at once by another skill."""
     points: dict[float, str] = {}
-    for start, end, label in sorted(_spans(skills)):
+    for start, end, value in sorted(_spans(skills, state)):
         points.setdefault(end, "")
-        points[start] = label
+        points[start] = value
     return points
 
 
 @dataclass
 class LaneState:
-    """What one lane shows already: change point time -> state, per demonstration."""
+    """What one lane shows already: change point time -> state, per demonstration (or "" for one set)."""
 
     points: dict[str, dict[float, str]] = field(default_factory=dict)
 
@@ -240,18 +290,41 @@ class LaneState:
 def log_lane(rec: rr.RecordingStream, lane: str, skills: Sequence[Mapping[str, Any]],
              state: LaneState | None = None, demo_id: str = "") -> int:
     """Show `skills` on the lane (a name in LANES); with `state`, as the difference to its previous version.
+    On a numbered lane the skills carry their `index` and the lane's style is logged with them.
 
     Returns the number of state changes logged.
     """
-    return _log_states(rec, LANES[lane], skills, (state or LaneState()).points.setdefault(demo_id, {}))
+    spec = LANES[lane]
+    if spec.numbered:
+        log_numbered_style(rec, spec.path, skills)
+    elif lane in LABEL_LANES[2:] and (state is None or not state.points):
+        log_skill_style(rec, spec.path)
+    return _log_states(rec, spec.path, skills, (state or LaneState()).points.setdefault(demo_id, {}),
+                       _numbered_state if spec.numbered else None)
+
+
+def log_skill_style(rec: rr.RecordingStream, path: str) -> None:
+    """The static style of a lane of skill labels: each skill's display name in its colour."""
+    states = (*SKILLS, CONTACT)  # the semantic segmentation's general contact class too
+    rec.log(path, rr.StateConfiguration(values=list(states), labels=[skill_name(s) for s in states],
+                                        colors=[_rgb(COLOURS[s]) for s in states]), static=True)
+
+
+def log_numbered_style(rec: rr.RecordingStream, path: str, skills: Iterable[Mapping[str, Any]]) -> None:
+    """The static style of a numbered lane: "3 Press" in Press's colour for the state "2:press"."""
+    values = sorted({(int(s["index"]), str(s["label"])) for s in skills})
+    rec.log(path, rr.StateConfiguration(values=[f"{i}:{label}" for i, label in values],
+                                        labels=[numbered(i, label) for i, label in values],
+                                        colors=[_rgb(COLOURS.get(label, UNLABELLED)) for _, label in values]),
+            static=True)
 
 
 def _log_states(rec: rr.RecordingStream, path: str, skills: Sequence[Mapping[str, Any]],
-                shown: dict[float, str]) -> int:
+                shown: dict[float, str], state: Callable[[Mapping[str, Any]], str] | None = None) -> int:
     """Log the state changes that make the lane at `path`, which shows `shown` (updated), show `skills`."""
-    new = lane_points(skills)
+    new = lane_points(skills, state)
     times = np.array(sorted(set(new) | set(shown)), float)
-    now = dict(zip(times.tolist(), labels_at(skills, times), strict=True))
+    now = dict(zip(times.tolist(), labels_at(skills, times, state), strict=True))
     changes = {t: s for t, s in now.items() if shown.get(t) != s}
     if changes:
         ts = sorted(changes)
@@ -259,6 +332,11 @@ def _log_states(rec: rr.RecordingStream, path: str, skills: Sequence[Mapping[str
                          columns=rr.StateChange.columns(state=[changes[t] for t in ts]))
         shown.update(changes)
     return len(changes)
+
+
+def log_state(rec: rr.RecordingStream, path: str, t: float, state: str) -> None:
+    """One state change on a lane ("" ends the state: a gap)."""
+    rec.send_columns(path, indexes=[_time([t])], columns=rr.StateChange.columns(state=[state]))
 
 
 def log_segmentations(rec: rr.RecordingStream,
@@ -285,20 +363,34 @@ def question_text(q: Mapping[str, Any]) -> str:
     """A question in a few words: "? Slide 52 % or Contour 45 %" (a label question), or its own text."""
     if q["kind"] == "label":
         scores = q.get("scores") or {}
-        return "? " + " or ".join(f"{DISPLAY_NAMES.get(o, o)} {100 * scores[o]:.0f} %" if o in scores
-                                  else DISPLAY_NAMES.get(o, o) for o in q["options"])
+        return "? " + " or ".join(f"{skill_name(o)} {100 * scores[o]:.0f} %" if o in scores
+                                  else skill_name(o) for o in q["options"])
     return "? " + (q.get("text") or "merge or keep?")
+
+
+def question_outcome(q: Mapping[str, Any]) -> str:
+    """What became of a question: "" while open, "→ Contour" / "→ merge" once answered, "withdrawn"..."""
+    if q["state"] == "open":
+        return ""
+    choice = q.get("choice")
+    return f"→ {skill_name(choice)}" if q["state"] == "answered" and choice else q["state"]
+
+
+def question_label(q: Mapping[str, Any]) -> str:
+    """A question on its lane: the skill it is about (numbered from 1), the question, what became of it."""
+    what = f"skill {int(q['skill_index']) + 1} {skill_name(q.get('label', ''))}".rstrip()
+    return " ".join(x for x in (what, question_text(q), question_outcome(q)) if x)
 
 
 def log_questions(rec: rr.RecordingStream, questions: Mapping[str, Mapping[str, Any]],
                   state: LaneState) -> int:
-    """Mark on the question lane the segment of each open question (id -> question with `t_start`, `t_end`),
-    labelled with the question in its kind's colour; the marks of questions no longer given are cleared.
-    Returns the number of state changes logged."""
+    """Mark on the question lane the segment of each question asked (id -> question with `t_start`, `t_end`,
+    open or not), labelled with the question and its outcome in its kind's colour; the marks of questions
+    no longer given are cleared. Returns the number of state changes logged."""
     ids = list(questions)
     rec.log(QUESTION_LANE, rr.StateConfiguration(
-        values=ids, labels=[question_text(questions[i]) for i in ids],
-        colors=[_rgb(QUESTION_COLOURS[questions[i]["kind"]]) for i in ids]), static=True)
+        values=ids, labels=[question_label(questions[i]) for i in ids],
+        colors=[_rgb(QUESTION_COLOURS.get(questions[i]["kind"], UNLABELLED)) for i in ids]), static=True)
     spans = [{"label": i, "t_start": q["t_start"], "t_end": q["t_end"]} for i, q in questions.items()]
     return _log_states(rec, QUESTION_LANE, spans, state.points.setdefault("", {}))
 
@@ -309,18 +401,19 @@ GRAPH_COLUMNS = 6
 
 def graph_markdown(skills: Sequence[Mapping[str, Any]], executing: int | None = None, title: str = "",
                    asked: Mapping[str, str] | None = None) -> str:
-    """The task graph as a markdown table: index, status colour, skill (with the question about it, `asked`:
-    skill id -> question), times."""
+    """The task graph as a markdown table: number (from 1), status colour, skill (with the question about it,
+    `asked`: skill id -> question), times."""
     asked = asked or {}
     lines = [f"### {title}" if title else "### Task graph", ""]
     if not skills:
         return "\n".join([*lines, "_no skills yet_"])
     lines += ["| # | | skill | status | start [s] | end [s] |", "|---|---|---|---|---|---|"]
     for i, s in enumerate(skills):
-        status = "executing" if executing is not None and int(s.get("index", i)) == executing else s["status"]
+        index = int(s.get("index", i))
+        status = "executing" if executing is not None and index == executing else s["status"]
         question = f" ❓ {asked[s['id']].lstrip('? ')}" if s.get("id") in asked else ""
-        lines.append(f"| {s.get('index', i)} | {STATUS_MARKS.get(status, '')} | "
-                     f"{DISPLAY_NAMES.get(s['label'], s['label'])}{question} | {status} | "
+        lines.append(f"| {index + 1} | {STATUS_MARKS.get(status, '')} | "
+                     f"{skill_name(s['label'])}{question} | {status} | "
                      f"{float(s['t_start']):.2f} | {float(s['t_end']):.2f} |")
     return "\n".join(lines)
 
@@ -328,7 +421,7 @@ def graph_markdown(skills: Sequence[Mapping[str, Any]], executing: int | None = 
 def log_graph(rec: rr.RecordingStream, t: float, skills: Sequence[Mapping[str, Any]],
               executing: int | None = None, title: str = "", asked: Mapping[str, str] | None = None) -> None:
     """The task graph at time t: a chain of nodes in status colours (red: being executed; "?" after the name:
-    asked about, `asked`: skill id -> question) and a table."""
+    asked about, `asked`: skill id -> question) and a table; skills are numbered from 1."""
     asked = asked or {}
     rec.set_time(TIMELINE, duration=t)
     rec.log(GRAPH_TABLE, rr.TextDocument(graph_markdown(skills, executing, title, asked),
@@ -344,7 +437,7 @@ def log_graph(rec: rr.RecordingStream, t: float, skills: Sequence[Mapping[str, A
         ids.append(str(index))
         positions.append([col * 160.0 if row % 2 == 0 else (GRAPH_COLUMNS - 1 - col) * 160.0, row * 90.0])
         colours.append(_rgb(STATUS_COLOURS.get(status, UNLABELLED)))
-        labels.append(f"{index} {DISPLAY_NAMES.get(s['label'], s['label'])}" + (" ?" if s.get("id") in asked else ""))
+        labels.append(numbered(index, s["label"]) + (" ?" if s.get("id") in asked else ""))
     rec.log(GRAPH_NODES, rr.GraphNodes(node_ids=ids, positions=positions, colors=colours, labels=labels,
                                        show_labels=True, radii=22.0),
             rr.GraphEdges(edges=list(zip(ids[:-1], ids[1:], strict=True)), graph_type="directed"))
@@ -355,22 +448,64 @@ def log_event(rec: rr.RecordingStream, t: float, text: str, level: str = "INFO")
     rec.log(EVENTS, rr.TextLog(text, level=level))
 
 
+# ---- the stages at a glance ------------------------------------------------------------------------------
+@dataclass
+class Stages:
+    """Every stage as one line of skill names, for the text view beside the lanes (readable at any zoom)."""
+
+    truth: list[str] = field(default_factory=list)
+    live: list[str] = field(default_factory=list)  # the live guesses, in the order they were made
+    settled: list[str] = field(default_factory=list)  # "3 Press", numbered from 1
+    settled_title: str = ""
+    questions: dict[str, str] = field(default_factory=dict)  # id -> "skill 8 Press ? merge... → merge"
+    executed: list[str] = field(default_factory=list)  # "3 Press", in the order run
+    executor: str = ""  # the executor's state when not running (done, error...)
+
+    def markdown(self) -> str:
+        def line(items: Sequence[str], empty: str) -> str:
+            return " › ".join(items) if items else f"_{empty}_"
+
+        executed = line(self.executed, "nothing executed yet") + (f" ({self.executor})" if self.executor else "")
+        questions = [f"- {q}" for q in self.questions.values()] or ["_none asked_"]
+        parts = []
+        if self.truth:
+            parts += ["**What the person did** (simulation truth)", line(self.truth, ""), ""]
+        parts += ["**Live guess** (while recording)", line(self.live, "no demonstration yet"), "",
+                  f"**Settled skills**{f' ({self.settled_title})' if self.settled_title else ''}",
+                  line(self.settled, "no final graph yet"), "",
+                  "**Questions the store asked**", *questions, "",
+                  "**Executed**", executed]
+        return "\n".join(parts)
+
+
+def log_stages(rec: rr.RecordingStream, t: float, stages: Stages) -> None:
+    rec.set_time(TIMELINE, duration=t)
+    rec.log(STAGES, rr.TextDocument(stages.markdown(), media_type="text/markdown"))
+
+
 # ---- the bridge: contract messages in, batched logging out ---------------------------------------------
 class ViewerBridge:
     """Turns contract messages (key, payload map) into Rerun logging, batching the 500 Hz streams.
 
-    `handle()` only buffers robot samples; `flush()` (every ~50 ms, and by itself when a buffer gets
-    long) logs them with `send_columns`. Everything else is logged when it arrives. Single-threaded.
+    `handle()` only buffers robot samples; `flush()` (every ~50 ms) logs them with `send_columns` once
+    `send_period` seconds of robot time have gathered, at the display rates. Everything else is logged when
+    it arrives. `on_lanes(lanes)` is called with the lanes that hold data whenever one more does (the
+    service then shows that lane). Single-threaded.
     """
 
     def __init__(self, rec: rr.RecordingStream, *, compensate: Compensator | None = None,
-                 path_period: float = 0.5, path_rate: float = 50.0, max_rows: int = 5000,
-                 path_points: int = 60_000) -> None:
+                 path_period: float = 1.0, path_rate: float = 20.0, max_rows: int = 5000,
+                 path_points: int = 60_000, send_period: float = 1.0,
+                 display_rates: Mapping[str, float] | None = None,
+                 on_lanes: Callable[[list[str]], None] | None = None) -> None:
         self.rec = rec
         self.compensate = compensate
         self.path_period = path_period  # s of robot time between re-logging the coloured path
         self.path_dt = 1.0 / path_rate  # path points are kept at most this often
         self.max_rows = max_rows
+        self.send_period = send_period  # s of robot time gathered before the robot streams are logged
+        self.rates = {**DISPLAY_RATES, **(display_rates or {})}
+        self.on_lanes = on_lanes
         self.counters: dict[str, int] = {}
         self.now = 0.0  # latest robot time seen
         self.tool: dict[str, Any] | None = None
@@ -380,23 +515,31 @@ class ViewerBridge:
         self._pose: list[list[float]] = []
         self._grip_t: list[float] = []
         self._grip: list[list[float]] = []
+        self._next: dict[str, float] = {}  # stream -> the robot time of its next sample to log
         self._last_quat: list[float] | None = None
-        self._last_status: int | None = None
+        self._last_width: float | None = None
         self._path_t: deque[float] = deque(maxlen=path_points)
         self._path_p: deque[list[float]] = deque(maxlen=path_points)
         self._path_logged_at = -np.inf
         self._path_sources: dict[str, list[dict[str, Any]]] = {}  # lane -> its latest skills
         self._lanes: dict[str, LaneState] = {lane: LaneState() for lane in LANES}
+        self._with_data: list[str] = []  # the lanes that hold data, in LANES order
         self._graph: list[dict[str, Any]] = []
+        self._graph_key: tuple[Any, ...] | None = None
+        self._graph_logged_at = -np.inf
         self._truth: list[dict[str, Any]] = []
         self._graph_title = ""
         self._executing: int | None = None
         self._exec_state: str | None = None
         self._recording = False
         self._demo_id = ""
-        self._questions: dict[str, dict[str, Any]] = {}  # the open questions by id
+        self._guess: dict[str, str] = {}  # demo id -> the live guess its lane shows ("" none)
+        self._questions: dict[str, dict[str, Any]] = {}  # every question seen open, by id (latest state)
         self._question_lane = LaneState()
-        self._stored_spans: dict[str, tuple[float, float]] = {}  # stored skill id -> (t_start, t_end)
+        self._stored: dict[str, dict[str, Any]] = {}  # stored skill id -> skill (for question spans)
+        self._executed_styles: set[tuple[int, str]] = set()  # (index, label) the executed lane has shown
+        self.stages = Stages()
+        self._stages_text = ""
         self._handlers: dict[str, Callable[[dict[str, Any]], None]] = {
             keys.ROBOT_FT: self._on_ft,
             keys.ROBOT_POSE: self._on_pose,
@@ -417,6 +560,11 @@ class ViewerBridge:
         """The contract keys this bridge logs."""
         return tuple(self._handlers)
 
+    @property
+    def lanes_with_data(self) -> list[str]:
+        """The lanes (names in LANES) that something was logged on, in LANES order."""
+        return list(self._with_data)
+
     def handle(self, key: str, msg: Mapping[str, Any]) -> None:
         """Log (or buffer) one validated message received on `key`."""
         handler = self._handlers.get(key)
@@ -424,6 +572,19 @@ class ViewerBridge:
             raise ValueError(f"the viewer does not log key {key!r}")
         self.counters[key] = self.counters.get(key, 0) + 1
         handler(msg)  # type: ignore[arg-type]
+
+    def _has_data(self, lane: str) -> None:
+        if lane in self._with_data:
+            return
+        self._with_data = [name for name in LANES if name in self._with_data or name == lane]
+        if self.on_lanes is not None:
+            self.on_lanes(self.lanes_with_data)
+
+    def _show_stages(self) -> None:
+        text = self.stages.markdown()
+        if text != self._stages_text:
+            self._stages_text = text
+            log_stages(self.rec, self._graph_time(), self.stages)
 
     # robot streams: buffered
     def _on_ft(self, m: dict[str, Any]) -> None:
@@ -441,7 +602,7 @@ class ViewerBridge:
             self._path_t.append(t)
             self._path_p.append(m["p"])
         self.now = max(self.now, t)
-        if len(self._pose_t) >= self.max_rows or self._path_due():
+        if len(self._pose_t) >= self.max_rows:
             self.flush()
 
     def _on_gripper(self, m: dict[str, Any]) -> None:
@@ -453,25 +614,49 @@ class ViewerBridge:
 
     def new_time_line(self) -> None:
         """The robot's clock restarted: what is buffered goes out first; the path and `now` start afresh."""
-        self.flush()
+        self._send()
         self.now = 0.0
+        self._next.clear()
         self._path_t.clear()
         self._path_p.clear()
         self._path_logged_at = -np.inf
 
     def _on_tool(self, m: dict[str, Any]) -> None:
-        self.flush()  # samples before the announcement are compensated with the tool before it
+        if self.tool is not None and {k: m.get(k) for k in ("name", "mass", "com")} == \
+                {k: self.tool.get(k) for k in ("name", "mass", "com")}:
+            self.tool = dict(m)
+            return  # the same tool announced again (it is, every second): nothing to show
+        self._send()  # samples before the announcement are compensated with the tool before it
         self.tool = dict(m)
         log_event(self.rec, float(m.get("t", self.now)),
                   f"tool {m['name']}: {float(m['mass']):.3f} kg, centre of mass {list(m['com'])} m")
 
+    def _due(self) -> bool:
+        """Whether `send_period` of robot time (or `max_rows` samples) has gathered in a buffer."""
+        return any(len(ts) >= self.max_rows or (len(ts) and ts[-1] - ts[0] >= self.send_period)
+                   for ts in (self._ft_t, self._pose_t, self._grip_t))
+
+    def _keep(self, stream: str, t: np.ndarray) -> np.ndarray:
+        idx, self._next[stream] = decimate(t, self.rates[stream], self._next.get(stream, -np.inf))
+        return idx
+
     def flush(self, final: bool = False) -> None:
-        """Log the buffered robot samples; re-log the coloured path if it is due. Zenoh keeps no order across
-        keys: wrench samples that came before any pose stay buffered (at most `POSE_WAIT_S` of them, and not
-        in the `final` flush) until one comes, so that they are compensated too."""
+        """Log the buffered robot samples once `send_period` of them gathered (or a buffer is long), and with
+        `final` whatever there is; re-log the coloured path if it is due."""
+        if final or self._due():
+            self._send(final)
+
+    def _send(self, final: bool = False) -> None:
+        """Log the buffered robot samples at the display rates. Zenoh keeps no order across keys: wrench
+        samples that came before any pose stay buffered (at most `POSE_WAIT_S` of them, and not when
+        `final`) until one comes, so that they are compensated too."""
         if self._grip_t:
-            self._last_status = log_gripper(self.rec, np.asarray(self._grip_t), np.asarray(self._grip, float),
-                                            self._last_status)
+            grip_t, grip = np.asarray(self._grip_t), np.asarray(self._grip, float)
+            k = self._keep("gripper", grip_t)
+            k = k[changes(grip[k, 0], self._last_width)] if len(k) else k  # a held width: one sample a batch
+            if len(k):
+                log_gripper(self.rec, grip_t[k], grip[k])
+                self._last_width = float(grip[k[-1], 0])
             self._grip_t.clear()
             self._grip.clear()
         wait_for_pose = (not final and self.compensate is not None and self.tool is not None
@@ -481,13 +666,16 @@ class ViewerBridge:
             return
         if self._pose_t:
             pose_t, pose = np.asarray(self._pose_t), np.asarray(self._pose, float)
-            log_pose(self.rec, pose_t, pose)
+            k = self._keep("pose", pose_t)
+            if len(k):
+                log_pose(self.rec, pose_t[k], pose[k])
         else:
             pose_t, pose = np.empty(0), np.empty((0, 7))
         if self._ft_t:
             ft_t, ft = np.asarray(self._ft_t), np.asarray(self._ft, float)
-            log_wrench(self.rec, ft_t, ft)
-            self._log_compensated(ft_t, ft, pose_t, pose)
+            k = self._keep("ft", ft_t)
+            if len(k):
+                log_wrench(self.rec, ft_t[k], ft[k], self._compensated(ft_t[k], ft[k], pose_t, pose))
         if len(pose):
             self._last_quat = pose[-1, 3:].tolist()
         for buf in (self._ft_t, self._ft, self._pose_t, self._pose):
@@ -502,19 +690,20 @@ class ViewerBridge:
         t = self._path_t[-1]
         return t - self._path_logged_at >= max(self.path_period, 0.05 * (t - self._path_t[0]))
 
-    def _log_compensated(self, ft_t: np.ndarray, ft: np.ndarray, pose_t: np.ndarray,
-                         pose: np.ndarray) -> None:
+    def _compensated(self, ft_t: np.ndarray, ft: np.ndarray, pose_t: np.ndarray,
+                     pose: np.ndarray) -> np.ndarray | None:
+        """The wrench without the tool's weight, or None (no compensation, no tool or no pose known)."""
         if self.compensate is None or self.tool is None:
-            return
+            return None
         # the sensor orientation of each wrench sample: the latest pose at or before it
         j = np.searchsorted(pose_t, ft_t, side="right") - 1
         if self._last_quat is None:  # before the first pose: the first one (`flush` waited for it)
             if not len(pose_t):
-                return
+                return None
             j = np.maximum(j, 0)
         quat = np.vstack([pose[:, 3:], [self._last_quat or [1.0, 0.0, 0.0, 0.0]]])[j]  # j == -1: the last one
         quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
-        log_wrench(self.rec, ft_t, self.compensate(ft, quat, self.tool), compensated=True)
+        return self.compensate(ft, quat, self.tool)
 
     def _log_path(self) -> None:
         t = np.fromiter(self._path_t, float, len(self._path_t))
@@ -526,83 +715,135 @@ class ViewerBridge:
     # segmentation and graph
     def show_segmentation(self, lane: str, skills: Sequence[Mapping[str, Any]], demo_id: str = "") -> None:
         """A (new version of a) segmentation on its lane; the path takes the colours of the best one."""
-        log_lane(self.rec, lane, skills, self._lanes[lane], demo_id)
+        if log_lane(self.rec, lane, skills, self._lanes[lane], demo_id):
+            self._has_data(lane)
         if lane in PATH_COLOUR_ORDER:
-            self._path_sources[lane] = [dict(s) for s in skills]
-            self.flush()
-            if self._path_t:
-                self._log_path()
+            self._colour_path(lane, skills)
+
+    def _colour_path(self, source: str, skills: Sequence[Mapping[str, Any]]) -> None:
+        self._path_sources[source] = [dict(s) for s in skills]
+        if self._path_t:
+            self._log_path()
 
     def _on_preliminary(self, m: dict[str, Any]) -> None:
-        self.show_segmentation("preliminary", m["skills"], m["demo_id"])
-        self._show_graph(m["skills"], f"Demonstration {m['demo_id']} (preliminary, rev {m['rev']})")
+        """The live guess: the newest skill's label when the segmenter made it (`t_data`), if it changed.
+        The path takes its colours (at its own pace), the graph view the new version if its skills changed."""
+        skills, demo = m["skills"], m["demo_id"]
+        self._path_sources["preliminary"] = skills
+        if skills:
+            last = skills[-1]
+            guess = str(last["label"])
+            if self._guess.get(demo) != guess:
+                t = float(m.get("t_data", last["t_end"]))
+                log_state(self.rec, LANES["live"].path, t, guess)
+                self._guess[demo] = guess
+                self._has_data("live")
+                self.stages.live.append(skill_name(guess))
+                self._show_stages()
+        self._show_graph(skills, f"Demonstration {m['demo_id']} (preliminary, rev {m['rev']})")
+
+    def _end_guess(self, demo: str, t: float) -> None:
+        """The demonstration is over: its live guess lane ends at `t`."""
+        if self._guess.get(demo):
+            log_state(self.rec, LANES["live"].path, t, "")
+            self._guess[demo] = ""
 
     def _on_final(self, m: dict[str, Any]) -> None:
-        self.show_segmentation("final", m["skills"], m["demo_id"])
-        self._show_graph(m["skills"], f"Demonstration {m['demo_id']} (final)")
-        log_event(self.rec, self.now, f"final graph of {m['demo_id']}: {len(m['skills'])} skills")
+        skills = m["skills"]
+        self._end_guess(m["demo_id"], max((float(s["t_end"]) for s in skills), default=self.now))
+        others = [s for s in self._stored.values() if s.get("demo_id") != m["demo_id"]]
+        self.show_segmentation("settled", [*others, *skills], "")  # the lane keeps the other demonstrations
+        self.stages.settled = [numbered(s["index"], s["label"]) for s in skills]
+        self.stages.settled_title = f"final graph of {m['demo_id']}"
+        self._show_graph(skills, f"Demonstration {m['demo_id']} (final)", force=True)
+        log_event(self.rec, self.now, f"final graph of {m['demo_id']}: {len(skills)} skills")
         for w in m.get("warnings", []):  # what was cut, bridged or rejected on the way: the person sees it here too
             log_event(self.rec, self.now, f"{m['demo_id']}: {w}", "WARN")
+        self._show_stages()
 
     def _on_current(self, m: dict[str, Any]) -> None:
-        self._stored_spans = {s["id"]: (float(s["t_start"]), float(s["t_end"])) for s in m["skills"]}
-        self._show_graph(m["skills"], f"Stored task graph (rev {m['rev']})")
+        skills = m["skills"]
+        self._stored = {s["id"]: dict(s) for s in skills}
+        if skills or self._lanes["settled"].points.get(""):
+            self.show_segmentation("settled", skills, "")
+            self.stages.settled = [numbered(s["index"], s["label"]) for s in skills]
+            self.stages.settled_title = f"stored task graph, rev {m['rev']}"
+        self._show_graph(skills, f"Stored task graph (rev {m['rev']})", force=True)
+        self._show_stages()
 
-    def _show_graph(self, skills: list[dict[str, Any]], title: str) -> None:
+    def _show_graph(self, skills: list[dict[str, Any]], title: str, force: bool = False) -> None:
+        """The graph view: re-logged when its skills change (labels, statuses, number), and at most once a
+        second of robot time for the moving end of the newest skill."""
         self._graph, self._graph_title = list(skills), title
-        log_graph(self.rec, self._graph_time(), self._graph, self._executing, title, self._asked())
+        key = tuple((s.get("index"), s["label"], s["status"]) for s in skills)
+        t = self._graph_time()
+        if force or key != self._graph_key or t - self._graph_logged_at >= 1.0:
+            self._log_graph(t)
+            self._graph_key = key
+
+    def _log_graph(self, t: float | None = None) -> None:
+        t = self._graph_time() if t is None else t
+        log_graph(self.rec, t, self._graph, self._executing, self._graph_title, self._asked())
+        self._graph_logged_at = t
 
     def _graph_time(self) -> float:
         """Where graph changes land on the time line: now, or (nothing streamed yet) the end of the graph."""
         return self.now or max((float(s["t_end"]) for s in self._graph), default=0.0)
 
     def _asked(self) -> dict[str, str]:
-        return {q["skill_id"]: question_text(q) for q in self._questions.values()}
+        return {q["skill_id"]: question_text(q) for q in self._questions.values() if q["state"] == "open"}
 
     def _on_question(self, m: dict[str, Any]) -> None:
-        """A question's new state: its segment is marked on the question lane while it is open."""
+        """A question's new state: its segment is marked on the question lane, with its outcome once closed."""
         qid, was = m["id"], self._questions.get(m["id"])
+        if m["state"] != "open" and was is None:
+            return  # closed before this viewer saw it open: nothing to show
         asked = self._asked()
-        if m["state"] == "open":
-            self._questions[qid] = dict(m)
-        elif was is None:
-            return  # closed before this viewer saw it open: nothing to clear
-        else:
-            del self._questions[qid]
-        what = f"skill {m['skill_index']} ({DISPLAY_NAMES.get(m.get('label', ''), m.get('label', '?'))})"
+        q = {**(was or {}), **m}
+        if was is not None and int(m.get("skill_index", -1)) < 0:
+            q["skill_index"] = was["skill_index"]  # a closed question points at no skill any more
+        self._questions[qid] = q
+        what = f"skill {int(q['skill_index']) + 1} ({skill_name(q.get('label', '?'))})"
         if was is None:
             log_event(self.rec, self._graph_time(), f"question about {what}: {question_text(m)}", "WARN")
         elif m["state"] != "open":
             choice = m.get("choice")
-            said = f"answered {DISPLAY_NAMES.get(choice, choice)}" if choice else m["state"]
+            said = f"answered {skill_name(choice)}" if choice else m["state"]
             log_event(self.rec, self._graph_time(), f"question about {what} {said}")
         marks = {}
-        for i, q in self._questions.items():
-            span = (q["t_start"], q["t_end"]) if "t_start" in q and "t_end" in q else \
-                self._stored_spans.get(q["skill_id"])
+        for i, question in self._questions.items():
+            stored = self._stored.get(question["skill_id"])
+            span = (question["t_start"], question["t_end"]) if "t_start" in question and "t_end" in question \
+                else (stored["t_start"], stored["t_end"]) if stored else None
             if span is not None:
-                marks[i] = {**q, "t_start": span[0], "t_end": span[1]}
-        log_questions(self.rec, marks, self._question_lane)
+                marks[i] = {**question, "t_start": span[0], "t_end": span[1]}
+        if log_questions(self.rec, marks, self._question_lane) or marks:
+            self._has_data("questions")
+        self.stages.questions = {i: question_label(q) for i, q in self._questions.items()}
         if self._graph and self._asked() != asked:  # the graph's "?" marks changed
-            log_graph(self.rec, self._graph_time(), self._graph, self._executing, self._graph_title, self._asked())
+            self._log_graph()
+        self._show_stages()
 
     def _on_truth(self, m: dict[str, Any]) -> None:
         self._truth.append(dict(m))
         self.show_segmentation("truth", self._truth)
+        self.stages.truth.append(skill_name(m["label"]))
+        self._show_stages()
 
     def _on_teach_state(self, m: dict[str, Any]) -> None:
         if m["recording"] == self._recording and m["demo_id"] == self._demo_id:
             return
         t = float(m["t"])
-        self.flush()
+        self._send()
         if m["recording"] and not self._recording:
             self._path_t.clear()
             self._path_p.clear()
             self._path_sources.clear()
             self._path_logged_at = -np.inf
+            self.stages.live.clear()
+        elif self._recording and not m["recording"]:
+            self._end_guess(self._demo_id, t)
         self._recording, self._demo_id = bool(m["recording"]), str(m["demo_id"])
-        self.rec.send_columns(LANES["teaching"], indexes=[_time([t])],
-                              columns=rr.StateChange.columns(state=["recording" if m["recording"] else ""]))
         log_event(self.rec, t, f"{'recording' if m['recording'] else 'stopped'} demonstration {m['demo_id']}")
 
     def _on_executor_status(self, m: dict[str, Any]) -> None:
@@ -610,31 +851,49 @@ class ViewerBridge:
         running = state == "running" and m.get("skill_index", -1) >= 0
         executing = int(m["skill_index"]) if running else None
         label = str(m.get("label", "")) if running else ""
-        if executing != self._executing or state != self._exec_state:
-            self.rec.send_columns(LANES["executing"], indexes=[_time([t])],
-                                  columns=rr.StateChange.columns(state=[label]))
-            what = f"executing skill {executing} ({DISPLAY_NAMES.get(label, label)})" if running else state
-            log_event(self.rec, t, f"executor: {what}" + (f" — {m['message']}" if m.get("message") else ""),
-                      "ERROR" if state == "error" else "INFO")
-            self._executing, self._exec_state = executing, state
-            if self._graph:
-                log_graph(self.rec, max(t, self.now), self._graph, executing, self._graph_title, self._asked())
+        if executing == self._executing and state == self._exec_state:
+            return
+        path = LANES["executed"].path
+        if running:
+            if (executing, label) not in self._executed_styles:
+                self._executed_styles.add((executing, label))
+                log_numbered_style(self.rec, path, [{"index": i, "label": a} for i, a in self._executed_styles])
+            log_state(self.rec, path, t, f"{executing}:{label}")
+            self._has_data("executed")
+            self.stages.executed.append(numbered(executing, label))
+            self.stages.executor = "running"
+        else:
+            if self._executing is not None:
+                log_state(self.rec, path, t, "")
+            self.stages.executor = "" if state == "idle" else state
+        what = f"executing skill {numbered(executing, label)}" if running else state
+        log_event(self.rec, t, f"executor: {what}" + (f" — {m['message']}" if m.get("message") else ""),
+                  "ERROR" if state == "error" else "INFO")
+        if state == "learning":
+            self.stages.executed.clear()
+        self._executing, self._exec_state = executing, state
+        if self._graph:
+            log_graph(self.rec, max(t, self.now), self._graph, executing, self._graph_title, self._asked())
+        self._show_stages()
 
 
 def log_recording(rec: rr.RecordingStream, recording: Recording, *, compensate: Compensator | None = None,
-                  segmentations: Mapping[str, Sequence[Mapping[str, Any]]] | None = None) -> ViewerBridge:
+                  segmentations: Mapping[str, Sequence[Mapping[str, Any]]] | None = None,
+                  **bridge_options: Any) -> ViewerBridge:
     """Log a whole recording offline: its messages through the live bridge, then optional offline lanes.
 
     The recording's ground truth (`sim/truth`) lands on the truth lane; graph messages among its extra
     streams are logged as they would be live; a simulated cell's layout (`meta["layout"]`) is drawn.
+    The bridge's `lanes_with_data` says which lanes to lay out (`blueprint.blueprint(lanes)`).
     """
     _check_lanes(segmentations or {})
-    bridge = ViewerBridge(rec, compensate=compensate)
+    bridge = ViewerBridge(rec, compensate=compensate, **bridge_options)
     if isinstance(recording.meta.get("layout"), Mapping):
         log_layout(rec, recording.meta["layout"])
     for key, _t, msg in recording.messages():
         if key in bridge.keys:
             bridge.handle(key, msg)
+            bridge.flush()
     bridge.flush(final=True)
     for lane, skills in (segmentations or {}).items():
         bridge.show_segmentation(lane, skills)

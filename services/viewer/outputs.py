@@ -136,15 +136,57 @@ class WebViewer:
         self.stop()
 
 
+def finish_rrd(path: str | Path, blueprint: rrb.Blueprint | None = None, timeout: float = 120.0) -> tuple[int, int]:
+    """Rewrite a finished .rrd for loading: its recording compacted (`rerun rrd optimize`: the many small
+    chunks a live session logs become one or two per entity, and a browser takes a while for each chunk,
+    whatever its size) and, given `blueprint`, that layout as its only one (a viewer loading a file keeps
+    the first layout it finds, not the newest). Returns (bytes before, bytes after); on failure the file is
+    left as it was and OSError says why."""
+    from rerun.chunk import RrdReader
+
+    path = Path(path)
+    before = path.stat().st_size
+    parts = [path.with_name(path.name + suffix) for suffix in (".recording.rrd", ".layout.rbl", ".finished.rrd")]
+    try:
+        inputs = [path]
+        if blueprint is not None:
+            reader = RrdReader(path)
+            stores = reader.recordings()
+            if len(stores) != 1:
+                raise OSError(f"{path} holds {len(stores)} recordings, expected one: not rewritten")
+            store = stores[0]
+            reader.stream(store=store).write_rrd(parts[0], application_id=store.application_id,
+                                                 recording_id=store.recording_id)
+            blueprint.save(store.application_id, parts[1])
+            inputs = parts[:2]
+        done = subprocess.run([rerun_executable(), "rrd", "optimize", *map(str, inputs), "-o", str(parts[2])],
+                              stdin=subprocess.DEVNULL, capture_output=True, timeout=timeout, check=False)
+        if done.returncode != 0 or not parts[2].exists():
+            err = done.stderr.decode("utf-8", "replace").strip()[-300:]
+            raise OSError(f"rerun rrd optimize {path} exited with code {done.returncode}: {err}")
+        os.replace(parts[2], path)
+    except subprocess.TimeoutExpired:
+        raise OSError(f"rerun rrd optimize {path} took over {timeout:g} s") from None
+    except (ValueError, RuntimeError) as e:  # what the rerun reader raises on a file it cannot read
+        raise OSError(f"could not read {path} back: {e}") from None
+    finally:
+        for part in parts:
+            part.unlink(missing_ok=True)
+    return before, path.stat().st_size
+
+
 @dataclass
 class Outputs:
-    """What a recording was connected to; `close()` finishes the file and stops a web viewer."""
+    """What a recording was connected to; `close()` finishes (and compacts) the file and stops a web viewer."""
 
     rec: rr.RecordingStream
     description: list[str]
     web: WebViewer | None = None
+    save: Path | None = None
 
-    def close(self) -> None:
+    def close(self, blueprint: rrb.Blueprint | None = None) -> None:
+        """Flush and disconnect; the saved file is then rewritten with `blueprint` (the final layout) as its
+        only one, and compacted (`finish_rrd`)."""
         try:
             self.rec.flush(timeout_sec=10.0)
         except Exception:  # a viewer that went away must not stop the file from being finished
@@ -152,6 +194,12 @@ class Outputs:
         self.rec.disconnect()
         if self.web is not None:
             self.web.stop()
+        if self.save is not None and self.save.exists():
+            try:
+                before, after = finish_rrd(self.save, blueprint)
+                log.info("compacted %s: %d -> %d bytes", self.save, before, after)
+            except OSError as e:  # the uncompacted file is complete: it loads, only slower
+                log.warning("%s is complete but not compacted (a browser loads it slower): %s", self.save, e)
 
 
 def connect(rec: rr.RecordingStream, blueprint: rrb.Blueprint, *, viewer: str = "auto",
@@ -189,10 +237,10 @@ def connect(rec: rr.RecordingStream, blueprint: rrb.Blueprint, *, viewer: str = 
         sinks.append(rr.FileSink(path))
         description.append(f"file {path}")
     try:
-        rec.set_sinks(*sinks, default_blueprint=blueprint)
-        rec.send_blueprint(blueprint)
+        rec.set_sinks(*sinks)
+        rec.send_blueprint(blueprint)  # once: each copy is some 50 chunks for a browser to load
     except Exception:
         if web is not None:
             web.stop()
         raise
-    return Outputs(rec, description, web)
+    return Outputs(rec, description, web, Path(save) if save is not None else None)

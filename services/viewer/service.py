@@ -16,7 +16,7 @@ from typing import Any
 import rerun as rr
 
 from services.viewer import core, outputs
-from services.viewer.blueprint import blueprint
+from services.viewer.blueprint import blueprint, lanes_shown
 from shared import keys, schema
 from shared.service import RemoteError, Service, call
 from shared.session import SessionSettings, settings_from_args
@@ -53,6 +53,7 @@ class ViewerService(Service):
         self.bridge: core.ViewerBridge | None = None
         self.outputs: outputs.Outputs | None = None
         self._busy_s = 0.0  # time spent in the bridge (handling + flushing)
+        self._lanes_shown = lanes_shown()
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
@@ -82,11 +83,18 @@ class ViewerService(Service):
         self.outputs = outputs.connect(rec, blueprint(), viewer=o.viewer, save=o.save, bind=o.bind,
                                        web_port=o.web_port, grpc_port=o.grpc_port)
         compensate = core.tool_weight_compensation if o.compensate else None
-        self.bridge = core.ViewerBridge(rec, compensate=compensate)
+        self.bridge = core.ViewerBridge(rec, compensate=compensate, on_lanes=self._show_lanes)
         for key in self.bridge.keys:
             self.subscribe(key, lambda msg, k=key: self._handle(k, msg), time_checked=key in TIME_CHECKED)
         self._load_open_questions()
         self.announce("viewer logging to " + "; ".join(self.outputs.description))
+
+    def _show_lanes(self, lanes: list[str]) -> None:
+        """A lane beyond the core stages got its first data (the simulation's truth): it joins the layout."""
+        shown = lanes_shown(lanes)
+        if shown != self._lanes_shown:
+            self._lanes_shown = shown
+            self.outputs.rec.send_blueprint(blueprint(lanes))
 
     def _load_open_questions(self) -> None:
         try:
@@ -119,7 +127,7 @@ class ViewerService(Service):
         if self.bridge is not None:
             self.bridge.flush(final=True)
         if self.outputs is not None:
-            self.outputs.close()
+            self.outputs.close(blueprint(self.bridge.lanes_with_data) if self.bridge else None)
 
     def health_details(self) -> dict[str, Any]:
         logged = dict(self.bridge.counters) if self.bridge else {}
