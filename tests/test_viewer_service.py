@@ -131,3 +131,32 @@ def test_web_viewer_refuses_a_busy_port():
         with pytest.raises(outputs.ViewerStartError, match=f"port {web.web_port} is in use"):
             other.start()
     assert web.proc is None
+
+
+def test_a_finished_session_rrd_loads_whole_in_headless_chromium(tmp_path):
+    """A session's .rrd as the service leaves it (compacted, its final layout its only one) loads whole in the
+    Rerun web viewer in a real headless Chromium: the viewer reports no source loading and holds the robot
+    time line to the file's end (the load time itself is `intap bench --only viewer_rrd_load`)."""
+    from pathlib import Path
+
+    from services.viewer import bench
+
+    if not Path(bench.CHROMIUM).exists():
+        pytest.skip(f"no browser: {bench.CHROMIUM} is not installed (apt-get install chromium)")
+    pytest.importorskip("playwright.sync_api", reason="Playwright for Python is not installed")
+    path = tmp_path / "session.rrd"
+    bench.session_rrd(path, seconds=20.0)
+    reader = RrdReader(path)
+    assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1
+    assert bench.rrd_end(path) == pytest.approx(19.998e9, abs=1e7)
+    app_s, load_s = bench.load_time(path, timeout=600.0)  # a loaded 2-core machine: minutes, not seconds
+    assert app_s > 0 and load_s > 0
+
+
+def test_a_file_that_cannot_be_finished_is_left_as_it_was(tmp_path):
+    path = tmp_path / "broken.rrd"
+    path.write_bytes(b"not an rrd file at all")
+    with pytest.raises(OSError, match="broken.rrd"):
+        outputs.finish_rrd(path, rrb.Blueprint())
+    assert path.read_bytes() == b"not an rrd file at all"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["broken.rrd"]  # no parts left behind

@@ -63,8 +63,11 @@ def blueprint(lanes: Sequence[str] = ()) -> rrb.Blueprint:
         rrb.TextLogView(name="Events", origin=core.EVENTS),
         active_tab=0,
     )
-    top = rrb.Horizontal(signals, rrb.Spatial3DView(name="Cell: tool-centre path by skill", origin=core.CELL),
-                         text, column_shares=[5, 2, 2.5])
+    # looking at the work area of the cell (base frame, metres) from the front right, a little above
+    cell = rrb.Spatial3DView(name="Cell: tool-centre path by skill", origin=core.CELL,
+                             eye_controls=rrb.EyeControls3D(position=[1.1, -0.9, 0.75], look_target=[0.4, 0.0, 0.15],
+                                                            eye_up=[0.0, 0.0, 1.0]))
+    top = rrb.Horizontal(signals, cell, text, column_shares=[5, 2, 2.5])
     return rrb.Blueprint(
         rrb.Vertical(top, rrb.Vertical(*(lane_view(lane) for lane in shown)), row_shares=[5, 1.0 * len(shown)]),
         rrb.BlueprintPanel(state="collapsed"),
