@@ -1,8 +1,10 @@
 """The viewer service: subscribes to the robot, graph, truth, teach and executor keys and logs them to Rerun.
 
 A thin shell around `core.ViewerBridge`: the base class's worker thread hands each validated message to
-the bridge, and the 50 ms tick flushes the batched robot streams with `send_columns`. The questions open
-when the viewer starts are listed once from the `graph/questions` queryable (later ones are published).
+the bridge, and the 50 ms tick lets it log the robot streams with `send_columns` once a second of them has
+gathered. The questions open when the viewer starts are listed once from the `graph/questions` queryable
+(later ones are published). At the stop, the saved .rrd is rewritten for a browser: compacted, with the
+final layout (the lanes that held data) as its only one (`outputs.finish_rrd`).
 """
 
 from __future__ import annotations
