@@ -10,6 +10,7 @@ import urllib.request
 import pytest
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun.chunk import RrdReader
 
 from services.viewer import core, outputs
 from services.viewer.service import ViewerOptions, ViewerService
@@ -58,13 +59,18 @@ def test_service_logs_published_messages(zsettings, tmp_path):
         th.join(10)
     assert not th.is_alive()
     rrd = Rrd(path)
-    t, comp = rrd.column(core.FORCE_COMP, "Scalars:scalars")
-    assert len(t) == 200
-    assert max(abs(f[2]) for f in comp) < 1e-4  # the tool's weight, compensated
-    assert rrd.states(core.LANES["preliminary"]) == [(0.0, "move"), (0.4, "")]
+    t, force = rrd.column(core.FORCE, "Scalars:scalars")
+    assert len(t) == 40  # 0.4 s of 500 Hz wrench at the 100 Hz the plots show
+    assert max(abs(f[2]) for f in force) < 1e-4  # the tool's weight, compensated
+    assert rrd.states(core.LANES["live"].path) == [(0.4, "move")]  # the guess, when it was made
     _, colours = rrd.column(core.GRAPH_NODES, "GraphNodes:colors")
     assert colours[-1] == [rgba((250, 215, 50))]  # predicting: yellow
-    assert rrd.states(core.GRIPPER_STATUS) == [(0.1, "-1")]
+    assert rrd.column(core.GRIPPER_WIDTH, "Scalars:scalars")[1] == [[1.0]]
+    # the file was rewritten for a browser: one layout, the final one, and few chunks
+    reader = RrdReader(path)
+    assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1
+    chunks = [c.entity_path for c in reader.stream().to_chunks()]
+    assert max(chunks.count(e) for e in set(chunks)) <= 2, sorted(chunks)
 
 
 def test_flags_build_the_options():
@@ -125,3 +131,32 @@ def test_web_viewer_refuses_a_busy_port():
         with pytest.raises(outputs.ViewerStartError, match=f"port {web.web_port} is in use"):
             other.start()
     assert web.proc is None
+
+
+def test_a_finished_session_rrd_loads_whole_in_headless_chromium(tmp_path):
+    """A session's .rrd as the service leaves it (compacted, its final layout its only one) loads whole in the
+    Rerun web viewer in a real headless Chromium: the viewer reports no source loading and holds the robot
+    time line to the file's end (the load time itself is `intap bench --only viewer_rrd_load`)."""
+    from pathlib import Path
+
+    from services.viewer import bench
+
+    if not Path(bench.CHROMIUM).exists():
+        pytest.skip(f"no browser: {bench.CHROMIUM} is not installed (apt-get install chromium)")
+    pytest.importorskip("playwright.sync_api", reason="Playwright for Python is not installed")
+    path = tmp_path / "session.rrd"
+    bench.session_rrd(path, seconds=20.0)
+    reader = RrdReader(path)
+    assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1
+    assert bench.rrd_end(path) == pytest.approx(19.998e9, abs=1e7)
+    app_s, load_s = bench.load_time(path, timeout=600.0)  # a loaded 2-core machine: minutes, not seconds
+    assert app_s > 0 and load_s > 0
+
+
+def test_a_file_that_cannot_be_finished_is_left_as_it_was(tmp_path):
+    path = tmp_path / "broken.rrd"
+    path.write_bytes(b"not an rrd file at all")
+    with pytest.raises(OSError, match="broken.rrd"):
+        outputs.finish_rrd(path, rrb.Blueprint())
+    assert path.read_bytes() == b"not an rrd file at all"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["broken.rrd"]  # no parts left behind
