@@ -14,10 +14,17 @@
   p99; a cell is held when nothing was lost or misrouted (nor dropped by its segmenter's queue) and its p99
   is within the 25 ms target. Also the CPU of every process (utime + stime, % of one core) while the cells
   taught.
+- `mesh` (optional, `intap bench --only mesh`; `INTAP_BENCH_CELLS` likewise): the same cells over three routers
+  linked in a line A - B - C (docs/topology.md; Python sessions in router mode, B linked to A and C): the first
+  half of the cells (sim process + segmenters) on A, the rest on B, the teaching asked from C; the latency ends
+  at the `graph/preliminary`'s arrival at C, the operator's router (two hops from A's cells, one from B's), with
+  the same figure at the cell's own router beside it; `robot/ft` lost/misrouted as the cell's own router sees
+  them. Held as for `load`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import subprocess
@@ -128,28 +135,45 @@ def bench_memory() -> Result:
     return Result("segmenter_memory", rss, "MB", "<= 300 MB", rss <= 300.0, "peak RSS of the segmenter process")
 
 
-def _load_run(cells: int, scenario: str = "stamping-incorrect", timeout_s: float = 300.0) -> dict[str, Any]:
-    """Run `cells` cells (sim + segmenter processes each) through one router while every one is taught."""
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+def _load_run(cells: int, scenario: str = "stamping-incorrect", timeout_s: float = 300.0,
+              mesh: bool = False) -> dict[str, Any]:
+    """Run `cells` cells (sim + segmenter processes each) while every one is taught: through one router, or
+    (`mesh`) through three routers in a line A - B - C (docs/topology.md), the first half of the cells on A,
+    the rest on B, the teaching and the latency's end on C (the operator's router)."""
     names = [f"intap/cell{i}" for i in range(cells)]
+    ends = {r: f"tcp/127.0.0.1:{_free_port()}" for r in (("A", "B", "C") if mesh else ("A",))}
+    half = (cells + 1) // 2 if mesh else cells
+    home = {ns: "A" if i < half else "B" for i, ns in enumerate(names)}  # the router each cell's services use
+    groups = [(r, [ns for ns in names if home[ns] == r]) for r in ("A", "B")]
+    groups = [(r, g) for r, g in groups if g]
     procs: list[subprocess.Popen[bytes]] = []
-    # the observer's subscribers sit on the router's own session (no hop of their own) and only store what
+    # the observer's subscribers sit on the routers' own sessions (no hop of their own) and only store what
     # came, decoding later: a slow subscriber would make the router drop samples to it (the sims publish
-    # with congestion control DROP) and count as lost. robot/ft: (publication timestamp, key, payload);
-    # graph/preliminary: (arrival in seconds since the epoch, key, payload)
+    # with congestion control DROP) and count as lost. robot/ft: (publication timestamp, key, payload), on the
+    # cell's own router; graph/preliminary: (arrival in seconds since the epoch, key, payload), on the
+    # operator's router (C; the one router without a mesh) and, in a mesh, on the cell's own router too
     sent: list[tuple[Any, str, bytes]] = []
     samples: list[tuple[float, str, bytes]] = []
-    with open_session(router_settings([endpoint])) as hub, tempfile.TemporaryFile() as logs:
+    local: list[tuple[float, str, bytes]] = []
+    with contextlib.ExitStack() as stack, tempfile.TemporaryFile() as logs:
+        # A and C listen; B (the middle) links to both
+        hubs = {r: stack.enter_context(open_session(router_settings([ends[r]]))) for r in ends if r != "B"}
+        if mesh:
+            hubs["B"] = stack.enter_context(open_session(router_settings([ends["B"]],
+                                                                         connect=[ends["A"], ends["C"]])))
+        operator = "C" if mesh else "A"
         try:
-            # the cells' simulators in one process (`intap sim --cells N`: one wake-up a tick for all of them),
-            # or (INTAP_BENCH_SIM_PROCESSES=1) one process per cell
+            # the cells' simulators in one process per router (`intap sim --cells N`: one wake-up a tick for all
+            # of them), or (INTAP_BENCH_SIM_PROCESSES=1) one process per cell
             apart = os.environ.get("INTAP_BENCH_SIM_PROCESSES") == "1"
-            sims = [["sim", "--seed", str(i), "--namespace", ns] for i, ns in enumerate(names)] if apart else [
-                ["sim", "--cells", str(cells), "--seed", "0", "--namespace", names[0]]]
-            for service in [*sims, *(["segmenter", "--namespace", ns] for ns in names)]:
-                procs.append(subprocess.Popen([*SERVICE_CMD, *service, "--connect", endpoint],
-                                              stdout=subprocess.DEVNULL, stderr=logs))
-            settings = SessionSettings(mode="client", connect=[endpoint], namespace="")
+            sims = [["sim", "--seed", str(names.index(ns)), "--namespace", ns, "--connect", ends[r]]
+                    for r, g in groups for ns in g] if apart else [
+                ["sim", "--cells", str(len(g)), "--seed", str(names.index(g[0])), "--namespace", g[0],
+                 "--connect", ends[r]] for r, g in groups]
+            segmenters = [["segmenter", "--namespace", ns, "--connect", ends[home[ns]]] for ns in names]
+            for service in [*sims, *segmenters]:
+                procs.append(subprocess.Popen([*SERVICE_CMD, *service], stdout=subprocess.DEVNULL, stderr=logs))
+            settings = SessionSettings(mode="client", connect=[ends[operator]], namespace="")
             with open_session(settings) as s:
                 want = {f"{ns}/service/{svc}" for ns in names for svc in ("sim", "segmenter")}
                 end = time.monotonic() + 180
@@ -164,11 +188,16 @@ def _load_run(cells: int, scenario: str = "stamping-incorrect", timeout_s: float
                         raise RuntimeError(f"load: {len(want - up)} of {len(want)} services did not start "
                                            f"({', '.join(sorted(want - up)[:4])}...); last log lines: {tail}")
                     time.sleep(0.5)
-                put, put_ft = samples.append, sent.append
-                subs = [hub.declare_subscriber(f"intap/*/{keys.ROBOT_FT}", lambda x: put_ft(
-                            (x.timestamp, str(x.key_expr), x.payload.to_bytes()))),
-                        hub.declare_subscriber(f"intap/*/{keys.GRAPH_PRELIMINARY}", lambda x: put(
-                            (time.time(), str(x.key_expr), x.payload.to_bytes())))]
+                put, put_ft, put_local = samples.append, sent.append, local.append
+                subs = [hubs[operator].declare_subscriber(f"intap/*/{keys.GRAPH_PRELIMINARY}", lambda x: put(
+                    (time.time(), str(x.key_expr), x.payload.to_bytes())))]
+                # in a mesh each cell's own, on its router (a wildcard would draw the other router's cells across)
+                for hub, ns in [(hubs["A"], "intap/*")] if not mesh else [(hubs[home[ns]], ns) for ns in names]:
+                    subs.append(hub.declare_subscriber(f"{ns}/{keys.ROBOT_FT}", lambda x: put_ft(
+                        (x.timestamp, str(x.key_expr), x.payload.to_bytes()))))
+                    if mesh:
+                        subs.append(hub.declare_subscriber(f"{ns}/{keys.GRAPH_PRELIMINARY}", lambda x: put_local(
+                            (time.time(), str(x.key_expr), x.payload.to_bytes()))))
                 before = {ns: _counters(s, ns) for ns in names}
                 cpu0 = [_cpu_s(p.pid) for p in procs] + [_cpu_s(os.getpid())]
                 replies: dict[str, str] = {}
@@ -203,9 +232,14 @@ def _load_run(cells: int, scenario: str = "stamping-incorrect", timeout_s: float
                 except subprocess.TimeoutExpired:
                     p.kill()
     # (a sample without a timestamp has no latency: its cell is not held)
-    samples += [(ts.get_time().timestamp() if ts is not None else float("nan"), key, data) for ts, key, data in sent]
+    ft = [(ts.get_time().timestamp() if ts is not None else float("nan"), key, data) for ts, key, data in sent]
+    rows = _per_cell(names, samples + ft, before, after, replies)
+    if mesh:  # the same updates as the cell's own router saw them: what the mesh adds is the difference
+        for row, near in zip(rows, _per_cell(names, local + ft, before, after, replies), strict=True):
+            row |= {"router": home[row["namespace"]], "p99_own_router_ms": near["p99_ms"],
+                    "median_own_router_ms": near["median_ms"], "updates_own_router": near["updates"]}
     # per process, % of one core while the cells taught: the sim process(es), the segmenters, then this one
-    return {"cells": _per_cell(names, samples, before, after, replies), "wall_s": wall,
+    return {"cells": rows, "wall_s": wall,
             "cpu": {"sim": cpu[:len(sims)], "segmenter": cpu[len(sims):-1], "router_bench": cpu[-1]}}
 
 
@@ -291,6 +325,41 @@ def bench_load() -> Result:
     return Result(f"load_{cells}_cells", float(held), "cells", f"= {cells} held", held == cells, detail)
 
 
+def bench_mesh() -> Result:
+    """`bench_load` over a mesh of three routers (docs/topology.md): the cells' services on A and B, the latency
+    to the `graph/preliminary`'s arrival at C, the operator's router."""
+    cells = int(os.environ.get("INTAP_BENCH_CELLS", "10"))
+    if cells < 2:
+        raise ValueError(f"INTAP_BENCH_CELLS must be at least 2 for the mesh (cells on two routers), got {cells}")
+    run = _load_run(cells, mesh=True)
+    rows, cpu = run["cells"], run["cpu"]
+    held = sum(r["held"] for r in rows)
+    for r in rows:
+        log.info("mesh %s", r)
+    on = {r: [row for row in rows if row["router"] == r] for r in ("A", "B")}
+    def total(name: str) -> int:
+        return sum(r[name] for r in rows)
+
+    def span(group: list[dict[str, Any]]) -> str:
+        return f"{group[0]['namespace']}..{group[-1]['namespace'].rsplit('/', 1)[-1]}"
+
+    failed = sum(r["demo"].startswith(("error", "no reply")) for r in rows)
+    detail = (f"{held}/{cells} cells held (0 lost/misrouted/dropped, p99 <= {LATENCY_TARGET_MS:g} ms at router C); "
+              f"routers A - B - C, cells {span(on['A'])} on A (two hops to C), {span(on['B'])} on B (one hop); "
+              "p99 per cell at C " + " ".join(f"{r['p99_ms']:.0f}" for r in rows) + " ms (median "
+              + " ".join(f"{r['median_ms']:.1f}" for r in rows) + "), at the cell's own router "
+              + " ".join(f"{r['p99_own_router_ms']:.0f}" for r in rows) + " ms; "
+              f"lost {total('lost')}, misrouted {total('misrouted')} of {total('ft_received')} robot/ft; "
+              f"updates seen at C / at their own router {total('updates')} / {total('updates_own_router')}; "
+              f"segmenter queue drops {total('segmenter_dropped')}; sim clock jumps {total('sim_clock_jumps')}; "
+              f"demos failed {failed}; CPU while teaching "
+              f"{sum(cpu['sim']) + sum(cpu['segmenter']) + cpu['router_bench']:.0f} % of one core (sims "
+              + " + ".join(f"{c:.1f}" for c in cpu["sim"]) + f" %, segmenter {np.mean(cpu['segmenter']):.1f} % "
+              f"each, the three routers + this process {cpu['router_bench']:.1f} %; load average "
+              f"{os.getloadavg()[0]:.1f} at the end; {os.cpu_count()} cores)")
+    return Result(f"mesh_{cells}_cells", float(held), "cells", f"= {cells} held", held == cells, detail)
+
+
 CSV_READ_TARGET_X = 1000.0  # issue 23: a vectorised CSV parser reaches more than 1 000x real time
 
 
@@ -357,5 +426,5 @@ def bench_mcap_read(minutes: float = 10.0) -> Result:
 BENCHES = {"live_latency_p99": bench_latency, "segmenter_memory": bench_memory, "csv_read": bench_csv_read,
            "mcap_read": bench_mcap_read}
 #: heavy benchmarks run only when named with `intap bench --only`
-OPTIONAL_BENCHES = {"load": bench_load}
+OPTIONAL_BENCHES = {"load": bench_load, "mesh": bench_mesh}
 

@@ -28,7 +28,14 @@ from shared.service import (
     stop_signals,
     subscribe_valid,
 )
-from shared.session import add_namespace_arg, add_zenoh_args, open_session, router_settings, settings_from_args
+from shared.session import (
+    SessionSettings,
+    add_namespace_arg,
+    add_zenoh_args,
+    open_session,
+    router_settings,
+    settings_from_args,
+)
 
 log = logging.getLogger("intap")
 
@@ -105,7 +112,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_up)
 
     p = sub.add_parser("router", help="only the Zenoh router (a Python session in router mode)")
-    p.add_argument("--listen", default=keys.DEFAULT_ROUTER, help="endpoint (default %(default)s)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help=f"endpoint, repeatable (default: the --config file's, else {keys.DEFAULT_ROUTER})")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="another router to link to (a mesh of routers: docs/topology.md), repeatable; replaces "
+                        "the --config file's; retried until it answers and after a link breaks")
+    p.add_argument("--config", dest="router_config", metavar="FILE",
+                   help="router config (JSON5, default INTAP_ROUTER_CONFIG), e.g. deploy/zenoh/mesh/router-b.json5")
     p.set_defaults(func=_router)
 
     p = sub.add_parser("status", help="which services are alive, and their health")
@@ -163,9 +176,14 @@ def _run_service(args: argparse.Namespace) -> int:
 
 
 def _router(args: argparse.Namespace) -> int:
+    config = args.router_config or os.environ.get("INTAP_ROUTER_CONFIG") or None
+    file = SessionSettings(config_file=config, mode="router").resolved() if config else None
+    listen = args.listen or (file.listen if file else None) or [keys.DEFAULT_ROUTER]
+    connect = args.connect or (file.connect if file else [])
     stop = threading.Event()
-    with stop_signals(stop), open_session(router_settings([args.listen])):
-        print(f"intap: Zenoh router listening on {args.listen} (Ctrl-C to stop)", flush=True)
+    with stop_signals(stop), open_session(router_settings(listen, config, connect)):
+        linked = f", linked to {', '.join(connect)}" if connect else ""
+        print(f"intap: Zenoh router listening on {', '.join(listen)}{linked} (Ctrl-C to stop)", flush=True)
         while not stop.wait(0.5):
             pass
     return 0

@@ -248,11 +248,14 @@ def _listening(endpoint: str, timeout: float = 1.0) -> bool:
         return False
 
 
-def router_settings(listen: list[str] | None = None, config_file: str | None = None) -> SessionSettings:
+def router_settings(listen: list[str] | None = None, config_file: str | None = None,
+                    connect: list[str] | None = None) -> SessionSettings:
     """Settings of the hub: a Python session in router mode (no zenohd needed) listening on `listen`.
 
     `config_file` (default: `INTAP_ROUTER_CONFIG`) is a router config such as deploy/zenoh/router.json5, whose
-    access control and authentication then apply; `listen` still replaces its endpoints.
+    access control and authentication then apply; `listen` still replaces its endpoints, and so does `connect` when
+    given: the other routers this one links to (a mesh of routers, docs/topology.md). Zenoh retries a router's
+    links until they answer, and again after one breaks.
     """
     return SessionSettings(config_file=config_file or os.environ.get("INTAP_ROUTER_CONFIG") or None, mode="router",
-                           connect=[], listen=listen or [keys.DEFAULT_ROUTER], namespace="")
+                           connect=connect or [], listen=listen or [keys.DEFAULT_ROUTER], namespace="")
