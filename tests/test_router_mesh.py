@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import zenoh
 
 from services.segmenter.service import DEFAULT_MODEL
 from shared import keys, schema
@@ -36,8 +37,6 @@ from shared.session import SessionSettings, _listening, open_session
 from tests.conftest import REPO, free_port
 from tests.test_faults import TEACH, wait
 
-pytestmark = [pytest.mark.slow,
-              pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")]
 MESH = REPO / "deploy" / "zenoh" / "mesh"
 CELLS = {"intap/cell0": "A", "intap/cell1": "B"}  # each cell's services and the router they use
 CELL_SERVICES = ("sim", "segmenter", "graph-store")
@@ -174,6 +173,26 @@ def teach_both(sessions: dict[str, Any], seed: int) -> dict[str, str]:
     return {th.ns: th.result for th in threads}
 
 
+def test_mesh_configs_form_a_line_on_loopback() -> None:
+    """The shipped configs load as Zenoh router configs, listen on loopback only, find nobody by scouting, and
+    link A - B - C with B dialling out (what docs/topology.md and the live test below rely on)."""
+    files = {r: MESH / f"router-{r.lower()}.json5" for r in "ABC"}
+    assert sorted(p.name for p in MESH.glob("*.json5")) == sorted(p.name for p in files.values())
+    resolved = {r: SessionSettings(config_file=str(f), mode="router").resolved() for r, f in files.items()}
+    for r, f in files.items():
+        conf = zenoh.Config.from_file(str(f))
+        assert json.loads(conf.get_json("mode")) == "router", f
+        assert json.loads(conf.get_json("scouting/multicast/enabled")) is False, f
+        assert json.loads(conf.get_json("scouting/gossip/enabled")) is False, f
+        assert json.loads(conf.get_json("timestamping/enabled")) == {"router": True, "peer": True, "client": True}
+        assert [e.startswith("tcp/127.0.0.1:") for e in resolved[r].listen] == [True], (f, resolved[r].listen)
+    assert len({resolved[r].listen[0] for r in "ABC"}) == 3
+    assert resolved["A"].connect == [] and resolved["C"].connect == []
+    assert resolved["B"].connect == [resolved["A"].listen[0], resolved["C"].listen[0]]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")
 def test_taught_at_a_stored_and_seen_from_c_across_a_restart_of_b(mesh: Mesh, record_property: Any) -> None:
     with mesh.session("C") as at_c, mesh.session("A") as at_a, mesh.session("B") as at_b:
         wait(lambda: EVERYONE <= tokens(at_c), 150, "every service of both cells and the page seen from C")
@@ -224,6 +243,9 @@ def test_taught_at_a_stored_and_seen_from_c_across_a_restart_of_b(mesh: Mesh, re
         for th in threads.values():
             th.join(160)
         second = {ns: th.result for ns, th in threads.items()}
+        # a query under way when its router went ends then, without a reply: the demonstration goes on
+        wait(lambda: not call(at_c, f"intap/cell1/{keys.service_health('sim')}", timeout=5)["teaching"], 120,
+             "cell 1's simulated person to finish the demonstration in flight")
         for sub in subs:
             sub.undeclare()
 
