@@ -341,3 +341,35 @@ def test_a_request_with_two_host_headers_is_refused_not_an_internal_error(cell):
             head = raw.recv(4096).decode()
         assert head.startswith("HTTP/1.1 400"), head
         assert f"more than one {header} header" in head, head
+
+
+def test_the_page_reloads_the_graph_a_router_outage_hid_from_it(tmp_path):
+    """Two routers (docs/topology.md): the store on A, the page's service on B. B is restarted; meanwhile the
+    graph changes on A, and that graph/current publication reaches nobody on B. When the store is seen again,
+    the page's service loads the graph anew (it kept the old one before: found with the three-router mesh)."""
+    from shared.session import SessionSettings, router_settings
+    from tests.conftest import free_port
+
+    a, b = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
+    hub_a = open_session(router_settings([a]))
+    hub_b = open_session(router_settings([b], connect=[a]))
+    on_a = SessionSettings(mode="client", connect=[a], namespace="intap/test-outage")
+    on_b = SessionSettings(mode="client", connect=[b], namespace="intap/test-outage")
+    store = GraphStoreService(on_a, StoreSettings(db=tmp_path / "graph.db"))
+    gui = GuiService(on_b, WebSettings(port=0))
+    try:
+        with serving(store, gui), open_session(on_a) as s:
+            s.put(keys.GRAPH_FINAL, schema.encode(keys.GRAPH_FINAL, {"demo_id": "d1", "skills": skills_msg(
+                "d1", 0.0, 6.0, [("move", "final"), ("press", "final"), ("move", "final")])}))
+            assert wait_for(lambda: gui.state.stored and len(gui.state.stored) == 3, 15)
+            rev = gui.state.rev
+            hub_b.close()
+            assert wait_for(lambda: not gui.state.services["graph-store"], 15), "the page saw the store go"
+            call(s, keys.edit("remove"), {"index": 2})  # published while B is down: lost for the page
+            hub_b = open_session(router_settings([b], connect=[a]))
+            assert wait_for(lambda: gui.state.rev is not None and gui.state.rev > rev, 30), \
+                f"the page still shows rev {gui.state.rev}"
+            assert len(gui.state.stored) == 2
+    finally:
+        hub_b.close()
+        hub_a.close()

@@ -63,6 +63,7 @@ class GuiService(Service):
         self.web: WebServer | None = None
         self._dirty = True
         self._next_fetch = 0.0  # monotonic time of the next try to load the graph while it is unknown
+        self._graph_loaded = False  # graph/current fetched since the store was last seen (it may have changed)
         self._questions_loaded = False  # the open questions were listed by the store since it came up
         self._next_questions = 0.0  # monotonic time of the next try to list them
         self._teacher_done: queue.Queue[tuple[dict[str, Any] | None, str | None]] = queue.Queue()
@@ -178,10 +179,13 @@ class GuiService(Service):
             self._dirty = True
         if services["sim"] and not self.state.scenarios:
             self.state.scenarios = scenario_list()
-        if self.state.rev is None and services["graph-store"] and time.monotonic() >= self._next_fetch:
+        # loaded again whenever the store comes back: a change it published while this page's router was cut
+        # off from it (a router restart in a mesh) reached nobody here
+        if not self._graph_loaded and services["graph-store"] and time.monotonic() >= self._next_fetch:
             self._next_fetch = time.monotonic() + FETCH_RETRY_S
             self._fetch()
         if not services["graph-store"]:
+            self._graph_loaded = False
             self._questions_loaded = False
         elif not self._questions_loaded and time.monotonic() >= self._next_questions:
             self._next_questions = time.monotonic() + FETCH_RETRY_S
@@ -201,6 +205,7 @@ class GuiService(Service):
         try:
             if self.state.on_current(call(self.session, keys.GRAPH_CURRENT, timeout=CALL_TIMEOUT_S)):
                 self._dirty = True
+            self._graph_loaded = True
         except RemoteError as e:
             self.log.warning("cannot load the task graph: %s", e)
 
