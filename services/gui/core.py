@@ -19,6 +19,7 @@ from __future__ import annotations
 import hmac
 import ipaddress
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -68,6 +69,9 @@ def page_config() -> dict[str, Any]:
         "contact_skills": list(sk.CONTACT_SKILLS),
         "execution": {s: sk.EXECUTION[s] for s in sk.SKILLS},  # what the robot does for each: a relabel warns
         "services": SERVICE_NAMES,
+        # the parameters of each skill (issue 21): the page's panel; the store checks what is set
+        "parameters": {s: [{"name": p.name, "kind": p.kind, "unit": p.unit, "lo": p.lo, "hi": p.hi, "text": p.text,
+                            "direction": p.direction} for p in sk.PARAMETERS[s].values()] for s in sk.SKILLS},
     }
 
 
@@ -319,7 +323,7 @@ def _node(position: int, skill: dict[str, Any], status: str, *, stored: bool) ->
     label = skill["label"]
     return {"index": position, "id": skill["id"], "label": label, "name": sk.DISPLAY_NAMES.get(label, label),
             "status": status, "stored": stored, "demo_id": skill["demo_id"],
-            "duration": round(max(0.0, skill["t_end"] - skill["t_start"]), 2)}
+            "duration": round(max(0.0, skill["t_end"] - skill["t_start"]), 2), "params": skill.get("params") or {}}
 
 
 # ---- commands from the page ------------------------------------------------------------------------------
@@ -366,6 +370,21 @@ def _label(v: Any, where: str) -> str:
     return v
 
 
+def _param_name(v: Any, where: str) -> str:
+    if not isinstance(v, str) or not 0 < len(v) <= 32:
+        raise CommandError(f"{where} must be a parameter's name")
+    return v
+
+
+def _param_value(v: Any, where: str) -> Any:
+    """A number, three numbers, or null (take the parameter away); the store checks the range."""
+    def number(x: Any) -> bool:
+        return not isinstance(x, bool) and isinstance(x, int | float) and math.isfinite(x)
+    if v is None or number(v) or (isinstance(v, list) and len(v) == 3 and all(number(x) for x in v)):
+        return v
+    raise CommandError(f"{where} must be a number, three numbers or null, got {v!r}")
+
+
 def _key(v: Any, where: str) -> str:
     if not isinstance(v, str) or not 0 < len(v) <= MAX_ID_LEN:
         raise CommandError(f"{where} must be a string of 1..{MAX_ID_LEN} characters")
@@ -398,13 +417,14 @@ def _choice(v: Any, where: str) -> str:
 
 _FIELD_CHECKS = {"index": _index, "from_index": _optional_index, "label": _label, "rev": _index, "id": _key,
                  "seed": _seed, "scenario": _scenario, "forceful_setdown": _share, "question": _key,
-                 "choice": _choice}
+                 "choice": _choice, "name": _param_name, "value": _param_value}
 #: op -> (required fields, optional fields); every op may carry `req`
 COMMANDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "relabel": (("index", "label", "rev", "id"), ()),
     "delete_from": (("index", "rev", "id"), ()),
     "remove": (("index", "rev", "id"), ()),
     "insert": (("index", "label", "rev", "id"), ()),
+    "set": (("index", "name", "value", "rev", "id"), ()),  # a skill's parameter (graph/edit/set)
     "clear": (("rev", "id"), ()),
     "undo": (("id",), ()),
     "redo": (("id",), ()),
@@ -421,7 +441,7 @@ COMMANDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "exit": ((), ()),
 }
 #: commands that change the stored graph at a position of the page's view, which must be current
-INDEXED_EDITS = ("relabel", "delete_from", "remove", "insert")
+INDEXED_EDITS = ("relabel", "delete_from", "remove", "insert", "set")
 
 
 def parse_command(text: str | bytes) -> Command:

@@ -270,6 +270,9 @@ class GuiService(Service):
     def _do_insert(self, a: dict[str, Any]) -> dict[str, Any]:
         return self._edit("insert", {"index": a["index"], "skill": {"label": a["label"]}, "id": a["id"]})
 
+    def _do_set(self, a: dict[str, Any]) -> dict[str, Any]:
+        return self._edit("set", {"index": a["index"], "name": a["name"], "value": a["value"], "id": a["id"]})
+
     def _do_clear(self, a: dict[str, Any]) -> dict[str, Any]:
         return self._edit("clear", {"id": a["id"]})
 

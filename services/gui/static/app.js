@@ -261,6 +261,55 @@ function onRelabel() {
       "The taught path stays. You can undo this.", "CHANGE", () => apply(label), st.stored);
   });
 }
+// a skill's parameters (issue 21): what shapes its execution; set by hand they replace what was learned, and an
+// inserted skill runs from them alone. The store checks each value and says why it refuses one.
+function paramText(p, v) {
+  if (v === undefined || v === null) return "";
+  return Array.isArray(v) ? v.map((x) => String(+x.toFixed(4))).join(", ") : String(v);
+}
+function paramValue(p, text) {
+  const t = text.trim();
+  if (t === "") return null;
+  if (p.kind === "number") return Number(t);
+  return t.replace(/[\[\]]/g, "").split(/[\s,;]+/).filter(Boolean).map(Number);
+}
+function onParams() {
+  const i = selected;
+  const node = st.nodes[i];
+  const specs = cfg.parameters[node.label] || [];
+  const inputs = new Map();
+  const rows = specs.map((p) => {
+    const range = p.direction ? "a direction x, y, z" : p.kind === "number" ? `${p.lo}..${p.hi} ${p.unit}` : `x, y, z in ${p.unit}`;
+    const input = el("input", { className: "param-input", id: `param-${p.name}`, value: paramText(p, node.params[p.name]),
+      placeholder: node.stored && node.demo_id !== "manual" ? "as taught" : "not set", inputMode: p.kind === "number" ? "decimal" : "text",
+      "aria-label": `${p.name} (${range})` });
+    inputs.set(p.name, input);
+    return el("label", { className: "param-row" }, [
+      el("span", { className: "param-name", text: p.name }), input,
+      el("span", { className: "param-help", text: `${range}: ${p.text}` })]);
+  });
+  const save = () => {
+    const changes = specs.filter((p) => paramText(p, node.params[p.name]) !== inputs.get(p.name).value.trim());
+    closeDialog();
+    if (!changes.length) return;
+    // one edit after the other, each at the revision the one before made (the store checks it)
+    const next = (k, rev) => {
+      if (k === changes.length) {
+        toast(`Skill ${i + 1}: ${changes.map((c) => c.name).join(", ")} set.`, { action: undoAction });
+        return;
+      }
+      const p = changes[k];
+      send("set", { index: i, rev, id: makeId(), name: p.name, value: paramValue(p, inputs.get(p.name).value) },
+        (r) => next(k + 1, r.rev));
+    };
+    next(0, st.rev);
+  };
+  const body = specs.length ? [el("div", { className: "param-note",
+    text: "Empty: as taught (an inserted skill needs them). The robot side's limits apply on top." }), ...rows]
+    : [el("div", { text: `${skillName(node.label)} has no parameters.` })];
+  dialog(`Parameters of skill ${i + 1} “${nodeName(i)}”`, body,
+    [cancelButton(), el("button", { className: "act primary", id: "params-save", text: "SAVE", onclick: save })]);
+}
 function onInsert(after) {
   const i = selected === null ? st.stored : selected + (after ? 1 : 0);
   const where = selected === null ? "at the end" : `${after ? "after" : "before"} skill ${selected + 1}`;
@@ -501,7 +550,7 @@ function renderPanel() {
 function renderEditbar() {
   $("editbar").hidden = mode !== "edit";
   const has = selected !== null;
-  for (const id of ["ed-relabel", "ed-insert-before", "ed-remove", "ed-delete-from"]) $(id).disabled = !has;
+  for (const id of ["ed-relabel", "ed-params", "ed-insert-before", "ed-remove", "ed-delete-from"]) $(id).disabled = !has;
   $("ed-insert-after").textContent = has ? "INSERT AFTER" : "ADD AT END";
 }
 
@@ -570,6 +619,7 @@ async function start() {
   $("btn-delete").onclick = onDelete;
   $("btn-exit").onclick = onExit;
   $("ed-relabel").onclick = onRelabel;
+  $("ed-params").onclick = onParams;
   $("ed-insert-before").onclick = () => onInsert(false);
   $("ed-insert-after").onclick = () => onInsert(true);
   $("ed-remove").onclick = onRemove;
