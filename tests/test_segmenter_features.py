@@ -123,3 +123,27 @@ def test_segment_features_equal_per_segment_windows() -> None:
     for row, (a, b) in zip(ours, spans, strict=True):
         ref = window_matrix_features(ch[a:b].T[None], "directional")[0]
         np.testing.assert_allclose(row, ref, rtol=1e-10, atol=1e-12)
+
+
+def test_the_invariant_variant_is_the_directional_one_without_the_orientation_series() -> None:
+    """Issue 18: `invariant` leaves out the Euler-rotation series (the tool's orientation in the base frame,
+    which depends on how a robot's frames are set up): its features are the directional ones minus those ten,
+    windows and segments alike, and they do not change when that series does."""
+    from services.segmenter.features import feature_names
+
+    ch = _channels(120, seed=4)
+    ch[:, 11:14] /= np.linalg.norm(ch[:, 11:14], axis=1, keepdims=True)
+    names_d, names_i = feature_names("directional"), feature_names("invariant")
+    assert [n for n in names_d if not n.startswith("euler_rotation__")] == names_i
+    assert len(names_i) == len(names_d) - 10
+    keep = [names_d.index(n) for n in names_i]
+    spans = [(0, 5), (3, 60), (60, 120)]
+    np.testing.assert_allclose(segment_features(ch, spans, "invariant"),
+                               segment_features(ch, spans, "directional")[:, keep])
+    turned = ch.copy()
+    turned[:, 2] += 2.5  # the same motion with the tool mounted differently
+    np.testing.assert_allclose(segment_features(turned, spans, "invariant"),
+                               segment_features(ch, spans, "invariant"))
+    win = np.lib.stride_tricks.sliding_window_view(ch[:40], WINDOW, axis=0)
+    np.testing.assert_allclose(window_matrix_features(win, "invariant"),
+                               window_matrix_features(win, "directional")[:, keep])

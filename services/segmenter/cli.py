@@ -86,8 +86,10 @@ def _model_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _variant_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--features", choices=("directional", "thesis"), default="directional",
-                   help="feature set: the thesis's, or with the direction-aware features (default)")
+    p.add_argument("--features", choices=("directional", "thesis", "invariant"), default="directional",
+                   help="feature set: the thesis's, with the direction-aware features (default), or those "
+                        "without the tool's orientation in the base frame (invariant: for robots whose frames "
+                        "differ from the sim's)")
     p.add_argument("--thesis", action="store_true",
                    help="the thesis's own variant throughout: its features and its semantic/combination rules")
 

@@ -5,7 +5,9 @@ tsfresh's minimal feature set, computed here with the same numpy calls as tsfres
 (tsfresh is the test oracle), for all windows at once. The seven contact features of table 3.3 follow.
 The `directional` variant adds six direction-aware features (where the force points relative to gravity
 and to the motion, and how steady its direction is), so that Slide (pressing down on a surface) and
-Contour (pressing against a side and following it) separate; `thesis` leaves them out for the ablation.
+Contour (pressing against a side and following it) separate; `thesis` leaves them out for the ablation;
+`invariant` is `directional` without the Euler-rotation series, for robots whose frames differ from the
+simulated cell's (issue 18).
 
 A window is 0.4 s (20 samples) centred on its sample, [i - 10, i + 10), the recording's first and last
 sample repeated beyond its ends. A whole segment is one window of its own length.
@@ -22,7 +24,7 @@ from services.segmenter.semantic import contact_flag
 
 WINDOW = 20
 HALF = WINDOW // 2
-VARIANTS = ("thesis", "directional")
+VARIANTS = ("thesis", "directional", "invariant")
 
 SERIES = ("velocity", "angular_velocity", "euler_rotation", "force", "torque")
 TSFRESH_MINIMAL = ("sum_values", "median", "mean", "length", "standard_deviation", "variance",
@@ -45,9 +47,17 @@ _MIN_FORCE = 1.0  # N: below this the force has no meaningful direction
 _MIN_SPEED = 0.005  # m/s
 
 
+def series(variant: str) -> tuple[int, ...]:
+    """The per-sample series (positions in SERIES) whose tsfresh features `variant` uses: `invariant` leaves
+    out the Euler rotation, the tool's orientation in the base frame, whose value depends on how a robot's
+    base and tool frames are set up (on the real peeling recordings it lay 9 and -23 training sd away,
+    services/segmenter/README.md)."""
+    return (0, 1, 3, 4) if variant == "invariant" else (0, 1, 2, 3, 4)
+
+
 def feature_names(variant: str) -> list[str]:
-    names = [f"{s}__{f}" for s in SERIES for f in TSFRESH_MINIMAL] + list(CONTACT_FEATURES)
-    return names + list(DIRECTIONAL_FEATURES) if variant == "directional" else names
+    names = [f"{SERIES[i]}__{f}" for i in series(variant) for f in TSFRESH_MINIMAL] + list(CONTACT_FEATURES)
+    return names + list(DIRECTIONAL_FEATURES) if variant in ("directional", "invariant") else names
 
 
 def _unit(x: np.ndarray, norm: np.ndarray, floor: float) -> np.ndarray:
@@ -147,13 +157,18 @@ def _minimal_features(win: np.ndarray) -> np.ndarray:
     return tsfresh_minimal(win[:, _NORMS]).reshape(len(win), -1)
 
 
+def _minimal_invariant(win: np.ndarray) -> np.ndarray:
+    """(m, 40) tsfresh's minimal features of the series of `series("invariant")`."""
+    return tsfresh_minimal(win[:, list(series("invariant"))]).reshape(len(win), -1)
+
+
 def window_feature_blocks(variant: str) -> list[Callable[[np.ndarray], np.ndarray]]:
     """The functions of the column blocks of `window_matrix_features` (tsfresh's, table 3.3's, the
     directional ones), so that a caller can spread their cost (the online contact guess)."""
     if variant not in VARIANTS:
         raise ValueError(f"unknown feature variant {variant!r}; expected one of {', '.join(VARIANTS)}")
-    blocks = [_minimal_features, _contact_features]
-    return [*blocks, _directional_features] if variant == "directional" else blocks
+    blocks = [_minimal_invariant if variant == "invariant" else _minimal_features, _contact_features]
+    return [*blocks, _directional_features] if variant in ("directional", "invariant") else blocks
 
 
 def window_matrix_features(win: np.ndarray, variant: str) -> np.ndarray:
@@ -219,7 +234,8 @@ def segment_features(channels: np.ndarray, segments: list[tuple[int, int]], vari
     x = channels[starts[seg] + local]
     n = lengths[:, None].astype(float)
     mean = np.add.reduceat(x, offsets, axis=0) / n  # (P, C): every channel's mean
-    parts = [_ragged_minimal(x[:, _NORMS], seg, offsets, lengths, mean[:, _NORMS]).reshape(len(bounds), -1)]
+    used = list(series(variant))
+    parts = [_ragged_minimal(x[:, used], seg, offsets, lengths, mean[:, used]).reshape(len(bounds), -1)]
 
     force, torque, contact = x[:, 3], x[:, 4], x[:, _CONTACT] > 0.5
     big = np.iinfo(np.int64).max
@@ -240,7 +256,7 @@ def segment_features(channels: np.ndarray, segments: list[tuple[int, int]], vari
     parts.append(np.stack([mean[:, _POWER_F], mean[:, _POWER_T], slope_to, slope_from,
                            np.add.reduceat(contact.astype(float), offsets) * DT, movement, corr], axis=1))
 
-    if variant == "directional":
+    if variant in ("directional", "invariant"):
         half = lengths // 2
         padded = np.concatenate([x[:, _FDIR], np.zeros((1, 3))])
         first_half = np.add.reduceat(padded, np.stack([offsets, offsets + np.maximum(half, 1)], 1).ravel(),
