@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import io
 import json
 import logging
@@ -302,42 +303,157 @@ class McapContents:
 
 
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_RECORD_HEAD = 9  # opcode u8, length u64
+_MESSAGE_START = _RECORD_HEAD + _MESSAGE_HEAD.size  # where a message record's payload starts
 #: one message of a file: (log time ns, order in the file, key, payload, message encoding)
 RawMessage = tuple[int, int, str, bytes, str]
 
 
-class _IndexSkippingReader(StreamReader):
-    """The library's stream reader, less the parsing of message indexes: one entry a message, each field read
-    through its byte stream, they took half of a file's reading time, and a file is read in its order here.
-    Their bytes are still read (and count in the data section's CRC)."""
+class _Unbatchable(Exception):
+    """A file the batch reader does not take (`read_mcap` then reads it message by message)."""
+
+
+class _BatchMessages:
+    """What the batch read keeps of an MCAP file's messages: each robot stream (`SAMPLED_KEYS` in an encoding
+    InTAP reads) decoded chunk by chunk into rows [t, values...] (`_json_stream_arrays`, `_stream_arrays`) in
+    the layout of the stream's first payload, its bytes then dropped; every other message as a RawMessage. A
+    part it cannot decode so raises `_Unbatchable`."""
+
+    def __init__(self) -> None:
+        self.streams: dict[tuple[str, str], list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+        self.first: dict[tuple[str, str], bytes] = {}
+        self.others: list[RawMessage] = []
+        self.count = 0  # messages so far: the next one's order
+
+    def add_stream(self, stream: tuple[str, str], log_time: np.ndarray, order: np.ndarray,
+                   rows: np.ndarray | None) -> None:
+        if rows is None or not len(rows):
+            raise _Unbatchable(f"{stream[0]}: payloads of different sizes")
+        key, encoding = stream
+        first = self.first.setdefault(stream, rows[0].tobytes())
+        values = (_json_stream_arrays if encoding == MESSAGE_ENCODING else _stream_arrays)(key, rows, first)
+        if values is None:
+            raise _Unbatchable(f"{key}: a payload not in the layout of the stream's first")
+        self.streams.setdefault(stream, []).append((log_time, order, values))
+
+    def add(self, messages: list[RawMessage]) -> None:
+        """Messages read one by one (`read_chunk`, or outside chunks), in file order from `self.count` on."""
+        parts: dict[tuple[str, str], tuple[list[int], list[int], list[bytes]]] = {}
+        for m in messages:
+            if m[2] in SAMPLED_KEYS and m[4] in MESSAGE_ENCODINGS:
+                log_time, order, data = parts.setdefault((m[2], m[4]), ([], [], []))
+                log_time.append(m[0])
+                order.append(m[1])
+                data.append(m[3])
+            else:
+                self.others.append(m)
+        for stream, (log_time, order, data) in parts.items():
+            self.add_stream(stream, np.array(log_time, dtype=np.uint64), np.array(order, dtype=np.int64),
+                            _payload_rows(data))
+        self.count += len(messages)
+
+    def chunk(self, data: bytes, indexes: list[bytes], channels: dict[int, Channel]) -> list[Any]:
+        found = read_indexed_chunk(data, indexes, channels, self.count)
+        if found is None:
+            raw: list[RawMessage] = []
+            records = read_chunk(data, channels, raw, self.count)
+            self.add(raw)
+            return records
+        records, parts, others, count = found
+        for stream, log_time, order, rows in parts:
+            self.add_stream(stream, log_time, order, rows)
+        self.others += others
+        self.count += count
+        return records
+
+    def stream(self, key: str, encoding: str) -> np.ndarray | None:
+        """A robot stream's rows in log-time order (ties in file order); None for one the file does not have."""
+        parts = self.streams.get((key, encoding))
+        if not parts:
+            return None
+        log_time, order, values = (np.concatenate(x) for x in zip(*parts, strict=True))
+        if not (log_time[1:] >= log_time[:-1]).all():
+            values = values[np.lexsort((order, log_time))]
+        return values
+
+
+class _RawMessages:
+    """What the message-by-message read keeps of an MCAP file: every message as a RawMessage."""
+
+    def __init__(self) -> None:
+        self.raw: list[RawMessage] = []
+
+    @property
+    def count(self) -> int:
+        return len(self.raw)
+
+    def add(self, messages: list[RawMessage]) -> None:
+        self.raw += messages
+
+    def chunk(self, data: bytes, indexes: list[bytes], channels: dict[int, Channel]) -> list[Any]:
+        return read_chunk(data, channels, self.raw, len(self.raw))
+
+
+def _payload_rows(payloads: list[bytes]) -> np.ndarray | None:
+    """Payloads of one size as an (n, size) uint8 array; None where their sizes differ."""
+    size = len(payloads[0]) if payloads else 0
+    if (np.fromiter(map(len, payloads), dtype=np.int64, count=len(payloads)) != size).any():
+        return None
+    return np.frombuffer(b"".join(payloads), dtype=np.uint8).reshape(len(payloads), size)
+
+
+class _IndexedChunkReader(StreamReader):
+    """The library's stream reader, with a chunk's message indexes kept as bytes, for `read_indexed_chunk`
+    (the library parses each entry through its byte stream: two 8-byte reads a message, half of a file's
+    reading time). Their bytes are still read (and count in the data section's CRC). A chunk set `pending`
+    is handed to `on_chunk` with its message indexes before the next other record is read (so a chunk's
+    errors come before those of the records after it)."""
+
+    def __init__(self, *args: Any, on_chunk: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.on_chunk = on_chunk
+        self.pending: tuple[Chunk, list[bytes]] | None = None
+
+    def flush(self) -> None:
+        if self.pending is not None:
+            chunk, indexes = self.pending
+            self.pending = None
+            self.on_chunk(chunk, indexes)
 
     def _read_record(self, opcode: int, length: int) -> Any:
         if opcode == Opcode.MESSAGE_INDEX:
-            self._stream.read(length)
+            body = self._stream.read(length)
+            if self.pending is not None:
+                self.pending[1].append(body)
             return None
+        self.flush()
         return super()._read_record(opcode, length)
 
 
-def read_chunk(chunk: Chunk, channels: dict[int, Channel], raw: list[RawMessage]) -> list[Any]:
-    """The records of a chunk as `mcap.stream_reader.breakup_chunk(chunk, validate_crc=True)` reads them
-    (decompressed, its CRC checked, then record by record), its messages appended to `raw` as (log time, order,
-    key, payload, encoding) and its Channel records entered in `channels` as they come; returns the Channel and
-    Schema records (others are skipped). Message records (all but a few) are read here with one struct call
-    each, straight into `raw`: the library's byte stream took about 13 us a message, most of the time a file
-    took to read. Channel and Schema records go through the library's own readers."""
+def _chunk_bytes(chunk: Chunk) -> bytes:
+    """A chunk's records, decompressed and checked against its CRC (`mcap.stream_reader.get_chunk_data_stream`)."""
     stream, size = get_chunk_data_stream(chunk, validate_crc=True)
-    data = stream.read(size)
+    return stream.read(size)
+
+
+def read_chunk(data: bytes, channels: dict[int, Channel], raw: list[RawMessage], order: int = 0) -> list[Any]:
+    """The records of a chunk's bytes (`_chunk_bytes`) as `mcap.stream_reader.breakup_chunk` reads them,
+    record by record: its messages appended to `raw` as (log time, order from `order` on, key, payload,
+    encoding) and its Channel records entered in `channels` as they come; returns the Channel and Schema
+    records (others are skipped). Message records are read with one struct call each, straight into `raw`
+    (the library's byte stream took about 13 us a message); Channel and Schema records through the library's
+    own readers. The reader of the message-by-message read, of any chunk `read_indexed_chunk` does not take,
+    and its test oracle."""
     records: list[Any] = []
     pos, n = 0, len(data)
     head, message = _MESSAGE_HEAD, Opcode.MESSAGE
     topics = {c.id: (c.topic, c.message_encoding) for c in channels.values()}
-    order = len(raw)
     append = raw.append
     while pos < n:
-        if pos + 9 > n:
+        if pos + _RECORD_HEAD > n:
             raise McapError(f"a record header runs past the end of its chunk ({n - pos} bytes left)")
-        opcode, length = data[pos], int.from_bytes(data[pos + 1:pos + 9], "little")
-        body, end = pos + 9, pos + 9 + length
+        opcode, length = data[pos], int.from_bytes(data[pos + 1:pos + _RECORD_HEAD], "little")
+        body, end = pos + _RECORD_HEAD, pos + _RECORD_HEAD + length
         if end > n:
             raise McapError(f"a record of {length} bytes runs past the end of its chunk")
         if opcode == message:
@@ -361,6 +477,119 @@ def read_chunk(chunk: Chunk, channels: dict[int, Channel], raw: list[RawMessage]
     return records
 
 
+def _index_offsets(indexes: list[bytes]) -> np.ndarray | None:
+    """The message record offsets a chunk's message index records give (channel id u16, then a u32 length of
+    (log time u64, offset u64) pairs), sorted; None where a record is not of that form."""
+    offsets = []
+    for body in indexes:
+        if len(body) < 6:
+            return None
+        size = int.from_bytes(body[2:6], "little")
+        if size % 16 or 6 + size > len(body):
+            return None
+        offsets.append(np.frombuffer(body, dtype="<u8", count=size // 8, offset=6)[1::2])
+    return np.sort(np.concatenate(offsets)) if offsets else np.empty(0, dtype=np.uint64)
+
+
+def _records_between(data: bytes, start: int, stop: int, topics: dict[int, tuple[str, str]],
+                     defined: dict[int, int]) -> list[Any] | None:
+    """The records in data[start:stop], none of them a message, as `read_chunk` reads them (Channel and Schema
+    records; a Channel entered in `topics`, its offset in `defined`); None where one is a message or the
+    records do not end exactly at `stop` (`read_chunk` then reads the chunk, and says what is wrong)."""
+    records: list[Any] = []
+    pos = start
+    while pos < stop:
+        if pos + _RECORD_HEAD > stop:
+            return None
+        opcode, length = data[pos], int.from_bytes(data[pos + 1:pos + _RECORD_HEAD], "little")
+        body, end = pos + _RECORD_HEAD, pos + _RECORD_HEAD + length
+        if end > stop or opcode == Opcode.MESSAGE:
+            return None
+        try:
+            if opcode == Opcode.CHANNEL:
+                ch = Channel.read(ReadDataStream(io.BytesIO(data[body:end])))
+                if topics.get(ch.id, (ch.topic, ch.message_encoding)) != (ch.topic, ch.message_encoding):
+                    return None  # a channel id given another topic within the chunk: read record by record
+                topics[ch.id] = (ch.topic, ch.message_encoding)
+                defined.setdefault(ch.id, pos)
+                records.append(ch)
+            elif opcode == Opcode.SCHEMA:
+                records.append(McapSchema.read(ReadDataStream(io.BytesIO(data[body:end]))))
+        except (McapError, struct.error, ValueError, UnicodeDecodeError):
+            return None
+        pos = end
+    return records
+
+
+def _windows(data: bytes | np.ndarray, size: int) -> np.ndarray:
+    """Every `size` bytes of `data` from each offset, as rows of a read-only view (row i: data[i:i + size]), to
+    gather records or numbers at a list of offsets in one indexing."""
+    return np.ndarray((max(len(data) - size + 1, 0), size), dtype=np.uint8, buffer=data, strides=(1, 1))
+
+
+#: a robot stream's messages of one chunk: (key, encoding), log times, orders, (n, size) payloads (None where
+#: their sizes differ)
+StreamPart = tuple[tuple[str, str], np.ndarray, np.ndarray, np.ndarray | None]
+
+
+def read_indexed_chunk(data: bytes, indexes: list[bytes], channels: dict[int, Channel],
+                       order: int = 0) -> tuple[list[Any], list[StreamPart], list[RawMessage], int] | None:
+    """`read_chunk` of a chunk's bytes with its message indexes, without a Python step per message: the index
+    gives where each message record is, numpy reads their heads at once and gathers each robot stream's
+    payloads into one array. The index is only a guide: the records it points to must be messages that,
+    with the records between them (walked one by one, none a message), tile the chunk exactly, so the
+    messages are those `read_chunk` finds, in its order (orders from `order` on).
+
+    Returns the Channel and Schema records (as `read_chunk`; `channels` is left to the caller), each robot
+    stream's part, the other messages and the number of messages; None for a chunk it cannot read so
+    (`read_chunk` then reads it, and judges)."""
+    offsets = _index_offsets(indexes) if indexes else None
+    n = len(data)
+    if offsets is None or (len(offsets) and (n < _MESSAGE_START or int(offsets[-1]) > n - _MESSAGE_START
+                                              or (np.diff(offsets) == 0).any())):
+        return None
+    start = offsets.astype(np.int64)
+    heads = _windows(data, _MESSAGE_START)[start]
+    length = np.ascontiguousarray(heads[:, 1:9]).view("<u8")[:, 0]
+    if not ((heads[:, 0] == Opcode.MESSAGE).all() and (length >= _MESSAGE_HEAD.size).all()
+            and (length <= n).all()):
+        return None
+    end = start + _RECORD_HEAD + length.astype(np.int64)
+    topics = {c.id: (c.topic, c.message_encoding) for c in channels.values()}
+    defined: dict[int, int] = {}  # channel id -> offset of its Channel record in this chunk
+    records: list[Any] = []
+    bounds = [(0, int(start[0]) if len(start) else n)]
+    bounds += [(int(end[i]), int(start[i + 1])) for i in np.flatnonzero(end[:-1] != start[1:])]
+    if len(start):
+        bounds.append((int(end[-1]), n))
+    for a, b in bounds:
+        between = _records_between(data, a, b, topics, defined) if a <= b else None  # a > b: records overlap
+        if between is None:
+            return None
+        records += between
+    channel = np.ascontiguousarray(heads[:, 9:11]).view("<u2")[:, 0]
+    log_time = np.ascontiguousarray(heads[:, 15:23]).view("<u8")[:, 0]
+    parts: list[StreamPart] = []
+    others: list[tuple[int, RawMessage]] = []
+    for cid in np.unique(channel).tolist():
+        if cid not in topics:
+            return None  # `read_chunk` names it
+        at = np.flatnonzero(channel == cid)
+        if cid in defined and start[at[0]] < defined[cid]:
+            return None  # a message before its channel's record
+        topic, encoding = topics[cid]
+        first, last = start[at] + _MESSAGE_START, end[at]
+        if topic in SAMPLED_KEYS and encoding in MESSAGE_ENCODINGS:
+            size = int(last[0] - first[0])
+            rows = None if (last - first != size).any() else _windows(data, size)[first]
+            parts.append(((topic, encoding), log_time[at], order + at, rows))
+        else:
+            others += [(i, (t, order + i, topic, data[a:b], encoding)) for i, t, a, b in zip(
+                at.tolist(), log_time[at].tolist(), first.tolist(), last.tolist(), strict=True)]
+    others.sort()
+    return records, parts, [m for _, m in others], len(start)
+
+
 def read_mcap_messages(path: str | os.PathLike[str]) -> McapContents:
     """Read and validate every message of an MCAP file (see the module docstring for the rules)."""
     raw, meta, truncated = _raw_messages(Path(path))
@@ -370,13 +599,22 @@ def read_mcap_messages(path: str | os.PathLike[str]) -> McapContents:
 def _raw_messages(path: Path) -> tuple[list[RawMessage], dict[str, Any], bool]:
     """Every message of an MCAP file as (log time ns, order, key, payload, encoding), in log-time order; the
     file's metadata; whether it was truncated."""
+    sink = _RawMessages()
+    meta, truncated = _read_file(path, sink)
+    sink.raw.sort()
+    return sink.raw, meta, truncated
+
+
+def _read_file(path: Path, sink: _BatchMessages | _RawMessages) -> tuple[dict[str, Any], bool]:
+    """Read every record of an MCAP file, its messages into `sink` (chunk by chunk: `sink.chunk`; others:
+    `sink.add`); return the file's metadata and whether it was truncated."""
     channels: dict[int, Channel] = {}
-    raw: list[RawMessage] = []
     meta: dict[str, Any] = {}
     truncated = False
     seen_header = False
 
     def take(records: Iterable[Any]) -> None:
+        loose: list[RawMessage] = []
         for r in records:
             if isinstance(r, Channel):
                 channels[r.id] = r
@@ -384,16 +622,26 @@ def _raw_messages(path: Path) -> tuple[list[RawMessage], dict[str, Any], bool]:
                 ch = channels.get(r.channel_id)
                 if ch is None:
                     raise RecordingError(f"{path}: message on unknown channel {r.channel_id}")
-                raw.append((r.log_time, len(raw), ch.topic, r.data, ch.message_encoding))
+                loose.append((r.log_time, sink.count + len(loose), ch.topic, r.data, ch.message_encoding))
             elif isinstance(r, Metadata) and r.name == META_NAME:
                 for k, v in r.metadata.items():
                     meta[k] = _meta_value(v)
+        if loose:
+            sink.add(loose)
+
+    def on_chunk(chunk: Chunk, indexes: list[bytes]) -> None:
+        try:
+            take(sink.chunk(_chunk_bytes(chunk), indexes, channels))
+        except McapError as e:
+            if "unknown channel" in str(e):
+                raise RecordingError(f"{path}: {e}") from None
+            raise
 
     try:
         with open(path, "rb") as f:
             size = os.fstat(f.fileno()).st_size
-            reader = _IndexSkippingReader(_StrictFile(f, size), emit_chunks=True, validate_crcs=True,
-                                          record_size_limit=size)
+            reader = _IndexedChunkReader(_StrictFile(f, size), emit_chunks=True, validate_crcs=True,
+                                         record_size_limit=size, on_chunk=on_chunk)
             try:
                 for record in reader.records:
                     if isinstance(record, Header):
@@ -402,12 +650,7 @@ def _raw_messages(path: Path) -> tuple[list[RawMessage], dict[str, Any], bool]:
                         if record.uncompressed_size > MAX_CHUNK_BYTES:  # a corrupt size: never allocate it
                             raise RecordingError(f"{path}: corrupt MCAP chunk (it claims "
                                                  f"{record.uncompressed_size} bytes uncompressed)")
-                        try:
-                            take(read_chunk(record, channels, raw))
-                        except McapError as e:
-                            if "unknown channel" in str(e):
-                                raise RecordingError(f"{path}: {e}") from None
-                            raise
+                        reader.pending = (record, [])
                     elif isinstance(record, DataEnd | Footer):
                         continue
                     else:
@@ -416,6 +659,7 @@ def _raw_messages(path: Path) -> tuple[list[RawMessage], dict[str, Any], bool]:
                 if not seen_header:
                     raise RecordingError(f"{path}: not an MCAP file (too short)") from None
                 truncated = True
+            reader.flush()  # a chunk whose message indexes the file's end cut: still complete
     except RecordingError:
         raise
     except OSError as e:
@@ -427,9 +671,7 @@ def _raw_messages(path: Path) -> tuple[list[RawMessage], dict[str, Any], bool]:
     except (McapError, struct.error, ValueError) as e:
         what = str(e) or type(e).__name__
         raise RecordingError(f"{path}: not a readable MCAP file ({what})") from None
-
-    raw.sort()
-    return raw, meta, truncated
+    return meta, truncated
 
 
 def _decoded(path: Path, raw: list[RawMessage], meta: dict[str, Any],
@@ -466,16 +708,22 @@ def _decoded(path: Path, raw: list[RawMessage], meta: dict[str, Any],
 def read_mcap(path: str | os.PathLike[str]) -> Recording:
     """Read an MCAP recording; `meta` gets the file's metadata plus `truncated` and `rejected`.
 
-    The robot streams of a file as this project writes them are decoded in batches (`_stream_arrays`); any
-    other file, or one with a message that is not in that exact form or off its stream's time line, is read
-    message by message (`_recording_of`), which judges and reports each (and is the batch path's oracle)."""
+    The robot streams of a file as this project writes them are decoded in batches, chunk by chunk
+    (`read_indexed_chunk`, `_BatchMessages`); any other file, or one with a message that is not in that exact
+    form or off its stream's time line, is read again message by message (`_recording_of`), which judges and
+    reports each (and is the batch path's oracle)."""
     path = Path(path)
-    raw, meta, truncated = _raw_messages(path)
-    rec = _batch_recording(raw, meta)
+    batch = _BatchMessages()
+    try:
+        meta, truncated = _read_file(path, batch)
+        rec = _batch_recording(batch, meta)
+    except _Unbatchable:
+        rec = None
     if rec is None:
+        raw, meta, truncated = _raw_messages(path)
         rec = _recording_of(_decoded(path, raw, meta, truncated))
     elif truncated:
-        log.warning("%s: truncated MCAP file; read the %d messages of its complete chunks", path, len(raw))
+        log.warning("%s: truncated MCAP file; read the %d messages of its complete chunks", path, batch.count)
     rec.meta["truncated"] = truncated
     if not len(rec.ft_t) and not len(rec.pose_t):
         log.warning("%s: recording has no force/torque and no pose samples", path)
@@ -500,15 +748,19 @@ _FLOAT64 = 0xCB  # msgpack's marker of a float 64
 _STATUS_BYTES = {-1: 0xFF, 0: 0x00, 1: 0x01}  # msgpack fixints
 
 
-def _stream_arrays(key: str, payloads: list[bytes]) -> np.ndarray | None:
-    """The (n, 1 + columns) rows [t, values...] of a robot stream's payloads if every one has the byte layout
-    of the first, which must be the exact form `_fast_sample` takes (all floats, the stream's fields and no
-    other, the schema version); else None. Checked as `_fast_sample` checks each: the layout's fixed bytes
+def _stream_arrays(key: str, payloads: list[bytes] | np.ndarray, first: bytes | None = None) -> np.ndarray | None:
+    """The (n, 1 + columns) rows [t, values...] of a robot stream's msgpack payloads (bytes, or an (n, size) uint8
+    array of them) if every one has the byte layout of `first` (default: the first payload), which must be the
+    exact form `_fast_sample` takes (all floats, the stream's fields and no other, the schema version); else
+    None. Checked as `_fast_sample` checks each: the layout's fixed bytes
     (map and array headers, keys, float markers, version) equal, values finite, t in [0, 1e10], a gripper's
     width in [0, 1] and status -1, 0 or 1."""
-    first = payloads[0]
+    rows = payloads if isinstance(payloads, np.ndarray) else _payload_rows(payloads)
+    if rows is None or not len(rows):
+        return None
+    first = rows[0].tobytes() if first is None else first
     size = len(first)
-    if any(len(p) != size for p in payloads) or _fast_sample(key, first) is None:
+    if rows.shape[1] != size or _fast_sample(key, first) is None:
         return None
     m = msgpack.unpackb(first, raw=False)
     offsets: list[tuple[int, bool]] = []  # (offset of the value's encoding, is a float 64)
@@ -534,17 +786,16 @@ def _stream_arrays(key: str, payloads: list[bytes]) -> np.ndarray | None:
                 find(x)
     except ValueError:  # a float packed some other way than as a float 64
         return None
-    rows = np.frombuffer(b"".join(payloads), dtype=np.uint8).reshape(len(payloads), size)
     fixed = np.ones(size, dtype=bool)
     for i, is_float in offsets:
         if is_float:
             fixed[i + 1:i + 9] = False
         else:
             fixed[i] = False
-    template = rows[0, fixed]
+    template = np.frombuffer(first, dtype=np.uint8)[fixed]
     if not (rows[:, fixed] == template).all():
         return None
-    out = np.empty((len(payloads), len(offsets)))
+    out = np.empty((len(rows), len(offsets)))
     for j, (i, is_float) in enumerate(offsets):
         if is_float:
             out[:, j] = np.ascontiguousarray(rows[:, i + 1:i + 9]).view(">f8")[:, 0]
@@ -616,51 +867,88 @@ def _digits(a: np.ndarray) -> np.ndarray:
     return (a - np.uint8(ord("0"))) < 10
 
 
-def _json_stream_arrays(key: str, payloads: list[bytes]) -> np.ndarray | None:
-    """The (n, 1 + columns) rows [t, values...] of a robot stream's JSON payloads if every one has the layout of
-    the first, which must be what `encode_json_sample` writes for its map (so every value a number of the
-    fixed format); else None (the message-by-message read then judges each, and says what is wrong).
+#: the rows of a stream's payloads checked at once (small: numpy's temporaries of this size are the fastest here)
+_CHECK_BYTES = 1 << 16
+#: the rows of a stream's payloads parsed at once (string views address their bytes with 32-bit offsets)
+_PARSE_BYTES = 1 << 30
 
-    Checked as the message-by-message read would judge each: the layout's fixed bytes equal, each value's
-    characters those of the format (sign or space, digit, point, 16 digits, `e`, sign, two digits), values
-    finite, t in [0, 1e10], a gripper's width in [0, 1] and status -1, 0 or 1. The numbers are parsed all at
-    once by Arrow (correctly rounded, as `json.loads`)."""
-    import pyarrow as pa
-    import pyarrow.compute as pc
 
-    first = payloads[0]
-    size = len(first)
-    if (np.fromiter(map(len, payloads), dtype=np.int64, count=len(payloads)) != size).any():
-        return None
+@functools.lru_cache(maxsize=64)
+def _json_template(key: str, first: bytes) -> tuple[list[tuple[int, int]], list[int], np.ndarray, np.ndarray] | None:
+    """The layout of a robot stream whose first payload is `first` (read once a stream, not once a chunk):
+    its value slots (`_json_layout`), where its floats start, and the `base` and `bound` of each byte (a
+    payload's byte less `base` is below `bound`: a fixed byte of the layout equals the first payload's, a
+    digit is one of 0-9; the signs, two allowed bytes apart, are checked on their own: `bound` 255 there);
+    None where `first` is not what `encode_json_sample` writes for its map."""
     try:
         text, slots = _json_layout(key, schema.decode_json(key, first))
     except (schema.SchemaError, ValueError):
         return None
     if text.encode() != first:
         return None
-    n = len(payloads)
-    rows = np.frombuffer(b"".join(payloads), dtype=np.uint8).reshape(n, size)
-    fixed = np.ones(size, dtype=bool)
-    for at, width in slots:
-        fixed[at:at + width] = False
-    if not (rows[:, fixed] == rows[0, fixed]).all():
-        return None
-    out = np.empty((n, len(slots)))
-    floats = [j for j, (_, width) in enumerate(slots) if width == _FLOAT_WIDTH]
+    floats = [at for at, width in slots if width == _FLOAT_WIDTH]
     if len(floats) != len(slots) - (key == keys.ROBOT_GRIPPER):
         return None  # a float written with a three-digit exponent (below 1e-99): another layout
-    starts = np.array([slots[j][0] for j in floats])
-    cells = rows[:, (starts[:, None] + np.arange(_FLOAT_WIDTH)).ravel()].reshape(n, len(floats), _FLOAT_WIDTH)
-    sign, exp_sign = cells[:, :, 0], cells[:, :, 20]
-    if not (((sign == ord(" ")) | (sign == ord("-"))).all() and _digits(cells[:, :, 1]).all()
-            and (cells[:, :, 2] == ord(".")).all() and _digits(cells[:, :, 3:19]).all()
-            and (cells[:, :, 19] == ord("e")).all() and ((exp_sign == ord("+")) | (exp_sign == ord("-"))).all()
-            and _digits(cells[:, :, 21:]).all()):
+    base, bound = np.frombuffer(first, dtype=np.uint8).copy(), np.ones(len(first), dtype=np.uint8)
+    for at in floats:
+        digits = np.r_[at + 1, at + 3:at + 19, at + 21:at + 23]
+        base[digits], bound[digits] = ord("0"), 10
+        base[[at, at + 20]], bound[[at, at + 20]] = 0, 255
+    if key == keys.ROBOT_GRIPPER:
+        at, _ = slots[-1]
+        base[at:at + 2], bound[at:at + 2] = 0, 255
+    base.flags.writeable = bound.flags.writeable = False
+    return slots, floats, base, bound
+
+
+def _json_stream_arrays(key: str, payloads: list[bytes] | np.ndarray, first: bytes | None = None) -> np.ndarray | None:
+    """The (n, 1 + columns) rows [t, values...] of a robot stream's JSON payloads (bytes, or an (n, size) uint8
+    array of them) if every one has the layout of `first` (default: the first payload), which must be what
+    `encode_json_sample` writes for its map (so every value a number of the fixed format); else None (the
+    message-by-message read then judges each, and says what is wrong).
+
+    Checked as the message-by-message read would judge each: the layout's fixed bytes equal, each value's
+    characters those of the format (sign or space, digit, point, 16 digits, `e`, sign, two digits), values
+    finite, t in [0, 1e10], a gripper's width in [0, 1] and status -1, 0 or 1. The numbers are parsed all at
+    once by Arrow (correctly rounded, as `json.loads`), from string views into the payloads' bytes."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    rows = payloads if isinstance(payloads, np.ndarray) else _payload_rows(payloads)
+    if rows is None or not len(rows):
         return None
-    cells[:, :, 0][sign == ord(" ")] = ord("+")
-    values = pa.FixedSizeBinaryArray.from_buffers(pa.binary(_FLOAT_WIDTH), cells.shape[0] * cells.shape[1],
-                                                  [None, pa.py_buffer(cells.tobytes())])
-    out[:, floats] = pc.cast(pc.cast(values, pa.binary()), pa.float64()).to_numpy().reshape(n, len(floats))
+    rows = np.ascontiguousarray(rows)
+    first = rows[0].tobytes() if first is None else first
+    n, size = rows.shape
+    if len(first) != size:
+        return None
+    layout = _json_template(key, first)
+    if layout is None:
+        return None
+    slots, floats, base, bound = layout
+    step = max(1, _CHECK_BYTES // size)
+    if not all(((rows[lo:lo + step] - base) < bound).all() for lo in range(0, n, step)):
+        return None
+    sign, exp_sign = rows[:, floats], rows[:, [at + 20 for at in floats]]
+    if not (((sign == ord(" ")) | (sign == ord("-"))).all()
+            and ((exp_sign == ord("+")) | (exp_sign == ord("-"))).all()):
+        return None
+    # each number as a string view (length, its first 4 bytes, buffer 0, offset), a positive one after its space
+    k, flat = len(floats), rows.reshape(-1)
+    space = (sign == ord(" ")).ravel()
+    start = ((np.arange(n) * size)[:, None] + floats).ravel() + space
+    views = np.zeros((n * k, 4), dtype=np.int32)
+    views[:, 0] = _FLOAT_WIDTH - space
+    views[:, 1] = _windows(flat, 4)[start].view(np.int32)[:, 0]
+    out = np.empty((n, len(slots)))
+    step = max(1, _PARSE_BYTES // size)
+    for lo in range(0, n, step):
+        hi = min(n, lo + step)
+        part = views[lo * k:hi * k]
+        part[:, 3] = start[lo * k:hi * k] - lo * size
+        strings = pa.Array.from_buffers(pa.string_view(), len(part),
+                                        [None, pa.py_buffer(part), pa.py_buffer(flat[lo * size:hi * size])])
+        out[lo:hi, :k] = pc.cast(strings, pa.float64()).to_numpy().reshape(hi - lo, k)
     if key == keys.ROBOT_GRIPPER:
         at, _ = slots[-1]
         status = rows[:, at:at + 2]
@@ -679,18 +967,13 @@ def _json_stream_arrays(key: str, payloads: list[bytes]) -> np.ndarray | None:
     return out
 
 
-def _batch_recording(raw: list[RawMessage], meta: dict[str, Any]) -> Recording | None:
+def _batch_recording(msgs: _BatchMessages, meta: dict[str, Any]) -> Recording | None:
     """The Recording of a file whose robot streams `_stream_arrays` (msgpack) or `_json_stream_arrays` (JSON)
     decodes, each stream in one encoding, and whose every stream keeps its time line (each sample after its
     stream's last by at most FILE_CLOCK's step: the clock would take all); the other messages decoded one by
     one. None for any other file."""
-    streams: dict[tuple[str, str], list[bytes]] = {(k, e): [] for k in SAMPLED_KEYS for e in MESSAGE_ENCODINGS}
     others: list[tuple[str, float, dict[str, Any]]] = []
-    for log_time, _, key, data, encoding in raw:
-        stream = streams.get((key, encoding))
-        if stream is not None:
-            stream.append(data)
-            continue
+    for log_time, _, key, data, encoding in sorted(msgs.others):
         if key in SAMPLED_KEYS:
             return None  # a robot stream in an encoding the batch reader does not take
         try:
@@ -702,15 +985,11 @@ def _batch_recording(raw: list[RawMessage], meta: dict[str, Any]) -> Recording |
         others.append((key, log_time / 1e9, msg))
     arrays: dict[str, np.ndarray] = {}
     for key, width in ((keys.ROBOT_FT, 6), (keys.ROBOT_POSE, 7), (keys.ROBOT_GRIPPER, 2)):
-        as_json, as_msgpack = streams[key, MESSAGE_ENCODING], streams[key, MSGPACK_ENCODING]
-        if as_json and as_msgpack:
+        as_json, as_msgpack = msgs.stream(key, MESSAGE_ENCODING), msgs.stream(key, MSGPACK_ENCODING)
+        if as_json is not None and as_msgpack is not None:
             a: np.ndarray | None = None  # one stream in two encodings: read message by message
-        elif as_json:
-            a = _json_stream_arrays(key, as_json)
-        elif as_msgpack:
-            a = _stream_arrays(key, as_msgpack)
         else:
-            a = np.empty((0, 1 + width))
+            a = next((x for x in (as_json, as_msgpack) if x is not None), np.empty((0, 1 + width)))
         if a is None or a.shape[1] != 1 + width:
             return None
         step = np.diff(a[:, 0])

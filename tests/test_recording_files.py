@@ -11,6 +11,7 @@ import msgpack
 import numpy as np
 import pytest
 from mcap.opcode import Opcode
+from mcap.records import Chunk
 
 from shared import keys, schema
 from shared.recording import NO_GRIPPER_STATUS, NO_GRIPPER_WIDTH, Recording
@@ -84,32 +85,182 @@ def test_mcap_round_trip(tmp_path: Path) -> None:
     assert not list(tmp_path.glob("*.part"))
 
 
+def _chunks_with_indexes(path: Path) -> list[tuple[object, list[bytes]]]:
+    """Each chunk of a file with the bytes of the message index records that follow it."""
+    from shared.recording_files import _IndexedChunkReader
+
+    out: list[tuple[object, list[bytes]]] = []
+    with open(path, "rb") as f:
+        reader = _IndexedChunkReader(f, emit_chunks=True, on_chunk=lambda c, i: out.append((c, i)))
+        for record in reader.records:
+            if isinstance(record, Chunk):
+                reader.pending = (record, [])
+        reader.flush()
+    return out
+
+
+def _parts_as_raw(found: tuple) -> list:
+    """`read_indexed_chunk`'s stream parts and other messages as the RawMessages `read_chunk` appends."""
+    _, parts, others, count = found
+    raw = list(others)
+    for (key, encoding), log_time, order, rows in parts:
+        raw += [(int(t), int(o), key, r.tobytes(), encoding) for t, o, r in zip(log_time, order, rows, strict=True)]
+    raw.sort(key=lambda m: m[1])
+    assert len(raw) == count
+    return raw
+
+
+def _index_record(channel_id: int, entries: list[tuple[int, int]]) -> bytes:
+    return struct.pack("<HI", channel_id, 16 * len(entries)) + b"".join(struct.pack("<QQ", *e) for e in entries)
+
+
 def test_chunks_are_read_as_the_mcap_library_reads_them(tmp_path: Path) -> None:
-    """`read_chunk` (messages parsed with struct) against the library's `breakup_chunk`, record by record."""
-    from mcap.records import Channel, Chunk, Message
+    """`read_chunk` (messages parsed with struct) and `read_indexed_chunk` (located by the message index, read
+    with numpy) against the library's `breakup_chunk`, record by record; a message index that does not tell
+    the truth (offsets moved, left out, repeated, of a record that is no message) gets the chunk read record
+    by record, never another result."""
+    from mcap.records import Channel, Message
     from mcap.records import Schema as McapSchema
-    from mcap.stream_reader import StreamReader, breakup_chunk
+    from mcap.stream_reader import breakup_chunk
+
+    from shared.recording_files import _chunk_bytes, read_indexed_chunk
 
     path = tmp_path / "r.mcap"
     write_mcap(make_recording(seconds=30.0), path)
-    with open(path, "rb") as f:
-        chunks = [r for r in StreamReader(f, emit_chunks=True).records if isinstance(r, Chunk)]
+    chunks = _chunks_with_indexes(path)
     assert len(chunks) >= 2
     channels: dict[int, Channel] = {}
-    for chunk in chunks:
-        raw: list = []
+    for chunk, indexes in chunks:
         theirs = breakup_chunk(chunk, validate_crc=True)
-        records = read_chunk(chunk, channels, raw)
+        data = _chunk_bytes(chunk)
+        found = read_indexed_chunk(data, indexes, dict(channels), order=7)
+        raw: list = []
+        records = read_chunk(data, channels, raw, order=7)
         assert records == [r for r in theirs if isinstance(r, Channel | McapSchema)]
-        assert raw == [(r.log_time, i, channels[r.channel_id].topic, r.data, "json")
+        assert raw == [(r.log_time, 7 + i, channels[r.channel_id].topic, r.data, "json")
                        for i, r in enumerate(r for r in theirs if isinstance(r, Message))]
-        assert raw
+        assert found is not None and found[0] == records and _parts_as_raw(found) == raw
+        assert {key for (key, _), *_ in found[1]} <= set(SAMPLED_KEYS) and found[1]
+        # message indexes that lie
+        entries = [struct.unpack_from("<QQ", b, 6 + 16 * i) for b in indexes for i in range(len(b[6:]) // 16)]
+        cid = struct.unpack_from("<H", indexes[0])[0]
+        (t0, first), *rest = sorted(entries, key=lambda e: e[1])
+        wrong = [[_index_record(cid, rest)],  # one message left out
+                 [_index_record(cid, [(t0, first + 1), *rest])],  # an offset inside a record
+                 [_index_record(cid, [(t0, first), (t0, first), *rest])],  # an offset twice
+                 [_index_record(cid, [(t0, 0), *rest])] if first else [b"\x00"],  # a record that is no message
+                 [_index_record(cid, [(t0, len(data) + 5), *rest])],  # past the chunk's end
+                 [indexes[0][:-3]]]  # a cut index record
+        for lie in wrong:
+            assert read_indexed_chunk(data, lie, dict(channels)) is None
+
+
+def _batch(path: Path) -> Recording | None:
+    """The batch read of `read_mcap` alone: the Recording, or None where it leaves a file to the message-by-
+    message read."""
+    from shared.recording_files import _batch_recording, _BatchMessages, _read_file, _Unbatchable
+
+    batch = _BatchMessages()
+    try:
+        meta, _ = _read_file(path, batch)
+        return _batch_recording(batch, meta)
+    except _Unbatchable:
+        return None
+
+
+def _library_messages(path: Path) -> list:
+    """The oracle: every message of a file as the `mcap` library's plain stream reader reads it (CRCs checked),
+    as (log time, order, topic, payload, encoding), in log-time order (ties in file order)."""
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    channels: dict[int, Channel] = {}
+    out = []
+    with open(path, "rb") as f:
+        for r in StreamReader(f, validate_crcs=True).records:
+            if isinstance(r, Channel):
+                channels[r.id] = r
+            elif isinstance(r, Message):
+                ch = channels[r.channel_id]
+                out.append((r.log_time, len(out), ch.topic, r.data, ch.message_encoding))
+    out.sort()
+    return out
+
+
+def _write_with_library(path: Path, rec: Recording, encoding: str = "json", shuffle: int = 0,
+                        **options: object) -> None:
+    """`rec` written by the `mcap` library's writer with `options` (compression, chunking, indexes), payloads as
+    InTAP writes them; `shuffle`: messages in blocks of that many written in reverse (log times out of order)."""
+    from mcap.writer import Writer
+
+    messages = list(rec.messages())
+    if shuffle:
+        messages = [m for i in range(0, len(messages), shuffle) for m in reversed(messages[i:i + shuffle])]
+    encode = encode_json_sample if encoding == "json" else schema.encode
+    with open(path, "wb") as f:
+        w = Writer(f, **options)
+        w.start(profile="intap", library="test")
+        w.add_metadata("intap", {"scenario": "library"})
+        ids: dict[str, int] = {}
+        for key, t, msg in messages:
+            if key not in ids:
+                ids[key] = w.register_channel(topic=key, message_encoding=encoding, schema_id=0)
+            ns = int(round(t * 1e9))
+            w.add_message(ids[key], log_time=ns, data=encode(key, msg), publish_time=ns)
+        w.finish()
+
+
+def test_the_mcap_reader_reads_what_the_mcap_library_reads(tmp_path: Path) -> None:
+    """The reader's messages equal those of the `mcap` library's plain reader loop (the oracle), and its
+    Recording the message-by-message decoding of the oracle's messages, on files as InTAP writes them, as
+    earlier versions wrote them (msgpack), with odd payloads, and as other writers may write them: lz4, no
+    compression, no chunks, no message indexes, small chunks, log times out of file order."""
+    from mcap.writer import CompressionType, IndexType
+
+    from shared.recording_files import _decoded, _raw_messages, _recording_of
+
+    rec = make_recording(seconds=6.0, seed=2)
+    files: dict[str, bool] = {}  # name -> read in batches
+    write_mcap(rec, tmp_path / "intap.mcap")
+    files["intap.mcap"] = True
+    with McapRecordingWriter(tmp_path / "msgpack.mcap", rec.meta, encoding="msgpack", chunk_size=20_000) as w:
+        for key, t, msg in rec.messages():
+            w.write(key, msg, t)
+    files["msgpack.mcap"] = True
+    with McapRecordingWriter(tmp_path / "odd.mcap") as w:  # a sample of another layout in the middle
+        for key, t, msg in rec.messages():
+            w.write_packed(key, b'{"t":%r,"f":[1,2,3],"tau":[0,0,0]}' % t if key == keys.ROBOT_FT and t == 3.0
+                           else encode_json_sample(key, msg), t)
+    files["odd.mcap"] = False
+    variants = {"lz4.mcap": {"compression": CompressionType.LZ4},
+                "plain.mcap": {"compression": CompressionType.NONE, "chunk_size": 4096},
+                "unchunked.mcap": {"use_chunking": False},
+                "no-index.mcap": {"index_types": IndexType.NONE, "chunk_size": 50_000},
+                "msgpack-lz4.mcap": {"compression": CompressionType.LZ4, "encoding": "msgpack"}}
+    for name, options in variants.items():
+        _write_with_library(tmp_path / name, rec, **options)  # type: ignore[arg-type]
+        files[name] = True
+    _write_with_library(tmp_path / "shuffled.mcap", rec, shuffle=7, chunk_size=30_000)
+    files["shuffled.mcap"] = True
+    for name, batched in files.items():
+        path = tmp_path / name
+        oracle = _library_messages(path)
+        raw, meta, truncated = _raw_messages(path)
+        assert raw == oracle, name
+        assert not truncated
+        slow = _recording_of(_decoded(path, oracle, meta, False))
+        assert (_batch(path) is not None) == batched, name
+        fast = read_mcap(path)
+        assert_same(fast, slow)
+        assert fast.meta == {**slow.meta, "truncated": False}
+        if name != "odd.mcap":
+            assert_same(fast, rec)
 
 
 def test_the_batch_read_of_an_mcap_file_agrees_with_the_message_by_message_read(tmp_path: Path) -> None:
     """`read_mcap` decodes the robot streams of a file as this project writes it in batches; the result is the
     message-by-message read's (which judges each message, and reads every other file)."""
-    from shared.recording_files import _batch_recording, _decoded, _raw_messages, _recording_of
+    from shared.recording_files import _decoded, _raw_messages, _recording_of
 
     good = tmp_path / "good.mcap"
     write_mcap(make_recording(seconds=10.0, seed=4), good)
@@ -127,9 +278,14 @@ def test_the_batch_read_of_an_mcap_file_agrees_with_the_message_by_message_read(
         for key, t, msg in make_recording(seconds=2.0).messages():
             w.write_packed(key, b'{"t":%r,"f":[1,2,3],"tau":[0,0,0]}' % t if key == keys.ROBOT_FT and t == 1.0
                            else encode_json_sample(key, msg), t)
-    for path, batched in ((good, True), (old, True), (odd, False), (odd_json, False)):
+    late = tmp_path / "late.mcap"  # a later chunk's sample in another layout than the stream's first
+    with McapRecordingWriter(late, chunk_size=10_000) as w:
+        for key, t, msg in make_recording(seconds=4.0).messages():
+            w.write_packed(key, b'{"t":%r,"f":[1.5,2.5,3.5],"tau":[0.5,0.5,0.5]}' % t
+                           if key == keys.ROBOT_FT and t == 3.5 else encode_json_sample(key, msg), t)
+    for path, batched in ((good, True), (old, True), (odd, False), (odd_json, False), (late, False)):
         raw, meta, truncated = _raw_messages(path)
-        assert (_batch_recording(raw, meta) is not None) == batched, path
+        assert (_batch(path) is not None) == batched, path
         slow = _recording_of(_decoded(path, raw, meta, truncated))
         fast = read_mcap(path)
         assert_same(fast, slow)
