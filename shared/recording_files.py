@@ -521,6 +521,12 @@ def _records_between(data: bytes, start: int, stop: int, topics: dict[int, tuple
     return records
 
 
+def _at(data: bytes | np.ndarray, dtype: str, offsets: np.ndarray) -> np.ndarray:
+    """The numbers of type `dtype` stored at byte `offsets` of `data` (any alignment; each within `data`)."""
+    kind = np.dtype(dtype)
+    return np.ndarray((max(len(data) - kind.itemsize + 1, 0),), dtype=kind, buffer=data, strides=(1,))[offsets]
+
+
 def _windows(data: bytes | np.ndarray, size: int) -> np.ndarray:
     """Every `size` bytes of `data` from each offset, as rows of a read-only view (row i: data[i:i + size]), to
     gather records or numbers at a list of offsets in one indexing."""
@@ -549,9 +555,8 @@ def read_indexed_chunk(data: bytes, indexes: list[bytes], channels: dict[int, Ch
                                               or (np.diff(offsets) == 0).any())):
         return None
     start = offsets.astype(np.int64)
-    heads = _windows(data, _MESSAGE_START)[start]
-    length = np.ascontiguousarray(heads[:, 1:9]).view("<u8")[:, 0]
-    if not ((heads[:, 0] == Opcode.MESSAGE).all() and (length >= _MESSAGE_HEAD.size).all()
+    length = _at(data, "<u8", start + 1)
+    if not ((_at(data, "u1", start) == Opcode.MESSAGE).all() and (length >= _MESSAGE_HEAD.size).all()
             and (length <= n).all()):
         return None
     end = start + _RECORD_HEAD + length.astype(np.int64)
@@ -567,8 +572,8 @@ def read_indexed_chunk(data: bytes, indexes: list[bytes], channels: dict[int, Ch
         if between is None:
             return None
         records += between
-    channel = np.ascontiguousarray(heads[:, 9:11]).view("<u2")[:, 0]
-    log_time = np.ascontiguousarray(heads[:, 15:23]).view("<u8")[:, 0]
+    channel = _at(data, "<u2", start + _RECORD_HEAD)
+    log_time = _at(data, "<u8", start + _RECORD_HEAD + 6)
     parts: list[StreamPart] = []
     others: list[tuple[int, RawMessage]] = []
     for cid in np.unique(channel).tolist():
@@ -939,7 +944,7 @@ def _json_stream_arrays(key: str, payloads: list[bytes] | np.ndarray, first: byt
     start = ((np.arange(n) * size)[:, None] + floats).ravel() + space
     views = np.zeros((n * k, 4), dtype=np.int32)
     views[:, 0] = _FLOAT_WIDTH - space
-    views[:, 1] = _windows(flat, 4)[start].view(np.int32)[:, 0]
+    views[:, 1] = _at(flat, "<i4", start)
     out = np.empty((n, len(slots)))
     step = max(1, _PARSE_BYTES // size)
     for lo in range(0, n, step):
