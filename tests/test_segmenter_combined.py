@@ -150,3 +150,41 @@ def test_no_peg_in_hole_without_an_object_in_the_gripper(selection: str) -> None
     assert solve("contact", holding=False) == expect
     assert solve("contact", holding=True)[1] == Segment(30, 70, PEG_IN_HOLE)
     assert solve("none", holding=False)[1] == Segment(30, 70, PEG_IN_HOLE)
+
+
+def test_runs_agree_with_a_label_by_label_scan() -> None:
+    rng = np.random.default_rng(1)
+    for n in (1, 2, 7, 500):
+        labels = [str(x) for x in rng.choice(["move", "press", "slide"], n, p=[0.8, 0.1, 0.1])]
+        expected, start = [], 0
+        for i in range(1, n + 1):
+            if i == n or labels[i] != labels[start]:
+                expected.append(Segment(3 + start, 3 + i, labels[start]))
+                start = i
+        assert runs(labels, offset=3) == expected
+    assert runs([]) == []
+
+
+@pytest.mark.parametrize("gate", ["contact", "both"])
+def test_the_gate_of_every_span_at_once_is_the_gate_of_each(gate: str) -> None:
+    """`_allowed_spans` (all pool spans in one go) against `_allowed_span` span by span, on random contact
+    flags with long and short runs of free motion, and spans of every length (blocks of 7 spans)."""
+    from services.segmenter.combined import _allowed_span, _allowed_spans
+
+    rng = np.random.default_rng(2)
+    classes = ["contour", "move", "peg_in_hole", "press", "slide", "user"]
+    contact_cls = np.array([c != "move" for c in classes])
+    for holding in (True, False):
+        object_ok = np.array([holding or c != PEG_IN_HOLE for c in classes])
+        contact = np.repeat(rng.random(40) < 0.5, rng.integers(1, 120, 40))
+        n = len(contact)
+        csum = np.concatenate([[0], np.cumsum(contact)])
+        edges = np.diff(np.concatenate([[0], (~contact).astype(np.int8), [0]]))
+        free_a, free_b = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+        starts = rng.integers(0, n - 1, 300)
+        spans = np.stack([starts, starts + 1 + (rng.integers(0, n, 300) % (n - starts))], axis=1)
+        got = _allowed_spans(spans, csum, free_a, free_b, contact_cls, object_ok, gate, block=7)
+        want = np.stack([_allowed_span(int(s), int(e), csum, free_a, free_b, contact_cls, object_ok, gate)
+                         for s, e in spans])
+        np.testing.assert_array_equal(got, want)
+        assert got.any() and not got.all()

@@ -35,14 +35,13 @@ Scorer = Callable[[list[tuple[int, int]]], np.ndarray]
 
 
 def runs(labels: Sequence[str], offset: int = 0) -> list[Segment]:
-    """Run-length segments of a per-sample label sequence (indices from `offset`)."""
-    out: list[Segment] = []
-    start = 0
-    for i in range(1, len(labels) + 1):
-        if i == len(labels) or labels[i] != labels[start]:
-            out.append(Segment(offset + start, offset + i, labels[start]))
-            start = i
-    return out
+    """Run-length segments of a per-sample label sequence (indices from `offset`); the label changes are found
+    with one numpy comparison (an hour at 50 Hz is 180 000 labels)."""
+    if len(labels) == 0:
+        return []
+    arr = np.asarray(labels)
+    bounds = [0, *(np.flatnonzero(arr[1:] != arr[:-1]) + 1).tolist(), len(arr)]
+    return [Segment(offset + a, offset + b, labels[a]) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
 
 
 def keyframes(segments: Sequence[Segment]) -> list[tuple[int, str]]:
@@ -232,23 +231,51 @@ def combine_interval(sem: Sequence[Segment], dd: Sequence[Segment], a: int, b: i
         free_a, free_b = a + np.flatnonzero(edges == 1), a + np.flatnonzero(edges == -1)  # runs of free motion
 
         def allowed(s: int, e: int) -> np.ndarray:
-            share = (csum[e] - csum[s]) / max(1, e - s)
-            ok = object_ok.copy()
-            if share > MOVE_MAX_CONTACT:
-                ok &= contact_cls
-            longest_free = int(np.max(np.minimum(free_b, e) - np.maximum(free_a, s), initial=0))
-            if longest_free > CONTACT_MAX_FREE:
-                ok &= ~contact_cls
-            if gate == "both" and share <= 0.5:
-                ok &= ~contact_cls
-            return ok
+            return _allowed_span(s, e, csum, free_a, free_b, contact_cls, object_ok, gate)
 
-        mask = np.stack([allowed(s, e) for s, e in spans])
+        mask = _allowed_spans(np.array(spans, dtype=np.int64).reshape(-1, 2), csum, free_a, free_b, contact_cls,
+                              object_ok, gate)
         scores = np.where(mask, scores, -np.inf)
     if selection == "tiling":
         return merge_short(best_tiling(pool, scores, classes, a, b, segment_cost), min_len)
     taken = greedy_select(pool, scores, classes)
     return merge_short(fill_uncovered(taken, a, b, score, classes, allowed), min_len)
+
+
+def _allowed_span(s: int, e: int, csum: np.ndarray, free_a: np.ndarray, free_b: np.ndarray,
+                  contact_cls: np.ndarray, object_ok: np.ndarray, gate: str) -> np.ndarray:
+    """(n_classes,) the classes the gate of `combine_interval` allows for the span [s, e): `csum` the cumulative
+    semantic Contact flags, [free_a, free_b) the runs of free motion."""
+    share = (csum[e] - csum[s]) / max(1, e - s)
+    ok = object_ok.copy()
+    if share > MOVE_MAX_CONTACT:
+        ok &= contact_cls
+    longest_free = int(np.max(np.minimum(free_b, e) - np.maximum(free_a, s), initial=0))
+    if longest_free > CONTACT_MAX_FREE:
+        ok &= ~contact_cls
+    if gate == "both" and share <= 0.5:
+        ok &= ~contact_cls
+    return ok
+
+
+def _allowed_spans(spans: np.ndarray, csum: np.ndarray, free_a: np.ndarray, free_b: np.ndarray,
+                   contact_cls: np.ndarray, object_ok: np.ndarray, gate: str, block: int = 1024) -> np.ndarray:
+    """(len(spans), n_classes) `_allowed_span` of every span [s, e) at once (the same arithmetic; a pool's
+    thousands of spans took a quarter of an offline segmentation one by one), spans in blocks so that spans x
+    runs of free motion stay small."""
+    s, e = spans[:, 0], spans[:, 1]
+    share = (csum[e] - csum[s]) / np.maximum(1, e - s)
+    longest_free = np.zeros(len(spans), dtype=np.int64)
+    if len(free_a):
+        for lo in range(0, len(spans), block):
+            sb, eb = s[lo:lo + block, None], e[lo:lo + block, None]
+            longest_free[lo:lo + block] = np.max(np.minimum(free_b, eb) - np.maximum(free_a, sb), axis=1, initial=0)
+    ok = np.broadcast_to(object_ok, (len(spans), len(object_ok))).copy()
+    ok[share > MOVE_MAX_CONTACT] &= contact_cls
+    ok[longest_free > CONTACT_MAX_FREE] &= ~contact_cls
+    if gate == "both":
+        ok[share <= 0.5] &= ~contact_cls
+    return ok
 
 
 def gripper_intervals(sem: Sequence[Segment], n: int) -> list[tuple[int, int]]:
