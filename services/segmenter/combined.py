@@ -9,6 +9,7 @@ offline one.
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -69,18 +70,24 @@ def segment_pool(k_s: Sequence[tuple[int, str]], k_d: Sequence[tuple[int, str]],
     pool: dict[tuple[int, int], str] = {}
     for mine, other in ((k_s, k_d), (k_d, k_s)):
         stops = [k for k, _ in mine[1:]] + [end]
+        at = [e for e, _ in other]
+        ordered = all(x <= y for x, y in zip(at, at[1:], strict=False))
         for (k, label), nxt in zip(mine, stops, strict=True):
-            for e, _ in other:
-                if k < e < nxt:
-                    pool.setdefault((k, e), label)
+            # the other result's keyframes strictly inside (k, nxt), in their order (bisected: keyframes are in
+            # time order, and an hour-long interval has thousands)
+            inside = (at[bisect.bisect_right(at, k):bisect.bisect_left(at, nxt)] if ordered
+                      else [e for e in at if k < e < nxt])
+            for e in inside:
+                pool.setdefault((k, e), label)
             pool.setdefault((k, nxt), label)
     by_start: dict[int, list[tuple[int, str]]] = {}
     for (s, e), label in pool.items():
         by_start.setdefault(s, []).append((e, label))
     unions: dict[tuple[int, int], str] = {}
+    cls = {label: skill_class(label) for label in set(pool.values())}
     for (s, e), label in pool.items():
         for e2, label2 in by_start.get(e, ()):
-            if skill_class(label) == skill_class(label2):
+            if cls[label] == cls[label2]:
                 unions.setdefault((s, e2), label)
     for key, label in unions.items():
         pool.setdefault(key, label)
