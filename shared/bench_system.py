@@ -41,6 +41,10 @@ LATENCY_TARGET_MS = 25.0
 log = logging.getLogger(__name__)
 
 
+def _load() -> str:
+    return "load average " + "/".join(f"{x:.1f}" for x in os.getloadavg())
+
+
 def _free_port() -> int:
     import socket
     with socket.socket() as s:
@@ -317,9 +321,9 @@ def bench_csv_read(minutes: float = 20.0) -> Result:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "day.csv"
         write_csv(rec, path)
-        start = time.perf_counter()
+        start, cpu0 = time.perf_counter(), time.process_time()
         read_recording(path)
-        took = time.perf_counter() - start
+        took, cpu = time.perf_counter() - start, time.process_time() - cpu0
         start = time.perf_counter()
         header, rows = _csv_rows(path, CSV_COLUMNS)
         _csv_checked_rows(path, header, rows, [*CSV_COLUMNS, "gripper_width", "gripper_status"], True)
@@ -327,8 +331,8 @@ def bench_csv_read(minutes: float = 20.0) -> Result:
         size = path.stat().st_size
     x = n * 0.002 / took
     return Result("csv_read", x, "x real", f">= {CSV_READ_TARGET_X:g}x", x >= CSV_READ_TARGET_X,
-                  f"{minutes:g} min at 500 Hz ({size / 1e6:.0f} MB) in {took:.2f} s; row by row "
-                  f"{n * 0.002 / row_wise:.0f}x ({row_wise:.1f} s)")
+                  f"{minutes:g} min at 500 Hz ({size / 1e6:.0f} MB) in {took:.2f} s ({cpu:.2f} s CPU); row by row "
+                  f"{n * 0.002 / row_wise:.0f}x ({row_wise:.1f} s); {_load()}")
 
 
 def bench_mcap_read(minutes: float = 10.0) -> Result:
@@ -341,17 +345,17 @@ def bench_mcap_read(minutes: float = 10.0) -> Result:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "day.mcap"
         write_mcap(rec, path)
-        start = time.perf_counter()
+        start, cpu0 = time.perf_counter(), time.process_time()
         read_recording(path)
-        took = time.perf_counter() - start
+        took, cpu = time.perf_counter() - start, time.process_time() - cpu0
         start = time.perf_counter()
         _recording_of(_decoded(path, *_raw_messages(path)))
         one_by_one = time.perf_counter() - start
         size = path.stat().st_size
     x = n * 0.002 / took
     return Result("mcap_read", x, "x real", f">= {CSV_READ_TARGET_X:g}x", x >= CSV_READ_TARGET_X,
-                  f"{minutes:g} min ({size / 1e6:.0f} MB) in {took:.2f} s; message by message "
-                  f"{n * 0.002 / one_by_one:.0f}x ({one_by_one:.1f} s)")
+                  f"{minutes:g} min ({size / 1e6:.0f} MB) in {took:.2f} s ({cpu:.2f} s CPU); message by message "
+                  f"{n * 0.002 / one_by_one:.0f}x ({one_by_one:.1f} s); {_load()}")
 
 
 BENCHES = {"live_latency_p99": bench_latency, "segmenter_memory": bench_memory, "csv_read": bench_csv_read,

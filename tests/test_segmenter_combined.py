@@ -188,3 +188,36 @@ def test_the_gate_of_every_span_at_once_is_the_gate_of_each(gate: str) -> None:
                          for s, e in spans])
         np.testing.assert_array_equal(got, want)
         assert got.any() and not got.all()
+
+
+def _pool_by_scanning(k_s: list[tuple[int, str]], k_d: list[tuple[int, str]], end: int) -> list[Segment]:
+    """Algorithm 2 as written: every keyframe of the other result scanned for each keyframe (the oracle of
+    `segment_pool`, which bisects)."""
+    pool: dict[tuple[int, int], str] = {}
+    for mine, other in ((k_s, k_d), (k_d, k_s)):
+        stops = [k for k, _ in mine[1:]] + [end]
+        for (k, label), nxt in zip(mine, stops, strict=True):
+            for e, _ in other:
+                if k < e < nxt:
+                    pool.setdefault((k, e), label)
+            pool.setdefault((k, nxt), label)
+    by_start: dict[int, list[tuple[int, str]]] = {}
+    for (s, e), label in pool.items():
+        by_start.setdefault(s, []).append((e, label))
+    unions: dict[tuple[int, int], str] = {}
+    for (s, e), label in pool.items():
+        for e2, label2 in by_start.get(e, ()):
+            if (label == MOVE) == (label2 == MOVE):
+                unions.setdefault((s, e2), label)
+    for key, label in unions.items():
+        pool.setdefault(key, label)
+    return [Segment(s, e, label) for (s, e), label in sorted(pool.items())]
+
+
+def test_the_segment_pool_is_algorithm_2_as_written() -> None:
+    rng = np.random.default_rng(4)
+    for n in (1, 2, 5, 40):
+        for _ in range(20):
+            ks, kd = ([(int(k), str(rng.choice([MOVE, PRESS, SLIDE]))) for k in
+                       np.unique(np.concatenate([[0], rng.integers(1, 500, n)]))] for _ in range(2))
+            assert segment_pool(ks, kd, 500) == _pool_by_scanning(ks, kd, 500)
