@@ -233,15 +233,17 @@ def combine_interval(sem: Sequence[Segment], dd: Sequence[Segment], a: int, b: i
     if gate != "none" and contact is not None:
         contact_cls = np.array([is_contact(c) for c in classes])
         object_ok = np.array([holding or c not in NEEDS_OBJECT for c in classes])
-        csum = np.concatenate([[0], np.cumsum(contact)])
+        # the Contact flags' cumulative sum and the runs of free motion of [a, b) alone, in indices from a (an
+        # interval's cost does not grow with the recording's length; the counts are the same integers)
+        csum = np.concatenate([[0], np.cumsum(contact[a:b])])
         edges = np.diff(np.concatenate([[0], (~np.asarray(contact[a:b], bool)).astype(np.int8), [0]]))
-        free_a, free_b = a + np.flatnonzero(edges == 1), a + np.flatnonzero(edges == -1)  # runs of free motion
+        free_a, free_b = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)  # runs of free motion
 
         def allowed(s: int, e: int) -> np.ndarray:
-            return _allowed_span(s, e, csum, free_a, free_b, contact_cls, object_ok, gate)
+            return _allowed_span(s - a, e - a, csum, free_a, free_b, contact_cls, object_ok, gate)
 
-        mask = _allowed_spans(np.array(spans, dtype=np.int64).reshape(-1, 2), csum, free_a, free_b, contact_cls,
-                              object_ok, gate)
+        mask = _allowed_spans(np.array(spans, dtype=np.int64).reshape(-1, 2) - a, csum, free_a, free_b,
+                              contact_cls, object_ok, gate)
         scores = np.where(mask, scores, -np.inf)
     if selection == "tiling":
         return merge_short(best_tiling(pool, scores, classes, a, b, segment_cost), min_len)

@@ -3,6 +3,8 @@ online segmenter uses (`services.segmenter.online`)."""
 
 from __future__ import annotations
 
+import bisect
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -184,6 +186,18 @@ def assemble(sem: list[Segment], parts: list[list[Segment]]) -> list[Segment]:
     return sorted([*grip, *(s for p in parts for s in p)])
 
 
+def _near(segments: list[Segment]) -> Callable[[int, int], list[Segment]]:
+    """A function of (a, b): the segments that overlap [a, b), in their order (the ones `combined.clip` keeps),
+    found by bisection where `segments` are in order and do not overlap (every interval of an hour's
+    recording scanning the whole recording's segments made the offline path quadratic); else all of them."""
+    starts, ends = [s.start for s in segments], [s.end for s in segments]
+    ordered = all(a <= b for a, b in zip(starts, ends, strict=True)) and all(
+        e <= s for e, s in zip(ends, starts[1:], strict=False))
+    if not ordered:
+        return lambda a, b: segments
+    return lambda a, b: segments[bisect.bisect_right(ends, a):bisect.bisect_left(starts, b)]
+
+
 def segment_signals(sig: Signals, model: SegmentationModel,
                     config: SegmenterConfig | None = None) -> Segmentation:
     """Segment prepared 50 Hz signals."""
@@ -196,8 +210,9 @@ def segment_signals(sig: Signals, model: SegmentationModel,
     channels = sample_channels(sig)
     labels, window_scores = data_driven(model, channels)
     dd = cb.runs(labels)
-    parts = [combine_range(model, config, channels, sem, dd, window_scores[a:b], flags.contact, a, b,
-                           flags.holding)
+    sem_near, dd_near = _near(sem), _near(dd)
+    parts = [combine_range(model, config, channels, sem_near(a, b), dd_near(a, b), window_scores[a:b],
+                           flags.contact, a, b, flags.holding)
              for a, b in cb.gripper_intervals(sem, n)]
     final = assemble(sem, parts)
     return Segmentation(float(sig.t[0]), n, sem, dd, final, {"bias": sig.bias.tolist()},
