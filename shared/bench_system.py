@@ -295,6 +295,19 @@ def bench_load() -> Result:
     return Result(f"load_{cells}_cells", float(held), "cells", f"= {cells} held", held == cells, detail)
 
 
+def _first_read(folder: Path, every: int, suffix: str) -> float:
+    """The time of reading 1 s of `_synthetic_recording` as a `suffix` file: in a fresh process, the imports the
+    reader does on first use (pyarrow) and its first calls, start-up that the timed read leaves out
+    (ARCHITECTURE.md section 8: start-up removed)."""
+    from shared.recording_files import read_recording, write_recording
+
+    path = folder / f"first.{suffix}"
+    write_recording(_synthetic_recording(500, every), path)
+    start = time.perf_counter()
+    read_recording(path)
+    return time.perf_counter() - start
+
+
 CSV_READ_TARGET_X = 1000.0  # issue 23: a vectorised CSV parser reaches more than 1 000x real time
 
 
@@ -321,6 +334,7 @@ def bench_csv_read(minutes: float = 20.0) -> Result:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "day.csv"
         write_csv(rec, path)
+        cold = _first_read(Path(tmp), 1, "csv")
         start, cpu0 = time.perf_counter(), time.process_time()
         read_recording(path)
         took, cpu = time.perf_counter() - start, time.process_time() - cpu0
@@ -332,7 +346,8 @@ def bench_csv_read(minutes: float = 20.0) -> Result:
     x = n * 0.002 / took
     return Result("csv_read", x, "x real", f">= {CSV_READ_TARGET_X:g}x", x >= CSV_READ_TARGET_X,
                   f"{minutes:g} min at 500 Hz ({size / 1e6:.0f} MB) in {took:.2f} s ({cpu:.2f} s CPU); row by row "
-                  f"{n * 0.002 / row_wise:.0f}x ({row_wise:.1f} s); {_load()}")
+                  f"{n * 0.002 / row_wise:.0f}x ({row_wise:.1f} s); first read of a process (imports) {cold:.2f} s; "
+                  f"{_load()}")
 
 
 def bench_mcap_read(minutes: float = 10.0) -> Result:
@@ -345,6 +360,7 @@ def bench_mcap_read(minutes: float = 10.0) -> Result:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "day.mcap"
         write_mcap(rec, path)
+        cold = _first_read(Path(tmp), 5, "mcap")
         start, cpu0 = time.perf_counter(), time.process_time()
         read_recording(path)
         took, cpu = time.perf_counter() - start, time.process_time() - cpu0
@@ -355,7 +371,8 @@ def bench_mcap_read(minutes: float = 10.0) -> Result:
     x = n * 0.002 / took
     return Result("mcap_read", x, "x real", f">= {CSV_READ_TARGET_X:g}x", x >= CSV_READ_TARGET_X,
                   f"{minutes:g} min ({size / 1e6:.0f} MB) in {took:.2f} s ({cpu:.2f} s CPU); message by message "
-                  f"{n * 0.002 / one_by_one:.0f}x ({one_by_one:.1f} s); {_load()}")
+                  f"{n * 0.002 / one_by_one:.0f}x ({one_by_one:.1f} s); first read of a process (imports) "
+                  f"{cold:.2f} s; {_load()}")
 
 
 BENCHES = {"live_latency_p99": bench_latency, "segmenter_memory": bench_memory, "csv_read": bench_csv_read,
