@@ -426,6 +426,7 @@ class Service:
     def health(self) -> dict[str, Any]:
         return {
             "name": self.name,
+            "pid": os.getpid(),  # which process answers (two instances of a service share its token)
             "uptime_s": round(time.time() - self.started, 3),
             "queue": self._queue.qsize(),
             "queue_max": self._queue_max,

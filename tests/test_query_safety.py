@@ -37,8 +37,8 @@ SPEED = 2.0
 WATCHDOG_S = 2.0
 NAMESPACE = "intap/test-query-safety"
 #: the acting queryables of this cell: a query on `**` reaches each of them
-ACTING = ("executor/run", "executor/stop", "tool/calibrate", "tool/name", "sim/teacher", "graph/edit/*",
-          "graph/answer/*")
+ACTING = ("executor/run", "executor/stop", "executor/continue", "tool/calibrate", "tool/name", "sim/teacher",
+          "graph/edit/*", "graph/answer/*")
 #: a 60 MB query payload that is slow to decode (1-3 s): a msgpack map of 20 M entries, all `"a": nil`
 HUGE = b"\xdf" + struct.pack(">I", 20 * 1024 * 1024) + b"\xa1a\xc0" * (20 * 1024 * 1024)
 
@@ -213,17 +213,18 @@ def test_wildcard_queries_start_nothing_and_move_nothing(cell):
     ok_keys = sorted(r["key"] for r in got["**"] if "ok" in r)  # (relative: the client's namespace strips it)
     assert {keys.service_health("executor"), keys.GRAPH_CURRENT, keys.TOOL_CURRENT} <= set(ok_keys), ok_keys
     assert all("*" not in k for k in ok_keys), ok_keys
-    for sel, n in (("executor/*", 2), ("executor/ru$*", 1), ("*/run", 2), ("intap/*/executor/run", 1),
+    for sel, n in (("executor/*", 3), ("executor/ru$*", 1), ("*/run", 2), ("intap/*/executor/run", 1),
                    ("*/*/executor/stop", 1)):
         assert [r.get("error") for r in got[sel]] == ["wildcard"] * n, (sel, got[sel])
     assert sorted(r.get("error", "ok") for r in got["tool/**"]) == ["ok", "wildcard", "wildcard"], got["tool/**"]
 
     after = {n: call(client, keys.service_health(name))["counters"] for n, name in cell["names"].items()}
     refused = {n: after[n].get("refused.wildcard", 0) - before[n].get("refused.wildcard", 0) for n in after}
-    # executor: run and stop on executor/* and **, run on ru$*, */run, intap/*/executor/run, stop on */*/...;
+    # executor: run, stop and continue on executor/* and **, run on ru$*, */run, intap/*/executor/run, stop on
+    # */*/...;
     # store: edit, answer and skills/* (which answers one key at a time) on **, skills/* on */run; tool:
     # calibrate and name on ** and tool/**
-    assert refused == {"sim": 1, "store": 4, "executor": 8, "tool": 4}, refused
+    assert refused == {"sim": 1, "store": 4, "executor": 10, "tool": 4}, refused
     print(f"\nacting queryables refusing {NAMESPACE}/**: {len(acting)}; robot/cmd: {len(commands.at) - n_cmd}")
 
 

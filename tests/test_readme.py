@@ -52,7 +52,7 @@ from typing import Any
 
 import pytest
 
-from shared import cli, cli_main
+from shared import cli, cli_main, keys, schema
 from shared.service import alive_services
 from shared.session import SessionSettings, open_session
 from tests.conftest import REPO, free_port
@@ -95,6 +95,13 @@ COMMAND_TIMEOUT_S = 420.0
 OUTPUT_DESTS = {"out", "plots", "save", "json"}
 NOT_PATH_DESTS = {"key", "args", "listen", "only", "without", "scenario", "label", "choice", "id", "name"}
 PATH_SUFFIXES = (".mcap", ".csv", ".npz", ".db", ".json", ".json5", ".rrd")
+
+
+def _in_group(pid: int, group: int) -> bool:
+    try:
+        return os.getpgid(pid) == group
+    except ProcessLookupError:
+        return False
 
 
 # ---- reading the README -----------------------------------------------------------------------------------------
@@ -433,6 +440,15 @@ class Runner:
         if why:
             self.problems.append(f"{c.where()}: {why}\n{_tail(r.stdout)}\n{_tail(r.stderr)}")
 
+    def serves(self, job: Started, name: str) -> bool:
+        """Whether `job`'s own process answers as service `name` (`intap up` may run another one already)."""
+        try:
+            replies = self.session.get(keys.service_health(name), timeout=2.0)
+            pids = [schema.unpack(r.ok.payload.to_bytes()).get("pid") for r in replies if r.ok is not None]
+        except Exception:  # not up yet, or its session closing
+            return False
+        return any(isinstance(p, int) and _in_group(p, job.proc.pid) for p in pids)
+
     def long_running(self, c: Command, env: dict[str, str], extra: list[str], ready: Callable[[Started], bool],
                      timeout: float = UP_TIMEOUT_S) -> None:
         t0 = time.monotonic()
@@ -475,7 +491,7 @@ class Runner:
             self.long_running(c, env, ["--listen", f"tcp/127.0.0.1:{free_port()}"],
                               lambda job: "listening" in job.output(), 60)
         elif word in cli_main.SERVICES:
-            self.long_running(c, env, [], lambda job: c.words[0] in alive_services(self.session), 120)
+            self.long_running(c, env, [], lambda job: self.serves(job, c.words[0]), 120)
         else:
             self.run(c, env)
 
@@ -496,7 +512,7 @@ class Runner:
                  "--web-port", str(web), "--grpc-port", str(grpc)]
         # the namespace and the ports only through the flags: the services must take them from `up`
         job = Started(c.with_flags(extra), self.root, self.env, self.logs / "up.log")
-        expected = {n for n in cli_main.SERVICES if cli_main.service_available(n)}
+        expected = {n for n in cli_main.SERVICES if cli_main.service_available(n) and n not in cli_main.UP_ON_REQUEST}
         cell = SessionSettings(mode="client", connect=[self.endpoint], namespace=self.namespace)
         default = SessionSettings(mode="client", connect=[self.endpoint], namespace="intap/cell0")
         holder: dict[str, Any] = {}
