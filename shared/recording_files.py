@@ -753,6 +753,15 @@ _FLOAT64 = 0xCB  # msgpack's marker of a float 64
 _STATUS_BYTES = {-1: 0xFF, 0: 0x00, 1: 0x01}  # msgpack fixints
 
 
+def _in_range(key: str, out: np.ndarray) -> bool:
+    """Whether a fast decoder's rows (t first) hold what the schema allows: finite values, times in
+    [0, 1e10], a gripper width in [0, 1]; otherwise the stream is read message by message."""
+    t = out[:, 0]
+    if not (np.isfinite(out).all() and (t >= 0.0).all() and (t <= 1e10).all()):
+        return False
+    return key != keys.ROBOT_GRIPPER or bool(((out[:, 1] >= 0.0) & (out[:, 1] <= 1.0)).all())
+
+
 def _stream_arrays(key: str, payloads: list[bytes] | np.ndarray, first: bytes | None = None) -> np.ndarray | None:
     """The (n, 1 + columns) rows [t, values...] of a robot stream's msgpack payloads (bytes, or an (n, size) uint8
     array of them) if every one has the byte layout of `first` (default: the first payload), which must be the
@@ -809,12 +818,7 @@ def _stream_arrays(key: str, payloads: list[bytes] | np.ndarray, first: bytes | 
             if not np.isin(status, (-1.0, 0.0, 1.0)).all():
                 return None
             out[:, j] = status
-    t = out[:, 0]
-    if not (np.isfinite(out).all() and (t >= 0.0).all() and (t <= 1e10).all()):
-        return None
-    if key == keys.ROBOT_GRIPPER and not ((out[:, 1] >= 0.0) & (out[:, 1] <= 1.0)).all():
-        return None
-    return out
+    return out if _in_range(key, out) else None
 
 
 #: a number of the robot streams' JSON payloads: 17 significant digits (every float 64 reads back exactly), a space
@@ -964,12 +968,7 @@ def _json_stream_arrays(key: str, payloads: list[bytes] | np.ndarray, first: byt
         if not np.isin(value, (-1.0, 0.0, 1.0)).all():
             return None
         out[:, -1] = value
-    t = out[:, 0]
-    if not (np.isfinite(out).all() and (t >= 0.0).all() and (t <= 1e10).all()):
-        return None
-    if key == keys.ROBOT_GRIPPER and not ((out[:, 1] >= 0.0) & (out[:, 1] <= 1.0)).all():
-        return None
-    return out
+    return out if _in_range(key, out) else None
 
 
 def _batch_recording(msgs: _BatchMessages, meta: dict[str, Any]) -> Recording | None:
