@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import contextlib
+import signal
 import socket
+import subprocess
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -67,3 +69,19 @@ def serving(*services: Any) -> Iterator[tuple[Any, ...]]:
         for svc, th in started:
             th.join(15)
             assert not th.is_alive(), f"{svc.name} did not stop"
+
+
+def stop_processes(procs: Iterable[subprocess.Popen[Any]], timeout: float = 15.0) -> None:
+    """SIGTERM every running one (SIGCONT first, for one a test stopped), wait `timeout` s each, then kill:
+    a test leaves no process behind."""
+    procs = list(procs)
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGCONT)
+            p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()

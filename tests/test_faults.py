@@ -32,7 +32,7 @@ from shared import keys
 from shared.cli_main import SERVICE_CMD
 from shared.service import RemoteError, alive_services, call, hold_operator_token, subscribe_valid
 from shared.session import SessionSettings, open_session
-from tests.conftest import free_port
+from tests.conftest import free_port, stop_processes
 
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")]
@@ -82,16 +82,7 @@ class Cell:
         return call(self.session, keys.service_health(name), timeout=3.0)
 
     def stop_all(self) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGCONT)
-                p.send_signal(signal.SIGTERM)
-        for p in self.procs.values():
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        stop_processes(self.procs.values())
 
     def log_tail(self, name: str, n: int = 3000) -> str:
         path = self.tmp / f"{name}.log"

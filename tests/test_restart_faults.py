@@ -32,7 +32,7 @@ from shared.cli import main as intap
 from shared.cli_main import SERVICE_CMD
 from shared.service import RemoteError, alive_services, call, subscribe_valid
 from shared.session import SessionSettings, open_session, router_settings
-from tests.conftest import free_port, serving
+from tests.conftest import free_port, serving, stop_processes
 from tests.demo_recorder import DemoRecorder
 
 pytestmark = [pytest.mark.slow,
@@ -80,14 +80,7 @@ def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
                 wait_for_services(cell, s)
                 yield cell
         finally:
-            for p in cell.procs.values():
-                p.send_signal(signal.SIGTERM)
-            for p in cell.procs.values():
-                try:
-                    p.wait(15)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(5)
+            stop_processes(cell.procs.values())
 
 
 def wait_for_services(cell: Cell, s: Any, timeout: float = 90.0) -> None:

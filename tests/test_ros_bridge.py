@@ -10,7 +10,6 @@ hashes are the values ROS 2 Jazzy itself reports (`ros2 topic info -v`, rosidl's
 from __future__ import annotations
 
 import os
-import signal
 import struct
 import subprocess
 import threading
@@ -32,7 +31,7 @@ from shared import keys, schema
 from shared.cli_main import SERVICE_CMD
 from shared.service import RemoteError, alive_services, call
 from shared.session import SessionSettings, open_session
-from tests.conftest import serving
+from tests.conftest import serving, stop_processes
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 #: RIHS01 type hashes as ROS 2 Jazzy reports them
@@ -528,15 +527,7 @@ class Procs:
         return (self.tmp / f"{label}.log").read_text(errors="replace")[-3000:]
 
     def stop(self) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in self.procs.values():
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+        stop_processes(self.procs.values())
 
 
 @pytest.fixture

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import threading
 import time
@@ -34,7 +33,7 @@ from shared import keys, schema
 from shared.cli_main import SERVICE_CMD
 from shared.service import RemoteError, call
 from shared.session import SessionSettings, _listening, open_session
-from tests.conftest import REPO, free_port
+from tests.conftest import REPO, free_port, stop_processes
 from tests.test_faults import TEACH, wait
 
 MESH = REPO / "deploy" / "zenoh" / "mesh"
@@ -72,15 +71,7 @@ class Mesh:
                                                 stderr=subprocess.STDOUT)
 
     def stop_all(self) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in self.procs.values():
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        stop_processes(self.procs.values())
 
     def session(self, router: str, namespace: str = "") -> Any:
         return open_session(SessionSettings(mode="client", connect=[self.ends[router]], namespace=namespace))
