@@ -288,18 +288,21 @@ def test_the_operator_going_holds_the_robot(cell):
         # the hold (a new target: where the robot is) and the error status are published together, on two keys
         # whose arrival order Zenoh does not keep: seen here 2 ms apart either way on a loaded machine
         assert log.last_moving_cmd() < t_err + 0.05
-        # while learning too: a relabelled skill is learned anew, and its operator goes meanwhile
-        call(cell["client"], keys.edit("relabel"), {"index": 3, "label": "slide"})
-        try:
+        # while learning too. The skills are learned ahead, so a run's learning may end within a millisecond,
+        # before the token's deletion arrives: the test holds the learning (the cache's lock, which the run's
+        # learning takes first) until the operator is gone, so "it never ran" is decided, not raced
+        ex = cell["executor"]
+        with ex._learned_lock:
             with hold_operator_token(cell["client"], "while-learning") as operator:
                 t0 = time.monotonic()
                 _run(cell, 3, operator)
+                log.first(lambda m: m["state"] == "learning", t0, 10, "the learning to start")
             _, err = log.first(lambda m: m["state"] in ("error", "running", "done"), t0, 10, "the learning's end")
-            assert err["state"] == "error" and "the operator's client went away" in err["message"], err
-            time.sleep(0.5)
-            assert not [m for t, m in log.status if t > t0 and m["state"] == "running"], "it never ran"
-        finally:
-            call(cell["client"], keys.edit("undo"))
+        assert err["state"] == "error" and "the operator's client went away" in err["message"], err
+        assert "intap run --from 4" in err["message"], err["message"]
+        time.sleep(0.5)
+        assert not [m for t, m in log.status if t > t0 and m["state"] == "running"], "it never ran"
+        assert ex.state == "error"
     finally:
         log.close()
 
