@@ -9,10 +9,16 @@ the exact form every producer of this project writes (floats where the schema ta
 status an int, no other field) is checked with a few type tests and packed or returned as the full path
 would (the same bytes, the same map); anything else goes the full way, which decides and explains. So the
 fast path never decides on its own (tests/test_schema_fast_paths.py fuzzes both against the full path).
+
+Writing is strict and reading is tolerant: `encode` and the query arguments (`validate`) refuse a field their
+schema does not know (a typo such as `form_index` must not pass unnoticed), while `decode`, which reads what
+another process wrote, drops such a field, so a newer producer that extends a message with an optional field
+(docs/contract-extensions.md) stays readable by today's clients. Every known field is still checked.
 """
 
 from __future__ import annotations
 
+import contextvars
 import json
 import math
 import re
@@ -30,6 +36,10 @@ SCHEMA_VERSION = 1
 SMALL = 64 * 1024
 GRAPH = 8 * 1024 * 1024  # a graph of ~40 000 skills
 LARGE = 64 * 1024 * 1024  # query replies with a skill's samples
+
+
+#: set while `decode` reads a payload: unknown fields of every map in it are dropped instead of refused
+_READING: contextvars.ContextVar[bool] = contextvars.ContextVar("schema_reading", default=False)
 
 
 class SchemaError(ValueError):
@@ -168,7 +178,8 @@ def list_of(item: Check, max_len: int = 1_000_000) -> Check:
 
 @dataclass(frozen=True)
 class Schema:
-    """Required and optional fields of one map; unknown fields are refused unless `extra` is set."""
+    """Required and optional fields of one map; unknown fields are refused unless `extra` is set (or dropped,
+    while `decode` reads a payload)."""
 
     required: Mapping[str, Check]
     optional: Mapping[str, Check] = field(default_factory=dict)
@@ -188,6 +199,8 @@ class Schema:
                 out[name] = check(v[name], f"{where}.{name}")
         unknown = set(v) - set(self.required) - set(self.optional) - {"v"}
         if unknown and not self.extra:
+            if _READING.get():
+                return out
             accepted = [*self.required, *self.optional]
             raise SchemaError(f"{where}: unknown field(s) {_names(unknown)}; "
                               + (f"accepted: {', '.join(accepted)}" if accepted else "it takes no fields"))
@@ -499,7 +512,7 @@ def encode(key: str, msg: Mapping[str, Any]) -> bytes:
 
 
 def decode(key: str, data: bytes | bytearray | memoryview) -> dict[str, Any]:
-    """Unpack and validate a payload received on `key`."""
+    """Unpack and validate a payload received on `key`; fields its schema does not know are dropped."""
     fast = _FAST.get(key)
     if fast is not None and type(data) is bytes and len(data) <= SMALL:
         try:
@@ -510,8 +523,17 @@ def decode(key: str, data: bytes | bytearray | memoryview) -> dict[str, Any]:
             out = fast(obj)
             if out is not None:
                 return out
-    schema = _schema(key)
-    return schema(unpack(data, schema.max_bytes))
+    return read(key, unpack(data, _schema(key).max_bytes))
+
+
+def read(key: str, msg: Any) -> dict[str, Any]:
+    """`validate(key, msg)` for a map another process wrote: fields the schema does not know are dropped (at any
+    depth), every known field is checked."""
+    reading = _READING.set(True)
+    try:
+        return _schema(key)(msg)
+    finally:
+        _READING.reset(reading)
 
 
 def checked(key: str, msg: Mapping[str, Any]) -> dict[str, Any]:

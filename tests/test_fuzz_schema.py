@@ -198,9 +198,11 @@ def test_size_and_nesting_bounds(key: str) -> None:
     nested: Any = 0.0
     for _ in range(500):
         nested = {"a": [nested]}
-    with pytest.raises(schema.SchemaError):
-        schema.decode(key, packed({**VALID[key], "deep": nested}) if not schema.SCHEMAS[key].extra
-                      else packed({"deep": nested}))
+    if schema.SCHEMAS[key].extra:
+        with pytest.raises(schema.SchemaError):
+            schema.decode(key, packed({"deep": nested}))
+    else:  # an unknown field is dropped by the reader, however deep
+        assert "deep" not in schema.decode(key, packed({**VALID[key], "deep": nested}))
 
 
 @FUZZ
@@ -220,3 +222,20 @@ def test_recording_fast_path_agrees_with_the_schema(key: str, obj: Any, data: st
         except schema.SchemaError:
             got = schema.SchemaError
         assert got == want, (key, payload)
+
+
+def test_a_newer_producers_field_is_read_past_and_never_written() -> None:
+    """docs/contract-extensions.md: a message extended with an optional field stays readable by today's clients.
+    The reader drops the field (at the top and inside each skill of a graph) and checks the rest; the writer
+    and the query arguments still refuse a field nobody declared."""
+    graph = VALID[keys.GRAPH_CURRENT]
+    newer = {**graph, "branches": [{"at": 1}], "skills": [{**s, "condition": "holds"} for s in graph["skills"]]}
+    assert newer["skills"], "the example graph needs a skill"
+    assert schema.decode(keys.GRAPH_CURRENT, packed(newer)) == schema.decode(keys.GRAPH_CURRENT, packed(graph))
+    with pytest.raises(schema.SchemaError, match="unknown field"):
+        schema.encode(keys.GRAPH_CURRENT, newer)
+    with pytest.raises(schema.SchemaError, match="unknown field"):
+        schema.validate(keys.GRAPH_CURRENT, newer)
+    bad = {**newer, "skills": [{**newer["skills"][0], "label": 5}]}
+    with pytest.raises(schema.SchemaError, match="label"):
+        schema.decode(keys.GRAPH_CURRENT, packed(bad))  # known fields are still checked

@@ -23,8 +23,7 @@ HOT = [keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER]
 
 
 def full_decode(key: str, data: bytes) -> dict[str, Any]:
-    sch = schema.SCHEMAS[key]
-    return sch(schema.unpack(data, sch.max_bytes))
+    return schema.read(key, schema.unpack(data, schema.SCHEMAS[key].max_bytes))
 
 
 def full_encode(key: str, msg: Any) -> bytes:
