@@ -16,13 +16,19 @@ from shared.recording import Recording
 
 POSITION_TOL_M = 0.01
 ROTATION_TOL_RAD = 0.2
+#: why a sample is a keyframe
+REASONS = ("start", "end", "path", "rotation", "gripper")
 
 
 @dataclass(frozen=True)
 class Keyframe:
     t: float
     pose: tuple[float, ...]  # x, y, z, qw, qx, qy, qz
-    why: str  # "start", "end", "path", "rotation", "gripper"
+    why: str  # one of REASONS
+
+    def to_msg(self) -> dict[str, object]:
+        """The keyframe as the `graph/keyframes` reply carries it: `{t, p, q, why}`."""
+        return {"t": self.t, "p": list(self.pose[:3]), "q": list(self.pose[3:]), "why": self.why}
 
 
 def douglas_peucker(points: np.ndarray, tol: float) -> list[int]:

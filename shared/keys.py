@@ -19,6 +19,8 @@ GRAPH_EDIT = "graph/edit"  # graph/edit/<op>
 GRAPH_QUESTIONS = "graph/questions"
 GRAPH_ANSWER = "graph/answer"  # graph/answer/<id>
 GRAPH_LABELLED = "graph/labelled"
+#: the time-line view of a stored demonstration (issue 24): its keyframes, queryable on the graph store
+GRAPH_KEYFRAMES = "graph/keyframes"
 SKILLS = "skills"  # skills/<index>
 EXECUTOR_RUN = "executor/run"
 EXECUTOR_STOP = "executor/stop"

@@ -23,6 +23,7 @@ from typing import Any
 import msgpack
 
 from shared import keys
+from shared.keyframes import REASONS as KEYFRAME_REASONS
 from shared.skills import CONTACT, SKILLS, STATUSES
 
 SCHEMA_VERSION = 1
@@ -352,6 +353,24 @@ SCHEMAS: dict[str, Schema] = {
 }
 
 
+#: the tolerances a keyframes query takes (metres, radians): a tenth of a millimetre keeps nearly every sample,
+#: half a metre or half a turn keeps the ends and the gripper changes only
+KEYFRAME_POSITION_TOL = number(1e-4, 0.5)
+KEYFRAME_ROTATION_TOL = number(1e-3, math.pi)
+#: one keyframe of the time-line view: robot time, tool-centre pose, why it is one (shared.keyframes)
+KEYFRAME = Schema({"t": TIME, "p": vector(3), "q": vector(4),
+                   "why": one_of(*KEYFRAME_REASONS)})
+#: one skill of the demonstration beside its keyframes: its 0-based position in graph/current, label and span
+KEYFRAME_SKILL = Schema({"index": integer(0, 100_000), "label": one_of(*SKILLS), "t_start": TIME, "t_end": TIME})
+#: the reply of the queryable `graph/keyframes` (not published: a reply only): the keyframes of one stored
+#: demonstration beside the skills the graph holds of it, in time order; `demos`: the graph's demonstrations
+KEYFRAMES_REPLY = Schema(
+    {"demo_id": text(128), "rev": integer(0), "position_tol": number(0.0), "rotation_tol": number(0.0),
+     "t_start": TIME, "t_end": TIME, "keyframes": list_of(KEYFRAME, 100_000),
+     "skills": list_of(KEYFRAME_SKILL, 100_000), "demos": list_of(text(128), 10_000)},
+    max_bytes=GRAPH)
+
+
 # ---- query arguments -----------------------------------------------------------------------------------------
 #: query payload caps (bytes): the service checks a query's payload length against its key's cap before a byte
 #: of it is copied or decoded, so a huge query costs the worker (which also runs the command loops) nothing
@@ -392,6 +411,9 @@ QUERY_ARGS: dict[str, Schema | Mapping[str, Schema]] = {
     keys.GRAPH_CURRENT: _query(),
     keys.teach_samples("*"): _query({"demo_id": text(128)}),
     keys.GRAPH_QUESTIONS: _query(),
+    # demo_id: a stored demonstration (default: the last one in the graph); the tolerances of shared.keyframes
+    keys.GRAPH_KEYFRAMES: _query(optional={"demo_id": text(128), "position_tol": KEYFRAME_POSITION_TOL,
+                                           "rotation_tol": KEYFRAME_ROTATION_TOL}),
     keys.skill("*"): _query(optional={"rev": integer(0)}),
     keys.edit("*"): {
         "relabel": _query({"index": _INDEX, "label": _LABEL}, _EDIT_KEY),

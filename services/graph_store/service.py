@@ -1,18 +1,19 @@
 """The graph-store service: Zenoh wiring of the stored task graph (ARCHITECTURE.md section 3).
 
-Queryables `graph/current`, `graph/edit/<op>` and `skills/<index>`; `graph/current` is also published
-after every change (and once at start). Active learning (issue 8, `questions.py`): when a demonstration is
-appended, the questions about it are stored with it and published on `graph/questions`, one message per
-state change (open, answered, withdrawn); `graph/questions` is also a queryable giving the open ones;
-`graph/answer/<id>` answers one (its edit is one undoable change) and publishes the confirmed label on
-`graph/labelled`. The robot streams of a demonstration (by time: from its
-`teach/state` recording=true to recording=false, since Zenoh keeps the order per key only) are buffered;
-when `graph/final` for that demo arrives and the streams have passed its end, its skills are appended
-with their slices of the samples. The robot streams are judged by their times (`shared.clock`: an outlier is
-rejected and counted); when the robot's clock restarts, the recent samples of the old time line are dropped
-and a recording open then ends at its last sample (the segmenter closes it the same way), so a demonstration
-started soon after the restart has its own samples. A store that hears of a demonstration late (it
-restarted in the middle of one) asks `teach/samples/*` (the segmenter) for the samples it missed
+Queryables `graph/current`, `graph/edit/<op>` and `skills/<index>`; `graph/current` is also published after
+every change (and once at start). Active learning (issue 8, `questions.py`): when a demonstration is appended,
+the questions about it are stored with it and published on `graph/questions`, one message per state change
+(open, answered, withdrawn); `graph/questions` is also a queryable giving the open ones; `graph/answer/<id>`
+answers one (its edit is one undoable change) and publishes the confirmed label on `graph/labelled`.
+`graph/keyframes` gives the time-line view of a stored demonstration (issue 24: the keyframes of
+`shared.keyframes` from its skills' samples, beside the skills). The robot streams of a demonstration (by
+time: from its `teach/state` recording=true to recording=false, since Zenoh keeps the order per key only) are
+buffered; when `graph/final` for that demo arrives and the streams have passed its end, its skills are
+appended with their slices of the samples. The robot streams are judged by their times (`shared.clock`: an
+outlier is rejected and counted); when the robot's clock restarts, the recent samples of the old time line are
+dropped and a recording open then ends at its last sample (the segmenter closes it the same way), so a
+demonstration started soon after the restart has its own samples. A store that hears of a demonstration late
+(it restarted in the middle of one) asks `teach/samples/*` (the segmenter) for the samples it missed
 (`shared.demo_samples`), and answers `teach/samples/graph-store` with what it buffers, for a segmenter that
 restarted. All logic is in `graph.py`, `store.py` and `samples.py`.
 """
@@ -31,7 +32,7 @@ from services.graph_store import graph as g
 from services.graph_store import questions as qs
 from services.graph_store import samples as smp
 from services.graph_store.store import GraphStore
-from shared import demo_samples, keys
+from shared import demo_samples, keyframes, keys, schema
 from shared.service import QueryError, Service
 from shared.session import SessionSettings, settings_from_args
 from shared.skills import skill_number
@@ -112,6 +113,7 @@ class GraphStoreService(Service):
         self.queryable(keys.GRAPH_CURRENT, self.query_current)
         self.queryable(keys.edit("*"), self.query_edit, acts=True)
         self.queryable(keys.skill("*"), self.query_skill)
+        self.queryable(keys.GRAPH_KEYFRAMES, self.query_keyframes)
         self.queryable(keys.GRAPH_QUESTIONS, self.query_questions)
         self.queryable(keys.teach_samples(self.name), self.query_samples)
         self.queryable(keys.answer("*"), self.query_answer, acts=True)
@@ -333,3 +335,33 @@ class GraphStoreService(Service):
         rec = self.store.samples(index)
         return {**skill.to_msg(index), "rev": self.store.rev, "has_data": rec is not None,
                 **smp.samples_msg(rec)}
+
+    def query_keyframes(self, args: dict[str, Any], key: str) -> dict[str, Any]:
+        """`graph/keyframes` `{demo_id?, position_tol?, rotation_tol?}`: the time-line view (TBTG) of a stored
+        demonstration (default: the last one the graph holds skills of), `schema.KEYFRAMES_REPLY`."""
+        demos = self.store.demos()
+        demo = args.get("demo_id", demos[-1] if demos else None)
+        try:
+            if demo is None:
+                raise g.EditError("no_demo", "the stored graph is empty: there is no demonstration to show as "
+                                             "a time line; teach one first")
+            if demo not in demos:
+                shown = ", ".join(demos[-5:]) or "none"
+                raise g.EditError("unknown_demo", f"the stored graph holds no skill of demonstration {demo!r} "
+                                                  f"(its demonstrations, the last 5: {shown}); query one of those")
+            at, rec = self.store.demo_samples(demo)
+            if rec is None or not len(rec.pose_t):
+                raise g.EditError("no_samples", f"demonstration {demo!r} is stored without pose samples (the store "
+                                                "did not hear them): it has no path to take keyframes from")
+        except g.EditError as e:
+            raise self._refuse(e) from None
+        pos_tol = args.get("position_tol", keyframes.POSITION_TOL_M)
+        rot_tol = args.get("rotation_tol", keyframes.ROTATION_TOL_RAD)
+        frames = keyframes.keyframes(rec, pos_tol, rot_tol)
+        self.counters["keyframes_served"] += 1
+        return schema.KEYFRAMES_REPLY({
+            "demo_id": demo, "rev": self.store.rev, "position_tol": pos_tol, "rotation_tol": rot_tol,
+            "t_start": float(rec.pose_t[0]), "t_end": float(rec.pose_t[-1]),
+            "keyframes": [k.to_msg() for k in frames], "demos": demos,
+            "skills": [{"index": i, "label": self.store.graph[i].label, "t_start": self.store.graph[i].t_start,
+                        "t_end": self.store.graph[i].t_end} for i in at]})

@@ -143,6 +143,20 @@ class GraphStore:
             return None
         return smp.join_samples(read_blocks(self._db, blocks, f"{self.path}: skill {index}"))
 
+    def demo_samples(self, demo_id: str) -> tuple[list[int], Recording | None]:
+        """The positions of the skills the graph holds of demonstration `demo_id` (in time order) and their
+        samples joined (None if none of them has samples): the demonstration as it is stored now, so a span
+        edited out of the graph is not part of it."""
+        at = sorted((i for i, s in enumerate(self.graph) if s.demo_id == demo_id), key=lambda i: self.graph[i].t_start)
+        blocks = [b for i in at for b in self.graph[i].data]
+        if not blocks:
+            return at, None
+        return at, smp.join_samples(read_blocks(self._db, blocks, f"{self.path}: demonstration {demo_id}"))
+
+    def demos(self) -> list[str]:
+        """The demonstrations the graph holds skills of, in the order of their first skill."""
+        return list(dict.fromkeys(s.demo_id for s in self.graph))
+
     def open_questions(self) -> list[dict[str, Any]]:
         """The open questions as `graph/questions` payloads, in the order asked."""
         return [q.to_msg(self.graph) for q in self.open.values()]

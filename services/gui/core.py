@@ -409,6 +409,20 @@ def _share(v: Any, where: str) -> float:
     return float(v)
 
 
+def _tolerance(lo: float, hi: float, unit: str) -> Any:
+    def check(v: Any, where: str) -> float:
+        if isinstance(v, bool) or not isinstance(v, int | float) or not lo <= v <= hi:
+            raise CommandError(f"{where} must be a number {lo:g}..{hi:g} {unit}, got {v!r}")
+        return float(v)
+    return check
+
+
+def _demo(v: Any, where: str) -> str:
+    if not isinstance(v, str) or not 0 < len(v) <= MAX_ID_LEN:
+        raise CommandError(f"{where} must be a demonstration id of 1..{MAX_ID_LEN} characters")
+    return v
+
+
 def _choice(v: Any, where: str) -> str:
     if not isinstance(v, str) or not 0 < len(v) <= MAX_CHOICE_LEN:
         raise CommandError(f"{where} must be a string of 1..{MAX_CHOICE_LEN} characters")
@@ -417,7 +431,9 @@ def _choice(v: Any, where: str) -> str:
 
 _FIELD_CHECKS = {"index": _index, "from_index": _optional_index, "label": _label, "rev": _index, "id": _key,
                  "seed": _seed, "scenario": _scenario, "forceful_setdown": _share, "question": _key,
-                 "choice": _choice, "name": _param_name, "value": _param_value}
+                 "choice": _choice, "name": _param_name, "value": _param_value, "demo_id": _demo,
+                 # the time-line view's tolerances (metres, radians), the ranges graph/keyframes takes
+                 "position_tol": _tolerance(1e-4, 0.5, "m"), "rotation_tol": _tolerance(1e-3, math.pi, "rad")}
 #: op -> (required fields, optional fields); every op may carry `req`
 COMMANDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "relabel": (("index", "label", "rev", "id"), ()),
@@ -438,6 +454,8 @@ COMMANDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "demonstrate": (("scenario",), ("seed", "forceful_setdown")),
     #: active learning: answer an open question (`graph/answer/<question>`) with one of its options
     "answer": (("question", "choice", "id"), ()),
+    #: the time-line view (TBTG, issue 24) of a stored demonstration (default: the last one): graph/keyframes
+    "keyframes": ((), ("demo_id", "position_tol", "rotation_tol")),
     "exit": ((), ()),
 }
 #: commands that change the stored graph at a position of the page's view, which must be current
@@ -507,6 +525,8 @@ def check_command(state: GuiState, cmd: Command) -> None:
         raise CommandError("The robot is not waiting for you now: there is nothing to continue.")
     if cmd.op == "demonstrate" and not state.services.get("sim"):
         raise CommandError("There is no simulated cell: demonstrate by hand.")
+    if cmd.op == "keyframes" and not state.stored:
+        raise CommandError("There is no stored demonstration yet: teach one to see it as a time line.")
     if cmd.op == "answer":
         q = state.questions.get(a["question"])
         if q is None:

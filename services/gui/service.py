@@ -5,7 +5,7 @@ Subscriptions (`graph/current`, `graph/preliminary`, `graph/final`, `teach/state
 `graph/questions` whenever the store comes up (the page may start after they were asked). On each tick the
 worker handles the pages' commands (edits with an idempotency key, RELOAD = fetch + merge, PLAY = teach
 pedal or `executor/run`, STOP, CONTINUE = `executor/continue` (a User Interaction hand-over is done), EXIT,
-ANSWER = `graph/answer/<id>`) and, when something changed, broadcasts
+ANSWER = `graph/answer/<id>`, KEYFRAMES = `graph/keyframes`, the time-line view) and, when something changed, broadcasts
 the state; a change of the executor's state is broadcast at once, so the page draws every skill the robot
 does, however short. The simulated person's demonstration (`sim/teacher`, answered
 only when it is over) is asked from a thread of its own, so the worker never waits for it.
@@ -29,7 +29,7 @@ from typing import Any
 
 from services.gui import core
 from services.gui.web import Inbound, WebServer, WebSettings, parse_origins
-from shared import keys
+from shared import keys, schema
 from shared.service import RemoteError, Service, call
 from shared.session import SessionSettings, settings_from_args
 
@@ -287,6 +287,17 @@ class GuiService(Service):
         before = len(self.state.stored)
         reply = self._edit("merge", {"id": a["id"]})
         return {**reply, "merged": before - len(self.state.stored)}
+
+    def _do_keyframes(self, a: dict[str, Any]) -> dict[str, Any]:
+        """The time-line view (TBTG) of a stored demonstration, as the store's `graph/keyframes` gives it."""
+        if not self.state.services["graph-store"]:
+            raise core.CommandError("The task store is not running: the time line cannot be loaded now.")
+        reply = self._call(keys.GRAPH_KEYFRAMES, a, "graph-store")
+        try:
+            return schema.KEYFRAMES_REPLY(reply, keys.GRAPH_KEYFRAMES)
+        except schema.SchemaError as e:
+            self.counters["rejected.keyframes_reply"] += 1
+            raise core.CommandError(f"The task store sent a time line this page cannot read ({e}).") from None
 
     def _do_play(self, a: dict[str, Any], page: int) -> dict[str, Any]:
         """PLAY: the run is the operator's of `page`, whose token the executor watches (it holds when it goes)."""

@@ -387,6 +387,7 @@ function render() {
   renderPanel();
   renderEditbar();
   renderGraph();
+  renderTimeline();
 }
 
 function renderMenu() {
@@ -588,6 +589,89 @@ function renderGraph() {
   g.replaceChildren(...items);
 }
 
+// ---- the time-line view (TBTG, issue 24): the same demonstration as keyframes, beside the skill graph ----------
+const WHY_WORDS = { start: "start", end: "end", path: "path turns", rotation: "tool turns", gripper: "gripper" };
+const timeline = { open: sessionStorage.getItem("intap-timeline") === "1", data: null, asked: "", error: "" };
+function tolerances() {
+  return { position_tol: Number($("tl-position").value) / 1000, rotation_tol: Number($("tl-rotation").value) * Math.PI / 180 };
+}
+function currentDemo() {
+  // the demonstration of the last stored skill that came from one (an inserted skill has none)
+  for (let i = st.stored - 1; i >= 0; i--) if (st.nodes[i].demo_id !== "manual") return st.nodes[i].demo_id;
+  return null;
+}
+function askTimeline() {
+  const demo = currentDemo();
+  const tol = tolerances();
+  const key = JSON.stringify([demo, st.rev, tol]);
+  if (key === timeline.asked) return;
+  timeline.asked = key;
+  const mine = () => timeline.asked === key; // a later question (a new tolerance, a new graph) wins
+  send("keyframes", { demo_id: demo, ...tol }, (r) => {
+    if (mine()) { timeline.data = r; timeline.error = ""; renderTimeline(); }
+  }, (e) => {
+    if (mine()) { timeline.data = null; timeline.error = e ? e.message : "Not connected."; renderTimeline(); }
+  });
+}
+function showTolerances() {
+  $("tl-position-value").textContent = `${$("tl-position").value} mm`;
+  $("tl-rotation-value").textContent = `${$("tl-rotation").value}°`;
+}
+function skillAt(d, t) { return d.skills.find((s) => s.t_start <= t && t <= s.t_end) || null; }
+function renderTimeline() {
+  const demo = st && st.stored > 0 && (mode === "menu" || mode === "edit") ? currentDemo() : null;
+  $("timeline").hidden = demo === null;
+  if (demo === null) return;
+  $("tl-body").hidden = !timeline.open;
+  $("btn-timeline").textContent = timeline.open ? "HIDE TIME LINE" : "SHOW TIME LINE";
+  $("btn-timeline").setAttribute("aria-expanded", String(timeline.open));
+  showTolerances();
+  const d = timeline.open && timeline.data && timeline.data.demo_id === demo ? timeline.data : null;
+  const skills = d ? d.skills.length : st.nodes.filter((n) => n.stored && n.demo_id === demo).length;
+  $("tl-counts").replaceChildren(el("span", { className: "tl-title", text: "The same demonstration" }),
+    el("span", { className: "count", id: "tl-skill-count", "data-n": String(skills), text: `Skill graph: ${plural(skills, "skill")}` }),
+    el("span", { className: "count", id: "tl-keyframe-count", "data-n": d ? String(d.keyframes.length) : "",
+      text: `Time line: ${d ? plural(d.keyframes.length, "keyframe") : timeline.open ? "…" : "keyframes"}` }));
+  if (!timeline.open) return;
+  askTimeline();
+  if (!d) {
+    $("tl-track").replaceChildren();
+    $("tl-nodes").replaceChildren(el("div", { className: "empty", text: timeline.error || "Loading the time line…" }));
+    return;
+  }
+  const span = Math.max(1e-6, d.t_end - d.t_start);
+  const at = (t) => `${(100 * (t - d.t_start) / span).toFixed(3)}%`;
+  const bars = d.skills.map((s) => {
+    const b = el("div", { className: "tl-skill", title: `skill ${s.index + 1} ${skillName(s.label)}`, text: String(s.index + 1) });
+    b.style.left = at(Math.max(d.t_start, s.t_start));
+    b.style.width = `${(100 * (Math.min(d.t_end, s.t_end) - Math.max(d.t_start, s.t_start)) / span).toFixed(3)}%`;
+    b.style.background = cfg.colours[s.label];
+    return b;
+  });
+  const ticks = d.keyframes.map((k) => {
+    const t = el("div", { className: "tl-tick", "data-why": k.why });
+    t.style.left = at(k.t);
+    return t;
+  });
+  $("tl-track").replaceChildren(...bars, ...ticks, el("span", { className: "tl-t0", text: "0 s" }),
+    el("span", { className: "tl-t1", text: `${span.toFixed(1)} s` }));
+  $("tl-nodes").replaceChildren(...d.keyframes.map((k, i) => {
+    const s = skillAt(d, k.t);
+    const n = el("div", { className: "keyframe", "data-why": k.why, "data-index": String(i),
+      title: s ? `during skill ${s.index + 1} ${skillName(s.label)}` : "" }, [
+      el("span", { className: "kind" }), el("span", { className: "num", text: `K${i + 1}` }),
+      el("span", { className: "t", text: `${(k.t - d.t_start).toFixed(1)} s` }),
+      el("span", { className: "why", text: WHY_WORDS[k.why] || k.why })]);
+    if (s) n.firstChild.style.background = cfg.colours[s.label];
+    return n;
+  }));
+}
+function onTimelineToggle() {
+  timeline.open = !timeline.open;
+  sessionStorage.setItem("intap-timeline", timeline.open ? "1" : "0");
+  renderTimeline();
+}
+
 function onNode(node) {
   if (!node.stored) { toast("This skill is still being taught. Wait until the demonstration ends."); return; }
   if (mode === "teach" || (mode === "execute" && runActive())) return;
@@ -627,6 +711,11 @@ async function start() {
   $("ed-undo").onclick = () => send("undo", { id: makeId() }, () => toast("Undone."));
   $("ed-redo").onclick = () => send("redo", { id: makeId() }, () => toast("Redone."));
   $("ed-done").onclick = () => { mode = "menu"; render(); };
+  $("btn-timeline").onclick = onTimelineToggle;
+  for (const id of ["tl-position", "tl-rotation"]) {
+    $(id).addEventListener("input", showTolerances); // the value beside the slider follows the finger
+    $(id).addEventListener("change", renderTimeline); // the time line is asked again when the finger lifts
+  }
   render();
   connect();
 }
@@ -635,6 +724,7 @@ async function start() {
 window.intap = {
   get state() { return st; },
   get mode() { return mode; },
+  get timeline() { return timeline.data; },
   get mainButton() { return { action: mainButton.action, guarded: performance.now() < mainButton.guardUntil }; },
   sendRaw(text) { ws.send(text); },
 };
