@@ -18,9 +18,12 @@ Entity paths (the blueprint in `blueprint.py` lays them out):
                                        numbered from 1 as the person reads them
       questions                        the segment each question (graph/questions) is about, labelled with
                                        the question and, once answered, the answer
+      keyframes                        the time-line view (TBTG) of the last stored demonstration: from
+                                       each keyframe to the next, "K3 path turns" (graph/keyframes)
       executed                         the stored skill the executor runs (executor/status)
       semantic, data_driven, combined  offline segmentations (`log_segmentations`)
     cell/tcp                         Transform3D of the tool centre (+ axes); cell/path its path by skill
+    cell/keyframes                   Points3D: the keyframes of the time-line view on the path, "K1".."Kn"
     graph/nodes                      GraphNodes + GraphEdges of the task graph, status colours ("?": asked about)
     graph/table                      TextDocument (markdown) of the task graph
     stages                           TextDocument (markdown): every stage as one line of skill names
@@ -64,6 +67,7 @@ POSITION = "robot/position"
 CELL = "cell"
 TCP = "cell/tcp"
 PATH = "cell/path"
+KEYFRAMES = "cell/keyframes"
 GRAPH_NODES = "graph/nodes"
 GRAPH_TABLE = "graph/table"
 STAGES = "stages"
@@ -89,6 +93,7 @@ LANES: dict[str, Lane] = {
     "live": Lane("lanes/live_guess", "Live guess: what the segmenter thought while recording"),
     "settled": Lane("lanes/settled", "Settled skills: the final graph, as stored", numbered=True),
     "questions": Lane("lanes/questions", "Questions the store asked"),
+    "keyframes": Lane("lanes/keyframes", "Time line (TBTG): from keyframe to keyframe"),
     "executed": Lane("lanes/executed", "Executed: the skill the robot ran", numbered=True),
     "semantic": Lane("lanes/semantic", "Semantic segmentation (offline)"),
     "data-driven": Lane("lanes/data_driven", "Data-driven segmentation (offline)"),
@@ -448,6 +453,41 @@ def log_event(rec: rr.RecordingStream, t: float, text: str, level: str = "INFO")
     rec.log(EVENTS, rr.TextLog(text, level=level))
 
 
+# ---- the time-line view (TBTG, issue 24) ------------------------------------------------------------------
+#: why a keyframe is one, in words, and its colour (the path's turns dark, the gripper's changes red)
+KEYFRAME_WORDS = {"start": "start", "end": "end", "path": "path turns", "rotation": "tool turns",
+                  "gripper": "gripper"}
+KEYFRAME_COLOURS = {"start": (40, 40, 40), "end": (40, 40, 40), "path": (30, 30, 30), "rotation": (90, 60, 160),
+                    "gripper": (200, 30, 30)}
+
+
+def keyframe_name(i: int, why: str) -> str:
+    """A keyframe as a person reads it: "K3 path turns" (numbered from 1)."""
+    return f"K{i + 1} {KEYFRAME_WORDS.get(why, why)}"
+
+
+def log_keyframes(rec: rr.RecordingStream, reply: Mapping[str, Any]) -> int:
+    """The `graph/keyframes` reply of a demonstration: its keyframes as points on the path (from its start on
+    the time line) and as the keyframes lane, one state from each keyframe to the next, the last ending at
+    `t_end`. Returns the number of keyframes."""
+    frames = list(reply["keyframes"])
+    if not frames:
+        return 0
+    names = [keyframe_name(i, k["why"]) for i, k in enumerate(frames)]
+    colours = [_rgb(KEYFRAME_COLOURS.get(k["why"], UNLABELLED)) for k in frames]
+    rec.set_time(TIMELINE, duration=float(reply["t_start"]))
+    rec.log(KEYFRAMES, rr.Points3D([k["p"] for k in frames], labels=[f"K{i + 1}" for i in range(len(frames))],
+                                   colors=colours, radii=rr.Radius.ui_points(6.0), show_labels=True))
+    path = LANES["keyframes"].path
+    rec.log(path, rr.StateConfiguration(values=names, labels=names, colors=colours), static=True)
+    times = [float(k["t"]) for k in frames]
+    end = max(float(reply["t_end"]), times[-1])
+    states = names[:-1] + ([names[-1]] if end > times[-1] else [])
+    ts = times[:len(states)] + [end]
+    rec.send_columns(path, indexes=[_time(ts)], columns=rr.StateChange.columns(state=[*states, ""]))
+    return len(frames)
+
+
 # ---- the stages at a glance ------------------------------------------------------------------------------
 @dataclass
 class Stages:
@@ -538,6 +578,9 @@ class ViewerBridge:
         self._question_lane = LaneState()
         self._stored: dict[str, dict[str, Any]] = {}  # stored skill id -> skill (for question spans)
         self._executed_styles: set[tuple[int, str]] = set()  # (index, label) the executed lane has shown
+        #: (demo_id, rev) of the last stored demonstration whose keyframes the lane should show (`keyframes_due`)
+        self._keyframes_of: tuple[str, int] | None = None
+        self._keyframes_shown: tuple[str, int] | None = None
         self.stages = Stages()
         self._stages_text = ""
         self._handlers: dict[str, Callable[[dict[str, Any]], None]] = {
@@ -761,9 +804,28 @@ class ViewerBridge:
             log_event(self.rec, self.now, f"{m['demo_id']}: {w}", "WARN")
         self._show_stages()
 
+    @property
+    def keyframes_due(self) -> tuple[str, int] | None:
+        """(demo_id, rev) of the stored demonstration whose time line to ask for (`graph/keyframes`), if it is
+        not the one shown: the last one the stored graph holds, whenever the graph changed."""
+        return None if self._keyframes_of == self._keyframes_shown else self._keyframes_of
+
+    def show_keyframes(self, reply: Mapping[str, Any] | None, due: tuple[str, int]) -> None:
+        """The `graph/keyframes` reply for `due` (None: the store could not give it; not asked again)."""
+        self._keyframes_shown = due
+        if reply is None:
+            return
+        n = log_keyframes(self.rec, reply)
+        if n:
+            self._has_data("keyframes")
+            log_event(self.rec, self._graph_time(), f"time line of {reply['demo_id']}: {n} keyframes beside "
+                                                    f"{len(reply['skills'])} skills")
+
     def _on_current(self, m: dict[str, Any]) -> None:
         skills = m["skills"]
         self._stored = {s["id"]: dict(s) for s in skills}
+        demos = [s["demo_id"] for s in skills if s["demo_id"] != "manual"]
+        self._keyframes_of = (demos[-1], int(m["rev"])) if demos else None
         if skills or self._lanes["settled"].points.get(""):
             self.show_segmentation("settled", skills, "")
             self.stages.settled = [numbered(s["index"], s["label"]) for s in skills]

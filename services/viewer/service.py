@@ -1,10 +1,12 @@
 """The viewer service: subscribes to the robot, graph, truth, teach and executor keys and logs them to Rerun.
 
-A thin shell around `core.ViewerBridge`: the base class's worker thread hands each validated message to
-the bridge, and the 50 ms tick lets it log the robot streams with `send_columns` once a second of them has
-gathered. The questions open when the viewer starts are listed once from the `graph/questions` queryable
-(later ones are published). At the stop, the saved .rrd is rewritten for a browser: compacted, with the
-final layout (the lanes that held data) as its only one (`outputs.finish_rrd`).
+A thin shell around `core.ViewerBridge`: the base class's worker thread hands each validated message to the
+bridge, and the 50 ms tick lets it log the robot streams with `send_columns` once a second of them has
+gathered; after a change of the stored graph it asks the store for the time line (`graph/keyframes`) of its
+last demonstration and logs it (`core.log_keyframes`). The questions open when the viewer starts are listed
+once from the `graph/questions` queryable (later ones are published). At the stop, the saved .rrd is rewritten
+for a browser: compacted, with the final layout (the lanes that held data) as its only one
+(`outputs.finish_rrd`).
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ from shared.session import SessionSettings, settings_from_args
 
 #: how long the viewer waits at start for the list of open questions (no store: no list, no wait)
 QUESTIONS_TIMEOUT_S = 2.0
+#: how long the worker waits for the store's time line of a demonstration (asked once per graph change)
+KEYFRAMES_TIMEOUT_S = 2.0
 #: the streams judged by their times (`shared.clock`: out-of-order and far-off samples rejected)
 TIME_CHECKED = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.TEACH_STATE, keys.EXECUTOR_STATUS)
 
@@ -120,8 +124,22 @@ class ViewerService(Service):
     def on_clock_restart(self) -> None:
         self.bridge.new_time_line()
 
+    def _load_keyframes(self, due: tuple[str, int]) -> None:
+        """The time line (TBTG) of the last stored demonstration, from the store's `graph/keyframes`."""
+        try:
+            reply = schema.KEYFRAMES_REPLY(call(self.session, keys.GRAPH_KEYFRAMES, {"demo_id": due[0]},
+                                                timeout=KEYFRAMES_TIMEOUT_S))
+        except (RemoteError, schema.SchemaError) as e:
+            self.counters["keyframes_unavailable"] += 1
+            self.log.info("no time line of demonstration %s (%s)", due[0], e)
+            reply = None
+        self.bridge.show_keyframes(reply, due)
+
     def on_tick(self) -> None:
         t0 = time.perf_counter()
+        due = self.bridge.keyframes_due
+        if due is not None:
+            self._load_keyframes(due)
         self.bridge.flush()
         self._busy_s += time.perf_counter() - t0
 
