@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from services.gui import study
 from shared import skills as sk
 
 #: longest websocket message the page may send
@@ -72,6 +73,7 @@ def page_config() -> dict[str, Any]:
         # the parameters of each skill (issue 21): the page's panel; the store checks what is set
         "parameters": {s: [{"name": p.name, "kind": p.kind, "unit": p.unit, "lo": p.lo, "hi": p.hi, "text": p.text,
                             "direction": p.direction} for p in sk.PARAMETERS[s].values()] for s in sk.SKILLS},
+        "study": study.page_config(),  # the study mode's instruments (thesis chapter 5)
     }
 
 
@@ -423,6 +425,19 @@ def _demo(v: Any, where: str) -> str:
     return v
 
 
+def _word(v: Any, where: str) -> str:
+    if not isinstance(v, str) or not len(v) <= 64:
+        raise CommandError(f"{where} must be a string of at most 64 characters")
+    return v
+
+
+def _values(v: Any, where: str) -> dict[str, Any]:
+    """A study form's values: item names to numbers (`study.check_submission` checks them per instrument)."""
+    if not isinstance(v, dict) or len(v) > 16 or not all(isinstance(k, str) and len(k) <= 64 for k in v):
+        raise CommandError(f"{where} must be a map of at most 16 item names to numbers")
+    return v
+
+
 def _choice(v: Any, where: str) -> str:
     if not isinstance(v, str) or not 0 < len(v) <= MAX_CHOICE_LEN:
         raise CommandError(f"{where} must be a string of 1..{MAX_CHOICE_LEN} characters")
@@ -433,7 +448,9 @@ _FIELD_CHECKS = {"index": _index, "from_index": _optional_index, "label": _label
                  "seed": _seed, "scenario": _scenario, "forceful_setdown": _share, "question": _key,
                  "choice": _choice, "name": _param_name, "value": _param_value, "demo_id": _demo,
                  # the time-line view's tolerances (metres, radians), the ranges graph/keyframes takes
-                 "position_tol": _tolerance(1e-4, 0.5, "m"), "rotation_tol": _tolerance(1e-3, math.pi, "rad")}
+                 "position_tol": _tolerance(1e-4, 0.5, "m"), "rotation_tol": _tolerance(1e-3, math.pi, "rad"),
+                 "participant": _word, "representation": _word, "task": _word, "instrument": _word,
+                 "values": _values}
 #: op -> (required fields, optional fields); every op may carry `req`
 COMMANDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "relabel": (("index", "label", "rev", "id"), ()),
@@ -456,6 +473,8 @@ COMMANDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "answer": (("question", "choice", "id"), ()),
     #: the time-line view (TBTG, issue 24) of a stored demonstration (default: the last one): graph/keyframes
     "keyframes": ((), ("demo_id", "position_tol", "rotation_tol")),
+    #: the study mode (/study, `study.py`): one instrument's results of a participant, appended to the results
+    "study": (("participant", "representation", "instrument", "values"), ("task",)),
     "exit": ((), ()),
 }
 #: commands that change the stored graph at a position of the page's view, which must be current

@@ -5,7 +5,8 @@ Subscriptions (`graph/current`, `graph/preliminary`, `graph/final`, `teach/state
 `graph/questions` whenever the store comes up (the page may start after they were asked). On each tick the
 worker handles the pages' commands (edits with an idempotency key, RELOAD = fetch + merge, PLAY = teach
 pedal or `executor/run`, STOP, CONTINUE = `executor/continue` (a User Interaction hand-over is done), EXIT,
-ANSWER = `graph/answer/<id>`, KEYFRAMES = `graph/keyframes`, the time-line view) and, when something changed, broadcasts
+ANSWER = `graph/answer/<id>`, KEYFRAMES = `graph/keyframes`, the time-line view, STUDY = a study
+instrument's results, appended to the results file, exported at /study.csv) and, when something changed, broadcasts
 the state; a change of the executor's state is broadcast at once, so the page draws every skill the robot
 does, however short. The simulated person's demonstration (`sim/teacher`, answered
 only when it is over) is asked from a thread of its own, so the worker never waits for it.
@@ -25,9 +26,10 @@ import queue
 import secrets
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
-from services.gui import core
+from services.gui import core, study
 from services.gui.web import Inbound, WebServer, WebSettings, parse_origins
 from shared import keys, schema
 from shared.service import RemoteError, Service, call
@@ -54,8 +56,11 @@ class GuiService(Service):
     name = "gui"
     tick_period = 0.05
 
-    def __init__(self, settings: SessionSettings | None = None, web: WebSettings | None = None) -> None:
+    def __init__(self, settings: SessionSettings | None = None, web: WebSettings | None = None,
+                 study_file: Path | None = None) -> None:
         super().__init__(settings)
+        #: the study mode's results (`study.py`), exported at /study.csv
+        self.study = study.StudyLog(study_file or study.default_path())
         self.web_settings = web or WebSettings()
         self.web_settings.check()
         self.state = core.GuiState()
@@ -84,6 +89,8 @@ class GuiService(Service):
         parser.add_argument("--token", default=None,
                             help="operator token the page must present (or INTAP_GUI_TOKEN); "
                                  "open the page as http://HOST:PORT/?token=TOKEN")
+        parser.add_argument("--study-file", type=Path, default=None,
+                            help="the study mode's results, JSON lines (default $INTAP_DATA/study.jsonl)")
         parser.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
                             help="another origin (scheme://host[:port]) whose pages may connect, repeatable")
 
@@ -91,11 +98,12 @@ class GuiService(Service):
     def from_args(cls, args: argparse.Namespace) -> GuiService:
         token = args.token if args.token is not None else os.environ.get("INTAP_GUI_TOKEN") or None
         web = WebSettings(args.host, args.port, token, parse_origins(args.allow_origin))
-        return cls(settings_from_args(args), web)
+        return cls(settings_from_args(args), web, args.study_file)
 
     # ---- lifecycle -----------------------------------------------------------------------------
     def setup(self) -> None:
-        self.web = WebServer(self.web_settings, self.inbox, core.page_config(), on_page=self._on_page)
+        self.web = WebServer(self.web_settings, self.inbox, core.page_config(), on_page=self._on_page,
+                             downloads={"/study.csv": ("intap-study.csv", self.study.csv)})
         self.web.start()  # first: a port in use ends the service before it declares anything
         self.watch_services(core.SERVICE_NAMES)
         self.subscribe(keys.GRAPH_CURRENT, self._on(self.state.on_current))
@@ -298,6 +306,17 @@ class GuiService(Service):
         except schema.SchemaError as e:
             self.counters["rejected.keyframes_reply"] += 1
             raise core.CommandError(f"The task store sent a time line this page cannot read ({e}).") from None
+
+    def _do_study(self, a: dict[str, Any]) -> dict[str, Any]:
+        """The study mode: one instrument's results, checked and appended (fsynced) before the page hears so."""
+        try:
+            submission = study.check_submission(a)
+        except study.StudyError as e:
+            raise core.CommandError(f"Not saved: {e}.") from None
+        stored = self.study.append(submission)
+        self.log.info("study: %s %s saved for participant %s", submission["instrument"],
+                      submission["values"], submission["participant"])
+        return {"instrument": submission["instrument"], "rows": len(study.rows(stored))}
 
     def _do_play(self, a: dict[str, Any], page: int) -> dict[str, Any]:
         """PLAY: the run is the operator's of `page`, whose token the executor watches (it holds when it goes)."""

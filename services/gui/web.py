@@ -1,14 +1,15 @@
 """The page's HTTP + websocket server: an asyncio `websockets` server in a thread of its own.
 
-It serves the static page files and `/config.json` (plain HTTP through `process_request`), and the
-websocket `/ws`: each text message from a page is checked by `core.parse_command`; a valid command (or the
-reason a message was refused) goes to the service's worker through a thread-safe queue, and the worker's
-answers come back through `loop.call_soon_threadsafe` (`broadcast`, `send`). The server knows nothing of
-Zenoh. Access: the Host header (loopback names only when bound to loopback), the Origin of websockets
-(the page's own, or one allowed by flag) and the operator token (`?token=`) are checked at the handshake.
-An admitted page's arrival and departure are told to `on_page(page, connected)` at once, on the server's
-thread (the service holds the page's operator liveliness token meanwhile: a closed page holds the robot);
-a page that stops answering pings (a tablet off the network) goes within SILENT_PAGE_S.
+It serves the static page files, `/config.json` and the downloads (the study's CSV, `/study.csv`) (plain HTTP
+through `process_request`), and the websocket `/ws`: each text message from a page is checked by
+`core.parse_command`; a valid command (or the reason a message was refused) goes to the service's worker
+through a thread-safe queue, and the worker's answers come back through `loop.call_soon_threadsafe`
+(`broadcast`, `send`). The server knows nothing of Zenoh. Access: the Host header (loopback names only when
+bound to loopback), the Origin of websockets (the page's own, or one allowed by flag) and the operator token
+(`?token=`) are checked at the handshake. An admitted page's arrival and departure are told to `on_page(page,
+connected)` at once, on the server's thread (the service holds the page's operator liveliness token meanwhile:
+a closed page holds the robot); a page that stops answering pings (a tablet off the network) goes within
+SILENT_PAGE_S.
 """
 
 from __future__ import annotations
@@ -43,6 +44,10 @@ PAGES: dict[str, tuple[str, str]] = {
     "/index.html": ("index.html", "text/html; charset=utf-8"),
     "/app.js": ("app.js", "text/javascript; charset=utf-8"),
     "/style.css": ("style.css", "text/css; charset=utf-8"),
+    "/common.js": ("common.js", "text/javascript; charset=utf-8"),
+    # the study mode (thesis chapter 5): the protocol's steps and forms
+    "/study": ("study.html", "text/html; charset=utf-8"),
+    "/study.js": ("study.js", "text/javascript; charset=utf-8"),
 }
 #: nothing is fetched from anywhere but this server; no framing by other pages
 SECURITY_HEADERS = (
@@ -106,10 +111,11 @@ def close_cause(ws: ServerConnection) -> str:
     return "the connection broke without a closing handshake (1006)"
 
 
-def _response(status: http.HTTPStatus, body: bytes, content_type: str) -> Response:
+def _response(status: http.HTTPStatus, body: bytes, content_type: str,
+              extra: tuple[tuple[str, str], ...] = ()) -> Response:
     headers = Headers([("Date", email.utils.formatdate(usegmt=True)), ("Connection", "close"),
                        ("Content-Length", str(len(body))), ("Content-Type", content_type),
-                       *SECURITY_HEADERS])
+                       *SECURITY_HEADERS, *extra])
     return Response(status.value, status.phrase, headers, body)
 
 
@@ -117,8 +123,12 @@ class WebServer:
     """The server thread; `start()` binds (raising OSError if it cannot), `stop()` closes everything."""
 
     def __init__(self, settings: WebSettings, inbox: queue.Queue[Inbound], config: dict[str, Any],
-                 on_page: Callable[[int, bool], None] | None = None) -> None:
+                 on_page: Callable[[int, bool], None] | None = None,
+                 downloads: dict[str, tuple[str, Callable[[], str]]] | None = None) -> None:
         settings.check()
+        #: URL path -> (file name, text made when asked): CSV exports, behind the operator token like the page's
+        #: websocket (they hold what people entered)
+        self.downloads = dict(downloads or {})
         self.settings = settings
         self.inbox = inbox
         self.on_page = on_page
@@ -211,6 +221,18 @@ class WebServer:
             ok = core.check_token(self.settings.token, token)
             status = http.HTTPStatus.NO_CONTENT if ok else http.HTTPStatus.UNAUTHORIZED
             return _response(status, b"", "text/plain")
+        if url.path in self.downloads:
+            if not core.check_token(self.settings.token, token):
+                return _response(http.HTTPStatus.UNAUTHORIZED, b"operator token needed\n", "text/plain")
+            name, make = self.downloads[url.path]
+            try:
+                body = make().encode("utf-8")
+            except OSError as e:
+                log.warning("cannot make %s: %s", url.path, e)
+                return _response(http.HTTPStatus.INTERNAL_SERVER_ERROR, f"cannot read the results: {e}\n".encode(),
+                                 "text/plain")
+            return _response(http.HTTPStatus.OK, body, "text/csv; charset=utf-8",
+                             (("Content-Disposition", f'attachment; filename="{name}"'),))
         if url.path == "/favicon.ico":
             return _response(http.HTTPStatus.NO_CONTENT, b"", "text/plain")
         if url.path != "/ws":

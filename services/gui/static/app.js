@@ -3,7 +3,6 @@
 // learning) appear under the skill they concern, their answers as buttons. Nothing is fetched from elsewhere.
 "use strict";
 
-const $ = (id) => document.getElementById(id);
 const MODE_NAMES = { menu: "MENU", teach: "TEACHING", execute: "RUNNING", edit: "EDITING" };
 // the badge in execute mode says what the robot is doing now, not only that the page is in that mode
 const RUN_NAMES = {
@@ -42,22 +41,6 @@ let pressedAction = null; // the action the main button showed when the finger c
 let startingFrom = null;
 
 // ---- small helpers ------------------------------------------------------------------------------------
-function el(tag, props = {}, children = []) {
-  const e = document.createElement(tag);
-  for (const [k, v] of Object.entries(props)) {
-    if (k === "text") e.textContent = v;
-    else if (k === "onclick") e.addEventListener("click", v);
-    else if (k === "className") e.className = v;
-    else e.setAttribute(k, v);
-  }
-  for (const c of children) e.append(c);
-  return e;
-}
-function makeId() {
-  const b = new Uint8Array(16);
-  crypto.getRandomValues(b);
-  return Array.from(b, (x) => x.toString(16).padStart(2, "0")).join("");
-}
 function skillName(label) { return cfg.names[label] || label; }
 function nodeName(i) { return st && st.nodes[i] ? st.nodes[i].name : "?"; }
 function runActive() {
@@ -65,7 +48,6 @@ function runActive() {
 }
 function busy() { return st && (st.recording || st.teaching || runActive()); }
 function sentence(t) { return t ? t[0].toUpperCase() + t.slice(1) : t; }
-function plural(n, word) { return `${n} ${word}${n === 1 ? "" : "s"}`; }
 
 function toast(message, opts = {}) {
   const t = el("div", { className: "toast" + (opts.error ? " error" : ""), role: opts.error ? "alert" : "status" },
