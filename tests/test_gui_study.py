@@ -19,6 +19,7 @@ from services.graph_store.service import GraphStoreService, StoreSettings
 from services.gui import study
 from services.gui.service import GuiService
 from services.gui.web import WebSettings
+from shared import cli
 from tests.conftest import serving
 from tests.test_gui_page import CHROMIUM, browser, off_screen, too_wide, wait_state  # noqa: F401
 from tests.test_keyframes_service import l_shaped_with_a_grasp
@@ -106,6 +107,10 @@ def test_the_study_forms_fill_submit_and_export_as_csv(study_cell, browser, tmp_
     assert 0.3 <= float(got[("spot", "time_s")]) < 30 and 0.6 <= float(got[("teach", "time_s")]) < 60
     assert got[("teach", "skills")] == "2" and {r["task"] for r in rows if r["instrument"] == "teach"} == {"stamping"}
     assert text == study.StudyLog(results).csv()  # what the service keeps, nothing only in the page
+    # and from the command line, with no service running
+    out = tmp_path / f"export-{w}.csv"
+    assert cli.main(["study", "export", "--out", str(out), "--study-file", str(results)]) == 0
+    assert out.read_text() == text
     assert gui.counters["commands.study"] == 4 and not errors, errors
     page.close()
 
@@ -133,3 +138,15 @@ def test_a_bad_submission_is_refused_in_words_counted_and_stores_nothing(study_c
         assert r.read().decode() == ",".join(study.CSV_COLUMNS) + "\n"
         assert r.headers["Content-Disposition"] == 'attachment; filename="intap-study.csv"'
     page.close()
+
+
+def test_a_results_line_cut_off_by_a_crash_is_skipped_and_counted_the_others_kept(tmp_path):
+    log = study.StudyLog(tmp_path / "study.jsonl")
+    good = study.check_submission({"participant": "P01", "representation": "sbtg", "instrument": "iso9241_110",
+                                   "values": dict.fromkeys((i.name for i in study.ISO_9241_110.items), 4)})
+    log.append(good)
+    with open(log.path, "a") as f:
+        f.write('{"participant":"P02","representation":"sbtg","instr')  # the write a crash cut off
+    log.append({**good, "participant": "P03"})
+    rows = list(csv.DictReader(io.StringIO(log.csv())))
+    assert [r["participant"] for r in rows] == ["P01"] * 7 + ["P03"] * 7 and log.unreadable == 1

@@ -210,11 +210,19 @@ class StudyLog:
         stored = {**submission, "at": time.time()}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         line = json.dumps(stored, separators=(",", ":")) + "\n"
-        with open(self.path, "a", encoding="utf-8") as f:
-            f.write(line)
+        with open(self.path, "ab") as f:
+            # a line a crash cut off stays a line of its own (skipped by `read`), not the start of this one
+            if f.tell() and not self._ends_with_newline():
+                line = "\n" + line
+            f.write(line.encode("utf-8"))
             f.flush()
             os.fsync(f.fileno())
         return stored
+
+    def _ends_with_newline(self) -> bool:
+        with open(self.path, "rb") as f:
+            f.seek(-1, os.SEEK_END)
+            return f.read(1) == b"\n"
 
     def read(self) -> list[dict[str, Any]]:
         """Every submission stored, in order; a line that is not a whole submission is skipped and counted."""
