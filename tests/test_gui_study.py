@@ -29,7 +29,7 @@ pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser
 SHOTS = os.environ.get("INTAP_GUI_SCREENSHOTS")
 TOKEN = "study-token-123"
 TLX = {"mental": 35, "physical": 10, "temporal": 60, "performance": 25, "effort": 50, "frustration": 85}
-ISO = {"suitability_for_the_task": 6, "self_descriptiveness": 5, "conformity_with_user_expectations": 7,
+ISO = {"suitability_for_the_users_tasks": 6, "self_descriptiveness": 5, "conformity_with_user_expectations": 7,
        "learnability": 4, "controllability": 6, "use_error_robustness": 3, "user_engagement": 5}
 
 

@@ -76,7 +76,7 @@ NASA_TLX = Instrument("nasa_tlx", "NASA-TLX", (
 ), 0, 100, 5, "score", ("very low", "very high"))
 
 ISO_9241_110 = Instrument("iso9241_110", "ISO 9241-110 (dialogue principles, 2020)", (
-    Item("suitability_for_the_task", "Suitability for the user's tasks",
+    Item("suitability_for_the_users_tasks", "Suitability for the user's tasks",
          "The task graph supports me in teaching and checking the task, without steps that get in the way."),
     Item("self_descriptiveness", "Self-descriptiveness",
          "I can tell at any time what the task graph shows and what I can do with it."),
