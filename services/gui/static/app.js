@@ -610,7 +610,7 @@ function renderTimeline() {
   showTolerances();
   const d = timeline.open && timeline.data && timeline.data.demo_id === demo ? timeline.data : null;
   const skills = d ? d.skills.length : st.nodes.filter((n) => n.stored && n.demo_id === demo).length;
-  $("tl-counts").replaceChildren(el("span", { className: "tl-title", text: "The same demonstration" }),
+  $("tl-counts").replaceChildren(el("span", { className: "tl-title", text: `The same demonstration, two ways: ${demo}` }),
     el("span", { className: "count", id: "tl-skill-count", "data-n": String(skills), text: `Skill graph: ${plural(skills, "skill")}` }),
     el("span", { className: "count", id: "tl-keyframe-count", "data-n": d ? String(d.keyframes.length) : "",
       text: `Time line: ${d ? plural(d.keyframes.length, "keyframe") : timeline.open ? "…" : "keyframes"}` }));
