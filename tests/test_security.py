@@ -66,6 +66,7 @@ QUERIES: dict[str, tuple[str, frozenset[str]]] = {
     "tool/calibrate": ("tool-estimator", OPERATORS), "tool/name": ("tool-estimator", OPERATORS),
     keys.GRAPH_CURRENT: ("graph-store", EVERYONE), keys.GRAPH_QUESTIONS: ("graph-store", EVERYONE),
     keys.skill(0): ("graph-store", EVERYONE), "tool/current": ("tool-estimator", EVERYONE),
+    keys.GRAPH_KEYFRAMES: ("graph-store", EVERYONE),  # the time-line view of a stored demonstration
     **{keys.service_health(n): (n, EVERYONE) for n in SERVICES},
     keys.service_health("robot"): ("ros-bridge", EVERYONE),  # the robot the bridge stands for (`--robot robot`)
     # the raw samples of a demonstration in progress, for a service that joined it late (as readable as the streams)
