@@ -6,6 +6,8 @@ COPY requirements.lock pyproject.toml README.md ./
 RUN pip install --no-cache-dir -r requirements.lock
 COPY shared ./shared
 COPY services ./services
+COPY lab ./lab
+COPY cli ./cli
 COPY deploy ./deploy
 RUN pip install --no-cache-dir --no-deps .
 ENTRYPOINT ["intap"]

@@ -141,6 +141,16 @@ def check_label(label: object) -> str:
     return label
 
 
+# ---- questions: when the segmenter's scores leave a contact skill's label open (issue 8) ------------------
+#: ask about a contact skill when its top two scores are closer than this (the segmenter's `is_ambiguous`, the
+#: graph store's label questions). Chosen with the segmenter's `margin_table` on the 270 held-out contact skills
+#: its `TEMPERATURE` was fitted on, 19 % of them mislabelled (51): below 0.3 are 5 % of
+#: them (14, 0.35 per demonstration), 71 % of those mislabelled; widening to 0.5 adds 14 questions of which 36 %
+#: fix a label, to 0.7 another 63 at 25 %, no better than asking at random. Few questions, most of them useful;
+#: the confident errors left are mostly a Press found within a Slide or Peg-in-hole (merge questions).
+ASK_MARGIN = 0.3
+
+
 # ---- parameters: what shapes a skill's execution, set by hand (issue 21) ----------------------------------
 #: the largest push a parameter may ask for (N); the executor's contact-force limit (48 N) applies on top
 MAX_PARAM_FORCE_N = 40.0

@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 
+from cli.main import main
 from services.graph_store import questions as qs
 from services.graph_store import samples as smp
 from services.graph_store.answers import load_examples
@@ -18,7 +19,6 @@ from services.segmenter.model import load_model
 from services.segmenter.service import DEFAULT_MODEL
 from services.segmenter.training import train_model
 from services.sensor_sim.simulate import simulate
-from shared.cli import main
 from shared.recording import Recording
 from shared.recording_files import write_recording
 from shared.skills import PEG_IN_HOLE, USER

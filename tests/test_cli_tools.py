@@ -10,10 +10,10 @@ import signal
 import subprocess
 import threading
 
+from cli.main import main as intap
+from cli.system import SERVICE_CMD
 from services.graph_store.service import GraphStoreService, StoreSettings
 from shared import keys, schema
-from shared.cli import main as intap
-from shared.cli_main import SERVICE_CMD
 from tests.conftest import serving
 
 

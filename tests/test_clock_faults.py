@@ -24,12 +24,12 @@ from typing import Any
 
 import pytest
 
+from cli.main import main as intap
+from cli.system import SERVICE_CMD
 from services.graph_store.service import GraphStoreService, StoreSettings
 from services.segmenter.service import DEFAULT_MODEL, SegmenterService
 from services.sensor_sim.service import SimService
 from shared import keys, schema
-from shared.cli import main as intap
-from shared.cli_main import SERVICE_CMD
 from shared.losses import loss_counts
 from shared.service import alive_services, call
 from shared.session import SessionSettings, open_session, router_settings

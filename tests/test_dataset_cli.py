@@ -15,13 +15,13 @@ import numpy as np
 import pytest
 import zenoh
 
+from cli.main import main
+from cli.system import SERVICE_CMD
+from lab.dataset import DEFAULT_DEMOS, KNOB_HELP, RANDOM_SHARE, scenario_mix
 from services.sensor_sim.simulate import SCENARIOS
 from services.sensor_sim.teacher import TeacherKnobs
 from shared import keys, schema
-from shared.cli import main
-from shared.cli_main import SERVICE_CMD
 from shared.recording import Recording
-from shared.recording_cli import DEFAULT_DEMOS, KNOB_HELP, RANDOM_SHARE, scenario_mix
 from shared.recording_files import read_labels_csv, read_mcap, read_recording, write_mcap
 from shared.session import SessionSettings, open_session
 
@@ -269,7 +269,7 @@ def test_a_stopped_or_killed_recorder_leaves_a_readable_file(tmp_path: Path, hub
 
 
 def test_tool_and_noise_knobs_reach_the_simulation(tmp_path):
-    from shared.recording_cli import plan_dataset, simulate_demo
+    from lab.dataset import plan_dataset, simulate_demo
 
     (job,) = plan_dataset(tmp_path, 1, 5, ["stamping"], tool="gripper+tool-changer", noise=0.0)
     summary = simulate_demo(job)

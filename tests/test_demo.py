@@ -13,7 +13,7 @@ from shared.recording_files import read_recording
 from tests.conftest import free_port
 
 pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")
-INTAP = [sys.executable, "-c", "import sys; from shared.cli import main; sys.exit(main())"]
+INTAP = [sys.executable, "-c", "import sys; from cli.main import main; sys.exit(main())"]
 
 
 # six processes on two cores: under heavy load the executor's 100 ms robot watchdog can stop the run ("the robot

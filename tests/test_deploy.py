@@ -12,8 +12,8 @@ import shlex
 import yaml
 import zenoh
 
-from shared.cli import build_parser, parse
-from shared.cli_main import service_parser
+from cli.main import build_parser, parse
+from cli.system import service_parser
 from shared.session import SessionSettings, build_config
 from tests.conftest import REPO
 

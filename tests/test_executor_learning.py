@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
 
+from lab.offline import TaughtSkill, execute_plans, learn_skills, learned_plans
 from services.executor.execution import Execution, Observation
 from services.executor.learning import Demo, Mixture, fit_bic, gmr, learn_skill, pushed_as_shown
-from services.executor.offline import TaughtSkill, execute_plans, learn_skills, learned_plans
 from services.executor.plan import RATE_HZ, SkillPlan, lead_targets, plan_graph, plan_skill, transition
 from services.executor.safety import Limits, SafetyError, check_speeds, check_step, check_workspace
 from services.graph_store.samples import slice_samples

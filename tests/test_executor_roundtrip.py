@@ -1,13 +1,13 @@
 """The executor's round trip on the real cell with the packaged segmentation model, one seed each: a taught
 stamping and a taught assembly graph are replayed, learned and executed; the execution, segmented again, has the
 graph's skill sequence, does the task, and presses and slides with the demonstrated force (the 10-seed
-figures: `python -m services.executor.roundtrip`)."""
+figures: `python -m lab.roundtrip`)."""
 
 from __future__ import annotations
 
 import pytest
 
-from services.executor.roundtrip import roundtrip
+from lab.roundtrip import roundtrip
 from services.segmenter.service import DEFAULT_MODEL
 
 pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")

@@ -18,11 +18,11 @@ from typing import Any
 import numpy as np
 import pytest
 
+from cli.system import SERVICE_CMD
 from services.executor.service import ExecutorService
 from services.graph_store.service import GraphStoreService, StoreSettings
 from services.sensor_sim.service import SimService
 from shared import keys, schema
-from shared.cli_main import SERVICE_CMD
 from shared.service import RemoteError, Service, call, hold_operator_token, subscribe_valid
 from shared.session import SessionSettings, open_session, router_settings
 from tests.conftest import serving

@@ -9,9 +9,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from lab.offline import CONTROL_STEPS
 from services.executor.execution import MAX_PLAN_STEP_S, MAX_TARGET_STEP_M, Execution, Observation, RobotState
 from services.executor.learning import contact_force
-from services.executor.offline import CONTROL_STEPS
 from services.executor.plan import plan_graph, plan_reference
 from services.executor.safety import Limits, RobotPresence
 from services.sensor_sim.runner import CellRunner

@@ -27,9 +27,9 @@ from typing import Any
 
 import pytest
 
+from cli.system import SERVICE_CMD
 from services.segmenter.service import DEFAULT_MODEL
 from shared import keys
-from shared.cli_main import SERVICE_CMD
 from shared.service import RemoteError, alive_services, call, hold_operator_token, subscribe_valid
 from shared.session import SessionSettings, open_session
 from tests.conftest import free_port, stop_processes

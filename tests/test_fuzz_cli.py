@@ -1,4 +1,4 @@
-"""Fuzzing the `intap` command line parser (`shared.cli.parse`, and each service's own flag parser).
+"""Fuzzing the `intap` command line parser (`cli.main.parse`, and each service's own flag parser).
 
 Random argument lists, made of real command names, the options of the chosen command, their choices and
 random values, either parse into a namespace or fail with `CliError` (exit code 2, one line naming the
@@ -17,8 +17,9 @@ from functools import cache
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from shared.cli import CliError, build_parser, parse
-from shared.cli_main import SERVICES, service_available, service_parser
+from cli.main import build_parser, parse
+from cli.system import SERVICES, service_parser
+from shared.cli import CliError
 
 EXAMPLES = int(os.environ.get("INTAP_FUZZ_EXAMPLES", "200"))
 #: the default (CI) run is the same every time; a long run with INTAP_FUZZ_EXAMPLES explores at random
@@ -102,7 +103,7 @@ def test_random_argv(tokens: list[str]) -> None:
 
 @cache
 def service_parsers() -> list[tuple[str, argparse.ArgumentParser]]:
-    return [(name, service_parser(name)[1]) for name in SERVICES if service_available(name)]
+    return [(name, service_parser(name)[1]) for name in SERVICES]
 
 
 @FUZZ

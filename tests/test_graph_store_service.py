@@ -15,9 +15,9 @@ from typing import Any
 
 import pytest
 
+from cli.main import main as intap
 from services.graph_store.service import GraphStoreService, StoreSettings, default_db
 from shared import keys, schema
-from shared.cli import main as intap
 from shared.service import RemoteError, call
 from tests.conftest import serving
 
@@ -280,7 +280,7 @@ def test_restart_serves_the_same_graph(zsettings, tmp_path, client):
 
 def _start_store(db, router: str, ns: str, log) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-c", "import sys; from shared.cli import main; sys.exit(main())", "graph-store",
+        [sys.executable, "-c", "import sys; from cli.main import main; sys.exit(main())", "graph-store",
          "--db", str(db), "--connect", router, "--namespace", ns], stdout=log, stderr=log)
 
 

@@ -10,13 +10,13 @@ from typing import Any
 
 import pytest
 
+from cli.main import main as intap
 from services.graph_store import ask
 from services.graph_store.answers import load_examples
 from services.graph_store.service import GraphStoreService, StoreSettings
 from services.segmenter.service import DEFAULT_MODEL, SegmenterService
 from services.sensor_sim.service import SimService
 from shared import keys, schema
-from shared.cli import main as intap
 from shared.service import RemoteError, call, subscribe_valid
 from shared.session import open_session
 from tests.conftest import serving

@@ -52,7 +52,10 @@ from typing import Any
 
 import pytest
 
-from shared import cli, cli_main, keys, schema
+from cli import main as cli
+from cli import system as cli_main
+from shared import keys, schema
+from shared.cli import CliError
 from shared.service import alive_services
 from shared.session import SessionSettings, open_session
 from tests.conftest import REPO, free_port
@@ -72,7 +75,7 @@ PARSED_ONLY: dict[tuple[str, ...], str] = {
 MAX_DEMOS_RUN = 10
 #: modules run as `.venv/bin/python -m MODULE ...`: the arguments appended for a dry run, and why
 DRY_RUN: dict[str, tuple[list[str], str]] = {
-    "services.executor.roundtrip": (["--seeds", "0"], "20 simulated demonstrations (10 seeds of two scenarios), "
+    "lab.roundtrip": (["--seeds", "0"], "20 simulated demonstrations (10 seeds of two scenarios), "
                                                       "each segmented, learnt and executed: many minutes"),
 }
 #: command words -> a text their output must contain (beyond exit code 0), or a check of it
@@ -211,7 +214,7 @@ def load_commands() -> tuple[list[Command], list[str]]:
             continue
         try:
             c.words, c.args, c.networked = parse_intap(parser, c.argv[1:])
-        except cli.CliError as e:
+        except CliError as e:
             problems.append(f"{c.where()}: does not parse: {e}")
             continue
         if c.words[:1] == ("up",):
@@ -512,7 +515,7 @@ class Runner:
                  "--web-port", str(web), "--grpc-port", str(grpc)]
         # the namespace and the ports only through the flags: the services must take them from `up`
         job = Started(c.with_flags(extra), self.root, self.env, self.logs / "up.log")
-        expected = {n for n in cli_main.SERVICES if cli_main.service_available(n) and n not in cli_main.UP_ON_REQUEST}
+        expected = {n for n in cli_main.SERVICES if n not in cli_main.UP_ON_REQUEST}
         cell = SessionSettings(mode="client", connect=[self.endpoint], namespace=self.namespace)
         default = SessionSettings(mode="client", connect=[self.endpoint], namespace="intap/cell0")
         holder: dict[str, Any] = {}

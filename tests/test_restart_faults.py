@@ -24,12 +24,12 @@ from typing import Any
 
 import pytest
 
+from cli.main import main as intap
+from cli.system import SERVICE_CMD
 from services.segmenter.model import load_model
 from services.segmenter.service import DEFAULT_MODEL
 from services.sensor_sim.service import SimService
 from shared import keys
-from shared.cli import main as intap
-from shared.cli_main import SERVICE_CMD
 from shared.service import RemoteError, alive_services, call, subscribe_valid
 from shared.session import SessionSettings, open_session, router_settings
 from tests.conftest import free_port, serving, stop_processes

@@ -23,12 +23,12 @@ import pytest
 import zenoh
 from rosbags.typesys import Stores, get_typestore
 
+from cli.system import SERVICE_CMD
 from services.ros_bridge import core, rmw
 from services.ros_bridge.service import RosBridgeService
 from services.segmenter.service import DEFAULT_MODEL
 from services.sensor_sim.simulate import demo_messages
 from shared import keys, schema
-from shared.cli_main import SERVICE_CMD
 from shared.service import RemoteError, alive_services, call
 from shared.session import SessionSettings, open_session
 from tests.conftest import serving, stop_processes

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
+from cli.main import main as intap
 from shared import keys, ros_mapping
-from shared.cli import main as intap
 from shared.recording_files import RecordingError, read_recording, write_mcap
 from shared.rosbag import SKILLS_TOPIC, RosbagError, read_rosbag
 from tests.test_recording_files import assert_same, make_recording

@@ -28,9 +28,9 @@ from typing import Any
 import pytest
 import zenoh
 
+from cli.system import SERVICE_CMD
 from services.segmenter.service import DEFAULT_MODEL
 from shared import keys, schema
-from shared.cli_main import SERVICE_CMD
 from shared.service import RemoteError, call
 from shared.session import SessionSettings, _listening, open_session
 from tests.conftest import REPO, free_port, stop_processes

@@ -9,10 +9,10 @@ from dataclasses import replace
 
 import pytest
 
+from cli.main import main
 from services.segmenter.explain import OUT_OF_RANGE_Z, explain
 from services.segmenter.model import load_model
 from services.segmenter.service import DEFAULT_MODEL
-from shared.cli import main
 from shared.recording_files import write_mcap
 
 pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")

@@ -17,10 +17,11 @@ import zenoh
 from services.segmenter.core import segment_signals
 from services.segmenter.model import SegmentationModel, load_model
 from services.segmenter.online import OnlineSegmenter
-from services.segmenter.resample import check_recording, prepare
+from services.segmenter.resample import prepare
 from services.segmenter.service import DEFAULT_MODEL, SegmenterService, SegmenterSettings
 from services.sensor_sim.simulate import simulate
 from shared import keys, schema
+from shared.grid import check_recording
 from shared.recording import Recording
 from shared.service import Service, call
 from shared.session import open_session

@@ -12,6 +12,7 @@ from services.segmenter.model import SvmArrays, load_model
 from services.segmenter.online import GUESS_EVERY, GUESS_SPAN, OnlineSegmenter, _OvrScores
 from services.segmenter.service import DEFAULT_MODEL
 from services.sensor_sim.simulate import simulate
+from shared import grid as shared_grid
 from shared import keys
 from shared.skills import CONTACT, is_contact
 
@@ -33,10 +34,10 @@ def test_interpolation_is_numpys_for_all_columns_at_once() -> None:
     xp = np.cumsum(rng.uniform(0.001, 0.01, 200))
     fp = rng.normal(size=(200, 6)) * 10
     t = np.concatenate([rng.uniform(xp[0] - 0.05, xp[-1] + 0.05, 500), xp[::7], [xp[0], xp[-1]]])
-    got, _ = resample._interp_rows(t, xp, fp)
+    got, _ = shared_grid._interp_rows(t, xp, fp)
     ref = np.stack([np.interp(t, xp, fp[:, i]) for i in range(6)], axis=1)
     np.testing.assert_array_equal(got, ref)
-    one, _ = resample._interp_rows(t[:5], xp[:1], fp[:1])
+    one, _ = shared_grid._interp_rows(t[:5], xp[:1], fp[:1])
     np.testing.assert_array_equal(one, np.repeat(fp[:1], 5, axis=0))
 
 

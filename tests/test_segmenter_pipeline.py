@@ -12,6 +12,7 @@ from services.segmenter.metrics import boundaries, boundary_counts_strict
 from services.segmenter.model import load_model, save_model
 from services.segmenter.online import OnlineSegmenter
 from services.segmenter.training import train_model
+from shared import physics
 from shared.recording import Recording
 from shared.skills import (
     CLOSE_GRIPPER,
@@ -121,13 +122,13 @@ def synthetic(plan: list[tuple[str, float]], seed: int, bias: bool = True) -> Re
     t = np.concatenate(t_all)
     pose_q = np.concatenate(q_all)
     pose = np.concatenate([np.concatenate(p_all), pose_q], 1)
-    rot = resample.rotation_matrices(pose_q)
+    rot = physics.rotation_matrices(pose_q)
     f_s = np.einsum("nji,nj->ni", rot, np.concatenate(f_all))
     tau_s = np.einsum("nji,nj->ni", rot, np.concatenate(tau_all))
     tool_k = np.searchsorted([x[0] for x in tools], t, side="right") - 1
     masses = np.array([tools[k][1]["mass"] for k in tool_k])
     com = np.tile(TOOL["com"], (len(t), 1))
-    ft = np.concatenate([f_s, tau_s], 1) + resample.tool_weight_wrench(pose_q, masses, com)
+    ft = np.concatenate([f_s, tau_s], 1) + physics.tool_weight_wrench(pose_q, masses, com)
     if bias:
         ft += rng.normal(0, [0.8, 0.8, 0.8, 0.05, 0.05, 0.05])
     ft += rng.normal(0, [0.05] * 3 + [0.005] * 3, ft.shape)
@@ -283,7 +284,7 @@ def data_dir(demos, tmp_path_factory):
 def test_cli_train_segment_eval(data_dir, tmp_path, capsys) -> None:
     import json
 
-    from shared.cli import main
+    from cli.main import main
     model_path = tmp_path / "model.npz"
     assert main(["train", "--data", str(data_dir), "--out", str(model_path), "--jobs", "1"]) == 0
     assert "trained on 4 demonstrations" in capsys.readouterr().out
@@ -306,7 +307,7 @@ def test_cli_train_segment_eval(data_dir, tmp_path, capsys) -> None:
 
 
 def test_cli_refuses_bad_model_and_input(data_dir, tmp_path, capsys) -> None:
-    from shared.cli import main
+    from cli.main import main
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"PK\x03\x04 not really")
     assert main(["segment", str(data_dir / "demo0.mcap"), "--model", str(bad)]) == 2
@@ -323,8 +324,8 @@ def test_a_folder_is_read_in_parallel_in_name_order_and_a_bad_file_is_named(data
     reads them; a damaged file stops the command with one line that names it."""
     import shutil
 
+    from cli.main import main
     from services.segmenter.cli import _read_dir
-    from shared.cli import main
     folder = tmp_path / "many"
     folder.mkdir()
     sources = sorted(data_dir.glob("*.mcap"))

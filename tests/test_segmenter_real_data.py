@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cli.main import main
 from services.segmenter.service import DEFAULT_MODEL
-from shared.cli import main
 from shared.recording_files import read_labels_csv
 from shared.skills import CONTACT_SKILLS
 

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from services.executor.offline import TaughtSkill, replay
+from lab.offline import TaughtSkill, replay
 from services.executor.safety import Limits
 from services.graph_store.samples import slice_samples
 from services.sensor_sim.cell import SPEED_CLAMPS, CommandRefused
@@ -222,7 +222,7 @@ def test_a_refused_command_changes_nothing_and_the_robot_keeps_its_last_accepted
 
 def test_the_executors_replay_right_after_a_demonstration_is_refused_and_slowed_nowhere():
     """The simulated person demonstrates, the robot is handed over at once and the executor replays every
-    skill (its real planning and command loop, `executor.offline`): every command is within the limits."""
+    skill (its real planning and command loop, `lab.offline`): every command is within the limits."""
     runner = CellRunner(seed=0)
     runner.start_demo("stamping", seed=3)
     with pytest.raises(CommandRefused, match="teacher is guiding"):

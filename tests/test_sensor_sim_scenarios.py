@@ -142,7 +142,7 @@ def test_contact_skills_are_above_and_moves_below_the_contact_threshold(demos: l
 def test_the_glue_stick_slides_over_the_area_on_every_surface() -> None:
     """The person's hand runs ahead of the tool by what the friction takes (up to the stickiest surface, 0.9):
     with a fixed 1 cm lead the glue stick stuck on most surfaces and slid 0.4-1.9 cm of its 6-10 cm stroke."""
-    from services.executor.success import TaskJudge
+    from lab.success import TaskJudge
     from services.sensor_sim.runner import STEPS_PER_TICK, CellRunner
 
     frictions, slid = [], []

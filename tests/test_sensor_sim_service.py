@@ -17,7 +17,7 @@ from shared.service import RemoteError, alive_services, call
 from shared.session import open_session
 from tests.conftest import serving
 
-SERVICE_CMD = [sys.executable, "-c", "import sys; from shared.cli import main; sys.exit(main())"]
+SERVICE_CMD = [sys.executable, "-c", "import sys; from cli.main import main; sys.exit(main())"]
 
 
 @pytest.fixture

@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from services.segmenter.resample import rotation_matrices
-from services.segmenter.tool_estimation import (
+from services.sensor_sim.cell import tool_wrench
+from services.tool_estimator.estimation import (
     GRAVITY_BASE,
     TARED,
     LoadEstimate,
@@ -19,7 +19,7 @@ from services.segmenter.tool_estimation import (
     estimate_tool_spans,
     fit_static,
 )
-from services.segmenter.tool_registry import (
+from services.tool_estimator.registry import (
     UNKNOWN,
     RegisteredTool,
     add_tool,
@@ -29,8 +29,8 @@ from services.segmenter.tool_registry import (
     save_registry,
     tool_message,
 )
-from services.sensor_sim.cell import tool_wrench
 from shared import keys
+from shared.physics import rotation_matrices
 from shared.schema import validate
 
 MASS, COM = 1.07, np.array([0.0072, -0.003, 0.0445])

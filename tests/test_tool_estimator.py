@@ -16,11 +16,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from services.segmenter.tool_registry import UNKNOWN, load_registry, save_registry, simulator_tools
+from lab.tool_offline import replay, simulate_calibration
 from services.sensor_sim.service import SimService
 from services.sensor_sim.simulate import simulate
 from services.tool_estimator.core import EstimatorConfig, LiveToolEstimator
-from services.tool_estimator.offline import replay, simulate_calibration
+from services.tool_estimator.registry import UNKNOWN, load_registry, save_registry, simulator_tools
 from services.tool_estimator.service import ToolEstimatorService
 from shared import keys, schema
 from shared.recording import Recording

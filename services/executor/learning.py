@@ -27,8 +27,8 @@ import numpy as np
 from sklearn.mixture import GaussianMixture
 from threadpoolctl import threadpool_limits
 
-from services.segmenter.resample import rotation_matrices, tool_weight_wrench
 from shared import skills as sk
+from shared.physics import min_jerk, rotation_matrices, tool_weight_wrench
 from shared.recording import Recording
 
 log = logging.getLogger(__name__)
@@ -225,12 +225,6 @@ class TimeModel:
         """GMR: E[y | s] (m, d)."""
         mean, _ = gmr(self.mixture, (np.asarray(s, float) - self.centre[0]) / self.scale[0])
         return mean * self.scale[1:] + self.centre[1:]
-
-
-def min_jerk(s: np.ndarray) -> np.ndarray:
-    """The minimum-jerk blend 0..1 of s (clipped to [0, 1])."""
-    s = np.clip(s, 0.0, 1.0)
-    return s ** 3 * (10 - 15 * s + 6 * s * s)
 
 
 def end_weights(s: np.ndarray, fade: float) -> tuple[np.ndarray, np.ndarray]:

@@ -3,7 +3,7 @@
 Pure rules (no SQL, no network), thesis section 6.3 and issue 8:
 
 - `label`: a contact skill whose segmenter scores (the `scores` map of its `graph/final` Skill) put the top
-  two labels less than `ASK_MARGIN` (the segmenter's, `services.segmenter.active`) apart: "is it Slide or
+  two labels less than `ASK_MARGIN` (`shared.skills`, the segmenter's too) apart: "is it Slide or
   Contour?"; the options are the two (three when the third is as close to the top) labels, with their scores.
 - `merge`: a short Press (shorter than `SHORT_PRESS_S`) right before a Place, or right before or after
   another contact skill: the over-segmentation of thesis section 3.2. Options "merge" (absorb it into the
@@ -24,8 +24,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from services.graph_store.graph import Graph, new_id
-from services.segmenter.active import ASK_MARGIN  # label questions when the top two scores are closer
-from shared.skills import CONTACT_SKILLS, DISPLAY_NAMES, PLACE, PRESS, SKILLS
+from shared.skills import ASK_MARGIN, CONTACT_SKILLS, DISPLAY_NAMES, PLACE, PRESS, SKILLS
 
 __all__ = ["ASK_MARGIN", "MAX_PER_DEMO", "SHORT_PRESS_S", "Question", "ask", "stands"]
 #: a Press shorter than this next to a contact skill or before a Place is asked about. Measured with the

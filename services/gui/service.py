@@ -43,13 +43,6 @@ TEACHER_TIMEOUT_S = 900.0
 CLOSED_CODES = ("unknown_question", "already_answered", "withdrawn")
 
 
-def scenario_list() -> list[dict[str, str]]:
-    """The simulated person's scenarios (only asked when the `sim` service is alive, i.e. in simulation)."""
-    from services.sensor_sim.scenarios import SCENARIOS
-
-    return [{"name": s.name, "description": s.description} for s in SCENARIOS.values()]
-
-
 class GuiService(Service):
     name = "gui"
     tick_period = 0.05
@@ -66,6 +59,7 @@ class GuiService(Service):
         self._graph_loaded = False  # graph/current fetched since the store was last seen (it may have changed)
         self._questions_loaded = False  # the open questions were listed by the store since it came up
         self._next_questions = 0.0  # monotonic time of the next try to list them
+        self._next_scenarios = 0.0  # monotonic time of the next try to list the simulated person's scenarios
         self._teacher_done: queue.Queue[tuple[dict[str, Any] | None, str | None]] = queue.Queue()
         #: page -> (operator id, its liveliness token), while the page is connected; written by the page server's
         #: thread, read by the worker
@@ -177,8 +171,9 @@ class GuiService(Service):
         if not services["executor"] and self.state.executor_gone():
             self.log.warning("the executor is gone in the middle of a run")
             self._dirty = True
-        if services["sim"] and not self.state.scenarios:
-            self.state.scenarios = scenario_list()
+        if services["sim"] and not self.state.scenarios and time.monotonic() >= self._next_scenarios:
+            self._next_scenarios = time.monotonic() + FETCH_RETRY_S
+            self._fetch_scenarios()
         # loaded again whenever the store comes back: a change it published while this page's router was cut
         # off from it (a router restart in a mesh) reached nobody here
         if not self._graph_loaded and services["graph-store"] and time.monotonic() >= self._next_fetch:
@@ -208,6 +203,22 @@ class GuiService(Service):
             self._graph_loaded = True
         except RemoteError as e:
             self.log.warning("cannot load the task graph: %s", e)
+
+    def _fetch_scenarios(self) -> None:
+        """The simulated person's scenarios, from the sim's health (asked only while the `sim` service is
+        alive, i.e. in simulation)."""
+        try:
+            health = call(self.session, keys.service_health("sim"), timeout=CALL_TIMEOUT_S)
+        except RemoteError as e:
+            self.log.warning("cannot list the simulated person's scenarios: %s", e)
+            return
+        got = health.get("scenarios")
+        if not isinstance(got, list) or not all(isinstance(s, dict) and isinstance(s.get("name"), str)
+                                                for s in got):
+            self.log.warning("the sim's health lists no scenarios (got %r): is it an older sim?", got)
+            return
+        self.state.scenarios = [{"name": s["name"], "description": str(s.get("description", ""))} for s in got]
+        self._dirty = True
 
     def _fetch_questions(self) -> None:
         try:

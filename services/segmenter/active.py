@@ -5,15 +5,15 @@ online update of the segment SVM from answered questions, and the label-efficien
 - `calibrated`: the segment SVM's one-vs-rest decision on a segment, restricted to the contact skills, as a
   softmax with temperature `TEMPERATURE` (fitted on held-out demonstrations by `fit_temperature`): scores
   in [0, 1] summing to 1, the `scores` of a contact skill in `graph/final` and `intap segment --json`;
-- `ASK_MARGIN`: a contact skill whose top two scores are closer than this is worth a question
-  (`is_ambiguous`); the graph store imports it;
+- `is_ambiguous`: a contact skill whose top two scores are closer than `shared.skills.ASK_MARGIN` is worth
+  a question (the graph store's label questions use the same margin);
 - `learn`: the model with its segment SVM refitted on its support vectors plus answered spans
   (`SvmArrays.refit_with`), what the segmenter service does on `graph/labelled`;
 - `active_curve`: accuracy on held-out demonstrations against the number of labelled segments, for
   smallest-margin queries against random ones, and the questions asked per held-out demonstration before
   and after the model learned from the answers.
 
-Only numpy and the skill names are imported at the top: importing `ASK_MARGIN` costs nothing.
+Only numpy and the skill names are imported at the top.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from shared.skills import CONTACT_SKILLS, DATA_DRIVEN_CLASSES
+from shared.skills import ASK_MARGIN, CONTACT_SKILLS, DATA_DRIVEN_CLASSES
 
 if TYPE_CHECKING:
     from services.segmenter.core import Segmentation
@@ -47,12 +47,6 @@ log = logging.getLogger(__name__)
 #: The model retrained after the simulated person's Slides were made to move (session 3) finds 219 there, 2
 #: mislabelled (both with margins over 0.5): the fit gives 0.228; at 0.54 a margin below 0.3 asks about 0.5 %.
 TEMPERATURE = 0.54
-#: ask about a contact skill when its top two scores are closer than this (`is_ambiguous`). Chosen with
-#: `margin_table` on the same 270 held-out contact skills, 19 % of them mislabelled (51): below 0.3 are 5 % of
-#: them (14, 0.35 per demonstration), 71 % of those mislabelled; widening to 0.5 adds 14 questions of which 36 %
-#: fix a label, to 0.7 another 63 at 25 %, no better than asking at random. Few questions, most of them useful;
-#: the confident errors left are mostly a Press found within a Slide or Peg-in-hole (merge questions).
-ASK_MARGIN = 0.3
 
 
 # ------------------------------------------------------------------------------------------- scores

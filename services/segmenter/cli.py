@@ -1,5 +1,5 @@
-"""Commands `intap train`, `intap segment` and `intap eval` (ARCHITECTURE.md section 6), and
-`intap active-curve` (the label efficiency of questions, issue 8)."""
+"""Commands `intap train`, `intap segment` and `intap eval` (ARCHITECTURE.md section 6). (`intap active-curve`,
+the label efficiency of questions with the graph store's question rule, is `lab.active_cli`.)"""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import argparse
 import json
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +19,9 @@ log = logging.getLogger(__name__)
 DEFAULT_MODEL = Path(__file__).with_name("default_model.npz")
 
 
-def add_commands(sub: argparse._SubParsersAction) -> None:
+def add_commands(sub: argparse._SubParsersAction, read_answers: Callable[[Path], list[Any]] | None = None) -> None:
+    """The segmenter's commands; `read_answers(db)` reads the answered questions of a graph store's database
+    for `intap train --answers` (the graph store's `answers.load_examples`, given where the parts meet)."""
     p = sub.add_parser("train", help="train the segmentation model on labelled recordings")
     p.add_argument("--data", required=True, type=Path, help="folder of .mcap/.csv recordings with ground truth")
     add_topic_args(p)
@@ -28,7 +31,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the example sampling (default 0)")
     p.add_argument("--answers", nargs="+", type=Path, metavar="DB", default=[],
                    help="graph-store databases whose answered questions are training examples too")
-    p.set_defaults(func=_train)
+    p.set_defaults(func=_train, read_answers=read_answers)
 
     p = sub.add_parser("segment", help="segment one recording into skills")
     p.add_argument("file", type=Path, help="the .mcap or .csv recording, or a ROS 2 bag (rosbag2 folder, .db3)")
@@ -62,22 +65,6 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--jobs", type=int, default=2,
                    help="processes reading and segmenting (with --model), or of the grid search (default 2)")
     p.set_defaults(func=_eval)
-
-    p = sub.add_parser("active-curve", help="label efficiency: margin-based questions against random ones")
-    p.add_argument("--train", required=True, type=Path, metavar="DIR",
-                   help="labelled recordings: the pool of segments to query (their truth answers)")
-    p.add_argument("--test", required=True, type=Path, metavar="DIR", help="held-out labelled recordings")
-    _model_arg(p)
-    p.add_argument("--json", action="store_true", help="print the report as JSON")
-    p.add_argument("--plots", type=Path, metavar="DIR", help="write active-learning.png into DIR")
-    p.add_argument("--seed", type=int, default=0, help="seed of the seed sets and random queries (default 0)")
-    p.add_argument("--repetitions", type=int, default=10, help="random repetitions (default 10)")
-    p.add_argument("--budget", type=int, default=40, help="queries per run (default 40)")
-    p.add_argument("--answer-demos", type=int, default=20,
-                   help="pool demonstrations whose questions are answered for the before/after count (default 20)")
-    p.add_argument("--orders", type=int, default=3,
-                   help="orders in which those demonstrations are taught, the first as given (default 3)")
-    p.set_defaults(func=_active_curve)
 
 
 def _model_arg(p: argparse.ArgumentParser) -> None:
@@ -146,7 +133,7 @@ def _train(args: argparse.Namespace) -> int:
     recs = _read_dir(args.data, args.jobs, topics_from_args(args))
     from services.segmenter.evaluate import labelled
     labelled(recs)
-    answers = _answers(args.answers)
+    answers = _answers(args.answers, args.read_answers)
     variant = "thesis" if args.thesis else args.features
     t = time.perf_counter()
     with tqdm(total=len(recs), desc="features", unit="demo", leave=False) as bar:
@@ -161,111 +148,18 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _answers(dbs: list[Path]) -> list[Any]:
-    """The answered questions of graph-store databases (`services.graph_store.answers.load_examples`)."""
+def _answers(dbs: list[Path], read: Callable[[Path], list[Any]] | None) -> list[Any]:
+    """The answered questions of graph-store databases, read by `read` (`add_commands`)."""
     if not dbs:
         return []
     missing = [str(p) for p in dbs if not p.is_file()]
     if missing:
         raise CliError(f"no graph-store database at {', '.join(missing)}")
-    try:
-        from services.graph_store.answers import load_examples
-    except ImportError as e:
-        raise CliError(f"reading answers needs services.graph_store.answers ({e})") from None
-    out = [ex for db in dbs for ex in load_examples(db)]
+    if read is None:
+        raise CliError("--answers: this command line has no reader of graph-store answers; run `intap train`")
+    out = [ex for db in dbs for ex in read(db)]
     log.info("%d answered questions in %d database(s)", len(out), len(dbs))
     return out
-
-
-def _active_curve(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
-    from services.segmenter.active import active_curve, plot_active
-    from services.segmenter.evaluate import labelled
-    for name in ("repetitions", "budget", "answer_demos", "orders"):
-        if getattr(args, name) < 1:
-            raise CliError(f"--{name.replace('_', '-')} must be at least 1")
-    pool, test = _read_dir(args.train), _read_dir(args.test)
-    labelled(pool)
-    labelled(test)
-    model = _load(args.model)
-    with tqdm(desc="active learning", unit="step", leave=False) as bar:
-        report = active_curve(pool, test, model, seed=args.seed, repetitions=args.repetitions, budget=args.budget,
-                              answer_demos=args.answer_demos, orders=args.orders, rule=_store_rule(),
-                              progress=lambda what: (bar.set_postfix_str(what), bar.update()))
-    if args.plots:
-        report["plot"] = str(plot_active(report, args.plots / "active-learning.png"))
-    if args.json:
-        print(json.dumps(report))
-        return 0
-    print(_active_summary(report))
-    return 0
-
-
-def _active_summary(r: dict[str, Any]) -> str:
-    n = r["labelled"]
-    lines = [f"pool {r['pool']['demos']} demonstrations ({r['pool']['contact_segments']} contact segments), "
-             f"held out {r['test']['demos']} ({r['test']['contact_segments']}); segment SVM C {r['svm']['C']} "
-             f"gamma {r['svm']['gamma']}; {r['repetitions']} repetitions, seed set {r['seed_set']}",
-             "labelled   margin          random"]
-    for k in sorted({0, *range(0, len(n), 5), len(n) - 1}):
-        m, rd = r["curves"]["margin"], r["curves"]["random"]
-        lines.append(f"{n[k]:8d}   {m['mean'][k]:.3f} ± {m['std'][k]:.3f}   {rd['mean'][k]:.3f} ± {rd['std'][k]:.3f}")
-    lines.append(f"all pool segments labelled: {r['all_pool_labelled_accuracy']:.3f}")
-    g = r["incremental_vs_full_refit"]
-    lines.append(f"incremental vs full refit (half the pool, then the other half): labels differ on "
-                 f"{g['label_disagreement']:.3f} of the held-out segments, one-vs-one decisions by "
-                 f"{g['mean_decision_difference']:.3f} on average, {g['max_decision_difference']:.3f} at most")
-    c = r["calibration"]
-    lines.append(f"calibration on the {c['contact_skills']} contact skills the model found in the held-out "
-                 f"demonstrations: temperature fitted {c['temperature_fitted']} (used {c['temperature_used']}); "
-                 f"ask margin {c['ask_margin']}")
-    for row in c["margins"]:
-        lines.append(f"  margin < {row['margin']:.2f}: asked {row['asked']:.3f}, wrong among asked "
-                     f"{row['wrong_among_asked']:.3f}, wrong caught {row['wrong_caught']:.3f}")
-    sq = r["seed_questions"]
-    lines.append(f"from the seed set, on true contact segments: questions per held-out demonstration "
-                 f"{sq['questions_per_demo_before']['mean']} ± {sq['questions_per_demo_before']['std']} before, "
-                 f"{sq['questions_per_demo_after']['mean']} ± {sq['questions_per_demo_after']['std']} after "
-                 f"teaching the pool ({sq['answers']['mean']} answers); accuracy "
-                 f"{sq['accuracy_before']['mean']:.3f} -> {sq['accuracy_after']['mean']:.3f}")
-    q = r["questions"]
-    lines.append(f"full segmenter with the model given, {q['rule']} rule, teaching {q['answer_demos']} pool "
-                 f"demonstrations one by one in {q['orders']} orders (on average {q['answers']} answers, "
-                 f"{q['model_updates']} updates, {q['examples_learnt']} examples); questions while teaching, "
-                 f"first order: {q['asked_while_teaching'][0]}")
-    for k in ("before", "after"):
-        v, sd = q[k], q.get(f"{k}_std", {})
-
-        def pm(name: str, v: dict[str, Any] = v, sd: dict[str, Any] = sd) -> str:
-            return f"{v[name]}" + (f" ± {sd[name]}" if name in sd else "")
-        lines.append(f"  {k:6s}: per held-out demonstration {pm('questions_per_demo')} questions "
-                     f"({pm('label_questions_per_demo')} label), {pm('margin_questions_per_demo')} by the margin "
-                     f"alone; contact label accuracy {pm('contact_accuracy')} of {v['contact_skills']}")
-    lines.append(f"{r['seconds']} s")
-    if "plot" in r:
-        lines.append(f"plot: {r['plot']}")
-    return "\n".join(lines)
-
-
-def _store_rule() -> Any:
-    """The graph store's own question rule (label and merge questions, a few per demonstration at most, with
-    the segmenter's ASK_MARGIN) as an `active.AskRule`, or None if the graph store's questions module is not
-    there."""
-    try:
-        from services.graph_store.questions import ask
-    except ImportError:
-        return None
-    from services.segmenter.active import ASK_MARGIN, Asked
-
-    def rule(rec: Any, seg: Any) -> list[Asked]:
-        demo = str(rec.meta.get("demo_id", "demo"))
-        skills = [{"id": f"{demo}/{i}", "label": s["label"], "t_start": s["start"], "t_end": s["end"],
-                   **({"scores": s["scores"]} if "scores" in s else {})} for i, s in enumerate(seg.skills())]
-        ids = {sk["id"]: i for i, sk in enumerate(skills)}
-        return [Asked(q.kind, ids[q.skill_id], tuple(q.options), ids[q.into] if q.into in ids else -1)
-                for q in ask(skills, demo, margin=ASK_MARGIN)]
-    return rule
 
 
 def _segment(args: argparse.Namespace) -> int:
@@ -278,7 +172,7 @@ def _segment(args: argparse.Namespace) -> int:
     config = _config(args)
     extra: dict[str, Any] = {}
     if args.online:
-        from services.segmenter.resample import check_recording
+        from shared.grid import check_recording
         check_recording(rec)  # the same one-line refusals as offline, before any message is fed
         online = OnlineSegmenter(model, config, has_gripper=rec.has_gripper)
         updates = 0

@@ -14,7 +14,7 @@ from services.segmenter import combined as cb
 from services.segmenter.active import calibrated
 from services.segmenter.features import sample_channels, segment_features, sliding_features
 from services.segmenter.model import SegmentationModel
-from services.segmenter.resample import DT, Signals, prepare
+from services.segmenter.resample import Signals, prepare
 from services.segmenter.semantic import (
     ContactRule,
     Flags,
@@ -24,6 +24,7 @@ from services.segmenter.semantic import (
     fill_gaps,
     semantic_segments,
 )
+from shared.grid import DT
 from shared.recording import Recording
 from shared.skills import GRIPPER_SKILLS, is_contact
 

@@ -19,8 +19,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from services.segmenter.resample import DT, Signals, norm_rows
+from services.segmenter.resample import Signals
 from services.segmenter.semantic import contact_flag
+from shared.grid import DT, norm_rows
 
 WINDOW = 20
 HALF = WINDOW // 2

@@ -49,15 +49,7 @@ from services.segmenter.core import (
 )
 from services.segmenter.features import HALF, N_CHANNELS, sample_channels, window_feature_blocks
 from services.segmenter.model import SegmentationModel, SvmArrays
-from services.segmenter.resample import (
-    DT,
-    MAX_GAP_S,
-    Grid,
-    Raw,
-    estimate_bias,
-    grid_samples,
-    signals,
-)
+from services.segmenter.resample import estimate_bias, signals
 from services.segmenter.semantic import (
     Segment,
     SemanticStateMachine,
@@ -66,6 +58,7 @@ from services.segmenter.semantic import (
     fill_gaps,
 )
 from shared import keys
+from shared.grid import DT, MAX_GAP_S, Grid, Raw, grid_samples
 from shared.recording import NO_GRIPPER_STATUS, NO_GRIPPER_WIDTH, Recording
 from shared.skills import CONTACT, GRIPPER_SKILLS, is_contact
 

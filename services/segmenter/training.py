@@ -13,8 +13,9 @@ import numpy as np
 from services.segmenter.core import truth_segments
 from services.segmenter.features import feature_names, sample_channels, segment_features, sliding_features
 from services.segmenter.model import SegmentationModel, SvmArrays, fit_svm
-from services.segmenter.resample import DT, Signals, prepare
+from services.segmenter.resample import Signals, prepare
 from services.segmenter.semantic import Segment
+from shared.grid import DT
 from shared.recording import Recording
 from shared.skills import DATA_DRIVEN_CLASSES
 

@@ -25,9 +25,9 @@ from services.sensor_sim import model as mdl
 from services.sensor_sim.limits import DEFAULT_LIMITS, CommandLimits, PoseHistory, check_command, ramp_duration, slerp
 from services.sensor_sim.robot import CommandError, CommandRefused, Robot, RobotCommand, RobotSample
 from shared import keys
+from shared.physics import GRAVITY
 from shared.schema import SchemaError, validate
 
-GRAVITY = 9.81
 N_FLANGE_DOF = 6
 #: health counter of the commands whose target the robot followed slower than sent (the speed limits)
 SPEED_CLAMPS = "clamped.robot/cmd.speed"

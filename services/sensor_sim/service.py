@@ -129,7 +129,9 @@ class SimService(Service):
                 "cmd_limits": asdict(self.config.limits), "cmd_age_s": {"last": self._cmd_age[0],
                                                                         "max": self._cmd_age[1]},
                 "last_refusal": r.last_refusal if r else "", "takes_hand": self.takes_hand,
-                "handover_waiting": bool(r and r.handover_waiting)}
+                "handover_waiting": bool(r and r.handover_waiting),
+                # what `sim/teacher` demonstrates: the page lists these (it asks here, it does not import the sim)
+                "scenarios": [{"name": s.name, "description": s.description} for s in SCENARIOS.values()]}
 
     # ---- inputs ----------------------------------------------------------------------------------------
     def _on_cmd(self, msg: dict[str, Any]) -> None:

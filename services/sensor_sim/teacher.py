@@ -25,6 +25,7 @@ from services.sensor_sim import model as mdl
 from services.sensor_sim.cell import CellConfig
 from services.sensor_sim.limits import slerp
 from shared import skills
+from shared.physics import min_jerk
 
 TICK = 0.02  # s, the teacher's control period
 #: a plan step that is no skill: hold the tool still in one orientation (the tool calibration motion); a plan
@@ -150,11 +151,6 @@ def tool_quat(yaw: float, tilt_x: float = 0.0, tilt_y: float = 0.0) -> np.ndarra
     qy = np.array([math.cos(tilt_y / 2), 0, math.sin(tilt_y / 2), 0])
     return _quat_mul(_quat_mul(_quat_mul(qx, qy), qz), np.array(mdl.DOWN_Q))
 
-
-
-def min_jerk(s: float) -> float:
-    s = min(1.0, max(0.0, s))
-    return s * s * s * (10 - 15 * s + 6 * s * s)
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""The live tool estimator: the static gravity least squares of `services.segmenter.tool_estimation` fed
+"""The live tool estimator: the static gravity least squares of `services.tool_estimator.estimation` fed
 sample by sample, with payload changes, recognition, naming and the calibration motion. No Zenoh here.
 
 Samples are buffered per stream; `update()` takes the stretch every stream has passed, finds its still
@@ -33,8 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from services.segmenter.resample import DT
-from services.segmenter.tool_estimation import (
+from services.tool_estimator.estimation import (
     CONSENSUS_KG,
     MIN_WINDOWS,
     SAME_MASS_MAX,
@@ -53,7 +52,7 @@ from services.segmenter.tool_estimation import (
     raw_grid,
     still_windows,
 )
-from services.segmenter.tool_registry import (
+from services.tool_estimator.registry import (
     UNKNOWN,
     Recognition,
     RegisteredTool,
@@ -63,6 +62,7 @@ from services.segmenter.tool_registry import (
     save_registry,
     tool_message,
 )
+from shared.grid import DT
 from shared.recording import Recording
 
 log = logging.getLogger(__name__)

@@ -29,8 +29,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from services.segmenter.tool_registry import MAX_DISTANCE, UNKNOWN, default_path, load_registry
 from services.tool_estimator.core import EstimatorConfig, LiveToolEstimator
+from services.tool_estimator.registry import MAX_DISTANCE, UNKNOWN, default_path, load_registry
 from shared import keys
 from shared.service import QueryError, Responder, Service
 from shared.session import SessionSettings, settings_from_args

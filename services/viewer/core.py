@@ -114,7 +114,7 @@ Compensator = Callable[[np.ndarray, np.ndarray, Mapping[str, Any]], np.ndarray]
 
 def tool_weight_compensation(ft: np.ndarray, quat: np.ndarray, tool: Mapping[str, Any]) -> np.ndarray:
     """The segmenter's tool-weight compensation (`services.segmenter.resample`), bias not removed."""
-    from services.segmenter.resample import tool_weight_wrench
+    from shared.physics import tool_weight_wrench
 
     n = len(ft)
     mass = np.full(n, float(tool["mass"]))

@@ -3,7 +3,9 @@
 
 File: `$INTAP_DATA/tools.json` (INTAP_DATA defaulting to ~/.local/share/intap), a list of
 `{name, mass, com}`; a missing file is seeded with the simulator's tools (`sensor_sim.model.TOOLS` and
-`UNSEEN_TOOLS`, gripper fingers included, as the simulator announces them).
+`UNSEEN_TOOLS`, gripper fingers included, as the simulator announces them on `robot/tool`): the data file
+`simulator_tools.json` beside this module, which `python -m lab.tools` writes from the simulator and a
+test compares with it.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from services.segmenter.tool_estimation import LoadEstimate, ToolSpan
+from services.tool_estimator.estimation import LoadEstimate, ToolSpan
 from shared import keys
 from shared.schema import validate
 
@@ -54,19 +56,13 @@ def default_path(env: Mapping[str, str] | None = None) -> Path:
     return Path(env.get("INTAP_DATA") or Path.home() / ".local/share/intap") / "tools.json"
 
 
+#: the simulator's tools as its cell announces them (written by `python -m lab.tools`)
+SIMULATOR_TOOLS = Path(__file__).with_name("simulator_tools.json")
+
+
 def simulator_tools() -> list[RegisteredTool]:
     """The simulator's tools as the cell announces them (housing, add-on and fingers)."""
-    from services.sensor_sim.cell import Cell
-    from services.sensor_sim.model import TOOLS, UNSEEN_TOOLS, Layout
-
-    out = []
-    for spec in TOOLS + UNSEEN_TOOLS:
-        cell = Cell(Layout(), spec)
-        cell.connect()
-        t = cell.tool
-        cell.disconnect()
-        out.append(RegisteredTool(spec.name, float(t["mass"]), tuple(float(c) for c in t["com"])))
-    return out
+    return _parse(json.loads(SIMULATOR_TOOLS.read_text()), str(SIMULATOR_TOOLS))
 
 
 def _parse(entries: Any, source: str) -> list[RegisteredTool]:

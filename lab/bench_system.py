@@ -37,9 +37,9 @@ from typing import Any
 
 import numpy as np
 
+from cli.system import SERVICE_CMD
 from shared import keys, schema
 from shared.bench import Result
-from shared.cli_main import SERVICE_CMD
 from shared.service import RemoteError, alive_services, call
 from shared.session import SessionSettings, open_session, router_settings
 

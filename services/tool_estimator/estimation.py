@@ -14,7 +14,7 @@ acceleration over the window is taken into the effective gravity `g - a`. Contac
 are removed as outliers of the fit. Too little orientation diversity is reported (`NotIdentifiable`, with
 the condition number) instead of an estimate; uncertainties come from the residual covariance.
 
-Pure functions of arrays and recordings: no Zenoh, no files (the registry is in `tool_registry.py`).
+Pure functions of arrays and recordings: no Zenoh, no files (the registry is in `registry.py`).
 """
 
 from __future__ import annotations
@@ -26,9 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.segmenter.resample import (
+from shared.grid import (
     DT,
-    GRAVITY,
     STILL_FORCE_STD,
     STILL_OMEGA,
     STILL_SPEED,
@@ -37,8 +36,8 @@ from services.segmenter.resample import (
     derivatives,
     grid_samples,
     grid_times,
-    rotation_matrices,
 )
+from shared.physics import GRAVITY, rotation_matrices
 from shared.recording import Recording
 
 log = logging.getLogger(__name__)

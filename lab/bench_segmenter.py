@@ -33,9 +33,9 @@ import numpy as np
 from services.segmenter.core import segment_recording
 from services.segmenter.model import SegmentationModel
 from services.segmenter.online import OnlineSegmenter
-from services.segmenter.resample import DT
 from services.segmenter.training import train_model
 from shared.bench import Result
+from shared.grid import DT
 from shared.recording import Recording
 
 log = logging.getLogger(__name__)
@@ -146,7 +146,7 @@ def _intap_cmd() -> list[str]:
     script = Path(sys.executable).with_name("intap")
     if script.is_file():
         return [str(script)]
-    from shared.cli_main import SERVICE_CMD
+    from cli.system import SERVICE_CMD
     return list(SERVICE_CMD)
 
 

@@ -1,10 +1,14 @@
-"""System-level commands: run one service, `intap up` (router + all services), `status`, `teach`."""
+"""System-level commands: run one service, `intap up` (router + all services), `status`, `teach`.
+
+`SERVICES` names each service's class by module, the one place that imports a service lazily (when it is
+run: `intap --help` and every other command do not pay for MuJoCo or Rerun); a name that does not import is
+an error, not a service left out.
+"""
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import json
 import logging
 import os
@@ -17,7 +21,7 @@ import time
 from typing import Any
 
 from shared import keys, schema
-from shared.cli import CliError
+from shared.cli import CliError, Parser
 from shared.losses import describe_losses, loss_counts
 from shared.service import (
     RemoteError,
@@ -39,7 +43,7 @@ from shared.session import (
 
 log = logging.getLogger("intap")
 
-#: command name -> "module:Class" of every service; `intap up` starts those that are built
+#: command name -> "module:Class" of every service
 SERVICES: dict[str, str] = {
     "sim": "services.sensor_sim.service:SimService",
     "segmenter": "services.segmenter.service:SegmenterService",
@@ -73,31 +77,21 @@ UP_PORTS: dict[str, tuple[str, str, int, str]] = {
 }
 
 #: how `intap up` starts a service: this interpreter running the `intap` entry point
-SERVICE_CMD = (sys.executable, "-c", "import sys; from shared.cli import main; sys.exit(main())")
+SERVICE_CMD = (sys.executable, "-c", "import sys; from cli.main import main; sys.exit(main())")
 
 
-def service_class(command: str) -> type[Service] | None:
+def service_class(command: str) -> type[Service]:
+    """The class of the service `command`, its module imported now."""
     module, cls = SERVICES[command].split(":")
-    try:
-        return getattr(importlib.import_module(module), cls)
-    except ModuleNotFoundError as e:
-        if e.name == module:
-            return None
-        raise
-
-
-def service_available(command: str) -> bool:
-    """Whether the service's module is part of this build (without importing it)."""
-    return importlib.util.find_spec(SERVICES[command].split(":")[0]) is not None
+    return getattr(importlib.import_module(module), cls)
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
     for command in SERVICES:
-        if service_available(command):
-            # its flags are parsed by `_run_service`, after importing only this service
-            p = sub.add_parser(command, help=f"run the {command} service until Ctrl-C (--help: its flags)",
-                               add_help=False)
-            p.set_defaults(func=_run_service, service_command=command, takes_rest=True)
+        # its flags are parsed by `_run_service`, after importing only this service
+        p = sub.add_parser(command, help=f"run the {command} service until Ctrl-C (--help: its flags)",
+                           add_help=False)
+        p.set_defaults(func=_run_service, service_command=command, takes_rest=True)
 
     p = sub.add_parser("up", help="one local Zenoh router and all services, until Ctrl-C")
     p.add_argument("--listen", default=keys.DEFAULT_ROUTER, help="router endpoint (default %(default)s)")
@@ -152,12 +146,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def service_parser(command: str) -> tuple[type[Service], argparse.ArgumentParser]:
     """The service class of `command` and the parser of its flags."""
-    from shared.cli import _Parser
-
     cls = service_class(command)
-    if cls is None:
-        raise CliError(f"the {command} service is not part of this build")
-    p = _Parser(prog=f"intap {command}", description=(cls.__doc__ or f"the {command} service").strip())
+    p = Parser(prog=f"intap {command}", description=(cls.__doc__ or f"the {command} service").strip())
     add_zenoh_args(p)
     if hasattr(cls, "add_arguments"):
         cls.add_arguments(p)
@@ -191,7 +181,7 @@ def _router(args: argparse.Namespace) -> int:
 
 def _up(args: argparse.Namespace) -> int:
     default = [n for n in SERVICES if n not in UP_ON_REQUEST or n in args.also]
-    names = [n for n in (args.only or default) if n not in args.without and service_available(n)]
+    names = [n for n in (args.only or default) if n not in args.without]
     ports = {flag: getattr(args, _dest(flag)) for flag in UP_PORTS if getattr(args, _dest(flag)) is not None}
     # checked here: a service that cannot start is restarted every half second
     for flag, port in ports.items():
@@ -261,7 +251,7 @@ def _status(args: argparse.Namespace) -> int:
                 report[n] = call(s, keys.service_health(n), timeout=2.0)
             except RemoteError as e:
                 report[n] = {"error": str(e)}
-    expected = [n for n in SERVICES if service_available(n) and n not in UP_ON_REQUEST]
+    expected = [n for n in SERVICES if n not in UP_ON_REQUEST]
     if args.json:
         print(json.dumps({"alive": names, "missing": [n for n in expected if n not in names],
                           "health": report}, indent=2))

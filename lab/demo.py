@@ -21,10 +21,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from cli.system import SERVICE_CMD
 from services.graph_store import ask
 from shared import keys
 from shared.cli import CliError
-from shared.cli_main import SERVICE_CMD
 from shared.service import RemoteError, alive_services, call, hold_operator_token, subscribe_valid
 from shared.session import SessionSettings, open_session, router_settings
 from shared.skills import DISPLAY_NAMES, skill_number, skill_ref

@@ -10,7 +10,7 @@ task the person did not achieve is told apart from one the robot did not reprodu
 demonstrated mean contact force of each Press and Slide (where above `CONTACT_FORCE_N`, on the
 demonstration's and the execution's samples of the skill alike).
 
-    python -m services.executor.roundtrip --model M --seeds 10 [--scenario stamping --scenario assembly]
+    python -m lab.roundtrip --model M --seeds 10 [--scenario stamping --scenario assembly]
         [--save DIR] [--no-answers]
 """
 
@@ -26,10 +26,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from lab.offline import TaughtSkill, execute_plans, learn_skills, learned_plans, replay
+from lab.success import TaskJudge
 from services.executor.learning import CONTACT_FORCE_N, demos_from_samples
-from services.executor.offline import TaughtSkill, execute_plans, learn_skills, learned_plans, replay
 from services.executor.safety import Limits
-from services.executor.success import TaskJudge
 from services.graph_store.samples import slice_samples
 from services.sensor_sim.runner import STEPS_PER_TICK, CellRunner, Message
 from shared import skills as sk
