@@ -76,7 +76,7 @@ MAX_DEMOS_RUN = 10
 #: modules run as `.venv/bin/python -m MODULE ...`: the arguments appended for a dry run, and why
 DRY_RUN: dict[str, tuple[list[str], str]] = {
     "lab.roundtrip": (["--seeds", "0"], "20 simulated demonstrations (10 seeds of two scenarios), "
-                                                      "each segmented, learnt and executed: many minutes"),
+                                        "each segmented, learnt and executed: many minutes"),
 }
 #: command words -> a text their output must contain (beyond exit code 0), or a check of it
 EXPECT: dict[tuple[str, ...], Callable[[str], str | None]] = {

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import argparse
 import queue
-import signal
+import threading
 import time
 from typing import Any
 
 from shared import keys, schema
 from shared.cli import CliError
-from shared.service import RemoteError, call, hold_operator_token
+from shared.service import RemoteError, call, hold_operator_token, stop_signals
 from shared.session import add_zenoh_args, open_session
 from shared.skills import skill_index, skill_number, skill_ref
 
@@ -38,10 +38,6 @@ def _describe(msg: dict[str, Any]) -> str:
     return f"{text}: {msg['message']}" if msg.get("message") else text
 
 
-def _interrupt(*_: Any) -> None:
-    raise KeyboardInterrupt
-
-
 def _run(args: argparse.Namespace) -> int:
     if args.from_number < 1:
         raise CliError(f"run: skills are numbered from 1 (as `intap graph show` prints them); --from "
@@ -54,8 +50,8 @@ def _run(args: argparse.Namespace) -> int:
         except schema.SchemaError:
             pass
 
-    signal.signal(signal.SIGTERM, _interrupt)  # stopped as by Ctrl-C: the run stops, then the token goes
-    with open_session(args) as s, hold_operator_token(s, "intap-run") as operator:
+    stop = threading.Event()  # Ctrl-C or SIGTERM: the run stops, then the token goes
+    with stop_signals(stop), open_session(args) as s, hold_operator_token(s, "intap-run") as operator:
         sub = s.declare_subscriber(keys.EXECUTOR_STATUS, on_status)
         try:
             try:
@@ -66,21 +62,25 @@ def _run(args: argparse.Namespace) -> int:
                 raise CliError(f"run: {e.message}", code=1) from None
             print(f"intap: executing {reply['skills']} skills from skill {skill_number(reply['from_index'])} "
                   f"(graph rev {reply['rev']})", flush=True)
-            return _follow(s, got, args.timeout)
-        except KeyboardInterrupt:
-            call(s, keys.EXECUTOR_STOP, timeout=2.0)
-            print("intap: stopped", flush=True)
-            return 130
+            code = _follow(s, got, args.timeout, stop)
+            if stop.is_set():
+                call(s, keys.EXECUTOR_STOP, timeout=2.0)
+                print("intap: stopped", flush=True)
+                return 130
+            return code
         finally:
             sub.undeclare()
 
 
-def _follow(session: Any, got: queue.Queue[dict[str, Any]], timeout: float) -> int:
+def _follow(session: Any, got: queue.Queue[dict[str, Any]], timeout: float, stop: threading.Event) -> int:
+    """Print the run's status until it ends (0 done, 1 error or stopped by someone else) or `stop` is set."""
     end = time.monotonic() + timeout
     last = None
     started = False
     warned: set[str] = set()
     while time.monotonic() < end:
+        if stop.is_set():
+            return 130
         try:
             msg = got.get(timeout=0.2)
         except queue.Empty:
