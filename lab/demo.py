@@ -55,6 +55,7 @@ class Demo:
         self.env = {**os.environ, "INTAP_CONNECT": self.endpoint, "INTAP_MODE": "client",
                     "INTAP_NAMESPACE": NAMESPACE}
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.started: dict[str, float] = {}  # name -> monotonic time its process was started
         self.logs: list[Any] = []
         self.t_start = time.monotonic()
 
@@ -66,9 +67,24 @@ class Demo:
         so that on a small machine the robot's loop (sim, executor) keeps its time."""
         log = (self.out / "logs" / f"{name}.log").open("wb")
         self.logs.append(log)
+        self.started[name] = time.monotonic()
         self.procs[name] = subprocess.Popen([*SERVICE_CMD, *extra], env=self.env, stdout=log,
                                             stderr=subprocess.STDOUT,
                                             preexec_fn=(lambda: os.nice(10)) if background else None)
+
+    def wait_recording(self, name: str, timeout: float = 60.0) -> None:
+        """Until the recorder `name` listens (`intap record` prints "intap: recording" once subscribed): a
+        niced recorder on a loaded machine takes seconds to start, and what it misses is not in the file."""
+        path = self.out / "logs" / f"{name}.log"
+        end = time.monotonic() + timeout
+        while b"intap: recording" not in path.read_bytes():
+            if self.procs[name].poll() is not None:
+                raise CliError(f"demo: the recorder {name} exited (code {self.procs[name].returncode}); see {path}")
+            if time.monotonic() > end:
+                raise CliError(f"demo: the recorder {name} did not start within {timeout:g} s; see {path}")
+            time.sleep(0.1)
+        # its subscriptions reach the router, and the caller's own (a second at least since the start)
+        time.sleep(max(0.2, 1.0 - (time.monotonic() - self.started[name])))
 
     def stop_all(self) -> None:
         for p in self.procs.values():
@@ -142,7 +158,7 @@ def run_demo(args: argparse.Namespace) -> int:
 def _teach(demo: Demo, s: Any, args: argparse.Namespace) -> dict[str, Any]:
     demo.start("record-demo", "record", "--out", str(args.out / "demonstration.mcap"), "--connect", demo.endpoint,
                "--namespace", NAMESPACE, background=True)
-    time.sleep(1.0)
+    demo.wait_recording("record-demo")
     shown: list[str] = []
 
     def on_preliminary(msg: dict[str, Any]) -> None:
@@ -216,7 +232,7 @@ def _execute_as(demo: Demo, s: Any, operator: str) -> dict[str, Any]:
     demo.start("record-exec", "record", "--out", str(demo.out / "execution.mcap"), "--connect", demo.endpoint,
                "--namespace", NAMESPACE, background=True)
     sub = subscribe_valid(s, keys.EXECUTOR_STATUS, statuses.append)
-    time.sleep(1.0)
+    demo.wait_recording("record-exec")
     try:
         call(s, keys.EXECUTOR_RUN, {"from_index": 0, "operator": operator}, timeout=10)
     except RemoteError as e:

@@ -18,7 +18,7 @@ the feature inputs (`features.sample_channels`) of new grid samples when a guess
 Both are the offline numbers exactly (each value depends only on its neighbours, with the same arithmetic),
 which `tests/test_segmenter_online_incremental.py` checks.
 
-Samples lost on the way (a gap of more than `resample.MAX_GAP_S` in `robot/ft` or `robot/pose`) are bridged:
+Samples lost on the way (a gap of more than `shared.grid.MAX_GAP_S` in `robot/ft` or `robot/pose`) are bridged:
 the grid samples in the gap are interpolated linearly between the samples around it, as for any spacing, and
 the gap is listed in `gaps` (the offline `check_recording` refuses such a recording unless `max_gap=None`,
 which bridges it the same way).
@@ -227,7 +227,7 @@ class OnlineSegmenter:
             return  # no new grid sample: nothing else can have changed
         # a sample is computed once every stream has a later one (finally: up to the common end)
         if final:
-            k1 = math.floor((limit - self._t0) / DT + 1e-9) + 1  # as `resample.grid_times`
+            k1 = math.floor((limit - self._t0) / DT + 1e-9) + 1  # as `shared.grid.grid_times`
         else:
             k1 = max(math.ceil((limit - self._t0) / DT), 0)
             while k1 > 0 and self._t0 + DT * (k1 - 1) >= limit:

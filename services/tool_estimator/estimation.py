@@ -1,6 +1,6 @@
 """Estimate the tool below the FT sensor (mass, centre of mass) and the sensor bias from the raw wrench.
 
-The static model (frames as in `resample.py`): at rest a raw reading is
+The static model (frames as in `shared/grid.py`): at rest a raw reading is
 `f = m g_s + b_f` and `tau = h x g_s + b_tau = -[g_s]x h + b_tau` with `g_s = R^T g` the gravity in the
 sensor frame, `h = m com`. Both are linear in the unknowns, so least squares on still moments at several
 orientations gives `m, h, b_f, b_tau` (the force and the torque parts share no unknown and are solved
