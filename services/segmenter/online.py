@@ -18,7 +18,7 @@ the feature inputs (`features.sample_channels`) of new grid samples when a guess
 Both are the offline numbers exactly (each value depends only on its neighbours, with the same arithmetic),
 which `tests/test_segmenter_online_incremental.py` checks.
 
-Samples lost on the way (a gap of more than `resample.MAX_GAP_S` in `robot/ft` or `robot/pose`) are bridged:
+Samples lost on the way (a gap of more than `shared.grid.MAX_GAP_S` in `robot/ft` or `robot/pose`) are bridged:
 the grid samples in the gap are interpolated linearly between the samples around it, as for any spacing, and
 the gap is listed in `gaps` (the offline `check_recording` refuses such a recording unless `max_gap=None`,
 which bridges it the same way).
@@ -49,15 +49,7 @@ from services.segmenter.core import (
 )
 from services.segmenter.features import HALF, N_CHANNELS, sample_channels, window_feature_blocks
 from services.segmenter.model import SegmentationModel, SvmArrays
-from services.segmenter.resample import (
-    DT,
-    MAX_GAP_S,
-    Grid,
-    Raw,
-    estimate_bias,
-    grid_samples,
-    signals,
-)
+from services.segmenter.resample import estimate_bias, signals
 from services.segmenter.semantic import (
     Segment,
     SemanticStateMachine,
@@ -66,6 +58,7 @@ from services.segmenter.semantic import (
     fill_gaps,
 )
 from shared import keys
+from shared.grid import DT, MAX_GAP_S, Grid, Raw, grid_samples
 from shared.recording import NO_GRIPPER_STATUS, NO_GRIPPER_WIDTH, Recording
 from shared.skills import CONTACT, GRIPPER_SKILLS, is_contact
 
@@ -234,7 +227,7 @@ class OnlineSegmenter:
             return  # no new grid sample: nothing else can have changed
         # a sample is computed once every stream has a later one (finally: up to the common end)
         if final:
-            k1 = math.floor((limit - self._t0) / DT + 1e-9) + 1  # as `resample.grid_times`
+            k1 = math.floor((limit - self._t0) / DT + 1e-9) + 1  # as `shared.grid.grid_times`
         else:
             k1 = max(math.ceil((limit - self._t0) / DT), 0)
             while k1 > 0 and self._t0 + DT * (k1 - 1) >= limit:

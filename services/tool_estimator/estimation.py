@@ -1,6 +1,6 @@
 """Estimate the tool below the FT sensor (mass, centre of mass) and the sensor bias from the raw wrench.
 
-The static model (frames as in `resample.py`): at rest a raw reading is
+The static model (frames as in `shared/grid.py`): at rest a raw reading is
 `f = m g_s + b_f` and `tau = h x g_s + b_tau = -[g_s]x h + b_tau` with `g_s = R^T g` the gravity in the
 sensor frame, `h = m com`. Both are linear in the unknowns, so least squares on still moments at several
 orientations gives `m, h, b_f, b_tau` (the force and the torque parts share no unknown and are solved
@@ -14,7 +14,7 @@ acceleration over the window is taken into the effective gravity `g - a`. Contac
 are removed as outliers of the fit. Too little orientation diversity is reported (`NotIdentifiable`, with
 the condition number) instead of an estimate; uncertainties come from the residual covariance.
 
-Pure functions of arrays and recordings: no Zenoh, no files (the registry is in `tool_registry.py`).
+Pure functions of arrays and recordings: no Zenoh, no files (the registry is in `registry.py`).
 """
 
 from __future__ import annotations
@@ -26,9 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.segmenter.resample import (
+from shared.grid import (
     DT,
-    GRAVITY,
     STILL_FORCE_STD,
     STILL_OMEGA,
     STILL_SPEED,
@@ -37,8 +36,8 @@ from services.segmenter.resample import (
     derivatives,
     grid_samples,
     grid_times,
-    rotation_matrices,
 )
+from shared.physics import GRAVITY, rotation_matrices
 from shared.recording import Recording
 
 log = logging.getLogger(__name__)
