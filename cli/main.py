@@ -16,6 +16,7 @@ from lab import active_cli, bench, dataset, demo, tool_eval
 from services.executor import cli as executor_cli
 from services.graph_store import cli as graph_store_cli
 from services.graph_store.answers import load_examples
+from services.gui import cli as gui_cli
 from services.segmenter import cli as segmenter_cli
 from services.tool_estimator import cli as tool_cli
 from shared import recording_cli
@@ -37,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     tool_cli.add_commands(sub, more=tool_eval.add_commands)
     graph_store_cli.add_commands(sub)
     executor_cli.add_commands(sub)
+    gui_cli.add_commands(sub)
     return parser
 
 

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import pytest
 
+from cli import main as cli
 from services.graph_store.service import GraphStoreService, StoreSettings
 from services.gui import study
 from services.gui.service import GuiService
 from services.gui.web import WebSettings
-from shared import cli
 from tests.conftest import serving
 from tests.test_gui_page import CHROMIUM, browser, off_screen, too_wide, wait_state  # noqa: F401
 from tests.test_keyframes_service import l_shaped_with_a_grasp
