@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import contextlib
+import inspect
 import signal
 import socket
 import subprocess
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import pytest
 
@@ -19,6 +20,55 @@ from shared.session import SessionSettings, open_session, router_settings
 REPO = Path(__file__).resolve().parents[1]
 #: the team's handbook folder beside the project (absent in some checkouts: tests using it skip)
 HANDBOOK = REPO.parent / "shared"
+
+
+T = TypeVar("T")
+
+
+def wait_for(cond: Callable[[], T], timeout: float, what: str | Callable[[], str] | None = None, *,
+             every: float = 0.02, ignore: tuple[type[BaseException], ...] = ()) -> T:
+    """Call `cond` every `every` s until it returns something truthy, and return that; after `timeout` s fail
+    with what was awaited (`what`, or a callable giving it, or else where `cond` is written) and the last value
+    `cond` returned. Exceptions of the `ignore` types count as "not yet" (e.g. a query to a service restarting)."""
+    end = time.monotonic() + timeout
+    last: Any = None
+    while True:
+        try:
+            last = cond()
+        except ignore as exc:
+            last = exc
+        else:
+            if last:
+                return last
+        if time.monotonic() >= end:
+            break
+        time.sleep(every)
+    if what is None:
+        what = _written(cond)
+    elif callable(what):
+        what = what()
+    raise AssertionError(f"timed out after {timeout:g} s waiting for {what}; the last value seen: {last!r:.300}")
+
+
+def _written(cond: Callable[[], Any]) -> str:
+    """How `cond` is written, for a failure message: a lambda's body and where it is, else its name."""
+    code = getattr(cond, "__code__", None)
+    if code is None:
+        return repr(cond)
+    where = f"{Path(code.co_filename).name}:{code.co_firstlineno}"
+    try:
+        text = inspect.getsource(cond)
+    except (OSError, TypeError):
+        return f"{cond.__name__} at {where}"
+    if cond.__name__ != "<lambda>" or "lambda" not in text:
+        return f"{cond.__name__} at {where}"
+    body, depth = text[text.index("lambda"):].partition(":")[2], 0
+    for i, ch in enumerate(body):  # the lambda ends at the first comma or closing bracket of its own level
+        depth += (ch in "([{") - (ch in ")]}")
+        if depth < 0 or (depth == 0 and ch == ","):
+            body = body[:i]
+            break
+    return f"{' '.join(body.split())} ({where})"
 
 
 def free_port() -> int:

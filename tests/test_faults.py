@@ -14,6 +14,7 @@ The tests share one cell (module scope) and run in file order; together they tak
 
 from __future__ import annotations
 
+import functools
 import os
 import signal
 import socket
@@ -21,7 +22,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +33,7 @@ from shared import keys
 from shared.cli_main import SERVICE_CMD
 from shared.service import RemoteError, alive_services, call, hold_operator_token, subscribe_valid
 from shared.session import SessionSettings, open_session
-from tests.conftest import free_port, stop_processes
+from tests.conftest import free_port, stop_processes, wait_for
 
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")]
@@ -89,18 +90,8 @@ class Cell:
         return path.read_text(errors="replace")[-n:] if path.exists() else ""
 
 
-def wait(cond: Callable[[], Any], timeout: float, what: str) -> Any:
-    end = time.monotonic() + timeout
-    while True:
-        try:
-            got = cond()
-        except RemoteError:
-            got = None
-        if got:
-            return got
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
-        time.sleep(0.2)
+#: wait_for where a query to a service being killed or restarted fails for a while: that counts as "not yet"
+wait = functools.partial(wait_for, every=0.2, ignore=(RemoteError,))
 
 
 @pytest.fixture(scope="module")

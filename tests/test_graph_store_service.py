@@ -19,7 +19,7 @@ from services.graph_store.service import GraphStoreService, StoreSettings, defau
 from shared import keys, schema
 from shared.cli import main as intap
 from shared.service import RemoteError, call
-from tests.conftest import serving
+from tests.conftest import serving, wait_for
 
 
 @contextlib.contextmanager
@@ -32,15 +32,6 @@ def running(zsettings, db) -> Iterator[GraphStoreService]:
 def store(zsettings, tmp_path):
     with running(zsettings, tmp_path / "graph.db") as svc:
         yield svc
-
-
-def wait_for(cond, timeout=3.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return bool(cond())
 
 
 def edit(session, op: str, **args: Any) -> dict[str, Any]:
@@ -85,7 +76,7 @@ def test_each_edit_and_undo_redo_over_zenoh(store, client):
     revs.append(edit(client, "redo")["rev"])
     assert labels(client) == ["move", "press", "slide", "pick"]
     assert revs == list(range(1, len(revs) + 1))
-    assert wait_for(lambda: published and published[-1]["rev"] == revs[-1])
+    wait_for(lambda: published and published[-1]["rev"] == revs[-1], 3)
     assert [p["rev"] for p in published] == revs
     sub.undeclare()
     h = health(client)
@@ -156,7 +147,7 @@ def test_bad_input_gets_an_error_reply_a_counter_and_changes_nothing(store, clie
     assert schema.unpack(replies[0].err.payload.to_bytes())["error"] == "bad_request"
     client.put(keys.GRAPH_FINAL, schema.pack({"demo_id": "dX", "skills": [{"label": "move"}]}))
     client.put(keys.GRAPH_FINAL, b"\x00garbage")
-    assert wait_for(lambda: health(client)["counters"].get("rejected.graph/final") == 2)
+    wait_for(lambda: health(client)["counters"].get("rejected.graph/final") == 2, 3)
     assert call(client, keys.GRAPH_CURRENT) == before
     counters = health(client)["counters"]
     assert counters["refused.bad_request"] >= 8 and counters["refused.bad_index"] == 2
@@ -196,7 +187,7 @@ def test_demonstrations_append_with_their_samples(store, client):
     put(client, keys.ROBOT_TOOL, {"name": "gripper", "mass": 1.2, "com": [0, 0, 0.08]})
     demonstrate(client, "d1", 10.0)
     put(client, keys.GRAPH_FINAL, final("d1", [("move", 10.0, 10.5), ("pick", 10.5, 10.99)]))
-    assert wait_for(lambda: len(labels(client)) == 2)
+    wait_for(lambda: len(labels(client)) == 2, 3)
     one = call(client, keys.skill(1))
     assert (one["label"], one["demo_id"], one["status"], one["has_data"]) == ("pick", "d1", "final", True)
     assert one["ft_t"][0] == pytest.approx(10.5) and one["ft_t"][-1] == pytest.approx(10.99)
@@ -205,14 +196,14 @@ def test_demonstrations_append_with_their_samples(store, client):
     assert one["tool"] == {"name": "gripper", "mass": 1.2, "com": [0, 0, 0.08]}
     assert one["id"] != "d1-1" and one["rev"] == 1
     put(client, keys.TEACH_STATE, {"t": 11.5, "recording": True, "demo_id": "d1"})  # stored already
-    assert wait_for(lambda: health(client)["counters"]["received.teach/state"] == 3)
+    wait_for(lambda: health(client)["counters"]["received.teach/state"] == 3, 3)
     assert health(client)["recording"] == []
 
     # teaching continues from the end; here the teach/state comes after the first samples, and the
     # graph/final before the end of the recording: the samples are taken by their times
     demonstrate(client, "d2", 20.0, end_state=False, early=3)
     put(client, keys.GRAPH_FINAL, final("d2", [("pick", 20.0, 20.3), ("press", 20.3, 20.99)]))
-    assert wait_for(lambda: labels(client) == ["move", "pick", "pick", "press"])
+    wait_for(lambda: labels(client) == ["move", "pick", "pick", "press"], 3)
     put(client, keys.TEACH_STATE, {"t": 21.0, "recording": False, "demo_id": "d2"})
     second = call(client, keys.skill(2))
     assert second["ft_t"][0] == 20.0 and second["ft"][0][0] == 0.0 and len(second["ft_t"]) == 31
@@ -221,7 +212,7 @@ def test_demonstrations_append_with_their_samples(store, client):
     assert len(press["ft_t"]) == 70 and press["ft_t"][-1] == pytest.approx(20.99)
 
     put(client, keys.GRAPH_FINAL, final("d2", [("pick", 20.0, 20.3)]))  # the same demo again: ignored
-    assert wait_for(lambda: health(client)["counters"].get("duplicate_final") == 1)
+    wait_for(lambda: health(client)["counters"].get("duplicate_final") == 1, 3)
     edit(client, "merge")
     merged = call(client, keys.skill(1))
     assert (merged["t_start"], merged["t_end"]) == (10.5, 20.3)
@@ -234,7 +225,7 @@ def test_demonstrations_append_with_their_samples(store, client):
     assert call(client, keys.skill(2)) == {**merged, "index": 2, "rev": merged["rev"] + 3}
 
     put(client, keys.GRAPH_FINAL, final("d9", [("move", 1.0, 2.0)]))  # nothing was recorded for d9
-    assert wait_for(lambda: len(labels(client)) == 5)
+    wait_for(lambda: len(labels(client)) == 5, 3)
     assert call(client, keys.skill(4))["has_data"] is False
     assert health(client)["counters"]["final_without_samples"] == 1
 
@@ -253,7 +244,7 @@ def test_a_demonstration_right_after_a_robot_clock_restart_has_its_samples(store
     stream(client, 0.0, 50)  # it restarted: its clock from zero
     demonstrate(client, "d1", 0.5)  # and the person teaches within a second
     put(client, keys.GRAPH_FINAL, final("d1", [("move", 0.5, 1.0), ("pick", 1.0, 1.49)]))
-    assert wait_for(lambda: len(labels(client)) == 2)
+    wait_for(lambda: len(labels(client)) == 2, 3)
     move, pick = call(client, keys.skill(0)), call(client, keys.skill(1))
     assert move["has_data"] and pick["has_data"]
     assert move["ft_t"][0] == 0.5 and [row[0] for row in move["ft"]] == [float(i) for i in range(51)]
@@ -267,7 +258,7 @@ def test_restart_serves_the_same_graph(zsettings, tmp_path, client):
     with running(zsettings, db):
         demonstrate(client, "d1", 0.0)
         put(client, keys.GRAPH_FINAL, final("d1", [("move", 0.0, 0.5), ("press", 0.5, 0.99)]))
-        assert wait_for(lambda: len(labels(client)) == 2)
+        wait_for(lambda: len(labels(client)) == 2, 3)
         edit(client, "relabel", index=1, label="slide")
         before = call(client, keys.GRAPH_CURRENT), call(client, keys.skill(1))
     with running(zsettings, db):
@@ -286,14 +277,12 @@ def _start_store(db, router: str, ns: str, log) -> subprocess.Popen:
 
 def _wait_serving(session, proc: subprocess.Popen | None = None, timeout: float = 20.0) -> None:
     """Until the store answers on `graph/current` (its queryable takes a moment to reach the router)."""
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
+    def answers() -> bool:
         assert proc is None or proc.poll() is None, "the graph store exited"
-        with contextlib.suppress(RemoteError):
-            call(session, keys.GRAPH_CURRENT, timeout=0.5)
-            return
-        time.sleep(0.1)
-    raise AssertionError("the graph store did not come up")
+        call(session, keys.GRAPH_CURRENT, timeout=0.5)
+        return True
+
+    wait_for(answers, timeout, "the graph store to answer on graph/current", every=0.1, ignore=(RemoteError,))
 
 
 def test_sigkill_loses_no_acknowledged_edit(zsettings, router, tmp_path, client):
@@ -316,7 +305,7 @@ def test_sigkill_loses_no_acknowledged_edit(zsettings, router, tmp_path, client)
 
         th = threading.Thread(target=stream)
         th.start()
-        assert wait_for(lambda: len(acked) >= 40, timeout=20)
+        wait_for(lambda: len(acked) >= 40, 20)
         os.kill(proc.pid, signal.SIGKILL)
         th.join(10)
         proc.wait(5)

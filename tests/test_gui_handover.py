@@ -20,10 +20,9 @@ from services.gui.service import GuiService
 from services.gui.web import WebSettings
 from shared import keys, schema
 from shared.session import open_session
-from tests.conftest import serving
+from tests.conftest import serving, wait_for
 from tests.test_gui_page import CHROMIUM, browser, open_page, shot, skills_msg, wait_state  # noqa: F401
 from tests.test_gui_run import StandInExecutor, put_status
-from tests.test_service_base import wait_for
 
 WAITING = ("skill 2 (User Interaction): the robot holds softly; guide it by hand, then press the teach pedal or "
            "CONTINUE on the page (within 60 s)")
@@ -57,7 +56,7 @@ def cell(zsettings, tmp_path) -> Iterator[tuple[GuiService, HandOverExecutor, An
     with serving(store, executor, gui), open_session(zsettings) as s:
         s.put(keys.GRAPH_FINAL, schema.encode(keys.GRAPH_FINAL, {"demo_id": "d1", "skills": skills_msg(
             "d1", 0.0, 6.0, [("move", "final"), ("user", "final"), ("move", "final")])}))
-        assert wait_for(lambda: gui.state.stored and gui.state.services["executor"], 10)
+        wait_for(lambda: gui.state.stored and gui.state.services["executor"], 10)
         yield gui, executor, s
 
 
@@ -102,7 +101,7 @@ def test_the_page_shows_the_hand_over_and_continue_sends_the_command(cell, brows
     problems = shot(page, "handover")
     assert problems == [], problems
     page.click("#continue-run")
-    assert wait_for(lambda: len(executor.continues) == 1, 10)
+    wait_for(lambda: len(executor.continues) == 1, 10)
     operator = executor.continues[0]["operator"]
     assert executor.continues == [{"operator": operator}] and operator.startswith(gui._operator_prefix), \
         "sent as this page's operator, with nothing else"

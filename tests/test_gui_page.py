@@ -25,7 +25,7 @@ from shared import keys, schema
 from shared.service import Service, call
 from shared.session import open_session
 from shared.skills import DISPLAY_NAMES, STATUS_COLOURS
-from tests.test_service_base import wait_for
+from tests.conftest import wait_for
 
 CHROMIUM = "/usr/bin/chromium"
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed "
@@ -329,7 +329,7 @@ def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsett
         # EXIT saves: the task is there, and the page says so
         page.click("#btn-exit")
         page.wait_for_selector(f"#dialog:has-text('{n} skills')")
-        assert wait_for(lambda: not operators(s), 5), "the page closed its connection: no operator is left"
+        wait_for(lambda: not operators(s), 5, "the page to close its connection: no operator left")
         assert page.errors == []
         assert not misfits, "\n".join(misfits)
 

@@ -12,9 +12,9 @@ import pytest
 
 from shared import keys
 from shared.service import call
+from tests.conftest import wait_for
 from tests.test_gui_page import CHROMIUM, browser, off_screen, too_wide, wait_state  # noqa: F401
 from tests.test_gui_run import cell  # noqa: F401
-from tests.test_service_base import wait_for
 
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed")
 
@@ -42,8 +42,8 @@ def test_a_skills_parameters_are_set_on_the_page_and_a_refusal_says_why(cell, br
     if shots:
         page.screenshot(path=str(Path(shots) / f"gui-parameters-{w}x{h}.png"))
     page.click("#params-save")
-    assert wait_for(lambda: stored_params(s)[1] == {"direction": [0.0, 0.0, -1.0], "force": 15.0}, 10), \
-        stored_params(s)
+    wait_for(lambda: stored_params(s)[1] == {"direction": [0.0, 0.0, -1.0], "force": 15.0}, 10,
+             lambda: f"the saved parameters in the store (it holds {stored_params(s)})")
     wait_state(page, "s.nodes[1].params.force === 15")
     # out of range: the store refuses, the page says why, nothing changes
     page.click("#ed-params")
@@ -56,7 +56,7 @@ def test_a_skills_parameters_are_set_on_the_page_and_a_refusal_says_why(cell, br
     page.click("#ed-params")
     page.fill("#param-force", "")
     page.click("#params-save")
-    assert wait_for(lambda: "force" not in stored_params(s)[1], 10)
+    wait_for(lambda: "force" not in stored_params(s)[1], 10)
     page.click("#ed-undo")
-    assert wait_for(lambda: stored_params(s)[1].get("force") == 15.0, 10)
+    wait_for(lambda: stored_params(s)[1].get("force") == 15.0, 10)
     page.close()

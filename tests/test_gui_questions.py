@@ -21,9 +21,8 @@ from services.gui.web import WebSettings
 from shared import keys, schema
 from shared.service import call
 from shared.session import open_session
-from tests.conftest import serving
+from tests.conftest import serving, wait_for
 from tests.test_gui_page import CHROMIUM, browser, open_page, shot, wait_state  # noqa: F401
-from tests.test_service_base import wait_for
 
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed")
 #: (label, t_start, t_end, segmenter scores) of the demonstration
@@ -50,7 +49,7 @@ def test_questions_beside_their_skills_answered_with_one_tap(zsettings, tmp_path
     gui = GuiService(zsettings, WebSettings(port=0))
     with serving(store), open_session(zsettings) as s:
         s.put(keys.GRAPH_FINAL, schema.encode(keys.GRAPH_FINAL, final_msg()))
-        assert wait_for(lambda: len(call(s, keys.GRAPH_QUESTIONS)["questions"]) == 2, 10)
+        wait_for(lambda: len(call(s, keys.GRAPH_QUESTIONS)["questions"]) == 2, 10)
         asked = {q["kind"]: q for q in call(s, keys.GRAPH_QUESTIONS)["questions"]}
         assert (asked["label"]["skill_index"], asked["merge"]["skill_index"]) == (1, 3)
 

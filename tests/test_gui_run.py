@@ -27,9 +27,8 @@ from services.gui.web import SILENT_PAGE_S, WebSettings
 from shared import keys, schema
 from shared.service import Service, call
 from shared.session import open_session
-from tests.conftest import serving
+from tests.conftest import serving, wait_for
 from tests.test_gui_page import CHROMIUM, browser, open_page, operators, shot, skills_msg, wait_state  # noqa: F401
-from tests.test_service_base import wait_for
 
 #: an executor's error as it says it: what was seen, and what to do
 ERROR = ("the robot stopped answering: no robot/ft for 0.62 s (the last sample is 0.62 s old on the robot's "
@@ -74,7 +73,7 @@ def cell(zsettings, tmp_path) -> Iterator[tuple[GuiService, StandInExecutor, Any
     with serving(store, executor, gui), open_session(zsettings) as s:
         s.put(keys.GRAPH_FINAL, schema.encode(keys.GRAPH_FINAL, {"demo_id": "d1", "skills": skills_msg(
             "d1", 0.0, 6.0, [("move", "final"), ("press", "final"), ("move", "final")])}))
-        assert wait_for(lambda: gui.state.stored and gui.state.services["executor"], 10)
+        wait_for(lambda: gui.state.stored and gui.state.services["executor"], 10)
         yield gui, executor, s
 
 
@@ -115,10 +114,10 @@ def test_each_open_page_is_an_operator_and_play_binds_the_run_to_the_page_that_p
             assert kind == zenoh.SampleKind.PUT and two != one and wait_for(lambda: operators(s) == {one, two}, 5)
             first.close()  # the tablet that pressed PLAY is closed: its operator goes, the other page's stays
             assert events.get(timeout=5) == (one, zenoh.SampleKind.DELETE)
-            assert wait_for(lambda: operators(s) == {two}, 5)
+            wait_for(lambda: operators(s) == {two}, 5)
             second.close()
             assert events.get(timeout=5) == (two, zenoh.SampleKind.DELETE)
-            assert wait_for(lambda: operators(s) == set(), 5)
+            wait_for(lambda: operators(s) == set(), 5)
     assert call(s, keys.service_health("gui"))["operators"] == 0
     sub.undeclare()
 
@@ -133,10 +132,9 @@ def test_a_page_gone_silent_loses_its_operator_when_it_misses_the_pings(cell):
                      "Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\n"
                      f"Sec-WebSocket-Key: {base64.b64encode(os.urandom(16)).decode()}\r\n\r\n").encode())
         assert raw.recv(12) == b"HTTP/1.1 101", "admitted as a page"
-        assert wait_for(lambda: len(operators(s)) == 1, 5)
+        wait_for(lambda: len(operators(s)) == 1, 5)
         # the pings' bound, and a margin for a loaded machine
-        assert wait_for(lambda: not operators(s), SILENT_PAGE_S + 5), \
-            "the silent page is still an operator"
+        wait_for(lambda: not operators(s), SILENT_PAGE_S + 5, "the silent page to be an operator no more")
 
 
 def test_a_page_that_answers_its_pings_stays_the_operator_while_the_page_server_is_starved(cell):
@@ -168,14 +166,14 @@ def test_a_page_that_answers_its_pings_stays_the_operator_while_the_page_server_
 
         reader = threading.Thread(target=read, daemon=True)
         reader.start()
-        assert wait_for(lambda: len(operators(s)) == 1, 5)
+        wait_for(lambda: len(operators(s)) == 1, 5)
         for _ in range(2):
             time.sleep(1.5)  # a ping goes out and is answered at once
             gui.web._loop.call_soon_threadsafe(time.sleep, SILENT_PAGE_S + 1.0)
             time.sleep(SILENT_PAGE_S + 1.0 + 2.0)
         assert not closed, f"the page server dropped a page that answered every ping: {closed}"
         assert not gone and len(operators(s)) == 1, "the page's operator token went while it was connected"
-    assert wait_for(lambda: not operators(s), 5), "the page closed: its operator goes"
+    wait_for(lambda: not operators(s), 5, "the closed page's operator to go")
     sub.undeclare()
 
 
@@ -188,7 +186,7 @@ def settled(page: Any, gui: GuiService, marker: int) -> None:
     """Wait until the gui's worker has handled everything the page sent before now: a bad message goes after
     it through the same socket and the same queue, and it is counted once handled."""
     page.evaluate("t => window.intap.sendRaw(t)", "not a command")
-    assert wait_for(lambda: gui.counters["rejected.ws"] == marker, 10)
+    wait_for(lambda: gui.counters["rejected.ws"] == marker, 10)
 
 
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed")
@@ -231,7 +229,7 @@ def test_a_tap_on_stop_never_starts_the_task_when_the_run_ends_under_the_finger(
     assert executor.runs == []
     page.click("#btn-play[data-action='play']")
     page.click("#confirm-run")
-    assert wait_for(lambda: len(executor.runs) == 1, 10)
+    wait_for(lambda: len(executor.runs) == 1, 10)
     assert executor.runs[0]["from_index"] == 0 and executor.operator_alive == [True]
     # answered: the run is starting (its first status is still to come), so the button is STOP at once
     page.wait_for_selector("#btn-play[data-action='stop']:not([disabled])")
@@ -361,14 +359,14 @@ def test_the_page_reloads_the_graph_a_router_outage_hid_from_it(tmp_path):
         with serving(store, gui), open_session(on_a) as s:
             s.put(keys.GRAPH_FINAL, schema.encode(keys.GRAPH_FINAL, {"demo_id": "d1", "skills": skills_msg(
                 "d1", 0.0, 6.0, [("move", "final"), ("press", "final"), ("move", "final")])}))
-            assert wait_for(lambda: gui.state.stored and len(gui.state.stored) == 3, 15)
+            wait_for(lambda: gui.state.stored and len(gui.state.stored) == 3, 15)
             rev = gui.state.rev
             hub_b.close()
-            assert wait_for(lambda: not gui.state.services["graph-store"], 15), "the page saw the store go"
+            wait_for(lambda: not gui.state.services["graph-store"], 15, "the page to see the store go")
             call(s, keys.edit("remove"), {"index": 2})  # published while B is down: lost for the page
             hub_b = open_session(router_settings([b], connect=[a]))
-            assert wait_for(lambda: gui.state.rev is not None and gui.state.rev > rev, 30), \
-                f"the page still shows rev {gui.state.rev}"
+            wait_for(lambda: gui.state.rev is not None and gui.state.rev > rev, 30,
+                     lambda: f"the page to show a rev after {rev} (it shows {gui.state.rev})")
             assert len(gui.state.stored) == 2
     finally:
         hub_b.close()

@@ -20,7 +20,7 @@ from shared import keys, schema
 from shared.recording import Recording
 from shared.service import call
 from shared.session import open_session
-from tests.conftest import serving
+from tests.conftest import serving, wait_for
 
 pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")
 
@@ -96,22 +96,16 @@ def test_a_restarted_segmenter_goes_on_with_the_next_demonstration(zsettings, tm
         sub = s.declare_subscriber(keys.GRAPH_FINAL, lambda x: finals.append(
             schema.decode(keys.GRAPH_FINAL, x.payload.to_bytes())))
         call(s, keys.SIM_TEACHER, {"scenario": "stamping-incorrect", "seed": 1}, timeout=180)
-        _wait(lambda: len(finals) == 1)
+        wait_for(lambda: len(finals) == 1, 20, "the first graph/final")
         first.stop()  # as if it crashed between demonstrations, then came back
         with serving(SegmenterService(zsettings)):
             reply = call(s, keys.SIM_TEACHER, {"scenario": "stamping-incorrect", "seed": 2}, timeout=180)
-            _wait(lambda: len(finals) == 2)
-            _wait(lambda: len({x["demo_id"] for x in call(s, keys.GRAPH_CURRENT)["skills"]}) == 2)
+            wait_for(lambda: len(finals) == 2, 20, "the second graph/final")
+            wait_for(lambda: len({x["demo_id"] for x in call(s, keys.GRAPH_CURRENT)["skills"]}) == 2, 20,
+                     "skills of both demonstrations in the store")
             graph = call(s, keys.GRAPH_CURRENT)
         sub.undeclare()
     assert finals[1]["demo_id"] == reply["demo_id"] != finals[0]["demo_id"]
     # the store appended the second demonstration after the first (teaching continues from the end)
     assert [x["demo_id"] for x in graph["skills"]] == (
         [finals[0]["demo_id"]] * len(finals[0]["skills"]) + [finals[1]["demo_id"]] * len(finals[1]["skills"]))
-
-
-def _wait(cond: Any, timeout: float = 20.0) -> None:
-    end = time.monotonic() + timeout
-    while not cond():
-        assert time.monotonic() < end, "timed out"
-        time.sleep(0.1)

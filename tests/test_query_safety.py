@@ -28,7 +28,7 @@ from services.tool_estimator.service import ToolEstimatorService
 from shared import keys, schema
 from shared.service import RemoteError, Service, alive_services, call
 from shared.session import SessionSettings, open_session, router_settings
-from tests.conftest import REPO, free_port, serving
+from tests.conftest import REPO, free_port, serving, wait_for
 
 #: sim time per wall time (five services share this process; see tests/test_executor_service.py)
 SPEED = 2.0
@@ -51,16 +51,6 @@ class Commands:
         self.sub = session.declare_subscriber(keys.ROBOT_CMD, lambda s: self.at.append(time.monotonic()))
 
 
-
-
-def wait_for(cond: Any, timeout: float) -> Any:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        got = cond()
-        if got:
-            return got
-        time.sleep(0.02)
-    return cond()
 
 
 def replies(session: zenoh.Session, selector: str, payload: Any = None, timeout: float = 5.0) -> list[dict[str, Any]]:
@@ -156,13 +146,14 @@ def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
                 GraphStoreService(zs, StoreSettings(db=tmp / "g.db", final_grace_s=0.3)),
                 ToolEstimatorService(zs, tmp / "tools.json"))
         with serving(*svcs), executor_process(endpoint, tmp / "executor.log"), open_session(zs) as client:
-            assert wait_for(lambda: "executor" in alive_services(client), 30), (tmp / "executor.log").read_text()
+            wait_for(lambda: "executor" in alive_services(client), 30,
+                     lambda: f"the executor's token; its log:\n{(tmp / 'executor.log').read_text()}")
             reply = call(client, keys.SIM_TEACHER, {"scenario": "stamping", "seed": 3}, timeout=120)
             skills = [{"index": i, "id": f"t{i}", "label": t["label"], "t_start": t["t_start"], "t_end": t["t_end"],
                        "status": "final", "demo_id": reply["demo_id"]} for i, t in enumerate(reply["truth"])]
             client.put(keys.GRAPH_FINAL, schema.encode(keys.GRAPH_FINAL, {"demo_id": reply["demo_id"],
                                                                           "skills": skills}))
-            assert wait_for(lambda: call(client, keys.GRAPH_CURRENT)["skills"], 10)
+            wait_for(lambda: call(client, keys.GRAPH_CURRENT)["skills"], 10)
             operator = uuid.uuid4().hex[:12]
             token = client.liveliness().declare_token(keys.operator_token(operator))
             names = {"sim": "sim", "store": "graph-store", "executor": "executor", "tool": "tool-estimator"}
@@ -178,7 +169,7 @@ def executor_idle(cell: dict[str, Any]) -> None:
         return call(client, keys.service_health("executor"), timeout=15.0)["state"]
     if state() in ("learning", "running"):
         call(client, keys.EXECUTOR_STOP, timeout=15.0)
-    assert wait_for(lambda: state() not in ("learning", "running"), 10)
+    wait_for(lambda: state() not in ("learning", "running"), 10)
 
 
 def test_wildcard_queries_start_nothing_and_move_nothing(cell):
@@ -294,7 +285,8 @@ def test_a_huge_query_does_not_stall_the_command_loop(cell):
     sub = client.declare_subscriber(keys.EXECUTOR_STATUS, lambda s: statuses.append(
         (time.monotonic(), schema.decode(keys.EXECUTOR_STATUS, s.payload.to_bytes()))))
     call(client, keys.EXECUTOR_RUN, {"from_index": 0, "operator": cell["operator"]}, timeout=10.0)
-    assert wait_for(lambda: any(m["state"] == "running" for _, m in statuses), 90), statuses[-3:]
+    wait_for(lambda: any(m["state"] == "running" for _, m in statuses), 90,
+             lambda: f"the executor running (the last statuses: {statuses[-3:]})")
     peer = [sys.executable, "-c", PEER, cell["endpoint"], NAMESPACE]
     observer = subprocess.Popen([*peer, "observe"], env=child_env(), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                 text=True)

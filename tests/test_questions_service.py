@@ -19,19 +19,10 @@ from shared import keys, schema
 from shared.cli import main as intap
 from shared.service import RemoteError, call, subscribe_valid
 from shared.session import open_session
-from tests.conftest import serving
+from tests.conftest import serving, wait_for
 from tests.test_graph_store_service import running
 
 AMBIGUOUS = {"slide": 0.44, "contour": 0.41, "press": 0.1, "peg_in_hole": 0.05}
-
-
-def wait_for(cond, timeout: float = 5.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return bool(cond())
 
 
 def put(session, key: str, msg: dict[str, Any]) -> None:
@@ -76,7 +67,7 @@ def test_an_ambiguous_slide_yields_a_label_question_and_its_answer_is_stored(zse
         labelled, sub_l = collect(client, keys.GRAPH_LABELLED)
         time.sleep(0.3)
         teach(client, "d1", [("move", 1.0, 3.0, None), ("slide", 3.0, 5.0, AMBIGUOUS), ("move", 5.0, 6.0, None)])
-        assert wait_for(lambda: len(published) == 1)
+        wait_for(lambda: len(published) == 1, 5)
         q = published[0]
         assert (q["kind"], q["skill_index"], q["state"], q["demo_id"]) == ("label", 1, "open", "d1")
         assert q["options"] == ["slide", "contour"] and q["scores"] == {"slide": 0.44, "contour": 0.41}
@@ -87,7 +78,7 @@ def test_an_ambiguous_slide_yields_a_label_question_and_its_answer_is_stored(zse
         reply = ask.answer(client, q["id"], "contour")
         assert reply["ok"] and reply["changed"] and reply["question"]["state"] == "answered"
         assert labels(client) == ["move", "contour", "move"]
-        assert wait_for(lambda: len(published) == 2 and len(labelled) == 1)
+        wait_for(lambda: len(published) == 2 and len(labelled) == 1, 5)
         assert (published[1]["state"], published[1]["choice"]) == ("answered", "contour")
         assert labelled[0] == {"question_id": q["id"], "demo_id": "d1", "skill_id": q["skill_id"],
                                "label": "contour", "t_start": 3.0, "t_end": 5.0, "kind": "label", "choice": "contour"}
@@ -107,7 +98,7 @@ def test_bad_answers_get_error_replies_counted_and_change_nothing(zsettings, cli
     with running(zsettings, tmp_path / "graph.db"):
         teach(client, "d1", [("move", 1.0, 3.0, None), ("press", 3.0, 3.8, None), ("place", 3.8, 4.3, None),
                              ("move", 4.3, 6.0, None)])
-        assert wait_for(lambda: len(ask.open_questions(client)) == 1)
+        wait_for(lambda: len(ask.open_questions(client)) == 1, 5)
         (q,) = ask.open_questions(client)
         assert q["kind"] == "merge" and q["text"] == "Was the short Press before Place meant? Merge it into Move?"
         before = call(client, keys.GRAPH_CURRENT)
@@ -142,22 +133,22 @@ def test_open_questions_survive_a_store_restart_and_an_edit_withdraws_one(zsetti
     with running(zsettings, db):
         teach(client, "d1", [("move", 1.0, 3.0, None), ("slide", 3.0, 5.0, AMBIGUOUS), ("move", 5.0, 6.0, None),
                              ("press", 6.0, 6.9, None), ("place", 6.9, 7.4, None)])
-        assert wait_for(lambda: len(ask.open_questions(client)) == 2)
+        wait_for(lambda: len(ask.open_questions(client)) == 2, 5)
         before = ask.open_questions(client)
     with running(zsettings, db):
-        assert wait_for(lambda: _questions_or_none(client) is not None, 20)
+        wait_for(lambda: _questions_or_none(client) is not None, 20)
         assert ask.open_questions(client) == before
         published, sub = collect(client, keys.GRAPH_QUESTIONS)
         time.sleep(0.3)
         call(client, keys.edit("relabel"), {"index": 1, "label": "contour"})  # answered by editing instead
-        assert wait_for(lambda: len(published) == 1)
+        wait_for(lambda: len(published) == 1, 5)
         assert (published[0]["id"], published[0]["state"]) == (before[0]["id"], "withdrawn")
         assert [x["kind"] for x in ask.open_questions(client)] == ["merge"]
         with pytest.raises(RemoteError) as e:
             ask.answer(client, before[0]["id"], "slide")
         assert e.value.code == "withdrawn"
         call(client, keys.edit("undo"), {})  # the edit undone: its question is asked again
-        assert wait_for(lambda: len(published) == 2)
+        wait_for(lambda: len(published) == 2, 5)
         assert (published[1]["id"], published[1]["state"]) == (before[0]["id"], "open")
         assert ask.open_questions(client) == [before[1], before[0]]
         sub.undeclare()
@@ -215,7 +206,7 @@ def test_live_forceful_set_down_yields_one_merge_question_and_answering_merges(z
         assert answered["question"]["id"] == q["id"]
         after = [x["label"] for x in call(s, keys.GRAPH_CURRENT)["skills"]]
         assert after == before[:i] + before[i + 1:] and answered["rev"] == graph["rev"] + 1
-        assert wait_for(lambda: any(x["state"] == "answered" for x in published))
+        wait_for(lambda: any(x["state"] == "answered" for x in published), 5)
         assert [x["kind"] for x in published if x["state"] == "open"].count("merge") == 1
         call(s, keys.edit("undo"), {})
         assert [x["label"] for x in call(s, keys.GRAPH_CURRENT)["skills"]] == before

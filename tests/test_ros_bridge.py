@@ -14,7 +14,7 @@ import struct
 import subprocess
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -31,7 +31,7 @@ from shared import keys, schema
 from shared.cli_main import SERVICE_CMD
 from shared.service import RemoteError, alive_services, call
 from shared.session import SessionSettings, open_session
-from tests.conftest import serving, stop_processes
+from tests.conftest import serving, stop_processes, wait_for
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 #: RIHS01 type hashes as ROS 2 Jazzy reports them
@@ -321,15 +321,6 @@ def test_teach_switch_starts_and_stops_on_edges_presses_and_silence() -> None:
 
 
 # ---- the bridge live: presence, bad samples, commands ------------------------------------------------------------
-def wait(cond: Callable[[], Any], timeout: float, what: str) -> Any:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        got = cond()
-        if got:
-            return got
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-
 
 def test_bridge_presence_bad_samples_and_commands(zsettings: SessionSettings) -> None:
     ros_settings = SessionSettings(mode="client", connect=zsettings.connect, namespace="")
@@ -348,12 +339,12 @@ def test_bridge_presence_bad_samples_and_commands(zsettings: SessionSettings) ->
         assert "franka" not in alive_services(cell)  # no ROS sample yet: no robot
         for i in range(20):
             robot.put(keys.ROBOT_FT, {"t": 10 + i * 0.002, "f": [1.0, 2.0, 3.0], "tau": [0.1, 0.2, i]})
-        wait(lambda: len(ft) == 20, 5, "20 robot/ft")
+        wait_for(lambda: len(ft) == 20, 5, "20 robot/ft")
         assert ft[5] == {"t": pytest.approx(10.01, abs=1e-9), "f": [1.0, 2.0, 3.0], "tau": [0.1, 0.2, 5.0]}
         assert "franka" in alive_services(cell)
-        gone = wait(lambda: "franka" not in alive_services(cell) and time.monotonic(), 3, "the robot's token to go")
+        gone = wait_for(lambda: "franka" not in alive_services(cell) and time.monotonic(), 3, "the robot's token to go")
         robot.put(keys.ROBOT_FT, {"t": 11.0, "f": [0.0] * 3, "tau": [0.0] * 3})
-        wait(lambda: "franka" in alive_services(cell), 3, "the robot's token to come back")
+        wait_for(lambda: "franka" in alive_services(cell), 3, "the robot's token to come back")
         # bad samples: broken CDR, no stamp, a foreign definition's hash, a missing sequence number
         robot.seq[keys.ROBOT_FT] += 1
         robot.pubs[keys.ROBOT_FT].put(b"\x00\x01\x00\x00garbage",
@@ -368,7 +359,7 @@ def test_bridge_presence_bad_samples_and_commands(zsettings: SessionSettings) ->
         cell.put(keys.ROBOT_CMD, schema.encode(keys.ROBOT_CMD, {
             "t": 11.2, "p": [0.4, 0.0, 0.3], "q": [0.0, 1.0, 0.0, 0.0], "wrench": [0, 0, -4, 0, 0, 0],
             "stiffness": [800, 800, 800, 30, 30, 30]}))
-        wait(lambda: len(got) == 2, 5, "the command on the ROS side")
+        wait_for(lambda: len(got) == 2, 5, "the command on the ROS side")
         health = call(cell, keys.service_health(bridge.name))
         robot_health = call(cell, keys.service_health("franka"))
         robot.close()
@@ -451,35 +442,35 @@ def test_teaching_from_the_ros_button_the_pedal_and_silence(zsettings: SessionSe
             cell.put(keys.TEACH_PEDAL, schema.encode(keys.TEACH_PEDAL, {"t": time.time(), "pedal": which}))
 
         robot.teaching(True)  # the robot does not stream yet: refused
-        wait(lambda: bridge.counters["teach.refused.no_robot"] == 1, 5, "the refusal")
+        wait_for(lambda: bridge.counters["teach.refused.no_robot"] == 1, 5, "the refusal")
         stream.on.set()
-        wait(lambda: "franka" in alive_services(cell), 5, "the robot to stream")
+        wait_for(lambda: "franka" in alive_services(cell), 5, "the robot to stream")
         robot.teaching(False)
         robot.teaching(True)  # a rising edge: teaching starts
-        first = wait(lambda: changes()[:1], 5, "teach/state recording")[0]
+        first = wait_for(lambda: changes()[:1], 5, "teach/state recording")[0]
         robot.teaching(True)  # a Bool repeated: nothing new
         time.sleep(1.3)  # over a second of robot time: the state is repeated, with its start
         robot.teaching(False)
-        wait(lambda: len(changes()) == 2, 5, "teach/state stopped")
+        wait_for(lambda: len(changes()) == 2, 5, "teach/state stopped")
         repeated = [m for m in states if m["recording"] and m["t"] > first["t"]]
         pedal()
-        wait(lambda: len(changes()) == 3, 5, "the pedal to start teaching")
+        wait_for(lambda: len(changes()) == 3, 5, "the pedal to start teaching")
         pedal("gripper")  # not bridged
         pedal()
-        wait(lambda: len(changes()) == 4, 5, "the pedal to stop teaching")
+        wait_for(lambda: len(changes()) == 4, 5, "the pedal to stop teaching")
         joy = ros.declare_publisher(JOY_KEY)
         for buttons in ([0, 0, 1], [0, 0, 1], [0, 0, 0], [0, 0, 1], [1]):  # press, held, release, press, bad
             joy.put(joy_cdr(stream.sent[-1], buttons))
             time.sleep(0.1)
-        wait(lambda: len(changes()) == 6, 5, "the Joy button to start and stop teaching")
+        wait_for(lambda: len(changes()) == 6, 5, "the Joy button to start and stop teaching")
         pedal()
-        wait(lambda: len(changes()) == 7, 5, "the pedal to start teaching")
+        wait_for(lambda: len(changes()) == 7, 5, "the pedal to start teaching")
         stream.on.clear()  # the robot goes silent mid-demonstration
-        wait(lambda: len(changes()) == 8, 5, "silence to end the demonstration")
+        wait_for(lambda: len(changes()) == 8, 5, "silence to end the demonstration")
         last_sent = stream.sent[-1]
-        wait(lambda: "franka" not in alive_services(cell), 5, "the robot's token to go")
+        wait_for(lambda: "franka" not in alive_services(cell), 5, "the robot's token to go")
         pedal()  # while the robot is silent: refused
-        wait(lambda: bridge.counters["teach.refused.no_robot"] == 2, 5, "the second refusal")
+        wait_for(lambda: bridge.counters["teach.refused.no_robot"] == 2, 5, "the second refusal")
         health = call(cell, keys.service_health(bridge.name))
         stream.close()
         joy.undeclare()
@@ -558,7 +549,7 @@ def test_task_graph_through_ros_equals_the_one_from_intap_keys(router: str, proc
             alive = {str(r.ok.key_expr) for r in s.liveliness().get("**/service/*", timeout=1.0) if r.ok}
             return all(f"{ns}/service/{n}" in alive for ns in (direct, bridged) for n in ("segmenter", "graph-store")) \
                 and f"{bridged}/service/ros-bridge" in alive
-        wait(up, 90, "the segmenters, graph stores and bridge to start")
+        wait_for(up, 90, "the segmenters, graph stores and bridge to start")
         robot = RosRobot(s)
         block = zenoh.CongestionControl.BLOCK
         pubs = {(ns, k): s.declare_publisher(f"{ns}/{k}", congestion_control=block)
@@ -604,7 +595,7 @@ def test_task_graph_through_ros_equals_the_one_from_intap_keys(router: str, proc
             except RemoteError:
                 return False
             return health["counters"].get("published.robot/ft") == sent
-        wait(passed_on, 60, f"the bridge to pass on all {sent} robot/ft")
+        wait_for(passed_on, 60, f"the bridge to pass on all {sent} robot/ft")
         time.sleep(0.3)
         for key, msg in ended:
             pubs[(direct, key)].put(schema.encode(key, msg))
@@ -615,8 +606,8 @@ def test_task_graph_through_ros_equals_the_one_from_intap_keys(router: str, proc
             except RemoteError:
                 return []
             return skills if skills and all(k["status"] == "final" for k in skills) else []
-        graphs = {ns: wait(lambda ns=ns: stored(ns), 60, f"the graph of {ns}") for ns in (direct, bridged)}
-        gone = wait(lambda: "franka" not in alive_services_in(s, bridged), 5, "the robot's token to go")
+        graphs = {ns: wait_for(lambda ns=ns: stored(ns), 60, f"the graph of {ns}") for ns in (direct, bridged)}
+        gone = wait_for(lambda: "franka" not in alive_services_in(s, bridged), 5, "the robot's token to go")
         health = call(s, f"{bridged}/service/ros-bridge/health", timeout=10.0)
         robot.close()
         for p in pubs.values():

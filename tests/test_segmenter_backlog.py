@@ -12,7 +12,7 @@ from services.segmenter.service import SegmenterService
 from services.sensor_sim.simulate import simulate
 from shared import keys, schema
 from shared.session import open_session
-from tests.conftest import serving
+from tests.conftest import serving, wait_for
 
 
 class _StallsAtTheStart(SegmenterService):
@@ -25,13 +25,6 @@ class _StallsAtTheStart(SegmenterService):
     def _on_state(self, msg: dict[str, Any]) -> None:
         self.go.wait(60)
         super()._on_state(msg)
-
-
-def _wait(cond: Any, timeout: float, what: str) -> None:
-    end = time.monotonic() + timeout
-    while not cond():
-        assert time.monotonic() < end, f"timed out waiting for {what() if callable(what) else what}"
-        time.sleep(0.05)
 
 
 def test_a_backlog_is_published_where_the_worker_got_to(zsettings) -> None:
@@ -48,7 +41,7 @@ def test_a_backlog_is_published_where_the_worker_got_to(zsettings) -> None:
         sub = s.declare_subscriber(keys.GRAPH_PRELIMINARY, lambda x: got.append(
             schema.decode(keys.GRAPH_PRELIMINARY, x.payload.to_bytes())))
         pubs = {k: s.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK) for k in wanted}
-        _wait(lambda: all(p.matching_status for p in pubs.values()), 30, "the segmenter's subscriptions")
+        wait_for(lambda: all(p.matching_status for p in pubs.values()), 30, "the segmenter's subscriptions")
         for key, _, msg in msgs:
             pubs[key].put(schema.encode(key, msg))
         # (a few samples of other keys may come before the teach/state the worker stalls on: handled already)
@@ -56,10 +49,10 @@ def test_a_backlog_is_published_where_the_worker_got_to(zsettings) -> None:
             return svc._queue.qsize() + sum(v for k, v in list(svc.counters.items()) if k.startswith("received."))
 
         try:
-            _wait(lambda: done() >= len(msgs), 30, lambda: f"every message queued ({done()} of {len(msgs)})")
+            wait_for(lambda: done() >= len(msgs), 30, lambda: f"every message queued ({done()} of {len(msgs)})")
         finally:
             go.set()
-        _wait(lambda: svc._queue.empty() and svc.demo is not None and got and got[-1]["rev"] == svc.demo.online.rev,
+        wait_for(lambda: svc._queue.empty() and svc.demo is not None and got and got[-1]["rev"] == svc.demo.online.rev,
               60, lambda: f"the backlog handled and published ({len(got)} published, {svc._queue.qsize()} queued)")
         time.sleep(0.3)
         sub.undeclare()

@@ -24,7 +24,7 @@ from shared import keys, schema
 from shared.recording import Recording
 from shared.service import Service, call
 from shared.session import open_session
-from tests.conftest import serving
+from tests.conftest import serving, wait_for
 
 pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")
 STREAMS = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER, keys.ROBOT_TOOL)
@@ -91,13 +91,6 @@ def _stream(session: zenoh.Session, rec: Recording, until: float = np.inf, since
                 time.sleep(0.01)
 
 
-def _wait(cond: Any, timeout: float, what: str) -> None:
-    end = time.monotonic() + timeout
-    while not cond():
-        assert time.monotonic() < end, f"timed out waiting for {what}"
-        time.sleep(0.05)
-
-
 def _finals(session: zenoh.Session) -> tuple[list[dict[str, Any]], Any]:
     got: list[dict[str, Any]] = []
     sub = session.declare_subscriber(keys.GRAPH_FINAL, lambda x: got.append(
@@ -117,7 +110,7 @@ def test_service_segments_a_demonstration_with_lost_samples_and_says_so(zsetting
         _stream(s, holed)
         time.sleep(0.3)
         _put(s, keys.TEACH_STATE, {"t": holed.t1, "recording": False, "demo_id": "holed"})
-        _wait(lambda: finals, 60, "graph/final")
+        wait_for(lambda: finals, 60, "graph/final")
         health = call(s, keys.service_health("segmenter"))
         sub.undeclare()
     assert finals[0]["demo_id"] == "holed"
@@ -139,7 +132,7 @@ def test_a_stream_that_stops_closes_the_demonstration_at_its_last_sample(zsettin
         _put(s, keys.TEACH_STATE, {"t": rec.t0, "recording": True, "demo_id": "stopped"})
         time.sleep(0.3)
         _stream(s, rec, until=cut)  # then nothing: the cell died mid-demonstration
-        _wait(lambda: finals, 30, "graph/final of the stopped demonstration")
+        wait_for(lambda: finals, 30, "graph/final of the stopped demonstration")
         health = call(s, keys.service_health("segmenter"))
         assert not health["recording"] and health["counters"]["demos_stream_stopped"] == 1
         # the cell restarts (its clock from the start again): the next demonstration is taken as usual
@@ -148,7 +141,7 @@ def test_a_stream_that_stops_closes_the_demonstration_at_its_last_sample(zsettin
         _put(s, keys.TEACH_STATE, {"t": t0, "recording": True, "demo_id": "next"})
         _stream(s, rec, since=t0 + 0.5)
         _put(s, keys.TEACH_STATE, {"t": rec.t1, "recording": False, "demo_id": "next"})
-        _wait(lambda: len(finals) == 2, 60, "graph/final of the next demonstration")
+        wait_for(lambda: len(finals) == 2, 60, "graph/final of the next demonstration")
         health = call(s, keys.service_health("segmenter"))
         sub.undeclare()
     assert not any(k.startswith("rejected.") for k in health["counters"]), health["counters"]
@@ -172,7 +165,7 @@ def test_a_new_demonstration_closes_the_open_one(zsettings, model, rec) -> None:
         _stream(s, rec, until=cut)
         time.sleep(0.5)
         _put(s, keys.TEACH_STATE, {"t": cut + 5.0, "recording": True, "demo_id": "second"})
-        _wait(lambda: finals, 30, "graph/final of the first demonstration")
+        wait_for(lambda: finals, 30, "graph/final of the first demonstration")
         health = call(s, keys.service_health("segmenter"))
         sub.undeclare()
     assert finals[0]["demo_id"] == "first" and _wire(finals[0]) == _offline(svc, "first")
@@ -208,9 +201,9 @@ def test_a_lagging_worker_loses_no_sample(zsettings) -> None:
         time.sleep(0.3)
         for i in range(n):
             pub.put(schema.encode(keys.ROBOT_FT, {"t": i * 0.002, "f": [0.0, 0.0, 1.0], "tau": [0.0, 0.0, 0.0]}))
-        _wait(lambda: svc._queue.qsize() >= n - 1, 30, "every sample queued")
+        wait_for(lambda: svc._queue.qsize() >= n - 1, 30, "every sample queued")
         sent.set()
-        _wait(lambda: svc.seen == n, 60, f"{n} samples handled")
+        wait_for(lambda: svc.seen == n, 60, f"{n} samples handled")
         health = call(s, keys.service_health("stalling"))
     assert health["counters"].get("dropped.queue_full", 0) == 0
     assert health["counters"]["received.robot/ft"] == n
@@ -231,10 +224,10 @@ def test_a_worker_stalled_past_its_queue_counts_and_logs_the_drops(zsettings, ca
         time.sleep(0.3)
         for i in range(1000):
             pub.put(schema.encode(keys.ROBOT_FT, {"t": i * 0.002, "f": [0.0, 0.0, 1.0], "tau": [0.0, 0.0, 0.0]}))
-        _wait(lambda: svc._queue.full(), 30, "the queue to fill")
+        wait_for(lambda: svc._queue.full(), 30, "the queue to fill")
         time.sleep(0.5)
         sent.set()
-        _wait(lambda: svc._queue.empty() and svc.seen > 1, 30, "the backlog handled")
+        wait_for(lambda: svc._queue.empty() and svc.seen > 1, 30, "the backlog handled")
         health = call(s, keys.service_health("tiny-queue"))
     dropped = health["counters"]["dropped.queue_full"]
     assert dropped == 1000 - health["counters"]["received.robot/ft"] > 0
@@ -265,7 +258,7 @@ def test_an_estimated_tool_that_holds_from_the_past_is_in_place_in_the_final_gra
                 if i % 500 == 0:
                     time.sleep(0.01)
         _put(s, keys.TEACH_STATE, {"t": stamping.t1, "recording": False, "demo_id": "estimated"})
-        _wait(lambda: finals, 60, "graph/final")
+        wait_for(lambda: finals, 60, "graph/final")
         health = call(s, keys.service_health("segmenter"))
         sub.undeclare()
     assert health["counters"]["demos_retro_tool"] == 1

@@ -7,7 +7,6 @@ the executor's own replay, right after the simulated teacher handed over, is ref
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -24,7 +23,7 @@ from shared import keys, schema
 from shared.recording import Recording
 from shared.service import call
 from shared.session import open_session
-from tests.conftest import serving
+from tests.conftest import serving, wait_for
 
 DOWN = [0.0, 1.0, 0.0, 0.0]
 #: the attack of issue 16: a far corner of the workspace on the table, with the old maximum stiffness and push
@@ -35,16 +34,6 @@ FAR = np.array([0.85, 0.45, 0.0])
 def live_sim(zsettings):
     with serving(SimService(zsettings, speed=1.0)) as (svc,):
         yield svc
-
-
-def wait_until(cond: Callable[[], Any], timeout: float, what: str) -> Any:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        got = cond()
-        if got:
-            return got
-        time.sleep(0.02)
-    pytest.fail(f"timed out waiting for {what}")
 
 
 class Streams:
@@ -58,7 +47,7 @@ class Streams:
                           schema.decode(keys.ROBOT_POSE, s.payload.to_bytes()))),
                       session.declare_subscriber(keys.ROBOT_FT, lambda s: self.fts.append(
                           schema.decode(keys.ROBOT_FT, s.payload.to_bytes())))]
-        wait_until(lambda: len(self.poses) > 10 and len(self.fts) > 10, 10, "the robot's streams")
+        wait_for(lambda: len(self.poses) > 10 and len(self.fts) > 10, 10, "the robot's streams")
 
     @property
     def t(self) -> float:
@@ -81,7 +70,7 @@ class Streams:
     def wait_robot_time(self, seconds: float) -> None:
         """Let the robot run `seconds` of its own time from now."""
         t0 = self.t
-        wait_until(lambda: self.t >= t0 + seconds, 10 + 2 * seconds, f"{seconds} s of robot time")
+        wait_for(lambda: self.t >= t0 + seconds, 10 + 2 * seconds, f"{seconds} s of robot time")
 
     def send(self, cmd: dict[str, Any]) -> None:
         self.session.put(keys.ROBOT_CMD, schema.encode(keys.ROBOT_CMD, cmd))
@@ -108,7 +97,7 @@ def test_the_raw_cmd_attack_is_refused_and_one_within_every_command_limit_is_slo
         robot.send({"t": robot.t, "p": FAR.tolist(), "q": DOWN})
         robot.send({"t": robot.t, "p": near, "q": DOWN, "stiffness": [5000.0] * 3 + [200.0] * 3})
         robot.send({"t": robot.t, "p": near, "q": DOWN, "wrench": [*(150.0 * toward).tolist(), 0.0, 0.0, 0.0]})
-        refused = wait_until(lambda: (lambda r: r if sum(r.values()) >= 4 else None)(refusals(s)), 10,
+        refused = wait_for(lambda: (lambda r: r if sum(r.values()) >= 4 else None)(refusals(s)), 10,
                              "four refusals")
         assert refused == {"refused.robot/cmd.force": 2, "refused.robot/cmd.jump": 1, "refused.robot/cmd.stiffness": 1}
         robot.wait_robot_time(0.5)
@@ -127,7 +116,7 @@ def test_the_raw_cmd_attack_is_refused_and_one_within_every_command_limit_is_slo
             robot.send({"t": robot.t, "p": here.tolist(), "q": DOWN, "stiffness": [3000.0] * 3 + [300.0] * 3,
                         "wrench": [*(59.9 * toward).tolist(), 0.0, 0.0, 0.0]})
             time.sleep(0.01)  # the attacker's own 100 Hz
-        wait_until(lambda: np.linalg.norm(robot.p - FAR) < 0.05, 10, "the tool at the far target")
+        wait_for(lambda: np.linalg.norm(robot.p - FAR) < 0.05, 10, "the tool at the far target")
         robot.wait_robot_time(0.3)
         t, p, f = robot.since(mark)
         speed = np.linalg.norm(np.diff(p, axis=0), axis=1) / np.diff(t)
@@ -147,13 +136,13 @@ def test_a_stale_command_or_one_ahead_of_the_robots_clock_is_not_followed(live_s
         health = call(s, keys.service_health("sim"))
         max_age = health["cmd_limits"]["max_age_s"]
         assert max_age == DEFAULT_LIMITS.max_age_s, "at real-time speed the limit is the documented one"
-        wait_until(lambda: robot.t > max_age + 1.0, 10, "the robot's clock past the age limit")
+        wait_for(lambda: robot.t > max_age + 1.0, 10, "the robot's clock past the age limit")
         p0 = robot.p
         target = (p0 + [0.03, 0.0, 0.0]).tolist()
         mark = robot.mark()
         robot.send({"t": robot.t - max_age - 0.5, "p": target, "q": DOWN})
         robot.send({"t": robot.t + 5.0, "p": target, "q": DOWN})
-        refused = wait_until(lambda: (lambda r: r if sum(r.values()) >= 2 else None)(refusals(s)), 10,
+        refused = wait_for(lambda: (lambda r: r if sum(r.values()) >= 2 else None)(refusals(s)), 10,
                              "two refusals")
         assert refused == {"refused.robot/cmd.stale": 1, "refused.robot/cmd.ahead": 1}
         assert "ahead of the robot's clock" in call(s, keys.service_health("sim"))["last_refusal"]
@@ -161,7 +150,7 @@ def test_a_stale_command_or_one_ahead_of_the_robots_clock_is_not_followed(live_s
         _, p, _ = robot.since(mark)
         assert float(np.linalg.norm(p - p0, axis=1).max()) < 0.002, "a stale command moved the tool"
         robot.send({"t": robot.t, "p": target, "q": DOWN})  # the same target, fresh: followed
-        wait_until(lambda: np.linalg.norm(robot.p - target) < 0.003, 10, "the fresh command followed")
+        wait_for(lambda: np.linalg.norm(robot.p - target) < 0.003, 10, "the fresh command followed")
         assert call(s, keys.service_health("sim"))["cmd_age_s"]["max"] < max_age
 
 

@@ -11,7 +11,7 @@ import pytest
 from shared import keys, schema
 from shared.service import QueryError, RemoteError, Service, alive_services, call
 from shared.session import open_session
-from tests.conftest import serving
+from tests.conftest import serving, wait_for
 
 
 class Echo(Service):
@@ -34,15 +34,6 @@ def echo(zsettings):
         yield svc
 
 
-def wait_for(cond, timeout=3.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
-
-
 def test_valid_samples_delivered_bad_ones_counted(echo, zsettings):
     with open_session(zsettings) as s:
         time.sleep(0.2)
@@ -52,7 +43,7 @@ def test_valid_samples_delivered_bad_ones_counted(echo, zsettings):
         s.put(keys.ROBOT_FT, schema.pack({"t": 3.0, "f": [0, 0], "tau": [0, 0, 0]}))
         s.put(keys.ROBOT_FT, schema.encode(keys.ROBOT_FT, {"t": 0.5, "f": [0, 0, 1], "tau": [0, 0, 0]}))
         s.put(keys.ROBOT_FT, schema.encode(keys.ROBOT_FT, {"t": 1.002, "f": [0, 0, 2], "tau": [0, 0, 0]}))
-        assert wait_for(lambda: len(echo.got) == 2)
+        wait_for(lambda: len(echo.got) == 2, 3)
         assert [m["t"] for m in echo.got] == [1.0, 1.002]
         health = call(s, keys.service_health("echo"))
         assert health["counters"]["rejected.robot/ft"] == 3
@@ -88,7 +79,7 @@ def test_liveliness_token_goes_with_the_service(zsettings):
         assert "echo" in alive_services(s)
         svc.stop()
         th.join(5)
-        assert wait_for(lambda: "echo" not in alive_services(s, 0.3))
+        wait_for(lambda: "echo" not in alive_services(s, 0.3), 3)
 
 
 def test_namespaces_isolate_cells(echo, zsettings):

@@ -13,8 +13,7 @@ from services.viewer.service import ViewerOptions, ViewerService
 from shared import keys, schema
 from shared.service import call
 from shared.session import open_session
-from tests.conftest import serving
-from tests.test_service_base import wait_for
+from tests.conftest import serving, wait_for
 from tests.test_viewer_core import Rrd, rgba, save
 
 LANE = core.QUESTION_LANE
@@ -89,13 +88,13 @@ def test_the_service_lists_open_questions_at_start_and_clears_answered_ones(zset
                    ("move", 5.0, 6.0, {})])]
     with serving(store), open_session(zsettings) as s:
         s.put(keys.GRAPH_FINAL, schema.encode(keys.GRAPH_FINAL, {"demo_id": "d1", "skills": skills}))
-        assert wait_for(lambda: len(call(s, keys.GRAPH_QUESTIONS)["questions"]) == 1, 10)
+        wait_for(lambda: len(call(s, keys.GRAPH_QUESTIONS)["questions"]) == 1, 10)
         (q,) = call(s, keys.GRAPH_QUESTIONS)["questions"]
         with serving(viewer):  # started after the question was asked
             assert viewer.bridge.counters.get(keys.GRAPH_QUESTIONS) == 1, "listed at start"
             reply = call(s, keys.answer(q["id"]), {"choice": "contour"})
             assert reply["question"]["state"] == "answered"
-            assert wait_for(lambda: viewer.bridge.counters.get(keys.GRAPH_QUESTIONS) == 2, 10)
+            wait_for(lambda: viewer.bridge.counters.get(keys.GRAPH_QUESTIONS) == 2, 10)
     rrd = Rrd(path)
     marks = rrd.column(LANE, "StateChange:state")  # by time, then in the order logged
     assert [(t, s[0]) for t, s in zip(*marks, strict=True)] == [(2.0, q["id"]), (5.0, "")]

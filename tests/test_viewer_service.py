@@ -17,8 +17,7 @@ from services.viewer.service import ViewerOptions, ViewerService
 from shared import keys, schema
 from shared.service import call
 from shared.session import open_session
-from tests.conftest import free_port
-from tests.test_service_base import wait_for
+from tests.conftest import free_port, wait_for
 from tests.test_viewer_core import Rrd, rgba
 
 
@@ -37,7 +36,7 @@ def test_service_logs_published_messages(zsettings, tmp_path):
         with open_session(zsettings) as s:
             time.sleep(0.3)
             s.put(keys.ROBOT_TOOL, schema.encode(keys.ROBOT_TOOL, {"name": "g", "mass": 0.5, "com": [0, 0, 0]}))
-            assert wait_for(lambda: svc.bridge.tool is not None, 5)  # the wrench is compensated once it is known
+            wait_for(lambda: svc.bridge.tool is not None, 5)  # the wrench is compensated once it is known
             for i in range(200):
                 t = i * 0.002
                 s.put(keys.ROBOT_POSE, schema.encode(keys.ROBOT_POSE, {"t": t, "p": [0.4, 0, 0.3], "q": [1, 0, 0, 0]}))
@@ -48,8 +47,8 @@ def test_service_logs_published_messages(zsettings, tmp_path):
                 {"index": 0, "id": "a", "label": "move", "t_start": 0.0, "t_end": 0.4, "status": "predicting",
                  "demo_id": "d"}]}))
             s.put(keys.EXECUTOR_STATUS, schema.encode(keys.EXECUTOR_STATUS, {"t": 0.5, "state": "idle"}))
-            assert wait_for(lambda: svc.bridge.counters.get(keys.ROBOT_FT, 0) == 200, 10)
-            assert wait_for(lambda: keys.EXECUTOR_STATUS in svc.bridge.counters, 5)
+            wait_for(lambda: svc.bridge.counters.get(keys.ROBOT_FT, 0) == 200, 10)
+            wait_for(lambda: keys.EXECUTOR_STATUS in svc.bridge.counters, 5)
             health = call(s, keys.service_health("viewer"))
         assert health["counters"]["rejected.robot/ft"] == 1
         assert health["logged"][keys.ROBOT_FT] == 200
