@@ -4,7 +4,7 @@
 # Security (docs/security.md): every service logs in as itself (INTAP_USER) with only its own password (a compose
 # secret); the router's access control (deploy/zenoh/router.json5) decides what each may do. Links stay on this
 # host (the compose network, loopback ports); for several hosts use router-tls.json5 as docs/security.md says.
-# Not runnable on the development machines (no Docker engine); tests/test_deploy.py checks what it can.
+# Not runnable on the development machines (no Docker engine); tests/unit/test_deploy.py checks what it can.
 x-env: &env
   ZENOH_CONFIG: /opt/intap/deploy/zenoh/session.json5
   INTAP_NAMESPACE: intap/cell0

@@ -8,7 +8,7 @@ The 500 Hz robot streams (`robot/ft`, `robot/pose`, `robot/gripper`) take a fast
 the exact form every producer of this project writes (floats where the schema takes numbers, the gripper
 status an int, no other field) is checked with a few type tests and packed or returned as the full path
 would (the same bytes, the same map); anything else goes the full way, which decides and explains. So the
-fast path never decides on its own (tests/test_schema_fast_paths.py fuzzes both against the full path).
+fast path never decides on its own (tests/unit/test_schema_fast_paths.py fuzzes both against the full path).
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@
 Every piece is computed once, as its inputs arrive: the new grid samples from the raw samples around them,
 the feature inputs (`features.sample_channels`) of new grid samples when a guess or an interval needs them.
 Both are the offline numbers exactly (each value depends only on its neighbours, with the same arithmetic),
-which `tests/test_segmenter_online_incremental.py` checks.
+which `tests/unit/test_segmenter_online_incremental.py` checks.
 
 Samples lost on the way (a gap of more than `resample.MAX_GAP_S` in `robot/ft` or `robot/pose`) are bridged:
 the grid samples in the gap are interpolated linearly between the samples around it, as for any spacing, and

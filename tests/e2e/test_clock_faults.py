@@ -34,7 +34,7 @@ from shared.losses import loss_counts
 from shared.service import alive_services, call
 from shared.session import SessionSettings, open_session, router_settings
 from tests.conftest import free_port, serving
-from tests.demo_recorder import DemoRecorder
+from tests.e2e.demo_recorder import DemoRecorder
 
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")]

@@ -18,7 +18,7 @@ from shared import keys, schema
 from shared.service import call
 from shared.session import open_session
 from tests.conftest import free_port, wait_for
-from tests.test_viewer_core import Rrd, rgba
+from tests.unit.test_viewer_core import Rrd, rgba
 
 
 def run(svc: ViewerService) -> threading.Thread:

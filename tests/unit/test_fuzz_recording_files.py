@@ -31,7 +31,7 @@ from shared.recording_files import (
     write_labels_csv,
     write_mcap,
 )
-from tests.test_recording_files import make_recording
+from tests.unit.test_recording_files import make_recording
 
 EXAMPLES = int(os.environ.get("INTAP_FUZZ_EXAMPLES", "100"))
 #: the default (CI) run is the same every time; a long run with INTAP_FUZZ_EXAMPLES explores at random

@@ -17,7 +17,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from shared import keys, schema
-from tests.test_fuzz_schema import FUZZ, VALID, _paths, _replace, packed, values
+from tests.unit.test_fuzz_schema import FUZZ, VALID, _paths, _replace, packed, values
 
 HOT = [keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER]
 

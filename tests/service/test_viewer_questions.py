@@ -14,7 +14,7 @@ from shared import keys, schema
 from shared.service import call
 from shared.session import open_session
 from tests.conftest import serving, wait_for
-from tests.test_viewer_core import Rrd, rgba, save
+from tests.unit.test_viewer_core import Rrd, rgba, save
 
 LANE = core.QUESTION_LANE
 

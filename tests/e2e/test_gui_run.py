@@ -28,7 +28,7 @@ from shared import keys, schema
 from shared.service import Service, call
 from shared.session import open_session
 from tests.conftest import serving, wait_for
-from tests.test_gui_page import CHROMIUM, browser, open_page, operators, shot, skills_msg, wait_state  # noqa: F401
+from tests.e2e.test_gui_page import CHROMIUM, browser, open_page, operators, shot, skills_msg, wait_state  # noqa: F401
 
 #: an executor's error as it says it: what was seen, and what to do
 ERROR = ("the robot stopped answering: no robot/ft for 0.62 s (the last sample is 0.62 s old on the robot's "

@@ -35,8 +35,9 @@ from shared.recording_files import (
     write_mcap,
     write_recording,
 )
+from tests.conftest import HANDBOOK
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = HANDBOOK / "data"
 ARRAYS = ("ft_t", "ft", "pose_t", "pose", "grip_t", "grip")
 
 

@@ -6,7 +6,7 @@ to every key they answer (`graph/edit/<random op>`, `skills/<random index>`, `gr
 `executor/run`, `sim/teacher`, `service/*/health`, ...). Each query must get a reply — a well-formed error
 reply `{error, message}` for bad input, never "internal" and never no reply — and each service must stay up
 with its query counters grown by what it was sent and no `errors.*` counter. (Malformed payloads on
-subscribed keys: tests/test_bad_input.py.) `INTAP_FUZZ_EXAMPLES=N` runs N queries per test.
+subscribed keys: tests/service/test_bad_input.py.) `INTAP_FUZZ_EXAMPLES=N` runs N queries per test.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from shared import keys, schema
 from shared.service import RemoteError, call
 from shared.session import SessionSettings, open_session, router_settings
 from tests.conftest import free_port, serving
-from tests.test_fuzz_schema import SKILL, values
+from tests.unit.test_fuzz_schema import SKILL, values
 
 EXAMPLES = int(os.environ.get("INTAP_FUZZ_EXAMPLES", "60"))
 #: the default (CI) run is the same every time; a long run with INTAP_FUZZ_EXAMPLES explores at random

@@ -15,9 +15,10 @@ from shared import keys, ros_mapping
 from shared.cli import main as intap
 from shared.recording_files import RecordingError, read_recording, write_mcap
 from shared.rosbag import SKILLS_TOPIC, RosbagError, read_rosbag
-from tests.test_recording_files import assert_same, make_recording
+from tests.conftest import HANDBOOK
+from tests.unit.test_recording_files import assert_same, make_recording
 
-PEELING = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "peeling"
+PEELING = HANDBOOK / "data" / "peeling"
 
 
 def write_bag(path: Path, streams: dict[str, tuple[str, list[dict]]], storage=StoragePlugin.MCAP) -> None:

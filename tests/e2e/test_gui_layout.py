@@ -12,8 +12,8 @@ from typing import Any
 import pytest
 
 from shared import keys, schema
-from tests.test_gui_page import CHROMIUM, SIZES, browser, off_screen, too_wide, wait_state  # noqa: F401
-from tests.test_gui_run import cell  # noqa: F401
+from tests.e2e.test_gui_page import CHROMIUM, SIZES, browser, off_screen, too_wide, wait_state  # noqa: F401
+from tests.e2e.test_gui_run import cell  # noqa: F401
 
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed")
 

@@ -177,7 +177,7 @@ def test_stop_and_force_checks_stay_on_while_waiting():
 
 
 # ---- the live services: executor, graph store and the simulated cell over real Zenoh ------------------------
-SPEED = 2.0  # sim time per wall time (as tests/test_executor_service.py)
+SPEED = 2.0  # sim time per wall time (as tests/service/test_executor_service.py)
 NAMESPACE = "intap/test-handover"
 
 

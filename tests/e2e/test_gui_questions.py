@@ -22,7 +22,7 @@ from shared import keys, schema
 from shared.service import call
 from shared.session import open_session
 from tests.conftest import serving, wait_for
-from tests.test_gui_page import CHROMIUM, browser, open_page, shot, wait_state  # noqa: F401
+from tests.e2e.test_gui_page import CHROMIUM, browser, open_page, shot, wait_state  # noqa: F401
 
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed")
 #: (label, t_start, t_end, segmenter scores) of the demonstration

@@ -13,8 +13,8 @@ import pytest
 from shared import keys
 from shared.service import call
 from tests.conftest import wait_for
-from tests.test_gui_page import CHROMIUM, browser, off_screen, too_wide, wait_state  # noqa: F401
-from tests.test_gui_run import cell  # noqa: F401
+from tests.e2e.test_gui_page import CHROMIUM, browser, off_screen, too_wide, wait_state  # noqa: F401
+from tests.e2e.test_gui_run import cell  # noqa: F401
 
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed")
 

@@ -30,7 +30,7 @@ from shared.service import RemoteError, Service, alive_services, call
 from shared.session import SessionSettings, open_session, router_settings
 from tests.conftest import REPO, free_port, serving, wait_for
 
-#: sim time per wall time (five services share this process; see tests/test_executor_service.py)
+#: sim time per wall time (five services share this process; see tests/service/test_executor_service.py)
 SPEED = 2.0
 #: the tests here are about queries, not the robot's presence: four services share this process (and its GIL) on
 #: a machine that may be loaded, so the executor waits for 2 s of silence from the robot before it stops

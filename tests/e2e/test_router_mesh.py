@@ -34,7 +34,7 @@ from shared.cli_main import SERVICE_CMD
 from shared.service import RemoteError, call
 from shared.session import SessionSettings, _listening, open_session
 from tests.conftest import REPO, free_port, stop_processes
-from tests.test_faults import TEACH, wait
+from tests.e2e.test_faults import TEACH, wait
 
 MESH = REPO / "deploy" / "zenoh" / "mesh"
 CELLS = {"intap/cell0": "A", "intap/cell1": "B"}  # each cell's services and the router they use

@@ -33,7 +33,7 @@ from shared.cli_main import SERVICE_CMD
 from shared.service import RemoteError, alive_services, call, subscribe_valid
 from shared.session import SessionSettings, open_session, router_settings
 from tests.conftest import free_port, serving, stop_processes
-from tests.demo_recorder import DemoRecorder
+from tests.e2e.demo_recorder import DemoRecorder
 
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")]

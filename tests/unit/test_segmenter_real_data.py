@@ -5,7 +5,6 @@ the data set's peeling strokes (`phase3`) do. Skipped when `../shared` is not be
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,8 +13,9 @@ from services.segmenter.service import DEFAULT_MODEL
 from shared.cli import main
 from shared.recording_files import read_labels_csv
 from shared.skills import CONTACT_SKILLS
+from tests.conftest import HANDBOOK
 
-PEELING = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "peeling"
+PEELING = HANDBOOK / "data" / "peeling"
 pytestmark = [pytest.mark.skipif(not (PEELING / "demo1.csv").exists(), reason="../shared/data is absent"),
               pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")]
 

@@ -20,7 +20,7 @@ from shared.cli import main as intap
 from shared.service import RemoteError, call, subscribe_valid
 from shared.session import open_session
 from tests.conftest import serving, wait_for
-from tests.test_graph_store_service import running
+from tests.service.test_graph_store_service import running
 
 AMBIGUOUS = {"slide": 0.44, "contour": 0.41, "press": 0.1, "peg_in_hole": 0.05}
 

@@ -3,7 +3,7 @@ so and shows CONTINUE (a touch target of 44 px at least), which sends `executor/
 the page is back to RUNNING when the run goes on. Set INTAP_GUI_SCREENSHOTS=DIR to write gui-handover.png there.
 
 Real Zenoh router, real graph store, real gui service, a real headless browser; in place of the executor a
-stand-in that records the queries it gets and whose states the test publishes (tests/test_gui_run.py).
+stand-in that records the queries it gets and whose states the test publishes (tests/e2e/test_gui_run.py).
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from services.gui.web import WebSettings
 from shared import keys, schema
 from shared.session import open_session
 from tests.conftest import serving, wait_for
-from tests.test_gui_page import CHROMIUM, browser, open_page, shot, skills_msg, wait_state  # noqa: F401
-from tests.test_gui_run import StandInExecutor, put_status
+from tests.e2e.test_gui_page import CHROMIUM, browser, open_page, shot, skills_msg, wait_state  # noqa: F401
+from tests.e2e.test_gui_run import StandInExecutor, put_status
 
 WAITING = ("skill 2 (User Interaction): the robot holds softly; guide it by hand, then press the teach pedal or "
            "CONTINUE on the page (within 60 s)")
