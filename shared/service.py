@@ -9,10 +9,9 @@ backlog once a second; the health's `queue_max` is the longest backlog seen). So
 Zenoh's threads, need no locks, and bad input is counted, logged and dropped in one place. SIGINT/SIGTERM
 stop the loop; the session is always closed.
 
-CPU on a shared machine (issue 10, ten cells on 2 cores): while it serves in its own process (its main thread),
-a service's native thread pools (OpenBLAS, OpenMP) are limited to `native_threads` (1): their idle workers spin,
-and on a 2-core box shared by 20 processes that spinning cost p99 latency (10 cells: 58-185 ms with 2 BLAS
-threads per process, 36-73 ms with 1).
+CPU on a shared machine: while it serves in its own process (its main thread), a service's native thread pools
+(OpenBLAS, OpenMP) are limited to `native_threads` (1): their idle workers spin, and on a few cores shared by many
+processes that spinning costs every service latency (the ten-cell figures: docs/performance.md, "Load").
 """
 
 from __future__ import annotations

@@ -40,12 +40,9 @@ log = logging.getLogger(__name__)
 #: scale of the segment SVM's one-vs-one decision values in the pairwise sigmoids of `calibrated`. Fitted by
 #: `fit_temperature` (least negative log-likelihood of the true label) on the 270 contact skills the default
 #: model found in 40 simulated demonstrations none of its training saw (seed 3001); `intap active-curve` refits
-#: it on its held-out set as a check ("calibration"; services/segmenter/README.md). Since the combination
-#: takes the best tiling (core.SEGMENT_COST) the model finds 220 contact skills there, 3 mislabelled, and the fit
-#: gives 0.23 (0.25 on the held-out seed-2 set); kept at 0.54 until ASK_MARGIN is chosen again with it: at 0.23
-#: a margin below 0.3 asks about 0.5 % of the contact skills (at 0.54: 1.8 %, 2.3 % on seed 2, 3 of 5 wrong).
-#: The model retrained after the simulated person's Slides were made to move (session 3) finds 219 there, 2
-#: mislabelled (both with margins over 0.5): the fit gives 0.228; at 0.54 a margin below 0.3 asks about 0.5 %.
+#: it on its held-out set as a check ("calibration"; services/segmenter/README.md). The tiling combination
+#: (core.SEGMENT_COST) fits a sharper value; T stays 0.54 because ASK_MARGIN was chosen with it, and the two are
+#: to be chosen again together (the refits: docs/performance.md, "Active learning").
 TEMPERATURE = 0.54
 #: ask about a contact skill when its top two scores are closer than this (`is_ambiguous`). Chosen with
 #: `margin_table` on the same 270 held-out contact skills, 19 % of them mislabelled (51): below 0.3 are 5 % of

@@ -59,9 +59,8 @@ def cell_namespaces(first: str, n: int) -> list[str]:
 class SimService(Service):
     name = "sim"
     #: the simulated person's control period (`teacher.TICK`): the cell computes 20 ms at a time and applies the
-    #: `robot/cmd` that came meanwhile at each tick. At 10 ms each wake-up (cold caches) cost 3x the work
-    #: itself; at 20 ms the ten-cell load took 157-160 % of a core instead of 184-189 % (p99 13-35 ms instead
-    #: of 14-48 ms; docs/contract-extensions.md "Load")
+    #: `robot/cmd` that came meanwhile at each tick. A shorter tick pays a wake-up with cold caches for less
+    #: work each time, which costs more CPU than the work itself (figures: docs/performance.md, "Load")
     tick_period = TICK
 
     def __init__(self, settings: SessionSettings | None = None, speed: float = 1.0, seed: int = 0,
