@@ -10,11 +10,15 @@ import signal
 import subprocess
 import threading
 
+import pytest
+
 from services.graph_store.service import GraphStoreService, StoreSettings
 from shared import keys, schema
 from shared.cli import main as intap
 from shared.cli_main import SERVICE_CMD
 from tests.conftest import serving
+
+pytestmark = pytest.mark.slow
 
 
 def zargs(zs) -> list[str]:

@@ -78,6 +78,7 @@ def start_recorder(out: Path, hub: str, *extra: str) -> tuple[threading.Thread, 
     return thread, result
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_replay_then_record_gives_the_same_recording(tmp_path: Path, hub: str) -> None:
     rec = demo()
@@ -95,6 +96,7 @@ def test_replay_then_record_gives_the_same_recording(tmp_path: Path, hub: str) -
     assert back.meta["demo_id"] == "demo_0001" and back.meta["namespace"] == NAMESPACE
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_replay_keeps_time_at_the_given_speed(tmp_path: Path, hub: str) -> None:
     src = tmp_path / "src.mcap"
@@ -109,6 +111,7 @@ def test_replay_keeps_time_at_the_given_speed(tmp_path: Path, hub: str) -> None:
     assert len(read_mcap(tmp_path / "dst.mcap").ft_t) == 500
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_record_stops_after_its_duration(tmp_path: Path, hub: str) -> None:
     out = tmp_path / "quiet.mcap"
@@ -174,6 +177,7 @@ def generate(out: Path, *extra: str) -> int:
                  "--speed", "1.8", *extra])
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_dataset_generate_is_reproducible_from_its_seed(tmp_path: Path) -> None:
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
@@ -244,6 +248,7 @@ def _publish_ft(hub: str, n: int) -> None:
         pub.undeclare()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
 def test_a_stopped_or_killed_recorder_leaves_a_readable_file(tmp_path: Path, hub: str, sig: int) -> None:
@@ -268,6 +273,7 @@ def test_a_stopped_or_killed_recorder_leaves_a_readable_file(tmp_path: Path, hub
         assert rec.meta["truncated"] and "stopped" not in rec.meta
 
 
+@pytest.mark.slow
 def test_tool_and_noise_knobs_reach_the_simulation(tmp_path):
     from shared.recording_cli import plan_dataset, simulate_demo
 

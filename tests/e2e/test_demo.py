@@ -12,7 +12,8 @@ from services.segmenter.service import DEFAULT_MODEL
 from shared.recording_files import read_recording
 from tests.conftest import free_port
 
-pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")]
 INTAP = [sys.executable, "-c", "import sys; from shared.cli import main; sys.exit(main())"]
 
 

@@ -77,6 +77,7 @@ def test_continue_is_offered_only_while_the_robot_waits_for_the_person():
         core.parse_command('{"op": "continue", "operator": "someone"}')
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed")
 def test_the_page_shows_the_hand_over_and_continue_sends_the_command(cell, browser):  # noqa: F811
     gui, executor, s = cell

@@ -15,7 +15,8 @@ from shared import keys, schema
 from tests.e2e.test_gui_page import CHROMIUM, SIZES, browser, off_screen, too_wide, wait_state  # noqa: F401
 from tests.e2e.test_gui_run import cell  # noqa: F401
 
-pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed")
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed")]
 
 
 def check(page: Any, what: str, selectors: str) -> list[str]:

@@ -207,6 +207,7 @@ def shot(page: Any, name: str) -> list[str]:
     return problems
 
 
+@pytest.mark.slow
 def test_full_session_teach_edit_reload_execute_delete_undo(cell, browser, zsettings):
     gui: GuiService = cell["gui"]
     with open_session(zsettings) as s:
@@ -346,6 +347,7 @@ def skills_msg(demo: str, t0: float, t1: float, plan: list[tuple[str, str]]) -> 
              "status": status, "demo_id": demo} for i, (label, status) in enumerate(plan)]
 
 
+@pytest.mark.slow
 def test_bad_messages_from_the_page_are_shown_counted_and_change_nothing(store_and_gui, browser, zsettings):
     gui: GuiService = store_and_gui["gui"]
     with open_session(zsettings) as s:
@@ -412,6 +414,7 @@ def test_origin_host_and_token_are_checked(guarded_gui):
     assert http_status(f"{base}auth?token={TOKEN}") == 204 and http_status(f"{base}auth") == 401
 
 
+@pytest.mark.slow
 def test_the_page_asks_for_the_token_and_keeps_it_out_of_the_address_bar(guarded_gui, browser):
     page = open_page(browser, guarded_gui.web.url)
     page.wait_for_selector("#dialog:has-text('Operator token needed')")
@@ -424,6 +427,7 @@ def test_the_page_asks_for_the_token_and_keeps_it_out_of_the_address_bar(guarded
     assert page.errors == [] and page2.errors == []
 
 
+@pytest.mark.slow
 def test_missing_services_are_said_in_words(guarded_gui, browser):
     page = open_page(browser, f"{guarded_gui.web.url}?token={TOKEN}")
     wait_state(page, "s.type === 'state' && !s.services['graph-store']")
@@ -434,6 +438,7 @@ def test_missing_services_are_said_in_words(guarded_gui, browser):
     page.wait_for_selector(".toast.error:has-text('The task store is not running')")
 
 
+@pytest.mark.slow
 def test_what_the_segmenter_worked_around_is_said_until_the_next_demonstration(store_and_gui, browser, zsettings):
     gui: GuiService = store_and_gui["gui"]
     gap = "robot/ft had a gap of 0.300 s after t=1.000 s, bridged by linear interpolation"

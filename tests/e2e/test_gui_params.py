@@ -16,7 +16,8 @@ from tests.conftest import wait_for
 from tests.e2e.test_gui_page import CHROMIUM, browser, off_screen, too_wide, wait_state  # noqa: F401
 from tests.e2e.test_gui_run import cell  # noqa: F401
 
-pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed")
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed")]
 
 
 def stored_params(s) -> list[dict]:

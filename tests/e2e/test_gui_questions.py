@@ -24,7 +24,8 @@ from shared.session import open_session
 from tests.conftest import serving, wait_for
 from tests.e2e.test_gui_page import CHROMIUM, browser, open_page, shot, wait_state  # noqa: F401
 
-pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed")
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed")]
 #: (label, t_start, t_end, segmenter scores) of the demonstration
 PLAN = [("move", 0.0, 2.0, None), ("slide", 2.0, 5.0, {"slide": 0.52, "contour": 0.45, "press": 0.03}),
         ("move", 5.0, 6.0, None), ("press", 6.0, 6.8, {"press": 0.7, "slide": 0.2}), ("place", 6.8, 8.0, None),

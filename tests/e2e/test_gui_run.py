@@ -122,6 +122,7 @@ def test_each_open_page_is_an_operator_and_play_binds_the_run_to_the_page_that_p
     sub.undeclare()
 
 
+@pytest.mark.slow
 def test_a_page_gone_silent_loses_its_operator_when_it_misses_the_pings(cell):
     """A tablet that drops off the network closes no socket: it is a websocket that stops answering. Here a
     raw socket does the handshake, then reads nothing and answers no ping."""
@@ -137,6 +138,7 @@ def test_a_page_gone_silent_loses_its_operator_when_it_misses_the_pings(cell):
         wait_for(lambda: not operators(s), SILENT_PAGE_S + 5, "the silent page to be an operator no more")
 
 
+@pytest.mark.slow
 def test_a_page_that_answers_its_pings_stays_the_operator_while_the_page_server_is_starved(cell):
     """A loaded machine deschedules the page server for seconds (the cause of the page test's held runs under
     two CPU burners): the page answered every ping at once, its pongs wait in the socket, and a watchdog that
@@ -189,6 +191,7 @@ def settled(page: Any, gui: GuiService, marker: int) -> None:
     wait_for(lambda: gui.counters["rejected.ws"] == marker, 10)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed")
 def test_a_tap_on_stop_never_starts_the_task_when_the_run_ends_under_the_finger(cell, browser):  # noqa: F811
     gui, executor, s = cell
@@ -239,6 +242,7 @@ def test_a_tap_on_stop_never_starts_the_task_when_the_run_ends_under_the_finger(
     assert page.errors == []
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no browser: {CHROMIUM} is not installed")
 def test_what_the_run_does_differently_and_why_it_stopped_are_on_the_page(cell, browser):  # noqa: F811
     gui, executor, s = cell
@@ -300,6 +304,7 @@ def ws_replies(page: Any, wanted: int, timeout: float = 60.0) -> list[dict[str, 
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("message", [
     lambda i: {"op": "nonsense", "req": i},  # refused by the check
     lambda i: {"op": "stop", "req": i},  # a valid command (nothing runs: the stand-in answers "was running")
@@ -341,6 +346,7 @@ def test_a_request_with_two_host_headers_is_refused_not_an_internal_error(cell):
         assert f"more than one {header} header" in head, head
 
 
+@pytest.mark.slow
 def test_the_page_reloads_the_graph_a_router_outage_hid_from_it(tmp_path):
     """Two routers (docs/topology.md): the store on A, the page's service on B. B is restarted; meanwhile the
     graph changes on A, and that graph/current publication reaches nobody on B. When the store is seen again,

@@ -536,6 +536,7 @@ class Runner:
         return job, ports
 
 
+@pytest.mark.slow
 def test_up_gives_its_services_the_namespace_and_ports_of_its_flags(tmp_path: Path) -> None:
     """`intap up --namespace NS --gui-port P --web-port Q --grpc-port R` (real processes): the services' tokens
     are in NS and none in the default namespace, the page answers on P and the web viewer on Q."""

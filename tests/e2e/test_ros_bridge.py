@@ -322,6 +322,7 @@ def test_teach_switch_starts_and_stops_on_edges_presses_and_silence() -> None:
 
 # ---- the bridge live: presence, bad samples, commands ------------------------------------------------------------
 
+@pytest.mark.slow
 def test_bridge_presence_bad_samples_and_commands(zsettings: SessionSettings) -> None:
     ros_settings = SessionSettings(mode="client", connect=zsettings.connect, namespace="")
     bridge = RosBridgeService(zsettings, core.make_config({"robot": "franka"}))
@@ -417,6 +418,7 @@ class Streaming:
         self._thread.join(5)
 
 
+@pytest.mark.slow
 def test_teaching_from_the_ros_button_the_pedal_and_silence(zsettings: SessionSettings) -> None:
     """A std_msgs/Bool and a Joy button on the ROS side, and InTAP's teach/pedal, start and stop demonstrations
     (teach/state at the robot time of the newest sample); silence of the robot ends one."""
@@ -530,6 +532,7 @@ def procs(router: str, tmp_path: Path) -> Iterator[Procs]:
         p.stop()
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")
 def test_task_graph_through_ros_equals_the_one_from_intap_keys(router: str, procs: Procs, demonstration,
                                                                record_property) -> None:

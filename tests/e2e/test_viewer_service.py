@@ -28,6 +28,7 @@ def run(svc: ViewerService) -> threading.Thread:
     return th
 
 
+@pytest.mark.slow
 def test_service_logs_published_messages(zsettings, tmp_path):
     path = tmp_path / "live.rrd"
     svc = ViewerService(zsettings, ViewerOptions(viewer="none", save=str(path)))
@@ -132,6 +133,7 @@ def test_web_viewer_refuses_a_busy_port():
     assert web.proc is None
 
 
+@pytest.mark.slow
 def test_a_finished_session_rrd_loads_whole_in_headless_chromium(tmp_path):
     """A session's .rrd as the service leaves it (compacted, its final layout its only one) loads whole in the
     Rerun web viewer in a real headless Chromium: the viewer reports no source loading and holds the robot

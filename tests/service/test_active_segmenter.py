@@ -21,7 +21,7 @@ from shared.recording import Recording
 from shared.service import call
 from shared.session import open_session
 from shared.skills import CONTACT_SKILLS
-from tests.conftest import serving
+from tests.conftest import serving, wait_for
 
 pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")
 
@@ -41,6 +41,7 @@ def _contact_skills(seg) -> list[tuple[Any, dict[str, float]]]:
     return [(s, sc) for s, sc in zip(seg.combined, seg.scores, strict=True) if sc is not None]
 
 
+@pytest.mark.slow
 def test_every_contact_skill_has_normalised_scores_offline_and_online(model, demos) -> None:
     agree = []
     for rec in demos:
@@ -75,6 +76,7 @@ def test_every_contact_skill_has_normalised_scores_offline_and_online(model, dem
     assert final.skills() == offline.skills()
 
 
+@pytest.mark.slow
 def test_an_empty_gripper_scores_no_peg_in_hole(model, demos) -> None:
     """The assembly's Slide is done holding the glue stick, its last Press with the gripper empty (after
     the part's Place): Peg-in-hole inserts a held object, so the Press scores it 0, offline and online."""
@@ -125,6 +127,7 @@ def _features(rec: Recording, model: SegmentationModel, spans: list[tuple[float,
     return x
 
 
+@pytest.mark.slow
 def test_refit_on_support_vectors_is_the_same_svm_and_an_answer_moves_it(model, demos, tmp_path) -> None:
     svm = model.segment
     rec = demos[1]
@@ -175,6 +178,7 @@ def test_refit_on_support_vectors_is_the_same_svm_and_an_answer_moves_it(model, 
         active.learn(model, [active.SpanLabel("d1", "press", 1e6, 1e6 + 1, rec)])
 
 
+@pytest.mark.slow
 def test_incremental_refit_is_close_to_the_full_refit(model, demos) -> None:
     x, y, _ = active.truth_contact_examples(demos, model.variant)
     order = np.random.default_rng(1).permutation(len(y))
@@ -203,6 +207,7 @@ def _publish_demo(session, rec: Recording, demo_id: str) -> None:
     _put(session, keys.TEACH_STATE, {"t": rec.t1, "recording": False, "demo_id": demo_id})
 
 
+@pytest.mark.slow
 def test_service_publishes_scores_and_learns_from_labelled(zsettings, model, demos, tmp_path) -> None:
     rec = demos[2]
     finals: list[dict[str, Any]] = []
@@ -213,10 +218,7 @@ def test_service_publishes_scores_and_learns_from_labelled(zsettings, model, dem
             schema.decode(keys.GRAPH_FINAL, x.payload.to_bytes())))
         time.sleep(0.5)
         _publish_demo(s, rec, "demo-a")
-        end = time.monotonic() + 60
-        while not finals and time.monotonic() < end:
-            time.sleep(0.1)
-        assert finals, "no graph/final"
+        wait_for(lambda: finals, 60, "graph/final", every=0.1)
         skills = finals[0]["skills"]
         contact = [sk for sk in skills if sk["label"] in CONTACT_SKILLS]
         assert contact and all("scores" in sk and sk["score"] == max(sk["scores"].values()) for sk in contact)
@@ -246,6 +248,7 @@ def test_service_publishes_scores_and_learns_from_labelled(zsettings, model, dem
     np.testing.assert_array_equal(saved.segment.sv, svc.model.segment.sv)
 
 
+@pytest.mark.slow
 def test_an_answer_in_the_graph_store_updates_the_segmenter(zsettings, model, demos, tmp_path) -> None:
     """The whole loop over Zenoh: the segmenter's scores -> the store's label question -> an answer -> the
     store's graph/labelled -> the segmenter's segment SVM refitted."""

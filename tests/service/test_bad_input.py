@@ -26,6 +26,8 @@ from shared.service import call
 from shared.session import open_session
 from tests.conftest import serving
 
+pytestmark = pytest.mark.slow
+
 SKILL = {"index": 0, "id": "a", "label": "move", "t_start": 0.0, "t_end": 1.0, "status": "final", "demo_id": "d"}
 #: one valid payload per key: the bad variants are made from it
 VALID: dict[str, dict[str, Any]] = {

@@ -257,6 +257,7 @@ def _states(heard: Heard) -> list[tuple[str, int]]:
     return out
 
 
+@pytest.mark.slow
 def test_the_simulated_person_takes_the_hand_over_and_the_run_goes_on_to_the_end(live, record_property):
     heard, call = live["heard"], live["call"]
     heard.got.clear()
@@ -302,6 +303,7 @@ def test_the_simulated_person_takes_the_hand_over_and_the_run_goes_on_to_the_end
     assert abs(p[0] - ink[0]) < 0.05 and abs(p[1] - ink[1]) < 0.05, "it ended at the ink pad's Press"
 
 
+@pytest.mark.slow
 def test_continue_says_done_for_a_page_and_is_refused_when_nothing_waits(live):
     from shared.service import RemoteError
 

@@ -27,6 +27,8 @@ from shared.service import RemoteError, Service, call, hold_operator_token, subs
 from shared.session import SessionSettings, open_session, router_settings
 from tests.conftest import serving
 
+pytestmark = pytest.mark.slow
+
 # sim time per wall time (four services share this process on a loaded machine; the cell slows down after a
 # stall instead of computing ahead blind, which once made a Move read 21-27 N: 8 of 8 runs from 0 and from 2
 # pass with two CPU burners at 2x and at 4x)
@@ -103,6 +105,7 @@ def _run(cell: dict[str, Any], from_index: int = 0, operator: str | None = None)
                 timeout=10)
 
 
+@pytest.mark.slow
 def test_the_stored_graph_is_learned_ahead_so_a_run_learns_nothing(cell):
     """Issue 21: the live executor learned only when PLAY came (9 skills, 5 s of the demonstration's 46 s). Each
     stored graph is learned in the background while no run is active; the run then finds every skill learned."""
@@ -123,6 +126,7 @@ def test_the_stored_graph_is_learned_ahead_so_a_run_learns_nothing(cell):
     assert after.get("learned.run", 0) == 0, f"the run learned again what was learned ahead: {after}"
 
 
+@pytest.mark.slow
 def test_taught_graph_executes_end_to_end(cell):
     reply = _run(cell)
     assert reply["ok"] and reply["skills"] == KEEP and reply["from_index"] == 0
@@ -139,6 +143,7 @@ def test_taught_graph_executes_end_to_end(cell):
     assert health["state"] == "done" and health["learned_skills"] == KEEP
 
 
+@pytest.mark.slow
 def test_start_from_the_middle(cell):
     reply = _run(cell, from_index=2)
     assert reply["skills"] == KEEP - 2
@@ -148,6 +153,7 @@ def test_start_from_the_middle(cell):
     assert [m["skill_index"] for m in log.got if m["state"] == "running"] == [2, 3]
 
 
+@pytest.mark.slow
 def test_stop_mid_skill(cell):
     _run(cell)
     log: StatusLog = cell["status"]
@@ -242,6 +248,7 @@ def _idle(cell: dict[str, Any]) -> None:
     assert cell["executor"].state not in ("learning", "running")
 
 
+@pytest.mark.slow
 def test_a_run_needs_a_live_operator(cell):
     client = cell["client"]
     with pytest.raises(RemoteError) as e:
@@ -268,6 +275,7 @@ def test_a_run_needs_a_live_operator(cell):
         log.close()
 
 
+@pytest.mark.slow
 def test_the_operator_going_holds_the_robot(cell):
     """The client that commands the run drops its token mid-run (its session stays): the robot holds at once."""
     _idle(cell)
@@ -307,6 +315,7 @@ def test_the_operator_going_holds_the_robot(cell):
         log.close()
 
 
+@pytest.mark.slow
 def test_intap_run_killed_holds_the_robot(cell, record_property):
     """`intap run` SIGKILLed mid-run, three times: its operator token goes with its process, the robot holds.
     Reported: the time from the kill to the executor's error status and to the last robot/cmd that moved the
@@ -342,6 +351,7 @@ def test_intap_run_killed_holds_the_robot(cell, record_property):
     assert max(status_ms) < 3000, "the dead-man holds within the link's lease at worst (it was never: 16 s on)"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_intap_run_interrupted_stops_the_run(cell, sig):
     _idle(cell)
@@ -364,6 +374,7 @@ def test_intap_run_interrupted_stops_the_run(cell, sig):
         log.close()
 
 
+@pytest.mark.slow
 def test_stop_never_starts_anything(cell):
     """executor/stop in every state: it stops a run that learns or moves, and otherwise changes nothing; it
     never sends the robot anywhere nor starts a run."""
@@ -406,6 +417,7 @@ def test_stop_never_starts_anything(cell):
         log.close()
 
 
+@pytest.mark.slow
 def test_what_the_run_changes_is_said_on_the_status_and_by_intap_run(cell):
     """Under a rotation limit of 0.15 rad/s the taught Move (which turns the tool at ~0.2 rad/s) is slowed:
     each such change is a warning on executor/status, in the executor's log and printed by `intap run` (a
@@ -439,6 +451,7 @@ def test_what_the_run_changes_is_said_on_the_status_and_by_intap_run(cell):
         log.close()
 
 
+@pytest.mark.slow
 def test_inserted_skills_run_from_their_parameters(cell):
     """Issue 21: an inserted skill has no samples; with parameters it runs from them. After the taught graph: a
     Move 5 cm up (target), a wait (a Move with only a duration), a Press of 10 N down (in the air: the robot

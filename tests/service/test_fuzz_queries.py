@@ -98,6 +98,7 @@ def send(sys_: dict[str, Any], svc_name: str, key: str, payload: bytes, selector
     assert err["error"] != "internal", (key, payload, selector, err)
 
 
+@pytest.mark.slow
 @FUZZ
 @given(data=st.data())
 def test_random_queries_get_an_error_reply(system: dict[str, Any], data: st.DataObject) -> None:

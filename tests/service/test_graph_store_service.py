@@ -46,6 +46,7 @@ def health(session) -> dict[str, Any]:
     return call(session, keys.service_health("graph-store"))
 
 
+@pytest.mark.slow
 def test_each_edit_and_undo_redo_over_zenoh(store, client):
     published: list[dict[str, Any]] = []
     sub = client.declare_subscriber(keys.GRAPH_CURRENT, lambda s: published.append(
@@ -133,6 +134,7 @@ BAD = [
 ]
 
 
+@pytest.mark.slow
 def test_bad_input_gets_an_error_reply_a_counter_and_changes_nothing(store, client):
     edit(client, "insert", index=0, skill={"label": "move"})
     edit(client, "insert", index=1, skill={"label": "press"})
@@ -183,6 +185,7 @@ def final(demo: str, spans: list[tuple[str, float, float]]) -> dict[str, Any]:
          "demo_id": demo} for i, (lab, a, b) in enumerate(spans)]}
 
 
+@pytest.mark.slow
 def test_demonstrations_append_with_their_samples(store, client):
     put(client, keys.ROBOT_TOOL, {"name": "gripper", "mass": 1.2, "com": [0, 0, 0.08]})
     demonstrate(client, "d1", 10.0)
@@ -239,6 +242,7 @@ def stream(session, t0: float, n: int) -> None:
         put(session, keys.ROBOT_GRIPPER, {"t": t, "width": 1.0, "status": -1})
 
 
+@pytest.mark.slow
 def test_a_demonstration_right_after_a_robot_clock_restart_has_its_samples(store, client):
     stream(client, 500.0, 200)  # the robot idles, its recent samples kept in case a teach/state comes late
     stream(client, 0.0, 50)  # it restarted: its clock from zero
@@ -253,6 +257,7 @@ def test_a_demonstration_right_after_a_robot_clock_restart_has_its_samples(store
     assert counters["clock_restarts"] == 1 and not any(k.startswith("rejected") for k in counters), counters
 
 
+@pytest.mark.slow
 def test_restart_serves_the_same_graph(zsettings, tmp_path, client):
     db = tmp_path / "graph.db"
     with running(zsettings, db):
@@ -285,6 +290,7 @@ def _wait_serving(session, proc: subprocess.Popen | None = None, timeout: float 
     wait_for(answers, timeout, "the graph store to answer on graph/current", every=0.1, ignore=(RemoteError,))
 
 
+@pytest.mark.slow
 def test_sigkill_loses_no_acknowledged_edit(zsettings, router, tmp_path, client):
     db, ns = tmp_path / "graph.db", zsettings.namespace
     log = open(tmp_path / "store.log", "wb")
@@ -332,6 +338,7 @@ def test_sigkill_loses_no_acknowledged_edit(zsettings, router, tmp_path, client)
         log.close()
 
 
+@pytest.mark.slow
 def test_cli_show_and_edit(store, zsettings, capsys):
     z = ["--connect", zsettings.connect[0], "--namespace", zsettings.namespace]
     assert intap(["graph", "insert", "1", "Peg-in-hole", "--start", "1", "--end", "2.5", *z]) == 0

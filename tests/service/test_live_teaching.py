@@ -22,7 +22,8 @@ from shared.service import call
 from shared.session import open_session
 from tests.conftest import serving, wait_for
 
-pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")]
 
 
 @pytest.fixture

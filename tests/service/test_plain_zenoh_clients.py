@@ -8,13 +8,14 @@ from __future__ import annotations
 import json
 import time
 
+import pytest
 import zenoh
 
 from services.graph_store.service import GraphStoreService, StoreSettings
 from shared import keys
 from shared.service import Service, call
 from shared.session import open_session
-from tests.conftest import serving
+from tests.conftest import serving, wait_for
 
 
 class FtPublisher(Service):
@@ -47,6 +48,7 @@ def z_get(session: zenoh.Session, selector: str) -> list[str]:
     return out
 
 
+@pytest.mark.slow
 def test_plain_queries_with_format_json_print_json(router, zsettings, tmp_path):
     ns = zsettings.namespace
     with serving(GraphStoreService(zsettings, StoreSettings(db=tmp_path / "g.db"))), \
@@ -79,24 +81,18 @@ def test_a_plain_subscriber_prints_the_json_mirror_of_robot_ft(router, zsettings
     ns = zsettings.namespace
     publisher = FtPublisher(zsettings)
     with serving(publisher), plain_session(router) as s:
-        deadline = time.monotonic() + 5
-        while keys.ROBOT_FT not in publisher._mirrors and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_for(lambda: keys.ROBOT_FT in publisher._mirrors, 5, "the robot/ft JSON mirror", every=0.05)
         mirror = publisher._mirrors[keys.ROBOT_FT]
         time.sleep(0.3)
         assert not mirror.matching  # nobody listens: the mirror puts nothing
         printed: list[str] = []
         sub = s.declare_subscriber(f"{ns}/json/robot/ft", lambda sample: printed.append(sample.payload.to_string()))
-        deadline = time.monotonic() + 5
-        while len(printed) < 5 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_for(lambda: len(printed) >= 5, 5, "five JSON robot/ft samples printed", every=0.05)
         assert mirror.matching
         msgs = [json.loads(p) for p in printed]
         assert len(msgs) >= 5
         assert all(m["f"] == [1.0, -2.0, 9.81] and m["tau"] == [0.0, 0.5, 0.0] and m["t"] > 0 for m in msgs)
         assert [m["t"] for m in msgs] == sorted(m["t"] for m in msgs)
         sub.undeclare()
-        deadline = time.monotonic() + 5
-        while mirror.matching and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert not mirror.matching  # the last subscriber left: the mirror stops
+        # the last subscriber left: the mirror stops
+        wait_for(lambda: not mirror.matching, 5, "the mirror to see no subscriber", every=0.05)

@@ -30,6 +30,8 @@ from shared.service import RemoteError, Service, alive_services, call
 from shared.session import SessionSettings, open_session, router_settings
 from tests.conftest import REPO, free_port, serving, wait_for
 
+pytestmark = pytest.mark.slow
+
 #: sim time per wall time (five services share this process; see tests/service/test_executor_service.py)
 SPEED = 2.0
 #: the tests here are about queries, not the robot's presence: four services share this process (and its GIL) on
@@ -172,6 +174,7 @@ def executor_idle(cell: dict[str, Any]) -> None:
     wait_for(lambda: state() not in ("learning", "running"), 10)
 
 
+@pytest.mark.slow
 def test_wildcard_queries_start_nothing_and_move_nothing(cell):
     client, commands = cell["client"], cell["commands"]
     executor_idle(cell)
@@ -277,6 +280,7 @@ def test_health_takes_no_payload(cell):
     assert call(client, keys.service_health("executor"))["name"] == "executor"
 
 
+@pytest.mark.slow
 def test_a_huge_query_does_not_stall_the_command_loop(cell):
     """60 MB on service/executor/health (any identity may query it) while a run commands the robot at 100 Hz."""
     client = cell["client"]
@@ -313,6 +317,7 @@ def test_a_huge_query_does_not_stall_the_command_loop(cell):
     assert during < 0.6, f"the command loop stalled for {during * 1000:.0f} ms"
 
 
+@pytest.mark.slow
 def test_refusing_a_huge_payload_costs_the_worker_nothing():
     """What the worker spends on a 60 MB query is its length check: nothing is copied or decoded (its own CPU
     time, so that a client in this process, whose send of 60 MB holds the GIL, does not count)."""

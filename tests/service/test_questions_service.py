@@ -22,6 +22,8 @@ from shared.session import open_session
 from tests.conftest import serving, wait_for
 from tests.service.test_graph_store_service import running
 
+pytestmark = pytest.mark.slow
+
 AMBIGUOUS = {"slide": 0.44, "contour": 0.41, "press": 0.1, "peg_in_hole": 0.05}
 
 

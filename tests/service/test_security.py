@@ -155,6 +155,7 @@ def sessions(endpoint: str, folder: Path, names: list[str]) -> Iterator[list[zen
 
 
 # ---- the policy, key by key ------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_every_identity_puts_only_what_it_may(cell, secrets):
     _, endpoint = cell
     got: list[tuple[str, str]] = []
@@ -185,6 +186,7 @@ def test_every_identity_puts_only_what_it_may(cell, secrets):
     assert expected - delivered == set(), "allowed but not delivered"
 
 
+@pytest.mark.slow
 def test_every_identity_queries_only_what_it_may_and_no_one_else_answers(cell, secrets):
     """Real servers answer their keys; viewer and operator also serve every key (spoofing) and must never be heard.
 
@@ -245,6 +247,7 @@ def _alive_operators(session: zenoh.Session) -> list[str]:
                    for r in session.liveliness().get(f"{keys.OPERATOR}/*", timeout=1.0) if r.ok is not None})
 
 
+@pytest.mark.slow
 def test_the_access_control_sees_full_keys_so_another_cell_is_denied(secrets, tmp_path):
     """The router sees a session's namespace as part of the key: the shipped rules are for intap/cell0 only."""
     with shipped_router("router", secrets["good"], tmp_path) as endpoint:
@@ -279,6 +282,7 @@ def raw_login(endpoint: str, user: str, folder: Path, timestamping: bool = False
     return zenoh.open(conf)
 
 
+@pytest.mark.slow
 def test_only_ros_nodes_and_the_bridge_are_on_the_ros_side_and_ros_nodes_reach_nothing_of_the_cell(cell, secrets):
     """ROS 2 keys lie at the root, outside the cell: only `ros` (the robot's nodes) and `ros-bridge` may put,
     subscribe, serve, query, use advanced publishers' caches and hold graph tokens there (domain 0 only). No InTAP
@@ -351,6 +355,7 @@ def test_only_ros_nodes_and_the_bridge_are_on_the_ros_side_and_ros_nodes_reach_n
     assert (cell_got["ros"], cell_got["viewer"].count(b"from ros"), ros_alive) == ([], 0, False), cell_got
 
 
+@pytest.mark.slow
 def test_the_ros_bridge_serves_under_the_shipped_access_control_and_mirrors_reach_readers(cell, secrets, tmp_path):
     """`intap ros-bridge` logged in as `ros-bridge`, the robot's nodes as `ros`: the wrench reaches a reader as
     robot/ft and as its JSON mirror json/robot/ft (the mirror goes out only while a subscriber matches, which the
@@ -426,6 +431,7 @@ def test_the_ros_bridge_serves_under_the_shipped_access_control_and_mirrors_reac
 
 
 # ---- authentication --------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_wrong_password_or_no_login_is_refused(secrets, tmp_path):
     bad = tmp_path / "bad"
     bad.mkdir()
@@ -441,6 +447,7 @@ def test_wrong_password_or_no_login_is_refused(secrets, tmp_path):
         _no_effect_from_a_peer_without_peers(endpoint, secrets["good"], "executor", bad)
 
 
+@pytest.mark.slow
 def test_foreign_or_missing_certificate_is_refused(secrets, tmp_path):
     mixed = tmp_path / "mixed"  # a valid viewer certificate, presented as "executor"
     mixed.mkdir()
@@ -487,6 +494,7 @@ def _no_effect_from_a_peer_without_peers(endpoint: str, good: Path, user: str, f
 
 
 # ---- the real services under the shipped access control ---------------------------------------------------------
+@pytest.mark.slow
 def test_real_services_work_for_operators_and_refuse_everyone_else(secrets, tmp_path):
     from services.executor.service import ExecutorService
     from services.graph_store.service import GraphStoreService, StoreSettings

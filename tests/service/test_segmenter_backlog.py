@@ -6,6 +6,7 @@ import threading
 import time
 from typing import Any
 
+import pytest
 import zenoh
 
 from services.segmenter.service import SegmenterService
@@ -13,6 +14,8 @@ from services.sensor_sim.simulate import simulate
 from shared import keys, schema
 from shared.session import open_session
 from tests.conftest import serving, wait_for
+
+pytestmark = pytest.mark.slow
 
 
 class _StallsAtTheStart(SegmenterService):

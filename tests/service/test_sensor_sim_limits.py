@@ -84,6 +84,7 @@ def refusals(session: Any) -> dict[str, int]:
     return {k: v for k, v in counters(session).items() if k.startswith("refused.")}
 
 
+@pytest.mark.slow
 def test_the_raw_cmd_attack_is_refused_and_one_within_every_command_limit_is_slowed(live_sim, zsettings):
     with open_session(zsettings) as s:
         robot = Streams(s)
@@ -130,6 +131,7 @@ def test_the_raw_cmd_attack_is_refused_and_one_within_every_command_limit_is_slo
         assert refusals(s) == refused, "each of its commands was within the per-command limits"
 
 
+@pytest.mark.slow
 def test_a_stale_command_or_one_ahead_of_the_robots_clock_is_not_followed(live_sim, zsettings):
     with open_session(zsettings) as s:
         robot = Streams(s)
@@ -209,6 +211,7 @@ def test_a_refused_command_changes_nothing_and_the_robot_keeps_its_last_accepted
                                "refused.robot/cmd.stiffness": 1, "refused.robot/cmd.stale": 1}
 
 
+@pytest.mark.slow
 def test_the_executors_replay_right_after_a_demonstration_is_refused_and_slowed_nowhere():
     """The simulated person demonstrates, the robot is handed over at once and the executor replays every
     skill (its real planning and command loop, `executor.offline`): every command is within the limits."""

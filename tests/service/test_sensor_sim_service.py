@@ -17,6 +17,8 @@ from shared.service import RemoteError, alive_services, call
 from shared.session import open_session
 from tests.conftest import serving
 
+pytestmark = pytest.mark.slow
+
 SERVICE_CMD = [sys.executable, "-c", "import sys; from shared.cli import main; sys.exit(main())"]
 
 

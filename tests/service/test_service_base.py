@@ -82,6 +82,7 @@ def test_liveliness_token_goes_with_the_service(zsettings):
         wait_for(lambda: "echo" not in alive_services(s, 0.3), 3)
 
 
+@pytest.mark.slow
 def test_namespaces_isolate_cells(echo, zsettings):
     other = type(zsettings)(mode="client", connect=zsettings.connect, namespace="intap/other")
     with open_session(other) as s:

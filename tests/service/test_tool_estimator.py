@@ -39,6 +39,7 @@ def _within_goal(m: dict[str, Any], truth: dict[str, Any]) -> bool:
     return abs(m["mass"] / truth["mass"] - 1) < 0.03 and np.linalg.norm(np.subtract(m["com"], truth["com"])) < 0.005
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tool", ["gripper", "gripper+adapter", "gripper+tool-changer"])
 def test_calibration_motion_gives_an_estimate_within_the_goal(tool: str) -> None:
     rec = simulate_calibration(seed=2, tool=tool)
@@ -53,6 +54,7 @@ def test_calibration_motion_gives_an_estimate_within_the_goal(tool: str) -> None
     assert est.summary()["bias_prior"] == "calibrated"
 
 
+@pytest.mark.slow
 def test_still_poses_without_tilts_do_not_calibrate() -> None:
     rec = simulate("stamping", 0, tool="gripper")  # ordinary demonstration: tilts of a few degrees only
     est = LiveToolEstimator(REGISTRY)
@@ -62,6 +64,7 @@ def test_still_poses_without_tilts_do_not_calibrate() -> None:
         est.calibration_result()
 
 
+@pytest.mark.slow
 def test_live_estimate_follows_pick_and_place_of_a_tool() -> None:
     """The stamp picked (an unknown payload) and placed back, estimated causally as the service does."""
     rec = simulate("stamping", 0, tool="gripper")
@@ -94,6 +97,7 @@ def _chain(parts: list[Recording]) -> tuple[Recording, list[float]]:
     return Recording(*arrays, states=states), starts
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("keep", [300, 6])  # 6: a span forgets its middle windows (a long idle time)
 def test_tools_swapped_between_demonstrations_are_found_without_a_gripper_event(keep: int) -> None:
     parts = [simulate_calibration(1, "gripper"), simulate_calibration(3, "gripper+camera"),
@@ -109,6 +113,7 @@ def test_tools_swapped_between_demonstrations_are_found_without_a_gripper_event(
     assert abs(msgs[-1]["mass"] / parts[-1].tools[-1][1]["mass"] - 1) < 0.03
 
 
+@pytest.mark.slow
 def test_a_demonstration_started_right_after_a_tool_swap_gets_its_own_payload() -> None:
     """The tool swapped just before the pedal (no still moment in between) and no gripper event until the
     Pick: the demonstration's start is where the payload may change."""
@@ -147,6 +152,7 @@ def registry_path(tmp_path):
     return save_registry(REGISTRY, tmp_path / "tools.json")
 
 
+@pytest.mark.slow
 def test_change_of_tool_in_the_cell(zsettings, registry_path):
     """gripper -> unknown (the stamp picked) -> gripper (placed back), on robot/tool from the estimator only."""
     sim = SimService(zsettings, speed=4.0, tool_info=False)
@@ -167,6 +173,7 @@ def test_change_of_tool_in_the_cell(zsettings, registry_path):
         assert h["mode"] == "publish" and h["tool"]["name"] == "gripper"
 
 
+@pytest.mark.slow
 def test_one_robot_ft_sample_at_t_1e9_is_rejected_and_the_estimate_goes_on(zsettings, registry_path):
     """One outlier on robot/ft (t = 1e9) early in the demonstration: rejected and counted (`shared.clock`); the
     estimator still finds the stamp picked up."""
@@ -192,6 +199,7 @@ def test_one_robot_ft_sample_at_t_1e9_is_rejected_and_the_estimate_goes_on(zsett
     assert counters["rejected.robot/ft.time_ahead"] == 1 and "clock_restarts" not in counters, counters
 
 
+@pytest.mark.slow
 def test_calibration_and_naming_of_an_unknown_tool_in_the_cell(zsettings, registry_path):
     sim = SimService(zsettings, speed=4.0, tool_info=False)
     with serving(sim, ToolEstimatorService(zsettings, registry_path)), open_session(zsettings) as s:
@@ -222,6 +230,7 @@ def test_calibration_and_naming_of_an_unknown_tool_in_the_cell(zsettings, regist
         assert current["tool"]["name"] == "tool-changer" and current["calibration"]["done"]
 
 
+@pytest.mark.slow
 def test_cross_check_when_the_cell_announces_its_tool(zsettings, registry_path):
     with serving(SimService(zsettings, speed=4.0), ToolEstimatorService(zsettings, registry_path)), \
             open_session(zsettings) as s:
@@ -236,6 +245,7 @@ def test_cross_check_when_the_cell_announces_its_tool(zsettings, registry_path):
         assert tools.got and not [m for m in tools.got if m.get("source") == "estimated"], "one publisher only"
 
 
+@pytest.mark.slow
 def test_service_runs_as_a_module_and_exits_cleanly(router, registry_path):
     proc = subprocess.Popen([sys.executable, "-m", "services.tool_estimator", "--connect", router,
                              "--namespace", "intap/test", "--registry", str(registry_path)],

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import pytest
+
 from services.graph_store.service import GraphStoreService, StoreSettings
 from services.viewer import core
 from services.viewer.service import ViewerOptions, ViewerService
@@ -78,6 +80,7 @@ def test_answered_and_withdrawn_questions_keep_their_marks_with_the_outcome(tmp_
                                          "question about skill 3 (Press) withdrawn"]
 
 
+@pytest.mark.slow
 def test_the_service_lists_open_questions_at_start_and_clears_answered_ones(zsettings, tmp_path):
     store = GraphStoreService(zsettings, StoreSettings(db=tmp_path / "graph.db"))
     path = tmp_path / "live.rrd"

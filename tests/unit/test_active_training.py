@@ -23,7 +23,8 @@ from shared.recording import Recording
 from shared.recording_files import write_recording
 from shared.skills import PEG_IN_HOLE, USER
 
-pytestmark = [pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model"),
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model"),
               # grid-search folds of three tiny demonstrations lack classes: sklearn says so, harmlessly
               pytest.mark.filterwarnings("ignore:y_pred contains classes not in y_true")]
 GRID = {"svc__C": [10.0], "svc__gamma": [0.004]}  # one grid point: fast

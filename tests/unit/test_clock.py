@@ -191,6 +191,7 @@ def test_property_one_outlier_anywhere_is_the_only_sample_rejected(data, n, wher
     assert [t for _, t in seen.delivered] == times and seen.restarts == []
 
 
+@pytest.mark.slow
 @settings(max_examples=100, deadline=None)
 @given(data=st.data(), n_old=st.integers(1, 20), n_new=st.integers(5, 20),
        t_new=st.one_of(st.floats(0.0, 95.0), st.floats(115.0, 1e6)))

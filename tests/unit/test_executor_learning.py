@@ -44,6 +44,7 @@ def test_gmr_equals_numerical_conditional_expectation():
             assert np.allclose(c, var, atol=5e-3 if d == 3 else 1e-5)
 
 
+@pytest.mark.slow
 def test_gmr_recovers_a_known_function():
     rng = np.random.default_rng(0)
     t = rng.uniform(0, 1, 2000)
@@ -153,6 +154,7 @@ def test_execution_stops_on_force_outside_contact_skills():
     assert ex.events[-1]["state"] == "error"
 
 
+@pytest.mark.slow
 def test_learned_press_reproduces_the_demonstrated_force_on_the_cell():
     """A stamping demonstration on the real MuJoCo cell; its first skills are learned and executed."""
     runner = CellRunner(seed=5)
@@ -280,6 +282,7 @@ def _path_error(executed: Recording, t0: float, t1: float, demo: Demo) -> float:
     return float(np.linalg.norm(executed.pose[mask, :3] - shown, axis=1).max())
 
 
+@pytest.mark.slow
 def test_a_skill_merged_across_two_demonstrations_replays_both_parts_in_order():
     """RELOAD merges the Move that ends demonstration 1 with the Move that starts demonstration 2 (issue 21:
     learned as two demonstrations of one Move, they averaged into a motion nobody taught). The merged

@@ -10,7 +10,8 @@ import pytest
 from services.executor.roundtrip import roundtrip
 from services.segmenter.service import DEFAULT_MODEL
 
-pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")]
 
 
 def test_stamping_round_trip_gives_the_taught_sequence_back():

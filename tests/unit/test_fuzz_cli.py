@@ -14,6 +14,7 @@ import io
 import os
 from functools import cache
 
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -85,6 +86,7 @@ def check_parse(run, argv: list[str]) -> None:
     assert isinstance(ns, argparse.Namespace), argv
 
 
+@pytest.mark.slow
 @FUZZ
 @given(st.data())
 def test_intap_argv(data: st.DataObject) -> None:
@@ -94,6 +96,7 @@ def test_intap_argv(data: st.DataObject) -> None:
     check_parse(lambda argv: parse(parser(), argv), [*path, *tail])
 
 
+@pytest.mark.slow
 @FUZZ
 @given(tokens=st.lists(junk, max_size=6))
 def test_random_argv(tokens: list[str]) -> None:
@@ -105,6 +108,7 @@ def service_parsers() -> list[tuple[str, argparse.ArgumentParser]]:
     return [(name, service_parser(name)[1]) for name in SERVICES if service_available(name)]
 
 
+@pytest.mark.slow
 @FUZZ
 @given(st.data())
 def test_service_flags(data: st.DataObject) -> None:

@@ -16,6 +16,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -133,6 +134,7 @@ cell_values = st.one_of(
 )
 
 
+@pytest.mark.slow
 @FUZZ
 @given(st.data())
 def test_damaged_csv(tmp_path: Path, data: st.DataObject) -> None:

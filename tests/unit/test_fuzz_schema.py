@@ -105,6 +105,7 @@ def test_every_key_has_a_valid_example() -> None:
         assert check_decode(key, schema.encode(key, msg)) is not None, key
 
 
+@pytest.mark.slow
 @FUZZ
 @given(key=st.sampled_from(KEYS), obj=values)
 def test_random_structures(key: str, obj: Any) -> None:
@@ -156,6 +157,7 @@ def test_valid_payloads_with_one_field_replaced(data: st.DataObject) -> None:
         assert free, (key, path, new)
 
 
+@pytest.mark.slow
 @FUZZ
 @given(st.data())
 def test_valid_payloads_with_extra_and_missing_fields(data: st.DataObject) -> None:
@@ -203,6 +205,7 @@ def test_size_and_nesting_bounds(key: str) -> None:
                       else packed({"deep": nested}))
 
 
+@pytest.mark.slow
 @FUZZ
 @given(key=st.sampled_from(sorted(SAMPLED_KEYS)), obj=values, data=st.data())
 def test_recording_fast_path_agrees_with_the_schema(key: str, obj: Any, data: st.DataObject) -> None:

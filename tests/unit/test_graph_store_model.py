@@ -189,6 +189,7 @@ edit_st = st.one_of(
 )
 
 
+@pytest.mark.slow
 @settings(max_examples=300, deadline=None)
 @given(start=skills_st, edits=st.lists(edit_st, max_size=15))
 def test_undo_all_restores_the_original_and_redo_all_the_final(start, edits):

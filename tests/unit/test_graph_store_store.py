@@ -210,6 +210,7 @@ EDITS = st.lists(st.one_of(
 ), max_size=10)
 
 
+@pytest.mark.slow
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(edits=EDITS)
 def test_stored_undo_all_and_redo_all(tmp_path_factory, edits):

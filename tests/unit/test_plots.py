@@ -30,6 +30,7 @@ def pixels(path: Path) -> set[tuple[int, int, int]]:
     return set(map(tuple, image.reshape(-1, 3)))
 
 
+@pytest.mark.slow
 def test_plot_with_segmentation_lanes_shows_the_skill_colours(tmp_path: Path) -> None:
     def lane(second: str) -> list[dict[str, object]]:
         return [{"label": "move", "t_start": 0.0, "t_end": 1.1},
@@ -50,6 +51,7 @@ def test_plot_without_gripper_or_lanes(tmp_path: Path) -> None:
     assert text.startswith("<?xml") and "no gripper data" in text
 
 
+@pytest.mark.slow
 def test_plot_of_unknown_labels_uses_fallback_colours(tmp_path: Path) -> None:
     rec = recording()
     rec.truth = [{"label": "phase1", "t_start": 0.0, "t_end": 2.0}]

@@ -115,6 +115,7 @@ def _index_record(channel_id: int, entries: list[tuple[int, int]]) -> bytes:
     return struct.pack("<HI", channel_id, 16 * len(entries)) + b"".join(struct.pack("<QQ", *e) for e in entries)
 
 
+@pytest.mark.slow
 def test_chunks_are_read_as_the_mcap_library_reads_them(tmp_path: Path) -> None:
     """`read_chunk` (messages parsed with struct) and `read_indexed_chunk` (located by the message index, read
     with numpy) against the library's `breakup_chunk`, record by record; a message index that does not tell
@@ -211,6 +212,7 @@ def _write_with_library(path: Path, rec: Recording, encoding: str = "json", shuf
         w.finish()
 
 
+@pytest.mark.slow
 def test_the_mcap_reader_reads_what_the_mcap_library_reads(tmp_path: Path) -> None:
     """The reader's messages equal those of the `mcap` library's plain reader loop (the oracle), and its
     Recording the message-by-message decoding of the oracle's messages, on files as InTAP writes them, as
@@ -258,6 +260,7 @@ def test_the_mcap_reader_reads_what_the_mcap_library_reads(tmp_path: Path) -> No
             assert_same(fast, rec)
 
 
+@pytest.mark.slow
 def test_the_batch_read_of_an_mcap_file_agrees_with_the_message_by_message_read(tmp_path: Path) -> None:
     """`read_mcap` decodes the robot streams of a file as this project writes it in batches; the result is the
     message-by-message read's (which judges each message, and reads every other file)."""

@@ -34,6 +34,7 @@ def write_bag(path: Path, streams: dict[str, tuple[str, list[dict]]], storage=St
                 w.write(c, int(round(m["t"] * 1e9)), store.serialize_cdr(to_ros[msgtype](m), msgtype))
 
 
+@pytest.mark.slow
 def test_export_to_rosbag2_reads_back_with_rosbags_into_the_same_recording(tmp_path, capsys):
     rec = make_recording(seconds=3.0)
     assert rec.pedals and rec.states and rec.tools and rec.truth  # every kind of message goes into the bag
@@ -91,6 +92,7 @@ def test_topics_are_picked_by_type_or_by_flag(tmp_path):
         read_recording(lone)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not PEELING.is_dir(), reason="../shared/data/peeling is absent")
 def test_a_bag_of_the_peeling_csv_segments_as_the_csv(tmp_path, capsys):
     csv = PEELING / "demo2.csv"

@@ -70,6 +70,7 @@ def variants(key: str, data: st.DataObject) -> list[Any]:
             {k: (int(v) if isinstance(v, float) and v.is_integer() else v) for k, v in msg.items()}]
 
 
+@pytest.mark.slow
 @FUZZ
 @given(key=st.sampled_from(HOT), obj=values, data=st.data())
 def test_decode_fast_path_agrees_with_the_full_path(key: str, obj: Any, data: st.DataObject) -> None:
@@ -88,6 +89,7 @@ def test_decode_fast_path_agrees_with_the_full_path(key: str, obj: Any, data: st
         same_decision(key, payload[:data.draw(st.integers(0, len(payload)))])
 
 
+@pytest.mark.slow
 @FUZZ
 @given(key=st.sampled_from(HOT), obj=values, data=st.data())
 def test_encode_fast_path_agrees_with_the_full_path(key: str, obj: Any, data: st.DataObject) -> None:

@@ -15,7 +15,8 @@ from services.segmenter.service import DEFAULT_MODEL
 from shared.cli import main
 from shared.recording_files import write_mcap
 
-pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")]
 
 
 @pytest.fixture(scope="module")

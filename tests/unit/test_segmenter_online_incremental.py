@@ -40,6 +40,7 @@ def test_interpolation_is_numpys_for_all_columns_at_once() -> None:
     np.testing.assert_array_equal(one, np.repeat(fp[:1], 5, axis=0))
 
 
+@pytest.mark.slow
 def test_grid_samples_one_at_a_time_equal_the_whole(rec) -> None:
     raw = resample.check_recording(rec)
     t = resample.grid_times(raw)
@@ -59,6 +60,7 @@ def _fed(model, rec, until: float | None = None) -> OnlineSegmenter:
     return online
 
 
+@pytest.mark.slow
 def test_online_grid_and_feature_inputs_equal_the_offline_ones(model, rec) -> None:
     online = _fed(model, rec)
     n = online._grid.n

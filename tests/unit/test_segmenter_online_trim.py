@@ -11,7 +11,8 @@ from services.segmenter.service import DEFAULT_MODEL
 from services.sensor_sim.simulate import simulate
 from shared.recording import Recording
 
-pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")]
 
 
 def test_trimmed_online_input_is_the_recording_up_to_the_end():

@@ -161,6 +161,7 @@ def model(demos):
     return train_model(demos[:6], n_jobs=1)
 
 
+@pytest.mark.slow
 def test_compensation_removes_tool_weight_and_bias(demos) -> None:
     sig = resample.prepare(demos[0])
     free = np.zeros(len(sig), bool)
@@ -172,6 +173,7 @@ def test_compensation_removes_tool_weight_and_bias(demos) -> None:
     assert np.abs(sig.bias[:3]).max() > 0.05  # the synthetic bias was found
 
 
+@pytest.mark.slow
 def test_round_trip_on_unseen_recordings(demos, model) -> None:
     for rec in demos[6:]:
         seg = segment_recording(rec, model)
@@ -183,6 +185,7 @@ def test_round_trip_on_unseen_recordings(demos, model) -> None:
         assert {PICK, PLACE, CLOSE_GRIPPER, OPEN_GRIPPER, MOVE} <= found
 
 
+@pytest.mark.slow
 def test_an_evaluation_in_two_processes_equals_the_one_in_this_process(demos, model) -> None:
     from services.segmenter.evaluate import evaluate_model
 
@@ -193,6 +196,7 @@ def test_an_evaluation_in_two_processes_equals_the_one_in_this_process(demos, mo
     assert one == two
 
 
+@pytest.mark.slow
 def test_online_final_equals_offline(demos, model) -> None:
     rec = demos[7]
     for config in (SegmenterConfig(), SegmenterConfig.thesis()):
@@ -217,6 +221,7 @@ def test_online_final_equals_offline(demos, model) -> None:
                     assert (s["label"], s["t_start"], s["t_end"]) in final_skills
 
 
+@pytest.mark.slow
 def test_model_file_round_trip_and_refusals(model, demos, tmp_path) -> None:
     path = save_model(model, tmp_path / "m.npz")
     again = load_model(path)
@@ -262,6 +267,7 @@ def test_bad_input_is_refused_with_one_line(demos) -> None:
         assert "\n" not in str(e.value)
 
 
+@pytest.mark.slow
 def test_other_rate_and_no_gripper_are_handled(demos, model) -> None:
     rec = demos[6]
     slow = _with(rec, ft_t=rec.ft_t[::4], ft=rec.ft[::4])  # 125 Hz
@@ -280,6 +286,7 @@ def data_dir(demos, tmp_path_factory):
     return folder
 
 
+@pytest.mark.slow
 def test_cli_train_segment_eval(data_dir, tmp_path, capsys) -> None:
     import json
 
@@ -305,6 +312,7 @@ def test_cli_train_segment_eval(data_dir, tmp_path, capsys) -> None:
     assert all((plots / p).stat().st_size > 10_000 for p in pngs)
 
 
+@pytest.mark.slow
 def test_cli_refuses_bad_model_and_input(data_dir, tmp_path, capsys) -> None:
     from shared.cli import main
     bad = tmp_path / "bad.npz"
@@ -318,6 +326,7 @@ def test_cli_refuses_bad_model_and_input(data_dir, tmp_path, capsys) -> None:
     assert "no .mcap or .csv recordings" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_folder_is_read_in_parallel_in_name_order_and_a_bad_file_is_named(data_dir, tmp_path, capsys) -> None:
     """Eight files or more are read by `--jobs` processes: the same recordings, in name order, as one process
     reads them; a damaged file stops the command with one line that names it."""

@@ -16,7 +16,8 @@ from shared.skills import CONTACT_SKILLS
 from tests.conftest import HANDBOOK
 
 PEELING = HANDBOOK / "data" / "peeling"
-pytestmark = [pytest.mark.skipif(not (PEELING / "demo1.csv").exists(), reason="../shared/data is absent"),
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(not (PEELING / "demo1.csv").exists(), reason="../shared/data is absent"),
               pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no packaged segmentation model")]
 
 

@@ -47,6 +47,7 @@ def test_a_held_object_is_weighed_and_announced_as_part_of_the_tool() -> None:
     assert abs(np.linalg.norm(f[:3]) - holding.tool["mass"] * G) < 0.01 * holding.tool["mass"] * G
 
 
+@pytest.mark.slow
 def test_a_press_with_the_teacher_pushing_15_n_reads_15_n_along_the_normal() -> None:
     runner = CellRunner(seed=0)
     knobs = TeacherKnobs(tremor=0.0, energetic_start=0.0, hesitation=0.0, approach_angle=0.0, pause=0.3)

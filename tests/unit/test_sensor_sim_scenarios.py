@@ -37,6 +37,7 @@ def _check_contiguous(rec) -> None:  # noqa: ANN001
     assert all(s["t_end"] > s["t_start"] for s in truth)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(EXPECTED))
 def test_each_task_scenario_has_its_skills_in_order(name: str) -> None:
     rec = simulate(name, 7, CALM)
@@ -46,6 +47,7 @@ def test_each_task_scenario_has_its_skills_in_order(name: str) -> None:
     assert {"knobs", "teacher", "tool", "layout"} <= set(rec.meta)
 
 
+@pytest.mark.slow
 def test_the_thesis_sequence_is_reproduced_with_press_then_slide_in_one_contact() -> None:
     rec = simulate("thesis-sequence", 3, CALM)
     _check_contiguous(rec)
@@ -53,18 +55,21 @@ def test_the_thesis_sequence_is_reproduced_with_press_then_slide_in_one_contact(
                                   sk.SLIDE, sk.MOVE, sk.USER, sk.MOVE]
 
 
+@pytest.mark.slow
 def test_a_forceful_set_down_creates_the_surplus_press_before_the_place() -> None:
     rec = simulate("stamping", 7, TeacherKnobs(forceful_setdown=1.0))
     labels = [x for x in _labels(rec.truth) if x != sk.MOVE]
     assert labels == [sk.PICK, sk.PRESS, sk.PRESS, sk.PRESS, sk.PLACE]
 
 
+@pytest.mark.slow
 def test_random_demonstrations_cover_every_skill() -> None:
     rec = simulate("random", 11)
     _check_contiguous(rec)
     assert set(_labels(rec.truth)) == set(sk.SKILLS)
 
 
+@pytest.mark.slow
 def test_simulation_is_deterministic_by_seed() -> None:
     a, b, c = simulate("stamping-incorrect", 4), simulate("stamping-incorrect", 4), simulate("stamping-incorrect", 5)
     assert np.array_equal(a.ft, b.ft) and np.array_equal(a.pose, b.pose) and a.truth == b.truth
@@ -72,6 +77,7 @@ def test_simulation_is_deterministic_by_seed() -> None:
     assert a.ft.shape != c.ft.shape or not np.array_equal(a.ft, c.ft)
 
 
+@pytest.mark.slow
 def test_every_message_passes_its_schema_in_time_order() -> None:
     messages, meta = demo_messages("thesis-sequence", 2)
     clock: SampleClock[None] = SampleClock()  # teach/pedal: an event on the robot clock
@@ -106,6 +112,7 @@ def demos() -> list:
     return [simulate(name, seed) for name in ("thesis-sequence", "random") for seed in (0, 1)]
 
 
+@pytest.mark.slow
 def test_the_array_path_of_simulate_equals_the_live_messages() -> None:
     from shared.recording import Recording
 
@@ -116,6 +123,7 @@ def test_the_array_path_of_simulate_equals_the_live_messages() -> None:
     assert (a.truth, a.tools, a.pedals, a.states, a.meta) == (b.truth, b.tools, b.pedals, b.states, b.meta)
 
 
+@pytest.mark.slow
 def test_a_peg_is_pushed_into_its_snug_hole_above_the_contact_threshold(demos: list) -> None:
     from services.sensor_sim.quality import span_levels
 
@@ -127,6 +135,7 @@ def test_a_peg_is_pushed_into_its_snug_hole_above_the_contact_threshold(demos: l
         assert z[0] - z.min() > 0.02, (s, z[0], z.min())  # the peg goes 2-3 cm down the hole, it does not stick
 
 
+@pytest.mark.slow
 def test_contact_skills_are_above_and_moves_below_the_contact_threshold(demos: list) -> None:
     from services.sensor_sim.quality import span_levels
 
@@ -139,6 +148,7 @@ def test_contact_skills_are_above_and_moves_below_the_contact_threshold(demos: l
     assert max(s.p99_force for s in moves) < 2.5, max(moves, key=lambda s: s.p99_force)  # nothing drags in a Move
 
 
+@pytest.mark.slow
 def test_the_glue_stick_slides_over_the_area_on_every_surface() -> None:
     """The person's hand runs ahead of the tool by what the friction takes (up to the stickiest surface, 0.9):
     with a fixed 1 cm lead the glue stick stuck on most surfaces and slid 0.4-1.9 cm of its 6-10 cm stroke."""

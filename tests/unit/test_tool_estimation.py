@@ -170,6 +170,7 @@ def test_tool_message_is_a_valid_robot_tool_payload() -> None:
     assert msg["source"] == "estimated" and len(msg["com_std"]) == 3
 
 
+@pytest.mark.slow
 def test_change_of_tool_in_a_stamping_demo() -> None:
     """gripper -> gripper+stamp after the Pick -> gripper after the Place, as the simulator announced."""
     from services.sensor_sim.simulate import simulate

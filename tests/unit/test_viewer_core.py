@@ -352,6 +352,7 @@ def test_the_layout_names_each_lane_in_words_and_shows_only_lanes_with_data(tmp_
         lanes_shown(["preliminary"])
 
 
+@pytest.mark.slow
 def test_simulated_demonstration_replays(tmp_path):
     simulate = pytest.importorskip("services.sensor_sim.simulate")
     recording = simulate.simulate("stamping", 0)
