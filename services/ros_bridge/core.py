@@ -27,6 +27,7 @@ from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
 
 from services.ros_bridge import rmw
+from shared.robot_limits import DEFAULT_LIMITS, CommandLimits
 
 WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
@@ -80,6 +81,9 @@ class BridgeConfig:
     #: or sensor_msgs/Joy (a foot pedal or joystick): each press of button teach_joy_button toggles teaching
     teach_joy_topic: str | None = None
     teach_joy_button: int = 0  # the index into Joy.buttons, from 0 as ROS counts them
+    #: the box a commanded tool-centre target must lie in, base frame, m: x0,y0,z0,x1,y1,z1 (a robot/cmd outside
+    #: it is not passed on; the bridge's other limits are shared.robot_limits' defaults, docs/robot-side-limits.md)
+    workspace: str = "0,-0.45,-0.02,0.85,0.45,0.6"
 
     def __post_init__(self) -> None:
         if not 0 <= self.domain_id <= 232:
@@ -98,6 +102,18 @@ class BridgeConfig:
             raise ValueError(f"node and robot are single names without / or *: {self.node!r}, {self.robot!r}")
         for name in self.topics().values():
             rmw.qualified_name(name, self.ros_namespace)  # a clear error for a bad topic name
+        self.limits()  # a clear error for a bad workspace
+
+    def limits(self) -> CommandLimits:
+        """The robot side's limits the bridge checks each robot/cmd against before ROS gets it."""
+        try:
+            box = [float(v) for v in self.workspace.split(",")]
+        except ValueError:
+            box = []
+        if len(box) != 6 or not all(map(math.isfinite, box)) or any(box[i] >= box[i + 3] for i in range(3)):
+            raise ValueError(f"workspace is six numbers x0,y0,z0,x1,y1,z1 (m, base frame) with x0 < x1, y0 < y1, "
+                             f"z0 < z1; got {self.workspace!r}")
+        return replace(DEFAULT_LIMITS, workspace_lo=tuple(box[:3]), workspace_hi=tuple(box[3:]))
 
     def topics(self) -> dict[str, str]:
         """The bridged topics by role (ft, pose, gripper, teach, teach_joy, cmd_pose, cmd_wrench), fully

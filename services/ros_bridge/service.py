@@ -25,11 +25,14 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 from zenoh.ext import HistoryConfig, declare_advanced_subscriber
 
 from services.ros_bridge import core, rmw
 from shared import keys, schema
+from shared.robot import CommandRefused, parse_cmd
+from shared.robot_limits import PoseHistory, ThrottledLog, check_command
 from shared.service import Service
 from shared.session import SessionSettings, open_session, settings_from_args
 
@@ -64,6 +67,14 @@ class RosBridgeService(Service):
         self.keys: dict[str, str] = {}  # role -> its ROS key expression
         self.teach = core.TeachSwitch(self.config.robot)
         self._robot_t: float | None = None  # robot time of the newest robot sample passed on
+        # the robot side's own check of robot/cmd (docs/robot-side-limits.md): whoever puts a command, ROS gets
+        # only one within the limits, near the last target passed on or the tool; a refused one is not passed on
+        # and the controller keeps following its last target
+        self.limits = self.config.limits()
+        self._pose: np.ndarray | None = None  # (7,) the tool's newest pose passed on as robot/pose
+        self._poses = PoseHistory(self.limits.max_age_s + 1.0)
+        self._target: np.ndarray | None = None  # (7,) the last target passed on to ROS
+        self._refusals = ThrottledLog(self.log)
 
     # ---- flags ---------------------------------------------------------------------------------------------
     @classmethod
@@ -228,7 +239,10 @@ class RosBridgeService(Service):
         except schema.SchemaError as e:
             self._rejected(f"rejected.ros.{role}.value", f"rejected a ROS sample on {key}: as {target}: {e}")
             return
-        self._robot_t = out["t"]
+        self._robot_t = out["t"] if self._robot_t is None else max(self._robot_t, out["t"])
+        if target == keys.ROBOT_POSE:
+            self._pose = np.array([*out["p"], *out["q"]])
+            self._poses.add(out["t"], self._pose)
 
     def _check_attachment(self, role: str, attachment: bytes | None) -> None:
         if attachment is None:
@@ -318,6 +332,19 @@ class RosBridgeService(Service):
     # ---- InTAP -> ROS --------------------------------------------------------------------------------------
     def _on_cmd(self, msg: dict[str, Any]) -> None:
         msg.pop("_key", None)
+        try:
+            checked = parse_cmd(msg)
+            if self._pose is None or self._robot_t is None:
+                raise CommandRefused("no_pose", "robot/cmd refused: the bridge has not heard the robot's pose yet, "
+                                     "so it cannot check the target against where the tool is; check the pose "
+                                     "topic (the bridge's health lists its ROS keys: `intap status`)")
+            check_command(checked, self._robot_t, self._pose if self._target is None else self._target,
+                          self._pose, self._poses, self.limits)
+        except CommandRefused as e:
+            self.counters[f"refused.robot/cmd.{e.reason}"] += 1
+            self._refusals.warning(e.reason, f"{e} (not passed to ROS: the controller keeps its last target)")
+            return
+        self._target = np.concatenate([checked.p, checked.q])
         cmd = core.cmd_to_ros(msg, self.codec, self.config.frame_id)
         for part in cmd.not_bridged:
             self.counters[f"cmd.not_bridged.{part}"] += 1

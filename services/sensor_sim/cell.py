@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,11 +21,9 @@ import mujoco
 import numpy as np
 
 from services.sensor_sim import model as mdl
-from services.sensor_sim.limits import DEFAULT_LIMITS, CommandLimits, PoseHistory, check_command, ramp_duration, slerp
-from services.sensor_sim.robot import CommandError, CommandRefused, Robot, RobotCommand, RobotSample
-from shared import keys
 from shared.physics import GRAVITY
-from shared.schema import SchemaError, validate
+from shared.robot import CommandError, Robot, RobotCommand, RobotSample
+from shared.robot_limits import DEFAULT_LIMITS, CommandLimits, PoseHistory, check_command, ramp_duration, slerp
 
 N_FLANGE_DOF = 6
 #: health counter of the commands whose target the robot followed slower than sent (the speed limits)
@@ -77,26 +74,6 @@ def tool_wrench(q_sensor: np.ndarray, mass: float, com: np.ndarray) -> np.ndarra
 
 
 DEFAULT_CONFIG = CellConfig()
-
-
-def parse_cmd(msg: Mapping[str, Any]) -> RobotCommand:
-    """Validate a `robot/cmd` payload's form (schema, unit quaternion) into a `RobotCommand`.
-
-    Raises `CommandRefused` saying what is wrong; the robot's limits are checked when it is sent.
-    """
-    try:
-        m = validate(keys.ROBOT_CMD, msg)
-    except SchemaError as e:
-        raise CommandRefused("schema", f"bad robot/cmd: {e}") from None
-    q = np.array(m["q"])
-    n = float(np.linalg.norm(q))
-    if not 0.9 < n < 1.1:
-        raise CommandRefused("quaternion", f"bad robot/cmd: q has norm {n:.3g}, expected a unit quaternion "
-                             "[w, x, y, z]")
-    wrench = np.array(m["wrench"]) if "wrench" in m else None
-    stiffness = np.array(m["stiffness"]) if "stiffness" in m else None
-    return RobotCommand(p=np.array(m["p"]), q=q / n, wrench=wrench, stiffness=stiffness, gripper=m.get("gripper"),
-                        t=float(m["t"]))
 
 
 @dataclass

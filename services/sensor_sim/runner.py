@@ -30,14 +30,14 @@ from typing import Any
 import numpy as np
 
 from services.sensor_sim import model as mdl
-from services.sensor_sim.cell import DEFAULT_CONFIG, SPEED_CLAMPS, Cell, CellConfig, Samples, parse_cmd
-from services.sensor_sim.limits import ThrottledLog
-from services.sensor_sim.robot import CommandRefused
+from services.sensor_sim.cell import DEFAULT_CONFIG, SPEED_CLAMPS, Cell, CellConfig, Samples
 from services.sensor_sim.scenarios import SCENARIOS
 from services.sensor_sim.scenarios import scenario as get_scenario
 from services.sensor_sim.teacher import PROFILES, TICK, HandTaker, Observation, Step, Teacher, TeacherKnobs, profile
 from shared import keys
 from shared import skills as sk
+from shared.robot import CommandRefused, parse_cmd
+from shared.robot_limits import ThrottledLog
 
 log = logging.getLogger(__name__)
 

@@ -23,9 +23,9 @@ import numpy as np
 
 from services.sensor_sim import model as mdl
 from services.sensor_sim.cell import CellConfig
-from services.sensor_sim.limits import slerp
 from shared import skills
 from shared.physics import min_jerk
+from shared.robot_limits import slerp
 
 TICK = 0.02  # s, the teacher's control period
 #: a plan step that is no skill: hold the tool still in one orientation (the tool calibration motion); a plan

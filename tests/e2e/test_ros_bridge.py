@@ -356,11 +356,26 @@ def test_bridge_presence_bad_samples_and_commands(zsettings: SessionSettings) ->
         robot.seq[keys.ROBOT_FT] += 1  # one sequence number skipped: a sample lost on the way
         robot.put(keys.ROBOT_FT, {"t": 11.2, **zero})
         ros.put(FT_KEY, wrench_cdr({"t": 11.3, **zero}))  # a good sample without the attachment
-        # a command from the executor's side
-        cell.put(keys.ROBOT_CMD, schema.encode(keys.ROBOT_CMD, {
-            "t": 11.2, "p": [0.4, 0.0, 0.3], "q": [0.0, 1.0, 0.0, 0.0], "wrench": [0, 0, -4, 0, 0, 0],
-            "stiffness": [800, 800, 800, 30, 30, 30]}))
+        # the robot side's own limits: no pose heard yet, so no target can be checked and none is passed on
+        def command(**fields: Any) -> None:
+            cell.put(keys.ROBOT_CMD, schema.encode(keys.ROBOT_CMD, {
+                "t": 11.2, "p": [0.4, 0.0, 0.3], "q": [0.0, 1.0, 0.0, 0.0], **fields}))
+
+        command()
+        wait_for(lambda: bridge.counters["refused.robot/cmd.no_pose"] == 1, 5, "the command without a pose refused")
+        robot.put(keys.ROBOT_POSE, {"t": 11.2, "p": [0.41, 0.0, 0.3], "q": [0.0, 1.0, 0.0, 0.0]})
+        wait_for(lambda: bridge._pose is not None, 5, "the pose passed on")
+        command(p=[0.4, 0.3, 0.3])  # 30 cm from the tool: a jump
+        command(t=5.0)  # 6 s older than the robot's clock
+        command(p=[0.4, 0.0, 0.9])  # above the workspace
+        command(wrench=[0, 0, -90, 0, 0, 0])  # more push than the robot side allows
+        wait_for(lambda: sum(bridge.counters[f"refused.robot/cmd.{r}"] for r in ("jump", "stale", "workspace",
+                                                                                 "force")) == 4, 5, "four refusals")
+        # a command from the executor's side: near the tool, fresh, within the limits
+        command(wrench=[0, 0, -4, 0, 0, 0], stiffness=[800, 800, 800, 30, 30, 30])
         wait_for(lambda: len(got) == 2, 5, "the command on the ROS side")
+        time.sleep(0.2)
+        assert len(got) == 2, "only the good command reached ROS"
         health = call(cell, keys.service_health(bridge.name))
         robot_health = call(cell, keys.service_health("franka"))
         robot.close()
@@ -372,7 +387,9 @@ def test_bridge_presence_bad_samples_and_commands(zsettings: SessionSettings) ->
     assert c["ros.no_attachment.ft"] == 2  # the foreign-hash sample and the good one without
     assert c["robot_token.declared"] == 2 and c["robot_token.withdrawn"] == 1
     assert c["published.robot/ft"] == 23 and c["cmd.not_bridged.stiffness"] == 1
-    assert health["ros_lost"] == 1 and health["ros_publishers"] == 1 and health["robot_alive"]
+    refusals = ("no_pose", "jump", "stale", "workspace", "force")
+    assert {r: c[f"refused.robot/cmd.{r}"] for r in refusals} == dict.fromkeys(refusals, 1)
+    assert health["ros_lost"] == 1 and health["ros_publishers"] == 2 and health["robot_alive"]  # wrench, pose
     assert robot_health["name"] == "franka" and robot_health["bridged_by"] == "ros-bridge"
     # the bridge as a ROS 2 node: its node, four subscriptions (wrench, pose, gripper, teach button) and two
     # publishers, as rmw_zenoh announces them

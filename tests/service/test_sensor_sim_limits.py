@@ -15,12 +15,13 @@ import pytest
 from lab.offline import TaughtSkill, replay
 from services.executor.safety import Limits
 from services.graph_store.samples import slice_samples
-from services.sensor_sim.cell import SPEED_CLAMPS, CommandRefused
-from services.sensor_sim.limits import DEFAULT_LIMITS
+from services.sensor_sim.cell import SPEED_CLAMPS
 from services.sensor_sim.runner import CellRunner
 from services.sensor_sim.service import SimService
 from shared import keys, schema
 from shared.recording import Recording
+from shared.robot import CommandRefused
+from shared.robot_limits import DEFAULT_LIMITS
 from shared.service import call
 from shared.session import open_session
 from tests.conftest import serving, wait_for

@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 
 from services.sensor_sim import model as mdl
-from services.sensor_sim.cell import Cell, CommandError, parse_cmd, quat_to_mat, tool_wrench
+from services.sensor_sim.cell import Cell, quat_to_mat, tool_wrench
 from services.sensor_sim.runner import CellRunner
 from services.sensor_sim.teacher import Step, TeacherKnobs
 from shared import keys
 from shared import skills as sk
+from shared.robot import CommandError, parse_cmd
 
 G = 9.81
 

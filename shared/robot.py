@@ -1,19 +1,28 @@
-"""The small robot interface the cell implements and a real driver could implement too (STYLE.md).
+"""The robot seam: the small robot interface and the `robot/cmd` command every robot side parses.
 
-It follows LeRobot's `Robot` (connect / read / send / disconnect) and reachy_mini's split between one
-abstract backend and its simulated and real implementations. Payload formats are the contract's
-(ARCHITECTURE.md section 3); nothing here knows of Zenoh. `send` enforces the robot's own limits
-(`limits.CommandLimits`, docs/robot-side-limits.md): whoever sends a command, the robot refuses what is
-outside them and holds its last accepted target.
+A robot joins InTAP on the key space (`robot/ft`, `robot/pose`, `robot/gripper` out, `robot/cmd` in, the
+token `service/robot`); two robot sides do that today: the MuJoCo cell (`services/sensor_sim`, whose `Cell`
+implements `Robot`) and the ROS 2 bridge (`services/ros_bridge`, for a real arm's ROS driver). Both parse a
+command with `parse_cmd` and check it against the robot side's own limits (`shared.robot_limits`,
+docs/robot-side-limits.md) before the arm follows it: whoever sends a command, a command outside them is
+refused and the arm holds its last accepted target.
+
+`Robot` follows LeRobot's `Robot` (connect / read / send / disconnect) and reachy_mini's split between one
+abstract backend and its simulated and real implementations: a Python driver of an arm without ROS 2
+implements it. Payload formats are the contract's; nothing here knows of Zenoh.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from shared import keys
+from shared.schema import SchemaError, validate
 
 
 class CommandError(ValueError):
@@ -81,3 +90,23 @@ class Robot(ABC):
     @abstractmethod
     def tool(self) -> dict[str, Any]:
         """The payload below the sensor, `{name, mass, com}` (com in the sensor frame), as `robot/tool`."""
+
+
+def parse_cmd(msg: Mapping[str, Any]) -> RobotCommand:
+    """Validate a `robot/cmd` payload's form (schema, unit quaternion) into a `RobotCommand`.
+
+    Raises `CommandRefused` saying what is wrong; the robot's limits are checked when it is sent.
+    """
+    try:
+        m = validate(keys.ROBOT_CMD, msg)
+    except SchemaError as e:
+        raise CommandRefused("schema", f"bad robot/cmd: {e}") from None
+    q = np.array(m["q"])
+    n = float(np.linalg.norm(q))
+    if not 0.9 < n < 1.1:
+        raise CommandRefused("quaternion", f"bad robot/cmd: q has norm {n:.3g}, expected a unit quaternion "
+                             "[w, x, y, z]")
+    wrench = np.array(m["wrench"]) if "wrench" in m else None
+    stiffness = np.array(m["stiffness"]) if "stiffness" in m else None
+    return RobotCommand(p=np.array(m["p"]), q=q / n, wrench=wrench, stiffness=stiffness, gripper=m.get("gripper"),
+                        t=float(m["t"]))

@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from services.sensor_sim.robot import CommandRefused, RobotCommand
+from shared.robot import CommandRefused, RobotCommand
 
 
 @dataclass(frozen=True)
