@@ -61,36 +61,13 @@ from shared import keys
 from shared.grid import DT, MAX_GAP_S, Grid, Raw, grid_samples
 from shared.recording import NO_GRIPPER_STATUS, NO_GRIPPER_WIDTH, Recording
 from shared.skills import CONTACT, GRIPPER_SKILLS, is_contact
+from shared.streams import Rows, Stream, sample_row
 
 #: the contact guess looks at most this far back (samples)
 GUESS_SPAN = 150
 #: the guess is renewed every this many samples (10 Hz is enough for a label on the page)
 GUESS_EVERY = 5
 BIAS_CHECK_EVERY = 10
-
-
-class _Rows:
-    """A growing 2-D float array (amortised doubling)."""
-
-    def __init__(self, width: int) -> None:
-        self._a = np.empty((256, width))
-        self.n = 0
-
-    def append(self, row: list[float]) -> None:
-        if self.n == len(self._a):
-            self._a = np.concatenate([self._a, np.empty_like(self._a)])
-        self._a[self.n] = row
-        self.n += 1
-
-    def extend(self, rows: np.ndarray) -> None:
-        while self.n + len(rows) > len(self._a):
-            self._a = np.concatenate([self._a, np.empty_like(self._a)])
-        self._a[self.n:self.n + len(rows)] = rows
-        self.n += len(rows)
-
-    @property
-    def view(self) -> np.ndarray:
-        return self._a[:self.n]
 
 
 @dataclass
@@ -133,24 +110,25 @@ class OnlineSegmenter:
         self.model = model
         self.config = config or SegmenterConfig()
         self.has_gripper = has_gripper
-        self._ft, self._pose, self._grip = _Rows(7), _Rows(8), _Rows(3)
-        self._ends = {keys.ROBOT_FT: -math.inf, keys.ROBOT_POSE: -math.inf, keys.ROBOT_GRIPPER: -math.inf}
+        self._ft, self._pose = Stream.of(keys.ROBOT_FT, MAX_GAP_S), Stream.of(keys.ROBOT_POSE, MAX_GAP_S)
+        self._grip = Stream.of(keys.ROBOT_GRIPPER)
+        self._streams = {keys.ROBOT_FT: self._ft, keys.ROBOT_POSE: self._pose, keys.ROBOT_GRIPPER: self._grip}
         #: (key, time before, length in s) of each gap bridged in robot/ft or robot/pose, in arrival order
         self.gaps: list[tuple[str, float, float]] = []
         self._tools: list[tuple[float, float, np.ndarray]] = []
         self._tool_arrays = (np.array([-np.inf]), np.zeros(1), np.zeros((1, 3)))  # time order, as `_raw` needs
         self._last_t = -np.inf
-        self._grid = _Rows(1 + 6 + 3 + 4 + 2)
+        self._grid = Rows(1 + 6 + 3 + 4 + 2)
         self._t0: float | None = None
         self._bias: np.ndarray | None = None
         self._machine = SemanticStateMachine(self.config.contact_ends_on_gripper)
         self._flagged = 0  # grid samples stepped through the state machine
         self._prev_holding = False
-        self._levels = _Rows(2)  # per grid sample: above the contact thresholds, above the release levels
+        self._levels = Rows(2)  # per grid sample: above the contact thresholds, above the release levels
         self._run_from = 0  # the run of samples above the release levels that sample `_flagged` is in starts here
         self._contact: list[bool] = []
         self._holding: list[bool] = []
-        self._channels = _Rows(N_CHANNELS)  # the feature inputs of the grid samples, filled when needed
+        self._channels = Rows(N_CHANNELS)  # the feature inputs of the grid samples, filled when needed
         self._sem: list[Segment] = []
         self._guesses: dict[int, tuple[int, str]] = {}  # contact start -> (sample of the guess, label)
         self._guessing: Iterator[None] | None = None  # the guess under way (see `_guess`)
@@ -168,12 +146,9 @@ class OnlineSegmenter:
     def push(self, key: str, msg: dict[str, Any], t: float | None = None) -> OnlineUpdate | None:
         """One validated contract message; `t` is its time where the payload has none (`robot/tool`)."""
         mt = float(msg["t"]) if "t" in msg else (self._last_t if t is None else float(t))
-        if key == keys.ROBOT_FT:
-            self._append(self._ft, [mt, *msg["f"], *msg["tau"]], key)
-        elif key == keys.ROBOT_POSE:
-            self._append(self._pose, [mt, *msg["p"], *msg["q"]], key)
-        elif key == keys.ROBOT_GRIPPER:
-            self._append(self._grip, [mt, float(msg["width"]), float(msg["status"])], key)
+        stream = self._streams.get(key)
+        if stream is not None:
+            self._append(stream, sample_row(key, msg), key)
         elif key == keys.ROBOT_TOOL:
             self._tools.append((mt, float(msg["mass"]), np.asarray(msg["com"], float)))
             order = np.argsort([x[0] for x in self._tools], kind="stable")
@@ -186,19 +161,18 @@ class OnlineSegmenter:
         self._advance(final=False)
         return self._update() if self._dirty else None
 
-    def _append(self, rows: _Rows, row: list[float], key: str) -> None:
-        if not all(map(math.isfinite, row)):
-            raise ValueError(f"{key}: NaN or infinite value at t={row[0]}")
-        if row[0] <= self._ends[key]:
-            raise ValueError(f"{key}: time does not increase at t={row[0]:.4f} s")
-        if key != keys.ROBOT_GRIPPER and rows.n and row[0] - self._ends[key] > MAX_GAP_S:
-            self.gaps.append((key, self._ends[key], row[0] - self._ends[key]))
-        rows.append(row)
-        self._ends[key] = row[0]
+    def _append(self, stream: Stream, values: list[float], key: str) -> None:
+        if not all(map(math.isfinite, values)):
+            raise ValueError(f"{key}: NaN or infinite value at t={values[0]}")
+        n_gaps = len(stream.gaps)
+        if not stream.append(values):
+            raise ValueError(f"{key}: time does not increase at t={values[0]:.4f} s")
+        if len(stream.gaps) > n_gaps:
+            self.gaps.append((key, *stream.gaps[-1]))
 
     def _raw(self, t_from: float) -> Raw:
         """The raw samples from just before `t_from` on (all the grid samples from there need)."""
-        def tail(rows: _Rows) -> np.ndarray:
+        def tail(rows: Stream) -> np.ndarray:
             v = rows.view
             return v[max(int(np.searchsorted(v[:, 0], t_from, side="right")) - 2, 0):]
         ft, pose = tail(self._ft), tail(self._pose)
@@ -219,9 +193,9 @@ class OnlineSegmenter:
             return
         if self._t0 is None:
             self._t0 = max(self._ft.view[0, 0], self._pose.view[0, 0])
-        limit = min(self._ends[keys.ROBOT_FT], self._ends[keys.ROBOT_POSE])
+        limit = min(self._ft.last, self._pose.last)
         if self.has_gripper and not final:
-            limit = min(limit, self._ends[keys.ROBOT_GRIPPER])
+            limit = min(limit, self._grip.last)
         k0 = self._grid.n
         if limit < self._t0 or not final and self._t0 + DT * k0 >= limit:
             return  # no new grid sample: nothing else can have changed
@@ -398,12 +372,8 @@ class OnlineSegmenter:
         """The raw samples taken in so far (up to `t_end`), as the Recording the offline segmenter reads."""
         end = np.inf if t_end is None else t_end
 
-        def upto(rows: _Rows) -> np.ndarray:
-            v = rows.view
-            return v[v[:, 0] <= end] if len(v) else v
-
-        ft, pose = upto(self._ft), upto(self._pose)
-        grip = upto(self._grip) if self.has_gripper else np.empty((0, 3))
+        ft, pose = self._ft.upto(end), self._pose.upto(end)
+        grip = self._grip.upto(end) if self.has_gripper else np.empty((0, 3))
         tools = [(t, {"mass": m, "com": c.tolist()}) for t, m, c in self._tools if t <= end]
         return Recording(ft[:, 0], ft[:, 1:], pose[:, 0], pose[:, 1:], grip[:, 0], grip[:, 1:], tools=tools)
 
