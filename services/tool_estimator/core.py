@@ -62,8 +62,10 @@ from services.tool_estimator.registry import (
     save_registry,
     tool_message,
 )
+from shared import keys
 from shared.grid import DT
 from shared.recording import Recording
+from shared.streams import Stream
 
 log = logging.getLogger(__name__)
 
@@ -144,36 +146,6 @@ class Calibration:
     n_windows: int = 0
 
 
-class _Stream:
-    """A growing (t, values) buffer that forgets what lies far behind."""
-
-    def __init__(self, width: int) -> None:
-        self.t: list[float] = []
-        self.v: list[list[float]] = []
-        self.width = width
-
-    def append(self, t: float, v: list[float]) -> bool:
-        if self.t and t <= self.t[-1]:
-            return False
-        self.t.append(t)
-        self.v.append(v)
-        return True
-
-    @property
-    def last(self) -> float:
-        return self.t[-1] if self.t else -np.inf
-
-    def since(self, t0: float) -> tuple[np.ndarray, np.ndarray]:
-        i = max(int(np.searchsorted(self.t, t0)) - 1, 0)
-        return np.asarray(self.t[i:], float), np.asarray(self.v[i:], float).reshape(-1, self.width)
-
-    def forget_before(self, t0: float) -> None:
-        i = max(int(np.searchsorted(self.t, t0)) - 1, 0)
-        if i > 0:
-            del self.t[:i]
-            del self.v[:i]
-
-
 def apparent_mass(gravity: np.ndarray, wrench: np.ndarray, bias: np.ndarray) -> np.ndarray:
     """The mass a still window's force says hangs on the sensor (signed, kg)."""
     g = np.atleast_2d(gravity)
@@ -196,7 +168,8 @@ class LiveToolEstimator:
         self.registry_path = registry_path
         self.config = config or EstimatorConfig()
         self.bias_prior = bias_prior
-        self._ft, self._pose, self._grip = _Stream(6), _Stream(7), _Stream(2)
+        self._ft, self._pose = Stream.of(keys.ROBOT_FT), Stream.of(keys.ROBOT_POSE)
+        self._grip = Stream.of(keys.ROBOT_GRIPPER)
         self._moving = False
         self._motion_start = -np.inf
         self._holding_since = np.inf
@@ -215,14 +188,14 @@ class LiveToolEstimator:
 
     # ---- input ------------------------------------------------------------------------------------------
     def push_ft(self, t: float, f: list[float], tau: list[float]) -> None:
-        self._ft.append(t, [*f, *tau])
+        self._ft.append([t, *f, *tau])
 
     def push_pose(self, t: float, p: list[float], q: list[float]) -> None:
-        self._pose.append(t, [*p, *q])
+        self._pose.append([t, *p, *q])
 
     def push_gripper(self, t: float, width: float, status: int) -> None:
-        prev_t, prev = (self._grip.t[-1], self._grip.v[-1]) if self._grip.t else (None, None)
-        if not self._grip.append(t, [width, float(status)]):
+        prev_t, prev = (self._grip.last, self._grip.values[-1].tolist()) if self._grip.n else (None, None)
+        if not self._grip.append([t, width, float(status)]):
             return
         rate = abs(width - prev[0]) / (t - prev_t) if prev is not None else 0.0
         moving = status == 0 or rate > WIDTH_RATE_MAX
@@ -294,12 +267,14 @@ class LiveToolEstimator:
         return self._to_publish()
 
     def _windows(self, t0: float, t1: float) -> list[tuple[float, np.ndarray, np.ndarray]]:
-        ft_t, ft = self._ft.since(t0)
-        pose_t, pose = self._pose.since(t0)
-        grip_t, grip = self._grip.since(t0) if self.config.gripper else (np.empty(0), np.empty((0, 2)))
-        k_ft, k_pose, k_grip = ft_t <= t1, pose_t <= t1, grip_t <= t1
+        def window(s: Stream) -> np.ndarray:
+            rows = s.since(t0)
+            return rows[rows[:, 0] <= t1]  # (a copy: the stream is trimmed in place later)
+
+        ft, pose = window(self._ft), window(self._pose)
+        grip = window(self._grip) if self.config.gripper else np.empty((0, 3))
         try:
-            rec = Recording(ft_t[k_ft], ft[k_ft], pose_t[k_pose], pose[k_pose], grip_t[k_grip], grip[k_grip],
+            rec = Recording(ft[:, 0], ft[:, 1:], pose[:, 0], pose[:, 1:], grip[:, 0], grip[:, 1:],
                             tools=[(t0, {"mass": 0.0, "com": [0.0, 0.0, 0.0]})])  # raw: no weight removed
             grid = raw_grid(rec)
         except ValueError as e:  # a gap in the streams (dropped samples), too short a stretch
