@@ -11,13 +11,16 @@ service that turns the robot streams into arrays uses it, so the rules are the s
 - a time window: `since(t0)` (from the sample just before t0, which interpolation at t0 needs), `upto(t1)`,
   and `forget_before(t0)` to bound the memory of a service that only looks at the recent past.
 
+`PreRoll` keeps the latest messages outside a demonstration, for the demonstration whose start is heard of late.
+
 The array doubles when full (amortised O(1) per row), so a row costs one numpy store.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections import deque
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -128,3 +131,35 @@ class Stream(Rows):
     def forget_before(self, t0: float) -> None:
         """Keep the rows from the last sample before t0 on."""
         self.drop_first(self._before(t0))
+
+
+class PreRoll:
+    """The latest robot messages (key, msg), kept outside any demonstration: a demonstration's start is
+    often heard of after its first samples (Zenoh keeps no order across keys), and they are taken from here.
+
+    Bounded by count (`max_messages`: the oldest go) and/or by time (`seconds`: a message more than that
+    before the newest one added goes). Iterating gives the messages in arrival order."""
+
+    def __init__(self, max_messages: int | None = None, seconds: float | None = None) -> None:
+        self._q: deque[tuple[str, Mapping[str, Any]]] = deque(maxlen=max_messages)
+        self.seconds = seconds
+
+    def append(self, item: tuple[str, Mapping[str, Any]]) -> None:
+        self._q.append(item)
+        if self.seconds is not None:
+            t = item[1]["t"]
+            while self._q and t - self._q[0][1]["t"] > self.seconds:
+                self._q.popleft()
+
+    def clear(self) -> None:
+        self._q.clear()
+
+    def since(self, t0: float) -> list[tuple[str, Mapping[str, Any]]]:
+        """The messages at or after t0, in arrival order."""
+        return [(key, msg) for key, msg in self._q if msg["t"] >= t0]
+
+    def __iter__(self) -> Iterator[tuple[str, Mapping[str, Any]]]:
+        return iter(self._q)
+
+    def __len__(self) -> int:
+        return len(self._q)

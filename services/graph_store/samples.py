@@ -10,7 +10,6 @@ by the column count); `samples_msg` is the list form of the `skills/<index>` rep
 from __future__ import annotations
 
 import math
-from array import array
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -19,11 +18,10 @@ import numpy as np
 from shared import keys
 from shared.demo_samples import COLUMNS, STREAMS, from_blobs, to_blobs
 from shared.recording import Recording
+from shared.streams import WIDTH, Rows, sample_row
 
 __all__ = ["COLUMNS", "STREAMS", "DemoBuffer", "empty_samples", "from_blobs", "join_samples", "samples_msg",
            "slice_samples", "to_blobs", "tool_at", "tool_info"]
-#: values per buffered row (time first) of each robot stream
-_WIDTH: dict[str, int] = {keys.ROBOT_FT: 7, keys.ROBOT_POSE: 8, keys.ROBOT_GRIPPER: 3}
 
 
 def empty_samples() -> Recording:
@@ -34,7 +32,11 @@ class DemoBuffer:
     """The robot streams of one demonstration: the samples with t0 <= t <= t1 (t1 once the recording
     ended), whatever order they arrive in relative to `teach/state` (Zenoh keeps the order per key only).
     Each stream comes in time order (the service's `time_checked` subscriptions, `shared.clock`), on the time
-    line `line` (the robot's clock restarts: a new line, whose samples belong to other buffers)."""
+    line `line` (the robot's clock restarts: a new line, whose samples belong to other buffers).
+
+    Unlike `shared.streams.Stream`, the rows need not increase in time: a stream whose line the clock moves
+    back alone (its first samples were off) keeps both parts, and `add_earlier` appends earlier samples
+    after later ones; `recording()` sorts them. Every sample of the demonstration is kept."""
 
     def __init__(self, demo_id: str, t0: float, tool: dict[str, Any] | None = None,
                  max_samples: int = 1_000_000, line: int = 0) -> None:
@@ -43,7 +45,7 @@ class DemoBuffer:
         self.line = line
         self.t1: float | None = None
         self.max_samples = max_samples  # per stream; later samples are dropped and counted
-        self.rows: dict[str, array[float]] = {k: array("d") for k in _WIDTH}  # flat rows [t, values...]
+        self.rows: dict[str, Rows] = {k: Rows(w) for k, w in WIDTH.items()}  # rows [t, values...]
         self.seen: dict[str, float] = {}  # per stream: the latest time seen, kept or not
         self.tools: list[tuple[float, dict[str, Any]]] = [(t0, tool)] if tool is not None else []
         #: the samples before this time are missing (nobody held them when this buffer joined late); None: none
@@ -51,29 +53,29 @@ class DemoBuffer:
 
     def first(self) -> float | None:
         """The time of the earliest ft or pose sample held (None: none yet)."""
-        times = [min(self.rows[k][::_WIDTH[k]]) for k in (keys.ROBOT_FT, keys.ROBOT_POSE) if len(self.rows[k])]
+        times = [float(self.rows[k].view[:, 0].min()) for k in (keys.ROBOT_FT, keys.ROBOT_POSE) if self.rows[k].n]
         return min(times) if times else None
 
     def first_per_stream(self, default: float | None = None) -> dict[str, float]:
         """Per times array name of a Recording (ft_t, pose_t, grip_t): the earliest sample held, else `default`
         (where the demonstration was heard of: a stream's later samples are still on their way)."""
         out = {}
-        for key, (tname, _) in zip(_WIDTH, STREAMS, strict=True):
+        for key, (tname, _) in zip(WIDTH, STREAMS, strict=True):
             rows = self.rows[key]
-            out[tname] = min(rows[::_WIDTH[key]]) if len(rows) else (math.inf if default is None else default)
+            out[tname] = float(rows.view[:, 0].min()) if rows.n else (math.inf if default is None else default)
         return out
 
     def add_earlier(self, rec: Recording) -> int:
         """Take the samples of `rec` with t0 <= t (another service's copy of what this buffer missed, all
         earlier than what it holds); returns how many. The rows need no order: `recording()` sorts them."""
         n = 0
-        for key, (tname, vname) in zip(_WIDTH, STREAMS, strict=True):
+        for key, (tname, vname) in zip(WIDTH, STREAMS, strict=True):
             t, v = getattr(rec, tname), getattr(rec, vname)
             keep = t >= self.t0
             if self.t1 is not None:
                 keep &= t <= self.t1
-            block = np.column_stack([t[keep], v[keep]]) if keep.any() else np.empty((0, _WIDTH[key]))
-            self.rows[key].extend(block.ravel().tolist())
+            block = np.column_stack([t[keep], v[keep]]) if keep.any() else np.empty((0, WIDTH[key]))
+            self.rows[key].extend(block)
             if len(block):
                 self.seen[key] = max(self.seen.get(key, -math.inf), float(block[-1, 0]))
             n += len(block)
@@ -100,14 +102,9 @@ class DemoBuffer:
         if t < self.t0 or (self.t1 is not None and t > self.t1):
             return "outside"
         rows = self.rows[key]
-        if len(rows) >= self.max_samples * _WIDTH[key]:
+        if rows.n >= self.max_samples:
             return "full"
-        if key == keys.ROBOT_FT:
-            rows.extend((t, *msg["f"], *msg["tau"]))
-        elif key == keys.ROBOT_POSE:
-            rows.extend((t, *msg["p"], *msg["q"]))
-        else:
-            rows.extend((t, float(msg["width"]), float(msg["status"])))
+        rows.append(sample_row(key, msg))
         return None
 
     def complete(self, until: float) -> bool:
@@ -116,11 +113,11 @@ class DemoBuffer:
         return bool(self.seen) and all(t >= until for t in self.seen.values())
 
     def __len__(self) -> int:
-        return sum(len(rows) // _WIDTH[k] for k, rows in self.rows.items())
+        return sum(rows.n for rows in self.rows.values())
 
     def recording(self) -> Recording:
         def split(key: str) -> tuple[np.ndarray, np.ndarray]:
-            a = np.frombuffer(self.rows[key], dtype=float).reshape(-1, _WIDTH[key])
+            a = self.rows[key].view
             # in time order already, but for a stream whose line the clock moved back alone (its first samples
             # were off): slicing needs sorted times
             a = a[np.argsort(a[:, 0], kind="stable")]

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import os
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,6 +35,7 @@ from shared import demo_samples, keyframes, keys, schema
 from shared.service import QueryError, Service
 from shared.session import SessionSettings, settings_from_args
 from shared.skills import skill_number
+from shared.streams import PreRoll
 
 #: the robot streams buffered during a demonstration (robot/tool: announcements, not ordered by time)
 ROBOT_STREAMS: tuple[str, ...] = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER)
@@ -73,7 +73,7 @@ class GraphStoreService(Service):
         self.buffers: dict[str, smp.DemoBuffer] = {}  # demo_id -> its samples (recording or awaiting final)
         self.ended: dict[str, float] = {}  # demo_id -> monotonic time its recording ended
         self.pending: dict[str, tuple[dict[str, Any], float]] = {}  # demo_id -> (graph/final, since)
-        self.preroll: deque[tuple[str, dict[str, Any]]] = deque(maxlen=self.store_settings.preroll)
+        self.preroll = PreRoll(max_messages=self.store_settings.preroll)
         self.tool: dict[str, Any] | None = None
         self.time_line = 0  # the robot clock's restarts seen (DemoBuffer.line)
 

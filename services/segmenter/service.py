@@ -58,6 +58,7 @@ from shared.recording import Recording
 from shared.service import QueryError, Service
 from shared.session import SessionSettings, settings_from_args
 from shared.skills import DATA_DRIVEN_CLASSES
+from shared.streams import PreRoll
 
 ROBOT_STREAMS = (keys.ROBOT_FT, keys.ROBOT_POSE, keys.ROBOT_GRIPPER)
 SENSOR_STREAMS = (keys.ROBOT_FT, keys.ROBOT_POSE)
@@ -117,7 +118,7 @@ class SegmenterService(Service):
         if not self.config.gripper:
             self.log.info("no gripper stream: the gripper is taken as closed and holding")
         self.demo: _Demo | None = None
-        self._preroll: deque[tuple[str, dict[str, Any]]] = deque()
+        self._preroll = PreRoll(seconds=self.config.preroll_s)
         self._tool: dict[str, Any] | None = None
         self._finished: set[str] = set()
         self._recent: OrderedDict[str, Recording] = OrderedDict()
@@ -218,8 +219,6 @@ class SegmenterService(Service):
     def _on_sample(self, msg: dict[str, Any]) -> None:
         key = msg.pop("_key")  # in time order per key (time_checked)
         self._preroll.append((key, msg))
-        while self._preroll and msg["t"] - self._preroll[0][1]["t"] > self.config.preroll_s:
-            self._preroll.popleft()
         d = self.demo
         if d is not None and msg["t"] >= d.t0 and (d.t1 is None or msg["t"] <= d.t1):
             if msg["t"] <= d.replayed.get(key, -math.inf):
@@ -247,7 +246,7 @@ class SegmenterService(Service):
         self.log.info("demonstration %s started at t=%.3f", demo_id, t0)
         if self._tool is not None:
             self._push(d, keys.ROBOT_TOOL, self._tool, t0)
-        preroll = [(key, msg) for key, msg in self._preroll if msg["t"] >= t0]
+        preroll = self._preroll.since(t0)
         if late is not None and late - t0 > demo_samples.MISSED_S:
             # per stream, where this service's own samples begin (a stream without any in the pre-roll: where
             # it heard of the demonstration; its later samples are still on their way)

@@ -1,4 +1,4 @@
-"""shared.streams: robot messages to rows, refused times, gaps, the time window."""
+"""shared.streams: robot messages to rows, refused times, gaps, the time window, the pre-roll."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from shared import keys
-from shared.streams import WIDTH, Rows, Stream, sample_row
+from shared.streams import WIDTH, PreRoll, Rows, Stream, sample_row
 
 
 def test_sample_rows_put_time_first_in_the_contract_order() -> None:
@@ -71,3 +71,21 @@ def test_the_time_window_keeps_the_sample_before_its_start() -> None:
     assert s.append([10.0, 100.0]) and not s.append([9.5, 0.0])  # the latest time survives the trim
     with pytest.raises(TypeError):
         s.extend(np.zeros((1, 2)))
+
+
+def test_a_pre_roll_by_count_keeps_the_latest_messages() -> None:
+    pre = PreRoll(max_messages=3)
+    for t in range(5):
+        pre.append((keys.ROBOT_FT, {"t": float(t)}))
+    assert [m["t"] for _, m in pre] == [2.0, 3.0, 4.0]
+    assert [m["t"] for _, m in pre.since(3.0)] == [3.0, 4.0]
+    pre.clear()
+    assert len(pre) == 0
+
+
+def test_a_pre_roll_by_time_drops_what_lies_further_behind_the_newest_message() -> None:
+    pre = PreRoll(seconds=1.0)
+    for key, t in [(keys.ROBOT_FT, 0.0), (keys.ROBOT_POSE, 0.6), (keys.ROBOT_FT, 1.0), (keys.ROBOT_GRIPPER, 1.5)]:
+        pre.append((key, {"t": t}))
+    # arrival order is kept (Zenoh orders per key only); 0.0 lies more than 1 s before 1.5, 0.6 does not
+    assert [(k, m["t"]) for k, m in pre] == [(keys.ROBOT_POSE, 0.6), (keys.ROBOT_FT, 1.0), (keys.ROBOT_GRIPPER, 1.5)]
