@@ -95,13 +95,16 @@ class Stream(Rows):
 
     def append(self, values: Sequence[float]) -> bool:  # type: ignore[override]
         """Take one row (time first) if its time is after the latest; False (and counted) if not."""
-        t = values[0]
-        if t <= self.last:
+        t, last, n = values[0], self.last, self.n
+        if t <= last:
             self.refused += 1
             return False
-        if self.max_gap is not None and self.n and t - self.last > self.max_gap:
-            self.gaps.append((self.last, t - self.last))
-        super().append(values)
+        if self.max_gap is not None and n and t - last > self.max_gap:
+            self.gaps.append((last, t - last))
+        if n == len(self._a):  # (Rows.append inlined: this runs for every robot message)
+            self._a = np.concatenate([self._a, np.empty_like(self._a)])
+        self._a[n] = values
+        self.n = n + 1
         self.last = t
         return True
 
