@@ -30,7 +30,7 @@ import msgpack
 
 from shared import keys
 from shared.keyframes import REASONS as KEYFRAME_REASONS
-from shared.skills import CONTACT, SKILLS, STATUSES
+from shared.skills import CONTACT, SKILLS, STATUSES, label_from_text
 
 SCHEMA_VERSION = 1
 #: payload size caps: sensor samples are tiny, whole graphs and skill data are not
@@ -139,12 +139,13 @@ def one_of(*values: Any) -> Check:
     return check
 
 
-def text(max_len: int = 256) -> Check:
+def text(max_len: int = 256, min_len: int = 0) -> Check:
     def check(v: Any, where: str) -> str:
-        if not isinstance(v, str) or len(v) > max_len:
-            raise SchemaError(f"{where}: expected a string of at most {max_len} characters")
+        if not isinstance(v, str) or not min_len <= len(v) <= max_len:
+            raise SchemaError(f"{where}: expected a string of {f'{min_len}..' if min_len else 'at most '}"
+                              f"{max_len} characters, got {_got(v)}")
         return v
-    check.json_schema = {"type": "string", "maxLength": max_len}
+    check.json_schema = {"type": "string", "maxLength": max_len, **({"minLength": min_len} if min_len else {})}
     return check
 
 
@@ -186,6 +187,8 @@ class Schema:
     optional: Mapping[str, Check] = field(default_factory=dict)
     extra: bool = False
     max_bytes: int = SMALL
+    #: a check across fields (a span whose end is before its start), run on the checked map
+    across: Callable[[dict[str, Any], str], None] | None = None
 
     def __call__(self, v: Any, where: str = "payload") -> dict[str, Any]:
         if not isinstance(v, Mapping):
@@ -207,6 +210,8 @@ class Schema:
                               + (f"accepted: {', '.join(accepted)}" if accepted else "it takes no fields"))
         for name in unknown if self.extra else ():
             out[name] = v[name]
+        if self.across is not None:
+            self.across(out, where)
         return out
 
     def json_schema(self) -> dict[str, Any]:
@@ -394,15 +399,121 @@ QUERY_ARGS_BYTES = 4 * 1024  # every other query: a few small fields (the larges
 #: selector still costs the worker that copy
 SELECTOR_BYTES = 4 * 1024
 
-_EDIT_KEY = {"id": text(128)}  # the optional idempotency key of an edit (the store checks its length)
-#: the one skill of graph/edit/insert: a label (the store names an unknown one), optional times and demo; the
-#: other fields of a full Skill map (as graph/current gives it) are accepted and ignored
-_INSERTED_SKILL = Schema({"label": any_value}, optional={
-    "t_start": TIME, "t_end": TIME, "demo_id": text(), "index": any_value, "id": any_value, "status": any_value,
-    "score": any_value, "scores": any_value, "truth": any_value, "params": any_value})
+
+class UnknownLabelError(SchemaError):
+    """A label that names no skill (by id or display name)."""
+
+    code = "unknown_label"
+
+
+class BadValueError(SchemaError):
+    """A skill parameter's value that is not a number, [x, y, z] or null."""
+
+    code = "bad_value"
+
+
+def skill_label(v: Any, where: str) -> str:
+    """A skill's label as a person gives it: its id or display name (`Pick`, `Open Gripper`), as the id."""
+    try:
+        return label_from_text(v)
+    except ValueError as e:
+        raise UnknownLabelError(f"{where}: {e}") from None
+
+
+skill_label.json_schema = {"type": "string"}  # type: ignore[attr-defined]
+
+
+def param_value(v: Any, where: str) -> Any:
+    """A parameter's value (shared.skills.PARAMETERS): a number, three numbers or null (taken away), or its
+    JSON text ("20", "[0.4,0,0.3]", "null"; bare "0.4,0,0.3" too) as a selector or `intap graph set` gives
+    it; the store checks name and range per label."""
+    if isinstance(v, str):
+        t = v.strip()
+        try:
+            v = json.loads(t if not ("," in t and not t.startswith("[")) else f"[{t}]")
+        except (ValueError, RecursionError):
+            raise BadValueError(f"{where}: must be a number, [x, y, z] or null, got {_got(v)}") from None
+    if v is None:
+        return None
+    if isinstance(v, list | tuple) and len(v) == 3:
+        return [_checked_value(x, where) for x in v]
+    return _checked_value(v, where)
+
+
+def _checked_value(x: Any, where: str) -> float:
+    if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
+        raise BadValueError(f"{where}: must be a number, [x, y, z] or null, got {_got(x)}")
+    return float(x)
+
+
+param_value.json_schema = {"oneOf": [{"type": "number"}, {"type": "null"}, {"type": "string"},  # type: ignore
+                                     {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}]}
+param_value.from_text = lambda t: t  # type: ignore[attr-defined]  # parsed by the check itself
+
+
+def _params_of(v: Any, where: str) -> dict[str, Any]:
+    if not isinstance(v, Mapping) or len(v) > 16:
+        raise SchemaError(f"{where}: expected a map of at most 16 parameter names to values, got {_got(v)}")
+    return {_PARAM_NAME(k, f"{where} key"): param_value(x, f"{where}.{k}") for k, x in v.items()}
+
+
+_params_of.json_schema = {"type": "object", "maxProperties": 16}  # type: ignore[attr-defined]
+
+
+def _span(m: dict[str, Any], where: str) -> None:
+    if "t_start" in m and "t_end" in m and m["t_end"] < m["t_start"]:
+        raise SchemaError(f"{where}: t_end {m['t_end']:g} is before t_start {m['t_start']:g}")
+
+
+#: longest idempotency key of an edit or answer
+MAX_KEY_LEN = 128
+_PARAM_NAME = text(32, 1)
+#: the fields of the graph edits (`graph/edit/<op>`), one vocabulary for the store that applies an edit and the
+#: page that sends one: `index` a 0-based position, `label` a skill id or display name, `rev` the revision of
+#: the graph the edit was made on (the store refuses it with `stale_rev` once the graph moved on), `id` the
+#: idempotency key
+EDIT_FIELDS: dict[str, Check] = {
+    "index": integer(0, 100_000), "label": skill_label, "name": _PARAM_NAME, "value": param_value,
+    "rev": integer(0), "id": text(MAX_KEY_LEN, 1)}
+_EDIT_OPTIONAL = {"id": EDIT_FIELDS["id"], "rev": EDIT_FIELDS["rev"]}
+#: the one skill of graph/edit/insert: a label, optional times (default: where the previous skill ends), demo
+#: and parameters; the other fields of a full Skill map (as graph/current gives it) are accepted and ignored
+INSERTED_SKILL = Schema({"label": skill_label}, optional={
+    "t_start": TIME, "t_end": TIME, "demo_id": text(256, 1), "params": _params_of, "index": any_value,
+    "id": any_value, "status": any_value, "score": any_value, "scores": any_value, "truth": any_value},
+    across=_span)
 _INDEX = integer(0)
-#: a relabel's label: any value, the store names one it does not know (error `unknown_label`)
-_LABEL = any_value
+
+
+def _edit(*required: str, **more: Check) -> Schema:
+    return Schema({**{f: EDIT_FIELDS[f] for f in required}, **more}, dict(_EDIT_OPTIONAL),
+                  max_bytes=QUERY_ARGS_BYTES)
+
+
+#: op -> the arguments of `graph/edit/<op>`; every op takes the optional `id` and `rev`
+EDIT_ARGS: dict[str, Schema] = {
+    "relabel": _edit("index", "label"),
+    "delete_from": _edit("index"),
+    "remove": _edit("index"),
+    "insert": _edit("index", skill=INSERTED_SKILL),
+    # a parameter of a skill (shared.skills.PARAMETERS); value null takes it away
+    "set": _edit("index", "name", "value"),
+    "merge": _edit(),
+    "clear": _edit(),
+    "undo": _edit(),
+    "redo": _edit(),
+}
+#: the reply of every `graph/edit/<op>`: the graph's revision after it, and whether it changed anything
+EDIT_REPLY = Schema({"ok": boolean, "rev": integer(0), "changed": boolean})
+
+
+def edit_args(op: str, args: Mapping[str, Any]) -> dict[str, Any]:
+    """The arguments of `graph/edit/<op>` checked and normalised (labels as ids, numbers as float); raises
+    SchemaError (UnknownOpError for an op there is none of) with `code` the error reply's."""
+    found = EDIT_ARGS.get(op)
+    if found is None:
+        raise UnknownOpError(f"unknown edit {str(op)[:40]!r}; expected one of: {', '.join(EDIT_ARGS)}")
+    return found(args, op)
 
 
 def _query(required: Mapping[str, Check] | None = None, optional: Mapping[str, Check] | None = None, *,
@@ -428,19 +539,7 @@ QUERY_ARGS: dict[str, Schema | Mapping[str, Schema]] = {
     keys.GRAPH_KEYFRAMES: _query(optional={"demo_id": text(128), "position_tol": KEYFRAME_POSITION_TOL,
                                            "rotation_tol": KEYFRAME_ROTATION_TOL}),
     keys.skill("*"): _query(optional={"rev": integer(0)}),
-    keys.edit("*"): {
-        "relabel": _query({"index": _INDEX, "label": _LABEL}, _EDIT_KEY),
-        "delete_from": _query({"index": _INDEX}, _EDIT_KEY),
-        "remove": _query({"index": _INDEX}, _EDIT_KEY),
-        "insert": _query({"index": _INDEX, "skill": _INSERTED_SKILL}, _EDIT_KEY),
-        # a parameter of a skill (shared.skills.PARAMETERS); value: a number, [x, y, z] or null (taken away),
-        # or its JSON text from a selector; the store checks name and range per label
-        "set": _query({"index": _INDEX, "name": text(32), "value": any_value}, _EDIT_KEY),
-        "merge": _query(optional=_EDIT_KEY),
-        "clear": _query(optional=_EDIT_KEY),
-        "undo": _query(optional=_EDIT_KEY),
-        "redo": _query(optional=_EDIT_KEY),
-    },
+    keys.edit("*"): EDIT_ARGS,
     keys.answer("*"): _query({"choice": text(64)}, {"id": text(128)}),
     # scenario: checked by the sim (which names its scenarios); the simulated person's knobs are further fields
     # (the sim names the ones it knows)

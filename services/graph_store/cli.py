@@ -30,6 +30,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         a = gsub.add_parser(name, help=help_text)
         add_zenoh_args(a)
         a.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the store")
+        if name not in ("show", "params"):
+            a.add_argument("--rev", type=int, default=None, metavar="REV",
+                           help="the graph's rev this edit is meant for (as `intap graph show` prints it): the "
+                                "store refuses it (stale_rev) if the graph changed since")
         return a
 
     a = action("show", "print the stored graph")
@@ -104,6 +108,8 @@ def _skill_number(text: str) -> int:
 
 def _request(args: argparse.Namespace) -> dict[str, Any]:
     req: dict[str, Any] = {"id": uuid.uuid4().hex}
+    if args.rev is not None:
+        req["rev"] = args.rev
     if args.op in ("relabel", "delete_from", "remove", "insert", "set"):
         req["index"] = args.index
     if args.op == "relabel":

@@ -4,12 +4,12 @@ A graph is a tuple of `Skill`s. Every edit is a function `op(graph, ...) -> (new
 inverse is a `Splice` (replace `removed` at `start` by `inserted`) that turns the new graph back into the
 old one; the forward change is `inverse.inverted()`. An edit that changes nothing returns an empty splice.
 `apply_edit(graph, op, args)` checks the wire arguments of `graph/edit/<op>` (ARCHITECTURE.md section 3)
-and dispatches. No SQL, no network: the store persists splices, the tests run these functions directly.
+with `shared.schema.EDIT_ARGS`, the schema the page checks its edits with too, and dispatches. No SQL, no
+network: the store persists splices, the tests run these functions directly.
 """
 
 from __future__ import annotations
 
-import json
 import re
 import uuid
 from collections.abc import Callable, Mapping
@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from shared import schema
-from shared.skills import PARAMETERS, check_parameter, label_from_text, skill_number, skill_ref
+from shared.skills import PARAMETERS, check_parameter, skill_number, skill_ref
 
 #: `demo_id` of skills a person inserted by hand
 MANUAL_DEMO = "manual"
@@ -25,8 +25,6 @@ MANUAL_DEMO = "manual"
 EDIT_OPS: tuple[str, ...] = ("relabel", "delete_from", "merge", "clear", "remove", "insert", "set")
 #: every op `graph/edit/<op>` accepts
 ALL_OPS: tuple[str, ...] = (*EDIT_OPS, "undo", "redo")
-#: longest idempotency key accepted
-MAX_KEY_LEN = 128
 _DIGITS = re.compile(r"[0-9]{1,9}")
 
 
@@ -156,18 +154,6 @@ def set_parameter(graph: Graph, index: int, name: str, value: Any) -> Edit:
     return _change(graph, Splice(index, (old,), (new,)))
 
 
-def parse_value(value: Any) -> Any:
-    """A parameter's value as given: a number or list, or (from a selector) its JSON text ("20", "[0.4,0,0.3]",
-    "null"; bare "0.4,0,0.3" too)."""
-    if not isinstance(value, str):
-        return value
-    text = value.strip()
-    try:
-        return json.loads(text if not ("," in text and not text.startswith("[")) else f"[{text}]")
-    except ValueError:
-        raise EditError("bad_value", f"'value' must be a number, [x, y, z] or null, got {value!r}") from None
-
-
 def delete_from(graph: Graph, index: int) -> Edit:
     """Delete skill `index` and everything after it (thesis section 4.3)."""
     _check_index(graph, index)
@@ -243,9 +229,17 @@ def merge_into(graph: Graph, index: int, into: int) -> Edit:
     return _change(graph, Splice(lo, graph[lo:hi], (merged,)))
 
 
-# ---- wire arguments (a msgpack map merged with selector parameters, whose values are strings) ---------
+# ---- wire arguments: checked by shared.schema.EDIT_ARGS, the page's vocabulary too ---------------------
+def check_args(op: str, args: Mapping[str, Any]) -> dict[str, Any]:
+    """The arguments of `graph/edit/<op>` as `shared.schema.edit_args` checks them; EditError with its code."""
+    try:
+        return schema.edit_args(op, args)
+    except schema.SchemaError as e:
+        raise EditError(e.code, str(e)) from None
+
+
 def parse_index(value: Any, name: str = "index") -> int:
-    """A non-negative integer, or its decimal text from a selector ("3"); refuses "abc", -1, 2.5, True."""
+    """A non-negative integer, or its decimal text (a key chunk such as the 3 of `skills/3`)."""
     if isinstance(value, int) and not isinstance(value, bool) and value >= 0:
         return value
     if isinstance(value, str) and _DIGITS.fullmatch(value.strip()):
@@ -254,103 +248,66 @@ def parse_index(value: Any, name: str = "index") -> int:
 
 
 def parse_label(value: Any) -> str:
-    """A label of an edit, as a person gives it: the skill's id or its display name (`Pick`, `Open Gripper`)."""
+    """A label as a person gives it: the skill's id or its display name (`Pick`, `Open Gripper`)."""
     try:
-        return label_from_text(value)
-    except ValueError as e:
-        raise EditError("unknown_label", str(e)) from None
-
-
-def parse_time(value: Any, name: str) -> float:
-    if isinstance(value, str):
-        try:
-            value = float(value)
-        except ValueError:
-            raise EditError("bad_request", f"'{name}' must be a number of seconds, got {value!r}") from None
-    try:
-        return schema.TIME(value, name)
+        return schema.skill_label(value, "label")
     except schema.SchemaError as e:
-        raise EditError("bad_request", str(e)) from None
+        raise EditError(e.code, str(e)) from None
 
 
 def parse_key(value: Any) -> str | None:
-    """The optional idempotency key `id` of an edit."""
+    """The optional idempotency key `id` of an edit or answer."""
     if value is None:
         return None
-    if not isinstance(value, str) or not 0 < len(value) <= MAX_KEY_LEN:
-        raise EditError("bad_request", f"'id' (idempotency key) must be a string of 1..{MAX_KEY_LEN} chars")
-    return value
+    try:
+        return schema.EDIT_FIELDS["id"](value, "id")
+    except schema.SchemaError as e:
+        raise EditError(e.code, f"'id' (idempotency key): {e}") from None
 
 
-def _fields(op: str, args: Mapping[str, Any], required: tuple[str, ...]) -> None:
-    missing = [f for f in required if f not in args]
-    if missing:
-        raise EditError("bad_request", f"{op}: missing field(s) {', '.join(missing)}")
-    unknown = sorted(set(args) - set(required) - {"id"})
-    if unknown:
-        raise EditError("bad_request", f"{op}: unknown field(s) {', '.join(map(str, unknown))}")
+def check_rev(args: Mapping[str, Any], rev: int) -> None:
+    """Refuse an edit made on another revision of the graph than `rev`, the stored one (`stale_rev`): its
+    index may name a different skill now (another tablet changed the graph meanwhile)."""
+    given = args.get("rev")
+    if given is not None and given != rev:
+        raise EditError("stale_rev", f"the graph changed meanwhile (rev {given}, now {rev}): reload and try again")
 
 
-#: fields of `insert`'s skill map; index, id and status of a full Skill are accepted and ignored
-_INSERT_FIELDS = {"label", "t_start", "t_end", "demo_id", "index", "id", "status", "score", "scores", "truth",
-                  "params"}
-
-
-def parse_skill(graph: Graph, index: int, value: Any, make_id: Callable[[], str] = new_id) -> Skill:
-    """The skill of `insert`: a label, optional times (default: where the previous skill ends) and demo id."""
-    if not isinstance(value, Mapping):
-        raise EditError("bad_request", f"insert: 'skill' must be a map, got {type(value).__name__}")
-    unknown = sorted(set(value) - _INSERT_FIELDS)
-    if unknown:
-        raise EditError("bad_request", f"insert: unknown skill field(s) {', '.join(map(str, unknown))}")
-    if "label" not in value:
-        raise EditError("bad_request", "insert: the skill has no 'label'")
-    label = parse_label(value["label"])
+def new_skill(graph: Graph, index: int, value: Mapping[str, Any], make_id: Callable[[], str] = new_id) -> Skill:
+    """The skill of `insert` (its map checked by the schema): times default to where the previous skill ends,
+    the parameters are checked against the label's."""
+    label = value["label"]
     default = graph[index - 1].t_end if 0 < index <= len(graph) else (graph[0].t_start if graph else 0.0)
-    t_start = parse_time(value["t_start"], "skill.t_start") if value.get("t_start") is not None else None
-    t_end = parse_time(value["t_end"], "skill.t_end") if value.get("t_end") is not None else None
+    t_start, t_end = value.get("t_start"), value.get("t_end")
     if t_start is None:
         t_start = default if t_end is None else min(default, t_end)
     t_end = t_end if t_end is not None else t_start
-    if t_end < t_start:
-        raise EditError("bad_request", f"insert: t_end {t_end:g} is before t_start {t_start:g}")
-    demo = value.get("demo_id", MANUAL_DEMO)
-    if not isinstance(demo, str) or not 0 < len(demo) <= 256:
-        raise EditError("bad_request", "insert: 'demo_id' must be a non-empty string")
-    given = value.get("params") or {}
-    if not isinstance(given, Mapping):
-        raise EditError("bad_request", f"insert: 'params' must be a map of names to values, got {given!r}")
     params = {}
-    for name, v in given.items():
+    for name, v in (value.get("params") or {}).items():
         try:
-            params[name] = check_parameter(label, name, parse_value(v))
+            params[name] = check_parameter(label, name, v)
         except ValueError as e:
             raise EditError("bad_value", f"insert: {e}") from None
-    return Skill(make_id(), label, t_start, t_end, demo, (), tuple(sorted(params.items())))
+    return Skill(make_id(), label, t_start, t_end, value.get("demo_id", MANUAL_DEMO), (),
+                 tuple(sorted(params.items())))
 
 
 def apply_edit(graph: Graph, op: str, args: Mapping[str, Any], make_id: Callable[[], str] = new_id) -> Edit:
-    """Check the arguments of `graph/edit/<op>` (not undo/redo) and apply it; raises EditError."""
+    """Check the arguments of `graph/edit/<op>` (not undo/redo, which walk the store's history) and apply it;
+    raises EditError. `rev` is the store's to check (`check_rev`)."""
+    if op not in EDIT_OPS:
+        raise EditError("unknown_op", f"unknown edit '{str(op)[:40]}'; expected one of: {', '.join(ALL_OPS)}")
+    a = check_args(op, args)
     if op == "relabel":
-        _fields(op, args, ("index", "label"))
-        return relabel(graph, parse_index(args["index"]), parse_label(args["label"]))
+        return relabel(graph, a["index"], a["label"])
     if op in ("delete_from", "remove"):
-        _fields(op, args, ("index",))
-        return (delete_from if op == "delete_from" else remove)(graph, parse_index(args["index"]))
+        return (delete_from if op == "delete_from" else remove)(graph, a["index"])
     if op in ("merge", "clear"):
-        _fields(op, args, ())
         return (merge if op == "merge" else clear)(graph)
     if op == "set":
-        _fields(op, args, ("index", "name", "value"))
-        if not isinstance(args["name"], str):
-            raise EditError("bad_request", f"set: 'name' must be a parameter's name, got {args['name']!r}")
-        return set_parameter(graph, parse_index(args["index"]), args["name"], parse_value(args["value"]))
-    if op == "insert":
-        _fields(op, args, ("index", "skill"))
-        index = parse_index(args["index"])
-        _check_index(graph, index, allow_end=True)
-        return insert(graph, index, parse_skill(graph, index, args["skill"], make_id))
-    raise EditError("unknown_op", f"unknown edit '{op}'; expected one of: {', '.join(ALL_OPS)}")
+        return set_parameter(graph, a["index"], a["name"], a["value"])
+    _check_index(graph, a["index"], allow_end=True)  # insert
+    return insert(graph, a["index"], new_skill(graph, a["index"], a["skill"], make_id))
 
 
 def graph_msg(graph: Graph, rev: int) -> dict[str, Any]:

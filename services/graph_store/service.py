@@ -300,7 +300,7 @@ class GraphStoreService(Service):
             raise self._refuse(e) from None
         if reply["changed"]:
             self._published()
-        return reply
+        return schema.EDIT_REPLY(reply, key)  # the reply the page checks it against
 
     def query_questions(self, args: dict[str, Any], key: str) -> dict[str, Any]:
         """`{questions: [the open questions]}` for late joiners (the page, `intap ask`)."""

@@ -183,13 +183,8 @@ class GraphStore:
     def edit(self, op: str, args: Mapping[str, Any]) -> dict[str, Any]:
         """Apply `graph/edit/<op>` with its wire arguments (an `id` makes it idempotent); the reply
         `{ok, rev, changed}` after commit. Raises `graph.EditError` and changes nothing on bad input."""
-        key = g.parse_key(args.get("id"))
-        if op in ("undo", "redo"):
-            unknown = sorted(set(args) - {"id"})
-            if unknown:
-                raise g.EditError("bad_request", f"{op}: unknown field(s) {', '.join(map(str, unknown))}")
-        elif op not in g.EDIT_OPS:
-            raise g.EditError("unknown_op", f"unknown edit '{op}'; expected one of: {', '.join(g.ALL_OPS)}")
+        args = g.check_args(op, args)  # the schema the page checks its edits with (shared.schema.EDIT_ARGS)
+        key = args.get("id")
         request = json.dumps({"op": op, "args": {k: v for k, v in args.items() if k != "id"}},
                              sort_keys=True, default=repr)
         key = None if key is None else f"edit:{key}"  # apart from the keys of appended demonstrations
@@ -197,7 +192,8 @@ class GraphStore:
             if key is not None:
                 first = self._first_reply(key, request)
                 if first is not None:
-                    return first
+                    return first  # a repeat is answered as the first time, whatever the graph's rev is now
+            g.check_rev(args, self.rev)
             reopen: tuple[int, bool] | None = None  # the questions to reopen: those withdrawn by (seq, undone)
             if op == "undo":
                 seq = self.head

@@ -24,12 +24,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from services.gui import study
+from shared import schema
 from shared import skills as sk
 
 #: longest websocket message the page may send
 MAX_MESSAGE_BYTES = 16 * 1024
 #: longest idempotency key (the graph store's limit)
-MAX_ID_LEN = 128
+MAX_ID_LEN = schema.MAX_KEY_LEN
 #: the services the page reports on, with the words it uses for them
 SERVICE_NAMES: dict[str, str] = {
     "graph-store": "task store",
@@ -366,31 +367,19 @@ def _optional_index(v: Any, where: str) -> int | None:
     return None if v is None else _index(v, where)
 
 
-def _label(v: Any, where: str) -> str:
-    if v not in sk.SKILLS:
-        raise CommandError(f"{where} must be one of {', '.join(sk.SKILLS)}, got {v!r}")
-    return v
+def _edit_field(name: str) -> Any:
+    """A field of the graph edits, checked as the store checks it (shared.schema.EDIT_FIELDS)."""
+    check = schema.EDIT_FIELDS[name]
+
+    def checked(v: Any, where: str) -> Any:
+        try:
+            return check(v, where)
+        except schema.SchemaError as e:
+            raise CommandError(str(e)) from None
+    return checked
 
 
-def _param_name(v: Any, where: str) -> str:
-    if not isinstance(v, str) or not 0 < len(v) <= 32:
-        raise CommandError(f"{where} must be a parameter's name")
-    return v
-
-
-def _param_value(v: Any, where: str) -> Any:
-    """A number, three numbers, or null (take the parameter away); the store checks the range."""
-    def number(x: Any) -> bool:
-        return not isinstance(x, bool) and isinstance(x, int | float) and math.isfinite(x)
-    if v is None or number(v) or (isinstance(v, list) and len(v) == 3 and all(number(x) for x in v)):
-        return v
-    raise CommandError(f"{where} must be a number, three numbers or null, got {v!r}")
-
-
-def _key(v: Any, where: str) -> str:
-    if not isinstance(v, str) or not 0 < len(v) <= MAX_ID_LEN:
-        raise CommandError(f"{where} must be a string of 1..{MAX_ID_LEN} characters")
-    return v
+_key = _edit_field("id")
 
 
 def _seed(v: Any, where: str) -> int:
@@ -444,9 +433,10 @@ def _choice(v: Any, where: str) -> str:
     return v
 
 
-_FIELD_CHECKS = {"index": _index, "from_index": _optional_index, "label": _label, "rev": _index, "id": _key,
+_FIELD_CHECKS = {"index": _edit_field("index"), "from_index": _optional_index, "label": _edit_field("label"),
+                 "rev": _edit_field("rev"), "id": _key,
                  "seed": _seed, "scenario": _scenario, "forceful_setdown": _share, "question": _key,
-                 "choice": _choice, "name": _param_name, "value": _param_value, "demo_id": _demo,
+                 "choice": _choice, "name": _edit_field("name"), "value": _edit_field("value"), "demo_id": _demo,
                  # the time-line view's tolerances (metres, radians), the ranges graph/keyframes takes
                  "position_tol": _tolerance(1e-4, 0.5, "m"), "rotation_tol": _tolerance(1e-3, math.pi, "rad"),
                  "participant": _word, "representation": _word, "task": _word, "instrument": _word,
@@ -459,9 +449,9 @@ COMMANDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "insert": (("index", "label", "rev", "id"), ()),
     "set": (("index", "name", "value", "rev", "id"), ()),  # a skill's parameter (graph/edit/set)
     "clear": (("rev", "id"), ()),
-    "undo": (("id",), ()),
-    "redo": (("id",), ()),
-    "reload": (("id",), ()),  # fetch the stored graph again and merge consecutive equal skills
+    "undo": (("id",), ("rev",)),
+    "redo": (("id",), ("rev",)),
+    "reload": (("id",), ("rev",)),  # fetch the stored graph again and merge consecutive equal skills
     "play": (("rev",), ("from_index",)),  # execute the stored graph
     "stop": ((), ()),  # stop the execution (never starts one, whatever the executor's state)
     "continue": ((), ()),  # the person is done with a User Interaction hand-over (executor/continue)
@@ -479,6 +469,9 @@ COMMANDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 }
 #: commands that change the stored graph at a position of the page's view, which must be current
 INDEXED_EDITS = ("relabel", "delete_from", "remove", "insert", "set")
+#: the page's commands that are graph edits -> the op of `graph/edit/<op>` they send
+EDIT_COMMANDS: dict[str, str] = {**{op: op for op in INDEXED_EDITS}, "clear": "clear", "undo": "undo",
+                                 "redo": "redo", "reload": "merge"}
 
 
 def parse_command(text: str | bytes) -> Command:
@@ -518,10 +511,24 @@ def _parse_fields(msg: dict[str, Any], req: int | None) -> Command:
     return Command(op, args, req)
 
 
+def edit_request(cmd: Command) -> tuple[str, dict[str, Any]]:
+    """The graph edit a page's command sends, `(op, args)` of `graph/edit/<op>`, checked with the store's own
+    schema (shared.schema.EDIT_ARGS) before it is sent, so the page never sends what the store refuses for its
+    form; `rev` (the graph the page shows) goes along, and the store refuses the edit once its graph moved on."""
+    op = EDIT_COMMANDS[cmd.op]
+    args = {k: v for k, v in cmd.args.items() if k in schema.EDIT_FIELDS}
+    if cmd.op == "insert":
+        args["skill"] = {"label": args.pop("label")}
+    try:
+        return op, schema.edit_args(op, args)
+    except schema.SchemaError as e:
+        raise CommandError(f"The page's {cmd.op} is not an edit the task store takes ({e}).") from None
+
+
 def check_command(state: GuiState, cmd: Command) -> None:
     """Refuse a command that does not fit what is shown now (CommandError in words for the person)."""
     a = cmd.args
-    if cmd.op in INDEXED_EDITS or cmd.op in ("clear", "play"):
+    if "rev" in a:
         if state.rev is None:
             raise CommandError("The task is not loaded yet. Is the task store running?")
         if a["rev"] != state.rev:
@@ -561,6 +568,7 @@ _SAYINGS = {
     "nothing_to_redo": "There is nothing to redo.",
     "bad_index": "That skill is not there any more: the task changed. Look at it again.",
     "conflict": "The task changed meanwhile. Look at it again and repeat.",
+    "stale_rev": "The task changed meanwhile (on another tablet?). Look at it again and repeat.",
     "busy": "Busy: {message}",
     "unknown_scenario": "Unknown demonstration: {message}",
     "stopped": "The simulation stopped during the demonstration.",

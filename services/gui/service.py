@@ -249,6 +249,8 @@ class GuiService(Service):
             core.check_command(self.state, cmd)
             if cmd.op in ("play", "continue"):  # the commands bound to the page that sent them
                 reply = getattr(self, f"_do_{cmd.op}")(cmd.args, item.client)
+            elif cmd.op in core.EDIT_COMMANDS and cmd.op != "reload":
+                reply = self._edit(*core.edit_request(cmd))
             else:
                 reply = getattr(self, f"_do_{cmd.op}")(cmd.args)
         except core.CommandError as e:
@@ -270,41 +272,28 @@ class GuiService(Service):
         raise AssertionError("unreachable")
 
     def _edit(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
+        """Send one edit (`core.edit_request` checked its arguments) and read the store's reply."""
         if not self.state.services["graph-store"]:
             raise core.CommandError("The task store is not running: changes cannot be saved now.")
-        reply = self._call(keys.edit(op), args, "graph-store")
+        try:
+            reply = self._call(keys.edit(op), args, "graph-store")
+        except core.RefusedError as e:
+            if e.code == "stale_rev":
+                self._fetch()  # the graph moved on (another tablet): show the one the store holds
+            raise
         self._fetch()  # show the result now, not only when graph/current comes
-        return {"rev": reply.get("rev"), "changed": reply.get("changed", True)}
+        try:
+            reply = schema.EDIT_REPLY(reply, keys.edit(op))
+        except schema.SchemaError as e:
+            self.counters["rejected.edit_reply"] += 1
+            raise core.CommandError(f"The task store saved the change but its reply is unreadable ({e}).") from None
+        return {"rev": reply["rev"], "changed": reply["changed"]}
 
     # ---- commands ------------------------------------------------------------------------------
-    def _do_relabel(self, a: dict[str, Any]) -> dict[str, Any]:
-        return self._edit("relabel", {"index": a["index"], "label": a["label"], "id": a["id"]})
-
-    def _do_delete_from(self, a: dict[str, Any]) -> dict[str, Any]:
-        return self._edit("delete_from", {"index": a["index"], "id": a["id"]})
-
-    def _do_remove(self, a: dict[str, Any]) -> dict[str, Any]:
-        return self._edit("remove", {"index": a["index"], "id": a["id"]})
-
-    def _do_insert(self, a: dict[str, Any]) -> dict[str, Any]:
-        return self._edit("insert", {"index": a["index"], "skill": {"label": a["label"]}, "id": a["id"]})
-
-    def _do_set(self, a: dict[str, Any]) -> dict[str, Any]:
-        return self._edit("set", {"index": a["index"], "name": a["name"], "value": a["value"], "id": a["id"]})
-
-    def _do_clear(self, a: dict[str, Any]) -> dict[str, Any]:
-        return self._edit("clear", {"id": a["id"]})
-
-    def _do_undo(self, a: dict[str, Any]) -> dict[str, Any]:
-        return self._edit("undo", {"id": a["id"]})
-
-    def _do_redo(self, a: dict[str, Any]) -> dict[str, Any]:
-        return self._edit("redo", {"id": a["id"]})
-
     def _do_reload(self, a: dict[str, Any]) -> dict[str, Any]:
         """RELOAD (thesis section 4.4): the graph again from the store, consecutive equal skills merged."""
         before = len(self.state.stored)
-        reply = self._edit("merge", {"id": a["id"]})
+        reply = self._edit(*core.edit_request(core.Command("reload", a)))
         return {**reply, "merged": before - len(self.state.stored)}
 
     def _do_keyframes(self, a: dict[str, Any]) -> dict[str, Any]:

@@ -19,6 +19,7 @@ from cli.main import main as intap
 from services.graph_store.service import GraphStoreService, StoreSettings, default_db
 from shared import keys, schema
 from shared.service import RemoteError, call
+from shared.session import open_session
 from tests.conftest import serving, wait_for
 
 
@@ -407,3 +408,40 @@ def test_service_with_an_unusable_db_fails_in_one_line(zsettings, tmp_path, caps
 def test_default_db_follows_intap_data(tmp_path):
     assert default_db({"INTAP_DATA": str(tmp_path)}) == tmp_path / "graph.db"
     assert str(default_db({})).endswith(".local/share/intap/graph.db")
+
+
+def test_an_edit_on_an_old_view_is_refused_with_stale_rev(store, client, zsettings, capsys):
+    """Two tablets see rev R; the first edits skill 1, so skill 2 of the second's view is not at index 1 any
+    more: its edit with rev R is refused (`stale_rev`, both revs, what to do) and nothing stored changes. An
+    edit without `rev` still applies (rev is optional); `intap graph --rev` sends it too."""
+    for i, label in enumerate(["move", "press", "pick"]):
+        edit(client, "insert", index=i, skill={"label": label, "t_start": i, "t_end": i + 1})
+    with open_session(zsettings) as second:
+        time.sleep(0.2)
+        seen = call(second, keys.GRAPH_CURRENT)["rev"]
+        assert call(client, keys.GRAPH_CURRENT)["rev"] == seen
+        first = edit(client, "remove", index=0, rev=seen, id="tablet-1")
+        assert first["changed"] and first["rev"] == seen + 1
+        before = call(client, keys.GRAPH_CURRENT)
+        for op, args in (("relabel", {"index": 1, "label": "slide"}), ("remove", {"index": 1}), ("clear", {}),
+                         ("undo", {}), ("insert", {"index": 0, "skill": {"label": "user"}})):
+            with pytest.raises(RemoteError) as e:
+                edit(second, op, **args, rev=seen, id=f"tablet-2-{op}")
+            assert e.value.code == "stale_rev", (op, e.value)
+            assert e.value.message == (f"the graph changed meanwhile (rev {seen}, now {seen + 1}): reload and try "
+                                       "again"), e.value.message
+        assert call(second, keys.GRAPH_CURRENT) == before, "a refused edit changes nothing"
+        assert labels(second) == ["press", "pick"]
+        # the first tablet's retry (same key, a lost reply) is answered as the first time, not as stale
+        assert edit(client, "remove", index=0, rev=seen, id="tablet-1") == first
+        # a selector's rev is text, taken as a number; the edit on the current rev applies
+        (reply,) = list(second.get(f"{keys.edit('relabel')}?index=1&label=Slide&rev={seen + 1}", timeout=5))
+        assert reply.ok is not None and schema.unpack(reply.ok.payload.to_bytes())["rev"] == seen + 2
+        assert edit(second, "relabel", index=0, label="move")["rev"] == seen + 3, "rev stays optional"
+    assert health(client)["counters"]["refused.stale_rev"] == 5
+    z = ["--connect", zsettings.connect[0], "--namespace", zsettings.namespace]
+    capsys.readouterr()
+    assert intap(["graph", "remove", "1", "--rev", str(seen), *z]) == 2
+    assert f"rev {seen}, now {seen + 3}" in capsys.readouterr().err
+    assert intap(["graph", "remove", "1", "--rev", str(seen + 3), *z]) == 0
+    assert labels(client) == ["slide"]

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from services.graph_store import graph as g
 from services.graph_store import samples as smp
-from shared import keys
+from shared import keys, schema
 
 _ids = itertools.count()
 
@@ -92,19 +92,20 @@ def test_index_must_be_a_non_negative_integer(graph, value):
 
 
 def test_index_from_a_selector_string(graph):
-    new, _ = g.apply_edit(graph, "remove", {"index": "3"})
+    """A selector's text becomes the number the schema takes (the service base does this for `?index=3`)."""
+    new, _ = g.apply_edit(graph, "remove", {"index": schema.EDIT_ARGS["remove"].from_text("index", "3")})
     assert new == graph[:3] + graph[4:]
 
 
 @pytest.mark.parametrize("op, args, code, words", [
     ("relabel", {"index": 0, "label": "dance"}, "unknown_label", "unknown skill"),
     ("relabel", {"index": 0, "label": "contact"}, "unknown_label", "unknown skill"),
-    ("relabel", {"index": 0}, "bad_request", "missing field(s) label"),
+    ("relabel", {"index": 0}, "bad_request", "missing field 'label'"),
     ("relabel", {"index": 0, "label": "move", "lable": "x"}, "bad_request", "unknown field(s) lable"),
     ("merge", {"index": 0}, "bad_request", "unknown field(s) index"),
-    ("insert", {"index": 0}, "bad_request", "missing field(s) skill"),
-    ("insert", {"index": 0, "skill": "move"}, "bad_request", "must be a map"),
-    ("insert", {"index": 0, "skill": {}}, "bad_request", "no 'label'"),
+    ("insert", {"index": 0}, "bad_request", "missing field 'skill'"),
+    ("insert", {"index": 0, "skill": "move"}, "bad_request", "expected a map"),
+    ("insert", {"index": 0, "skill": {}}, "bad_request", "missing field 'label'"),
     ("insert", {"index": 0, "skill": {"label": "move", "t_start": "x"}}, "bad_request", "t_start"),
     ("insert", {"index": 0, "skill": {"label": "move", "t_start": float("nan")}}, "bad_request", "finite"),
     ("insert", {"index": 0, "skill": {"label": "move", "t_start": -1.0}}, "bad_request", "outside"),
@@ -124,7 +125,7 @@ def test_insert_defaults_times_to_the_previous_end(graph):
     s = new[2]
     assert (s.label, s.t_start, s.t_end, s.demo_id, s.data) == ("user", 2, 2, g.MANUAL_DEMO, ())
     assert s.id not in {x.id for x in graph}
-    new, _ = g.apply_edit(graph, "insert", {"index": 2, "skill": {"label": "user", "t_end": "2.5"}})
+    new, _ = g.apply_edit(graph, "insert", {"index": 2, "skill": {"label": "user", "t_end": 2.5}})
     assert (new[2].t_start, new[2].t_end) == (2, 2.5)
     new, _ = g.apply_edit((), "insert", {"index": 0, "skill": {"label": "user"}})
     assert (new[0].t_start, new[0].t_end) == (0, 0)
