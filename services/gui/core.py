@@ -515,14 +515,19 @@ def edit_request(cmd: Command) -> tuple[str, dict[str, Any]]:
     """The graph edit a page's command sends, `(op, args)` of `graph/edit/<op>`, checked with the store's own
     schema (shared.schema.EDIT_ARGS) before it is sent, so the page never sends what the store refuses for its
     form; `rev` (the graph the page shows) goes along, and the store refuses the edit once its graph moved on."""
-    op = EDIT_COMMANDS[cmd.op]
     args = {k: v for k, v in cmd.args.items() if k in schema.EDIT_FIELDS}
     if cmd.op == "insert":
         args["skill"] = {"label": args.pop("label")}
+    op = EDIT_COMMANDS[cmd.op]
+    return op, check_edit(op, args)
+
+
+def check_edit(op: str, args: dict[str, Any]) -> dict[str, Any]:
+    """The arguments of `graph/edit/<op>` as the store checks them (shared.schema.edit_args), or CommandError."""
     try:
-        return op, schema.edit_args(op, args)
+        return schema.edit_args(op, args)
     except schema.SchemaError as e:
-        raise CommandError(f"The page's {cmd.op} is not an edit the task store takes ({e}).") from None
+        raise CommandError(f"The page's {op} is not an edit the task store takes ({e}).") from None
 
 
 def check_command(state: GuiState, cmd: Command) -> None:
