@@ -129,12 +129,19 @@ def test_commands_must_fit_what_is_shown():
     empty.on_current({"rev": 0, "skills": []})
     with pytest.raises(core.CommandError, match="Teach the task first"):
         core.check_command(empty, core.Command("play", {"rev": 0}))
+    # undo, redo and RELOAD may carry the rev shown (the store checks it too); without one they go as they are
+    with pytest.raises(core.CommandError, match="changed meanwhile"):
+        core.check_command(st, core.parse_command('{"op": "undo", "id": "k", "rev": 1}'))
+    core.check_command(st, core.parse_command('{"op": "reload", "id": "k", "rev": 2}'))
+    core.check_command(st, core.parse_command('{"op": "redo", "id": "k"}'))
 
 
 def test_errors_in_words():
     assert core.say("no_reply", "no reply on graph/edit/undo", "graph-store") == \
         "The task store is not answering. Is it running?"
     assert core.say("nothing_to_undo", "there is nothing to undo", "graph-store") == "There is nothing to undo."
+    assert "another tablet" in core.say("stale_rev", "the graph changed meanwhile (rev 3, now 4): reload and try "
+                                                     "again", "graph-store")
     assert core.say("weird", "the gripper is on fire", "executor") == \
         "The robot program runner refused: The gripper is on fire"
 

@@ -60,7 +60,7 @@ function toast(message, opts = {}) {
   while ($("toasts").children.length > 3) $("toasts").firstChild.remove();
   setTimeout(() => t.remove(), opts.error ? 10000 : 6000);
 }
-const undoAction = { label: "UNDO", run: () => send("undo", { id: makeId() }, () => toast("Undone.")) };
+const undoAction = { label: "UNDO", run: () => send("undo", { ...shownRev(), id: makeId() }, () => toast("Undone.")) };
 
 // ---- the connection -------------------------------------------------------------------------------------
 function send(op, fields = {}, onReply = null, onError = null) {
@@ -206,7 +206,7 @@ function play(from) {
     onclick: () => { closeDialog(); go(); } })]);
 }
 function onReload() {
-  send("reload", { id: makeId() }, (r) => {
+  send("reload", { ...shownRev(), id: makeId() }, (r) => {
     if (r.merged > 0) toast(`Reloaded. ${plural(r.merged, "repeated skill")} merged.`, { action: undoAction });
     else toast("Reloaded. Nothing to merge.");
   });
@@ -231,6 +231,9 @@ function onExit() {
 
 // ---- the edit bar ----------------------------------------------------------------------------------------
 function editArgs(index) { return { index, rev: st.rev, id: makeId() }; }
+// the rev of the graph shown, which the store checks (stale_rev once another tablet changed it); none before
+// the graph is loaded
+function shownRev() { return st && st.rev != null ? { rev: st.rev } : {}; }
 function onRelabel() {
   const i = selected;
   const old = st.nodes[i].label;
@@ -690,8 +693,8 @@ async function start() {
   $("ed-insert-after").onclick = () => onInsert(true);
   $("ed-remove").onclick = onRemove;
   $("ed-delete-from").onclick = onDeleteFrom;
-  $("ed-undo").onclick = () => send("undo", { id: makeId() }, () => toast("Undone."));
-  $("ed-redo").onclick = () => send("redo", { id: makeId() }, () => toast("Redone."));
+  $("ed-undo").onclick = () => send("undo", { ...shownRev(), id: makeId() }, () => toast("Undone."));
+  $("ed-redo").onclick = () => send("redo", { ...shownRev(), id: makeId() }, () => toast("Redone."));
   $("ed-done").onclick = () => { mode = "menu"; render(); };
   $("btn-timeline").onclick = onTimelineToggle;
   for (const id of ["tl-position", "tl-rotation"]) {
