@@ -448,7 +448,6 @@ def _checked_value(x: Any, where: str) -> float:
 
 param_value.json_schema = {"oneOf": [{"type": "number"}, {"type": "null"}, {"type": "string"},  # type: ignore
                                      {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}]}
-param_value.from_text = lambda t: t  # type: ignore[attr-defined]  # parsed by the check itself
 
 
 def _params_of(v: Any, where: str) -> dict[str, Any]:
