@@ -81,9 +81,9 @@ def test_every_status_of_a_node_has_a_colour():
     ("[1, 2]", "JSON object"),
     ('{"op": "fly"}', "unknown op"),
     ('{"op": "relabel", "index": 1, "rev": 1, "id": "k"}', "missing field(s) label"),
-    ('{"op": "relabel", "index": -1, "label": "move", "rev": 1, "id": "k"}', "skill position"),
-    ('{"op": "relabel", "index": true, "label": "move", "rev": 1, "id": "k"}', "skill position"),
-    ('{"op": "relabel", "index": 1, "label": "dance", "rev": 1, "id": "k"}', "must be one of"),
+    ('{"op": "relabel", "index": -1, "label": "move", "rev": 1, "id": "k"}', "relabel.index: -1 is outside"),
+    ('{"op": "relabel", "index": true, "label": "move", "rev": 1, "id": "k"}', "expected an integer"),
+    ('{"op": "relabel", "index": 1, "label": "dance", "rev": 1, "id": "k"}', "unknown skill 'dance'"),
     ('{"op": "undo", "id": ""}', "1..128"),
     ('{"op": "stop", "force": 1}', "unknown field(s) force"),
     ('{"op": "stop", "req": "7"}', "req"),
@@ -129,12 +129,19 @@ def test_commands_must_fit_what_is_shown():
     empty.on_current({"rev": 0, "skills": []})
     with pytest.raises(core.CommandError, match="Teach the task first"):
         core.check_command(empty, core.Command("play", {"rev": 0}))
+    # undo, redo and RELOAD may carry the rev shown (the store checks it too); without one they go as they are
+    with pytest.raises(core.CommandError, match="changed meanwhile"):
+        core.check_command(st, core.parse_command('{"op": "undo", "id": "k", "rev": 1}'))
+    core.check_command(st, core.parse_command('{"op": "reload", "id": "k", "rev": 2}'))
+    core.check_command(st, core.parse_command('{"op": "redo", "id": "k"}'))
 
 
 def test_errors_in_words():
     assert core.say("no_reply", "no reply on graph/edit/undo", "graph-store") == \
         "The task store is not answering. Is it running?"
     assert core.say("nothing_to_undo", "there is nothing to undo", "graph-store") == "There is nothing to undo."
+    assert "another tablet" in core.say("stale_rev", "the graph changed meanwhile (rev 3, now 4): reload and try "
+                                                     "again", "graph-store")
     assert core.say("weird", "the gripper is on fire", "executor") == \
         "The robot program runner refused: The gripper is on fire"
 
