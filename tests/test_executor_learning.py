@@ -199,6 +199,27 @@ def test_a_press_pushes_along_one_line_where_it_pushes():
     assert np.ptp(slide.pose[:, 0]) > 0.005, "a Slide keeps its motion along the surface"
 
 
+def test_a_press_on_a_loose_part_holds_where_the_part_seated_the_tool():
+    """The assembly's last Press (issue 21, seeds 8, 11, 13): the part, seated by the push's first 0.1 s,
+    carries the tool 6 mm sideways and holds it there. The push's line goes through the seated position, not
+    through where the push began (5.7 mm beside it: the spring's 4.5 N across the push made the executed
+    tool creep back over the part for the whole hold, read as a Slide); a span that begins while pushing
+    still starts where it was shown."""
+    from services.executor.plan import PUSH_N, plan_reference
+
+    t = np.linspace(0.0, 1.2, 121)
+    push = 20.0 * np.clip(np.minimum(t + 0.05, 1.1 - t) / 0.1, 0.0, 1.0)  # 10 N at the span's start
+    pose = np.tile([0.45, 0.0, 0.02, 0.0, 1.0, 0.0, 0.0], (len(t), 1))
+    pose[:, 0] += 0.006 * np.clip(t / 0.1, 0, 1)  # seated within 0.1 s, then held there
+    force = np.zeros((len(t), 3))
+    force[:, 2] = push
+    plan = plan_reference(0, "press", "contact", t, pose, force, Limits())
+    f = np.interp(plan.t, t, push)
+    hold = (plan.t > 0.3) & (plan.t < 0.9) & (f > PUSH_N)
+    assert np.abs(plan.pose[hold, 0] - 0.456).max() < 1e-3, "held where the part seated the tool"
+    assert plan.pose[0, 0] == pytest.approx(0.45, abs=1e-4), "starts where it was shown, though pushing"
+
+
 def test_a_push_above_the_force_limit_is_limited_and_said():
     """A 200 N demonstrated Press is executed with at most 80 % of the 60 N contact-force stop, and the plan
     says so (the executor puts it on executor/status; before, the clamp was silent)."""

@@ -131,7 +131,7 @@ def plan_reference(skill_index: int, label: str, kind: str, t: np.ndarray, pose:
     if kind == "contact" and force is not None:
         f = np.stack([np.interp(tt, t, force[:, i]) for i in range(3)], 1)
         if label == sk.PRESS:
-            p[:, :3] = along_push(p[:, :3], f)
+            p[:, :3] = along_push(p[:, :3], f, ease=int(round(EASE_S * RATE_HZ)))
         # the environment pushed the tool with f: the robot pushes with -f, never more than allowed
         norm = np.linalg.norm(f, axis=1, keepdims=True)
         cap = PUSH_SHARE * allowed
@@ -146,23 +146,31 @@ def plan_reference(skill_index: int, label: str, kind: str, t: np.ndarray, pose:
     return SkillPlan(skill_index, label, kind, tt, p, wrench, gripper, allowed, slowed, tuple(warnings))
 
 
-def along_push(p: np.ndarray, f: np.ndarray, threshold: float = PUSH_N) -> np.ndarray:
+def along_push(p: np.ndarray, f: np.ndarray, threshold: float = PUSH_N, ease: int = 0) -> np.ndarray:
     """A Press's positions (m, 3) with what moved across its push removed where it pushes (contact force f,
     (m, 3)): a Press pushes along one line; the tool's drift across it in the demonstration was the
     compliance of the part and the hand, which the same push reproduces by itself (following the recorded
-    drift too made the executed Press drift further, 8.5 instead of 6 mm, and read as a Slide). The
-    correction is weighted by the push (full above `threshold`), so it comes and goes as smoothly as the
-    force does and the plan still starts and ends where the demonstration did."""
+    drift too made the executed Press drift further, 8.5 instead of 6 mm, and read as a Slide). The line
+    goes through where the tool was while it pushed (the positions' mean weighted by the push), which is
+    where a loose part, seated by the push's first moments, holds it: a line through where the push began
+    held the target up to 6 mm beside the seated part, and the spring's 4-5 N across the push made the tool
+    creep back over the part for the whole hold, a Slide to the segmenter. The correction is weighted by the
+    push (full above `threshold`), so it comes and goes as smoothly as the force does, and faded in and out
+    over the first and last `ease` samples, so the plan still starts and ends where the demonstration did
+    when its span begins or ends while pushing."""
     norm = np.linalg.norm(f, axis=1)
     pushing = np.flatnonzero(norm > threshold)
     if len(pushing) < 2:
         return p
     n = -f[pushing].sum(0)
     n /= np.linalg.norm(n)
-    origin = p[pushing[0]]
+    origin = (norm[pushing, None] * p[pushing]).sum(0) / norm[pushing].sum()
     line = origin + ((p - origin) @ n)[:, None] * n
-    w = np.clip(norm / threshold, 0.0, 1.0)[:, None]
-    return p + w * (line - p)
+    w = np.clip(norm / threshold, 0.0, 1.0)
+    if ease > 0:
+        k = np.arange(len(p))
+        w = w * min_jerk(k / ease) * min_jerk((len(p) - 1 - k) / ease)
+    return p + w[:, None] * (line - p)
 
 
 def plan_handover(skill_index: int, label: str, pose: np.ndarray, limits: Limits,
