@@ -6,7 +6,8 @@ demonstrations at time gaps (a merged skill holds several), each resampled to 50
 s in [0, 1], the tool weight removed from the wrench and the force turned into the base frame. One
 `sklearn.mixture.GaussianMixture` is fitted to all of them together (demonstrations and the robot's replays
 alike; a contact skill's replay pushing where the demonstrations did, `pushed_as_shown`) in standardised
-coordinates, one mixture per group of dimensions (position, orientation, force), its number of components
+coordinates, one mixture per group of dimensions (position, orientation, force) and per `PIECE_S` of the
+skill (`PiecewiseTimeModel`: a long skill's pieces blended where they overlap), its number of components
 chosen by BIC. GMR conditions the mixtures on s and gives the reference pose (and, for
 contact skills, the force the environment exerts on the tool).
 
@@ -48,6 +49,10 @@ REG_COVAR = 1e-4
 SCALE_FLOOR = {"pos": 2e-3, "quat": 2e-3, "force": 0.2}
 #: a sample is in contact when the contact force exceeds this (N); the demonstrated force is averaged there
 CONTACT_FORCE_N = 2.0
+#: a skill longer than this (s) is regressed in pieces of at most this long, one mixture each (`PiecewiseTimeModel`)
+PIECE_S = 2.0
+#: neighbouring pieces share this share of a piece's length at each side, where one blends into the next
+PIECE_OVERLAP = 0.25
 #: the reference's correction to the demonstrated start and end fades out over this long (s; at most half the skill)
 END_FADE_S = 0.4
 #: gripper command of each gripper skill
@@ -227,6 +232,56 @@ class TimeModel:
         return mean * self.scale[1:] + self.centre[1:]
 
 
+@dataclass
+class PiecewiseTimeModel:
+    """One group of dimensions against normalised time s, regressed by a `TimeModel` per piece of the skill's
+    time, neighbours blended (minimum jerk) where they overlap.
+
+    One mixture's regression blurs in time by about its components' spread in s: over a long skill BIC settles
+    at 10-11 components (more cost more than they explain), so each covers half a second or more of a 5 s
+    Move, and the onsets of a quick lift after a pause came out 1 cm off the one demonstration they were
+    learned from (a merged skill's parts, issue 21). Pieces of at most `PIECE_S` give each second of the
+    skill the components one mixture gives a short skill."""
+
+    pieces: list[TimeModel]
+    edges: np.ndarray  # (len(pieces) + 1,) normalised times of the pieces' cores, 0 .. 1
+    overlap: float  # normalised time each piece reaches into its neighbours
+
+    @property
+    def n_components(self) -> int:
+        return sum(p.n_components for p in self.pieces)
+
+    @property
+    def bics(self) -> list[float]:
+        return [b for p in self.pieces for b in p.bics]
+
+    @classmethod
+    def fit(cls, s: np.ndarray, y: np.ndarray, floor: float, max_components: int, seed: int,
+            duration: float) -> PiecewiseTimeModel | TimeModel:
+        """A piecewise model of a skill of `duration` s (a single `TimeModel` when it needs one piece)."""
+        n = int(np.ceil(duration / PIECE_S - 1e-9))
+        if n <= 1:
+            return TimeModel.fit(s, y, floor, max_components, seed)
+        edges = np.linspace(0.0, 1.0, n + 1)
+        overlap = PIECE_OVERLAP / n
+        pieces = [TimeModel.fit(s[m], y[m], floor, max_components, seed)
+                  for a, b in zip(edges[:-1], edges[1:], strict=True)
+                  for m in [(s >= a - overlap) & (s <= b + overlap)]]
+        return cls(pieces, edges, overlap)
+
+    def predict(self, s: np.ndarray) -> np.ndarray:
+        """E[y | s] (m, d): each piece's GMR in its core, blended from one piece to the next across the
+        overlap around their common edge."""
+        s = np.asarray(s, float)
+        out = self.pieces[0].predict(s)
+        for k, piece in enumerate(self.pieces[1:], start=1):
+            w = min_jerk((s - (self.edges[k] - self.overlap)) / (2 * self.overlap))
+            near = w > 0
+            if near.any():
+                out[near] = (1 - w[near, None]) * out[near] + w[near, None] * piece.predict(s[near])
+        return out
+
+
 def min_jerk(s: np.ndarray) -> np.ndarray:
     """The minimum-jerk blend 0..1 of s (clipped to [0, 1])."""
     s = np.clip(s, 0.0, 1.0)
@@ -248,7 +303,8 @@ class LearnedSkill:
     label: str
     kind: str  # gripper / contact / motion / handover
     duration: float  # s, mean of the demonstrations'
-    models: dict[str, TimeModel]  # "pos" (x, y, z), "quat" (qw, qx, qy, qz), "force" (contact skills)
+    #: "pos" (x, y, z), "quat" (qw, qx, qy, qz), "force" (contact skills)
+    models: dict[str, TimeModel | PiecewiseTimeModel]
     n_demos: int
     force_mean: float  # N, demonstrated mean contact force where in contact (0 when never in contact)
     force_peak: float  # N, demonstrated largest contact force
@@ -308,7 +364,8 @@ def learn_skill(label: str, demos: Sequence[Demo], seed: int = 0,
               "quat": stack([align_quats(d.pose[:, 3:], quat_ref) for d in demos])}
     if kind == "contact":
         groups["force"] = stack([d.force for d in demos])
-    models = {g: TimeModel.fit(s, y, SCALE_FLOOR[g], max_components, seed) for g, y in groups.items()}
+    models = {g: PiecewiseTimeModel.fit(s, y, SCALE_FLOOR[g], max_components, seed, duration)
+              for g, y in groups.items()}
     per_demo = len(grid)
     ends = {g: (y[::per_demo].mean(0), y[per_demo - 1::per_demo].mean(0)) for g, y in groups.items()}
     force = np.concatenate([np.linalg.norm(d.force, axis=1) for d in demos])
