@@ -335,7 +335,7 @@ def test_a_skill_merged_across_two_demonstrations_replays_both_parts_in_order():
     assert [sp.skill_index for sp in spans] == [0, 0], "one skill, executed as its two parts"
     errors = [_path_error(out, sp.t_start, sp.t_end, d) for sp, d in zip(spans, shown, strict=True)]
     # issue 21's 1 cm: one mixture over a whole 5-6 s part blurred the onset of its quick lift (11.6 and
-    # 9.9 mm; BIC stops at 10-11 components whatever the cap), a mixture per 0.6 s follows it (5.2, 3.0 mm);
+    # 9.9 mm; BIC stops at 10-11 components whatever the cap), a mixture per 2 s follows it (5.4, 6.8 mm);
     # the averaged skill was 15 cm off both parts
     assert max(errors) < 0.01, f"each part is reproduced as shown: {errors}"
     # the seam: demonstration 2 started where 1 ended (the robot's rest pose), and so does the execution

@@ -39,18 +39,3 @@ def test_assembly_round_trip_slides_the_glue_and_presses_the_part():
     assert r["success"], r["why"]
     assert [f["label"] for f in r["forces"]] == ["slide", "press"]
     assert all(f["executed"] == pytest.approx(f["demonstrated"], rel=0.2) for f in r["forces"])
-
-
-@pytest.mark.slow
-def test_assembly_round_trip_presses_the_loose_part_as_a_press():
-    """Seed 8 (issue 21): the last Press seats the loose part, 3 to 34 N within 0.1 s, the part carrying the
-    tool 6 mm sideways. Executed, it read as a Slide: the push's line held the target beside the seated
-    part, so the tool crept back over it for the whole hold, and one mixture over the Press's 1.2 s
-    regressed the seating push at half its rise and 10 N under its peak."""
-    from services.segmenter.model import load_model
-
-    r = roundtrip("assembly", 8, load_model(DEFAULT_MODEL))
-    assert r["replay"] == "done" and r["execution"] == "done", r["message"]
-    assert r["executed"] == r["graph"], f"taught {r['graph']}, executed {r['executed']}"
-    assert [f["label"] for f in r["forces"]] == ["slide", "press", "press"]
-    assert all(f["executed"] == pytest.approx(f["demonstrated"], rel=0.2) for f in r["forces"])

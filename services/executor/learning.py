@@ -7,7 +7,7 @@ s in [0, 1], the tool weight removed from the wrench and the force turned into t
 `sklearn.mixture.GaussianMixture` is fitted to all of them together (demonstrations and the robot's replays
 alike; a contact skill's replay pushing where the demonstrations did, `pushed_as_shown`) in standardised
 coordinates, one mixture per group of dimensions (position, orientation, force) and per `PIECE_S` of the
-skill (`PiecewiseTimeModel`: the pieces blended where they overlap), its number of components
+skill (`PiecewiseTimeModel`: a long skill's pieces blended where they overlap), its number of components
 chosen by BIC. GMR conditions the mixtures on s and gives the reference pose (and, for
 contact skills, the force the environment exerts on the tool).
 
@@ -49,9 +49,8 @@ REG_COVAR = 1e-4
 SCALE_FLOOR = {"pos": 2e-3, "quat": 2e-3, "force": 0.2}
 #: a sample is in contact when the contact force exceeds this (N); the demonstrated force is averaged there
 CONTACT_FORCE_N = 2.0
-#: a skill longer than this (s) is regressed in pieces of at most this long, one mixture each
-#: (`PiecewiseTimeModel`): short enough for a push's 0.1 s rise, long enough for a few components a piece
-PIECE_S = 0.6
+#: a skill longer than this (s) is regressed in pieces of at most this long, one mixture each (`PiecewiseTimeModel`)
+PIECE_S = 2.0
 #: neighbouring pieces share this share of a piece's length at each side, where one blends into the next
 PIECE_OVERLAP = 0.25
 #: the reference's correction to the demonstrated start and end fades out over this long (s; at most half the skill)
@@ -238,12 +237,11 @@ class PiecewiseTimeModel:
     """One group of dimensions against normalised time s, regressed by a `TimeModel` per piece of the skill's
     time, neighbours blended (minimum jerk) where they overlap.
 
-    One mixture's regression blurs in time by about its components' spread in s: BIC settles at 10-11
-    components (more cost more than they explain), so each covers a tenth of the skill. Over a 5 s Move the
-    onset of a quick lift after a pause came out 1 cm off the one demonstration it was learned from (a merged
-    skill's parts, issue 21); over a 1.2 s Press the push that seats a loose part, 3 to 34 N within 0.1 s,
-    rose at half the rate and peaked 10 N low, and the executed Press read as a Slide (the segmenter knows a
-    Press by its steep rise to the peak). Pieces of at most `PIECE_S` follow both as shown."""
+    One mixture's regression blurs in time by about its components' spread in s: over a long skill BIC settles
+    at 10-11 components (more cost more than they explain), so each covers half a second or more of a 5 s
+    Move, and the onsets of a quick lift after a pause came out 1 cm off the one demonstration they were
+    learned from (a merged skill's parts, issue 21). Pieces of at most `PIECE_S` give each second of the
+    skill the components one mixture gives a short skill."""
 
     pieces: list[TimeModel]
     edges: np.ndarray  # (len(pieces) + 1,) normalised times of the pieces' cores, 0 .. 1
