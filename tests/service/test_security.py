@@ -375,6 +375,8 @@ def test_the_ros_bridge_serves_under_the_shipped_access_control_and_mirrors_reac
     teach_key = f"0/intap/teaching/std_msgs::msg::dds_::Bool_/{codec.type_hash(core.BOOL)}"
     cmd_key = (f"0/cartesian_compliance_controller/target_frame/geometry_msgs::msg::dds_::PoseStamped_/"
                f"{codec.type_hash(core.POSE_STAMPED)}")
+    pose_key = (f"0/franka_robot_state_broadcaster/current_pose/geometry_msgs::msg::dds_::PoseStamped_/"
+                f"{codec.type_hash(core.POSE_STAMPED)}")
     bridge = RosBridgeService(SessionSettings(mode="client", connect=[endpoint], user="ros-bridge", secrets=str(good)),
                               core.make_config({"silence_s": 2.0}))
     got: dict[str, list[Any]] = {"ft": [], "json": [], "state": [], "cmd": [], "forged": []}
@@ -408,6 +410,9 @@ def test_the_ros_bridge_serves_under_the_shipped_access_control_and_mirrors_reac
         until("teach/state from the robot's button", lambda: any(m["recording"] for m in got["state"]))
         operator.put(keys.TEACH_PEDAL, schema.encode(keys.TEACH_PEDAL, {"t": time.time(), "pedal": "teach"}))
         until("teach/state from the operator's pedal", lambda: not got["state"][-1]["recording"])
+        # the bridge checks a command against where the tool is (the robot side's limits): the robot's pose first
+        ros.put(pose_key, codec.encode(codec.pose_stamped(t[0], "fr3_link0", [0.41, 0.0, 0.3], [1.0, 0.0, 0.0, 0.0])))
+        until("the robot's pose through the bridge", lambda: bridge.counters["published.robot/pose"] >= 1)
         cmd = {"t": t[0], "p": [0.4, 0.0, 0.3], "q": [1.0, 0.0, 0.0, 0.0]}
         executor.put(keys.ROBOT_CMD, schema.encode(keys.ROBOT_CMD, cmd))
         until("the executor's command on the ROS side", lambda: got["cmd"])
