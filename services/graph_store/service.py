@@ -324,8 +324,7 @@ class GraphStoreService(Service):
         (ft_t [N], ft [N][6], pose_t [M], pose [M][7], grip_t [K], grip [K][2]) and `tool`."""
         try:
             index = g.parse_index(key.rsplit("/", 1)[-1], "skills/<index>")
-            if "rev" in args and args["rev"] != self.store.rev:
-                raise g.EditError("stale_rev", f"the graph is at rev {self.store.rev}, not {args['rev']}")
+            g.check_rev(args, self.store.rev)
             if index >= len(self.store.graph):
                 raise g.EditError("bad_index", f"there is no skill {skill_number(index)} (index {index}); "
                                                   f"the graph has {len(self.store.graph)}")
